@@ -1,0 +1,22 @@
+//! pointd: a point-cloud processing service (upload, queue Open3D-compatible jobs, download results).
+
+/// Wiring: pools, migrations, stores, scheduler, router, graceful shutdown.
+pub mod app;
+/// Pure algorithms (math crates only).
+pub mod algo;
+/// The benchmark harness behind `pointd bench`.
+pub mod bench;
+/// The data model: point clouds and meshes.
+pub mod cloud;
+/// Configuration from flags and `POINTD_*` environment variables.
+pub mod config;
+/// HTTP API (axum), the one error response type, and the OpenAPI document.
+pub mod http;
+/// File formats: PLY today; sniffing, streaming decode and encode.
+pub mod io;
+/// Job kinds: params, validation, and running on in-memory inputs.
+pub mod jobs;
+/// All SQL and blob I/O.
+pub mod store;
+/// The scheduler: claiming, running on rayon, progress, cancel, crash recovery.
+pub mod worker;

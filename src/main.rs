@@ -1,0 +1,2 @@
+//! The `pointd` binary: `serve`, `run`, `openapi`, `bench`.
+fn main() {}

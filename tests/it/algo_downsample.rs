@@ -1,0 +1,1 @@
+//! tests: algo_downsample
