@@ -1,1 +1,136 @@
-//! placeholder
+//! Wiring: opens the stores (running migrations), recovers interrupted jobs, sweeps orphaned blobs,
+//! builds the rayon pool and scheduler, serves the router, and shuts down gracefully.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::watch;
+
+use crate::config::Config;
+use crate::http::{AppState, router};
+use crate::store::{Store, StoreError, jobs};
+use crate::worker::{MAX_ATTEMPTS, Scheduler, WorkerConfig};
+
+/// Startup failures.
+#[derive(Debug, thiserror::Error)]
+pub enum AppError {
+    #[error("storage: {0}")]
+    Store(#[from] StoreError),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    #[error("cannot build the thread pool: {0}")]
+    Pool(String),
+    #[error("server error: {0}")]
+    Serve(std::io::Error),
+}
+
+/// A running service (tests hold one; `serve` waits on one).
+pub struct Running {
+    pub addr: SocketAddr,
+    shutdown: watch::Sender<bool>,
+    server: tokio::task::JoinHandle<Result<(), std::io::Error>>,
+    scheduler: tokio::task::JoinHandle<()>,
+}
+
+impl Running {
+    /// Stops accepting, lets in-flight requests finish, stops claiming jobs.
+    pub async fn stop(self) -> Result<(), AppError> {
+        let _ = self.shutdown.send(true);
+        let _ = self.scheduler.await;
+        match self.server.await {
+            Ok(r) => r.map_err(AppError::Serve),
+            Err(e) => Err(AppError::Serve(std::io::Error::other(e))),
+        }
+    }
+}
+
+/// Opens everything and starts serving in the background.
+pub async fn start(cfg: Config) -> Result<Running, AppError> {
+    let store = Store::open(&cfg.data_dir, cfg.database_url.as_deref()).await?;
+    let (requeued, failed) = jobs::recover_interrupted(&store.db, MAX_ATTEMPTS).await?;
+    if requeued + failed > 0 {
+        tracing::warn!(
+            requeued,
+            failed,
+            "recovered jobs interrupted by a previous stop"
+        );
+    }
+    let swept = store.sweep_orphans().await?;
+    if swept > 0 {
+        tracing::info!(swept, "removed orphaned blobs");
+    }
+    let mut pool = rayon::ThreadPoolBuilder::new().thread_name(|i| format!("pointd-compute-{i}"));
+    if cfg.threads > 0 {
+        pool = pool.num_threads(cfg.threads);
+    }
+    let pool = Arc::new(pool.build().map_err(|e| AppError::Pool(e.to_string()))?);
+    let scheduler = Scheduler::new(
+        store.clone(),
+        pool,
+        WorkerConfig {
+            workers: cfg.workers,
+            max_points: cfg.max_points,
+            max_job_wall: Duration::from_secs(cfg.max_job_seconds),
+        },
+    );
+    let (shutdown, rx) = watch::channel(false);
+    let sched_task = tokio::spawn(scheduler.clone().run(rx.clone()));
+    let listener = tokio::net::TcpListener::bind(cfg.bind)
+        .await
+        .map_err(|source| AppError::Bind {
+            addr: cfg.bind,
+            source,
+        })?;
+    let addr = listener.local_addr().map_err(AppError::Serve)?;
+    let state = AppState {
+        store,
+        scheduler,
+        cfg: Arc::new(cfg),
+        started: Arc::new(std::time::Instant::now()),
+    };
+    let mut srx = rx;
+    let server = tokio::spawn(async move {
+        axum::serve(listener, router(state))
+            .with_graceful_shutdown(async move {
+                let _ = srx.wait_for(|stop| *stop).await;
+            })
+            .await
+    });
+    tracing::info!(%addr, "pointd listening");
+    Ok(Running {
+        addr,
+        shutdown,
+        server,
+        scheduler: sched_task,
+    })
+}
+
+/// Serves until SIGINT or SIGTERM.
+pub async fn serve(cfg: Config) -> Result<(), AppError> {
+    let running = start(cfg).await?;
+    shutdown_signal().await;
+    tracing::info!("shutting down");
+    running.stop().await
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

@@ -1,1 +1,57 @@
-//! placeholder
+//! Configuration: `pointd serve` flags, each also settable by a `POINTD_*` environment variable.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+/// Settings of the service. Defaults suit one machine; every limit is a flag and an env variable.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Config {
+    /// Address to listen on.
+    #[arg(long, env = "POINTD_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+    /// Directory for the embedded databases (pointd.db for metadata, blobs.db for payloads).
+    #[arg(long, env = "POINTD_DATA_DIR", default_value = "./data")]
+    pub data_dir: PathBuf,
+    /// Metadata database URL (sqlite:...); defaults to DATA_DIR/pointd.db.
+    #[arg(long, env = "POINTD_DATABASE_URL")]
+    pub database_url: Option<String>,
+    /// Jobs run at once.
+    #[arg(long, env = "POINTD_WORKERS", default_value_t = 2)]
+    pub workers: usize,
+    /// Threads of the shared rayon pool (0 = one per core).
+    #[arg(long, env = "POINTD_THREADS", default_value_t = 0)]
+    pub threads: usize,
+    /// Largest accepted upload body, in bytes (larger gets 413 while streaming).
+    #[arg(long, env = "POINTD_MAX_UPLOAD_BYTES", default_value_t = 4 << 30)]
+    pub max_upload_bytes: u64,
+    /// Most points a cloud may hold (checked against the header before anything is allocated).
+    #[arg(long, env = "POINTD_MAX_POINTS", default_value_t = 200_000_000)]
+    pub max_points: u64,
+    /// Most jobs waiting in the queue; more get 429 queue_full.
+    #[arg(long, env = "POINTD_MAX_QUEUED_JOBS", default_value_t = 1000)]
+    pub max_queued_jobs: u64,
+    /// Wall-time limit of one job, in seconds; a job over it fails with `timeout`.
+    #[arg(long, env = "POINTD_MAX_JOB_SECONDS", default_value_t = 3600)]
+    pub max_job_seconds: u64,
+    /// Longest `?wait=` a client may ask for, in seconds.
+    #[arg(long, env = "POINTD_MAX_WAIT_SECONDS", default_value_t = 300)]
+    pub max_wait_seconds: u64,
+}
+
+impl Config {
+    /// A config for tests and embedding: everything default, data in `dir`, an ephemeral port.
+    pub fn for_dir(dir: impl Into<PathBuf>) -> Config {
+        Config {
+            bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            data_dir: dir.into(),
+            database_url: None,
+            workers: 2,
+            threads: 0,
+            max_upload_bytes: 4 << 30,
+            max_points: 200_000_000,
+            max_queued_jobs: 1000,
+            max_job_seconds: 3600,
+            max_wait_seconds: 300,
+        }
+    }
+}

@@ -1,9 +1,9 @@
 //! pointd: a point-cloud processing service (upload, queue Open3D-compatible jobs, download results).
 
-/// Wiring: pools, migrations, stores, scheduler, router, graceful shutdown.
-pub mod app;
 /// Pure algorithms (math crates only).
 pub mod algo;
+/// Wiring: pools, migrations, stores, scheduler, router, graceful shutdown.
+pub mod app;
 /// The benchmark harness behind `pointd bench`.
 pub mod bench;
 /// The data model: point clouds and meshes.

@@ -1,1 +1,111 @@
-//! placeholder
+//! The HTTP API (axum): routes, shared state, health, and the OpenAPI document (utoipa, Swagger UI at /docs).
+//! Handlers are thin: they parse, call `store`/`jobs`/`worker`, and map errors through `ApiError`.
+
+pub mod clouds;
+pub mod error;
+pub mod jobs;
+
+use std::sync::Arc;
+
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, State};
+use axum::routing::{get, post};
+use serde::Serialize;
+use utoipa::{OpenApi, ToSchema};
+use utoipa_swagger_ui::SwaggerUi;
+
+use crate::config::Config;
+use crate::store::Store;
+use crate::worker::Scheduler;
+use error::ApiError;
+
+/// What every handler can reach.
+#[derive(Clone)]
+pub struct AppState {
+    pub store: Store,
+    pub scheduler: Scheduler,
+    pub cfg: Arc<Config>,
+    pub started: Arc<std::time::Instant>,
+}
+
+/// Health report. Answered from memory, never waiting on the database, so it stays fast under load.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct Health {
+    /// Always `ok` when the process answers.
+    pub status: String,
+    pub version: String,
+    pub uptime_seconds: f64,
+    /// Jobs running in this process now.
+    pub running_jobs: usize,
+    pub workers: usize,
+}
+
+#[utoipa::path(get, path = "/v1/health", tag = "service", responses((status = 200, body = Health)))]
+pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
+    axum::Json(Health {
+        status: "ok".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        uptime_seconds: st.started.elapsed().as_secs_f64(),
+        running_jobs: st.scheduler.running_count(),
+        workers: st.cfg.workers,
+    })
+}
+
+async fn not_found() -> ApiError {
+    ApiError::not_found("no such route; see /v1/openapi.json or /docs")
+}
+
+/// The OpenAPI document of the v1 API.
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "pointd", description = "Point-cloud processing service: upload clouds, run Open3D-compatible jobs, download results."),
+    paths(
+        health,
+        clouds::upload, clouds::list, clouds::get, clouds::download, clouds::delete,
+        jobs::create, jobs::list, jobs::get, jobs::cancel, jobs::artifact,
+    ),
+    components(schemas(
+        error::ErrorBody, error::ErrorDetail, Health,
+        crate::store::CloudRecord, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
+        crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
+        crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
+        crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
+        crate::jobs::downsample::Params,
+    )),
+    tags(
+        (name = "clouds", description = "Upload, inspect, download and delete point clouds"),
+        (name = "jobs", description = "Queue processing jobs and collect their results"),
+        (name = "service", description = "Health"),
+    )
+)]
+pub struct ApiDoc;
+
+/// The OpenAPI document as pretty JSON (what `pointd openapi` prints and `openapi/openapi.json` holds).
+pub fn openapi_json() -> String {
+    ApiDoc::openapi()
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"))
+}
+
+/// The router with every route, Swagger UI at /docs and the spec at /v1/openapi.json.
+pub fn router(state: AppState) -> Router {
+    let api = Router::new()
+        .route("/v1/health", get(health))
+        .route(
+            "/v1/clouds",
+            post(clouds::upload)
+                // The upload handler enforces POINTD_MAX_UPLOAD_BYTES itself while streaming (413).
+                .layer(DefaultBodyLimit::disable())
+                .get(clouds::list),
+        )
+        .route("/v1/clouds/{id}", get(clouds::get).delete(clouds::delete))
+        .route("/v1/clouds/{id}/data", get(clouds::download))
+        .route("/v1/jobs", post(jobs::create).get(jobs::list))
+        .route("/v1/jobs/{id}", get(jobs::get))
+        .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
+        .route("/v1/jobs/{id}/artifacts/{name}", get(jobs::artifact))
+        .fallback(not_found)
+        .with_state(state);
+    api.merge(SwaggerUi::new("/docs").url("/v1/openapi.json", ApiDoc::openapi()))
+}

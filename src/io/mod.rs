@@ -7,7 +7,9 @@ use std::io::{Read, Write};
 use crate::cloud::PointCloud;
 
 /// A file format the service reads or writes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Format {
     /// PLY, binary little-endian on output.
@@ -102,9 +104,30 @@ pub fn sniff(head: &[u8]) -> Option<Format> {
     }
 }
 
+/// The precise PLY encoding from the header's `format` line, when it is within `head`.
+pub fn sniff_encoding(head: &[u8]) -> Option<Format> {
+    if !head.starts_with(b"ply") {
+        return None;
+    }
+    let text = String::from_utf8_lossy(head);
+    let line = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("format "))?;
+    match line.split_whitespace().nth(1)? {
+        "ascii" => Some(Format::PlyAscii),
+        "binary_little_endian" => Some(Format::Ply),
+        "binary_big_endian" => Some(Format::PlyBe),
+        _ => None,
+    }
+}
+
 /// Decodes a whole cloud from a reader, streaming. `format` comes from `sniff` or a `?format=` override;
 /// any PLY variant reads every PLY encoding.
-pub fn decode(format: Format, reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+pub fn decode(
+    format: Format,
+    reader: impl Read,
+    limits: DecodeLimits,
+) -> Result<PointCloud, FormatError> {
     match format {
         Format::Ply | Format::PlyAscii | Format::PlyBe => ply::read(reader, limits),
     }

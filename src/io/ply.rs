@@ -15,7 +15,9 @@ pub enum Encoding {
 
 /// Reads the vertex element of a PLY file into a cloud.
 pub fn read(_reader: impl Read, _limits: DecodeLimits) -> Result<PointCloud, FormatError> {
-    Err(FormatError::Unsupported("ply reader not written yet".into()))
+    Err(FormatError::Unsupported(
+        "ply reader not written yet".into(),
+    ))
 }
 
 /// Writes a cloud as PLY with every field.

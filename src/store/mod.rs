@@ -1,1 +1,146 @@
-//! placeholder
+//! All SQL and blob I/O: the metadata database (clouds, jobs) and the blob store. Nothing else runs SQL.
+
+pub mod blobs;
+pub mod clouds;
+pub mod jobs;
+
+use std::path::Path;
+use std::str::FromStr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use sqlx::SqlitePool;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+
+pub use blobs::{BlobInfo, BlobStore, BlobWriter, SqliteBlobStore};
+pub use clouds::{Bounds, CloudRecord, FieldInfo, NewCloud};
+pub use jobs::{JobRecord, JobStatus, NewJob};
+
+/// Storage errors. `http/` maps them to responses; the worker maps them to job failures.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{what} {id} not found")]
+    NotFound { what: &'static str, id: String },
+    #[error("{0}")]
+    Conflict(String),
+    #[error("the queue is full ({limit} jobs queued)")]
+    QueueFull { limit: u64 },
+    #[error("insufficient storage: {0}")]
+    InsufficientStorage(String),
+    #[error("database error: {0}")]
+    Db(#[from] sqlx::Error),
+    #[error("migration error: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("corrupt data: {0}")]
+    Corrupt(String),
+}
+
+impl StoreError {
+    pub fn not_found(what: &'static str, id: &str) -> StoreError {
+        StoreError::NotFound {
+            what,
+            id: id.to_string(),
+        }
+    }
+
+    /// Maps SQLite's "disk full" to `InsufficientStorage`, so clients get 507 rather than 500.
+    fn classify(e: sqlx::Error) -> StoreError {
+        if let sqlx::Error::Database(db) = &e {
+            let msg = db.message().to_ascii_lowercase();
+            if msg.contains("database or disk is full") || db.code().as_deref() == Some("13") {
+                return StoreError::InsufficientStorage(db.message().to_string());
+            }
+        }
+        StoreError::Db(e)
+    }
+}
+
+/// Opens (creating if needed) a SQLite database in WAL mode with busy_timeout and foreign keys on.
+pub async fn open_sqlite(
+    url_or_path: &str,
+    max_connections: u32,
+) -> Result<SqlitePool, StoreError> {
+    let opts = if url_or_path.starts_with("sqlite:") {
+        SqliteConnectOptions::from_str(url_or_path)?
+    } else {
+        SqliteConnectOptions::new().filename(url_or_path)
+    };
+    let opts = opts
+        .create_if_missing(true)
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(SqliteSynchronous::Normal)
+        .busy_timeout(Duration::from_secs(10))
+        .foreign_keys(true);
+    Ok(SqlitePoolOptions::new()
+        .max_connections(max_connections)
+        .connect_with(opts)
+        .await?)
+}
+
+/// The metadata database plus the blob store behind its trait.
+#[derive(Clone)]
+pub struct Store {
+    pub db: SqlitePool,
+    pub blobs: Arc<dyn BlobStore>,
+}
+
+impl Store {
+    /// Opens the embedded default: `meta_url` (or `DIR/pointd.db`) for metadata and `DIR/blobs.db` for payloads.
+    pub async fn open(data_dir: &Path, meta_url: Option<&str>) -> Result<Store, StoreError> {
+        std::fs::create_dir_all(data_dir).map_err(|e| {
+            StoreError::Corrupt(format!(
+                "cannot create data dir {}: {e}",
+                data_dir.display()
+            ))
+        })?;
+        let meta_path = data_dir.join("pointd.db");
+        let meta = meta_url
+            .map(str::to_string)
+            .unwrap_or_else(|| meta_path.to_string_lossy().into_owned());
+        let db = open_sqlite(&meta, 8).await?;
+        sqlx::migrate!("./migrations/meta").run(&db).await?;
+        let blob_path = data_dir.join("blobs.db");
+        let blobs = SqliteBlobStore::open(&blob_path.to_string_lossy()).await?;
+        Ok(Store {
+            db,
+            blobs: Arc::new(blobs),
+        })
+    }
+
+    /// Startup housekeeping: removes partial blobs and complete blobs that no cloud or artifact references
+    /// (left by a crash between writing a result and committing the job). Call before serving.
+    pub async fn sweep_orphans(&self) -> Result<u64, StoreError> {
+        let mut removed = self.blobs.sweep_partial().await?;
+        let referenced: Vec<String> =
+            sqlx::query_scalar("select blob_id from cloud union select blob_id from artifact")
+                .fetch_all(&self.db)
+                .await?;
+        let referenced: std::collections::HashSet<String> = referenced.into_iter().collect();
+        for id in self.blobs.list_complete().await? {
+            if !referenced.contains(&id) {
+                self.blobs.delete(&id).await?;
+                removed += 1;
+            }
+        }
+        Ok(removed)
+    }
+}
+
+/// A sortable unique id: a prefix, 12 hex digits of milliseconds, 8 random hex digits.
+pub fn new_id(prefix: &str) -> String {
+    let ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis())
+        .unwrap_or(0);
+    format!("{prefix}_{ms:012x}{:08x}", rand::random::<u32>())
+}
+
+/// The current time as RFC 3339 UTC with milliseconds (sorts lexicographically).
+pub fn now_rfc3339() -> String {
+    let now = time::OffsetDateTime::now_utc();
+    let fmt = time::macros::format_description!(
+        "[year]-[month]-[day]T[hour]:[minute]:[second].[subsecond digits:3]Z"
+    );
+    now.format(&fmt)
+        .unwrap_or_else(|_| now.unix_timestamp().to_string())
+}

@@ -1,1 +1,474 @@
-//! placeholder
+//! The scheduler: claims queued jobs atomically, runs them on the shared rayon pool from
+//! `spawn_blocking` (the tokio runtime never computes), reports progress, honours cancel and wall-time
+//! limits, isolates panics, and stores results. No axum here.
+
+use std::collections::HashMap;
+use std::io::BufWriter;
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use serde_json::json;
+use tokio::sync::{Notify, Semaphore, watch};
+
+use crate::algo::Progress;
+use crate::cloud::PointCloud;
+use crate::io::{self, DecodeLimits, Format};
+use crate::jobs::{JobError, JobOutput, JobSpec, LoadedInputs};
+use crate::store::blobs::{BlobReader, BlobSink};
+use crate::store::jobs::{self as jobstore, ErrorInfo, JobRecord, JobStatus, NewArtifact};
+use crate::store::{CloudRecord, NewCloud, Store, StoreError, clouds, new_id};
+
+/// How many times a job may be started before an interruption fails it.
+pub const MAX_ATTEMPTS: u32 = 3;
+
+/// Scheduler settings.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    pub workers: usize,
+    pub max_points: u64,
+    pub max_job_wall: Duration,
+}
+
+/// The live state of one running job, shared between the algorithm (as `Progress`) and the scheduler.
+pub struct JobControl {
+    canceled: AtomicBool,
+    timed_out: AtomicBool,
+    progress: Mutex<(f64, String)>,
+}
+
+impl JobControl {
+    fn new() -> JobControl {
+        JobControl {
+            canceled: AtomicBool::new(false),
+            timed_out: AtomicBool::new(false),
+            progress: Mutex::new((0.0, "starting".into())),
+        }
+    }
+
+    pub fn cancel(&self) {
+        self.canceled.store(true, Ordering::Relaxed);
+    }
+
+    fn snapshot(&self) -> (f64, String) {
+        match self.progress.lock() {
+            Ok(p) => p.clone(),
+            Err(p) => p.into_inner().clone(),
+        }
+    }
+}
+
+impl Progress for JobControl {
+    fn report(&self, fraction: f64, stage: &str) {
+        let f = if fraction.is_finite() {
+            fraction.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let mut p = match self.progress.lock() {
+            Ok(p) => p,
+            Err(p) => p.into_inner(),
+        };
+        p.0 = f;
+        if p.1 != stage {
+            p.1 = stage.to_string();
+        }
+    }
+
+    fn is_canceled(&self) -> bool {
+        self.canceled.load(Ordering::Relaxed) || self.timed_out.load(Ordering::Relaxed)
+    }
+}
+
+/// Runs jobs. Cheap to clone; every clone shares state.
+#[derive(Clone)]
+pub struct Scheduler {
+    store: Store,
+    pool: Arc<rayon::ThreadPool>,
+    cfg: WorkerConfig,
+    wake: Arc<Notify>,
+    running: Arc<Mutex<HashMap<String, Arc<JobControl>>>>,
+    /// Bumped whenever a job reaches a terminal state; long-polls wait on it.
+    finished: Arc<watch::Sender<u64>>,
+}
+
+impl Scheduler {
+    pub fn new(store: Store, pool: Arc<rayon::ThreadPool>, cfg: WorkerConfig) -> Scheduler {
+        Scheduler {
+            store,
+            pool,
+            cfg,
+            wake: Arc::new(Notify::new()),
+            running: Arc::new(Mutex::new(HashMap::new())),
+            finished: Arc::new(watch::channel(0).0),
+        }
+    }
+
+    /// Wakes the claim loop (call after an enqueue).
+    pub fn wake(&self) {
+        self.wake.notify_one();
+    }
+
+    /// A receiver that changes whenever any job finishes.
+    pub fn subscribe(&self) -> watch::Receiver<u64> {
+        self.finished.subscribe()
+    }
+
+    fn notify_finished(&self) {
+        self.finished.send_modify(|n| *n = n.wrapping_add(1));
+    }
+
+    /// Flips the cancel flag of a running job, if this process runs it.
+    pub fn cancel_running(&self, id: &str) {
+        if let Some(c) = self.lock_running().get(id) {
+            c.cancel();
+        }
+    }
+
+    /// Jobs running in this process now.
+    pub fn running_count(&self) -> usize {
+        self.lock_running().len()
+    }
+
+    /// Called after a queued job was canceled in the database, so waiters see it at once.
+    pub fn job_changed(&self) {
+        self.notify_finished();
+    }
+
+    fn lock_running(&self) -> std::sync::MutexGuard<'_, HashMap<String, Arc<JobControl>>> {
+        match self.running.lock() {
+            Ok(g) => g,
+            Err(g) => g.into_inner(),
+        }
+    }
+
+    /// The claim loop. Runs until `shutdown` flips; in-flight jobs finish or are re-run after restart.
+    pub async fn run(self, mut shutdown: watch::Receiver<bool>) {
+        let slots = Arc::new(Semaphore::new(self.cfg.workers.max(1)));
+        loop {
+            if *shutdown.borrow() {
+                return;
+            }
+            let permit = tokio::select! {
+                p = slots.clone().acquire_owned() => match p { Ok(p) => p, Err(_) => return },
+                _ = shutdown.changed() => return,
+            };
+            match jobstore::claim_next(&self.store.db).await {
+                Ok(Some(job)) => {
+                    let me = self.clone();
+                    tokio::spawn(async move {
+                        me.execute(job).await;
+                        drop(permit);
+                    });
+                }
+                Ok(None) => {
+                    drop(permit);
+                    tokio::select! {
+                        _ = self.wake.notified() => {}
+                        // A periodic look also picks up jobs enqueued by another process on the same database.
+                        _ = tokio::time::sleep(Duration::from_secs(2)) => {}
+                        _ = shutdown.changed() => return,
+                    }
+                }
+                Err(e) => {
+                    drop(permit);
+                    tracing::error!(error = %e, "claiming a job failed; retrying");
+                    tokio::time::sleep(Duration::from_millis(500)).await;
+                }
+            }
+        }
+    }
+
+    async fn execute(&self, job: JobRecord) {
+        let id = job.id.clone();
+        let control = Arc::new(JobControl::new());
+        if job.cancel_requested {
+            control.cancel();
+        }
+        self.lock_running().insert(id.clone(), control.clone());
+        let flusher = self.spawn_progress_flusher(&id, control.clone());
+        let outcome = self.execute_inner(&job, control.clone()).await;
+        flusher.abort();
+        self.lock_running().remove(&id);
+        let db = &self.store.db;
+        let res = match outcome {
+            Ok(()) => Ok(()),
+            Err(JobError::Canceled) if control.timed_out.load(Ordering::Relaxed) => {
+                let e = ErrorInfo {
+                    code: "timeout".into(),
+                    message: format!(
+                        "the job ran longer than the limit of {} s",
+                        self.cfg.max_job_wall.as_secs()
+                    ),
+                    details: None,
+                };
+                jobstore::finish_unsuccessfully(db, &id, JobStatus::Failed, &e).await
+            }
+            Err(JobError::Canceled) => {
+                let e = ErrorInfo {
+                    code: "canceled".into(),
+                    message: "canceled by request while running".into(),
+                    details: None,
+                };
+                jobstore::finish_unsuccessfully(db, &id, JobStatus::Canceled, &e).await
+            }
+            Err(e) => {
+                let details = match &e {
+                    JobError::InvalidParams { field: Some(f), .. } => Some(json!({"field": f})),
+                    _ => None,
+                };
+                let info = ErrorInfo {
+                    code: e.code().into(),
+                    message: e.to_string(),
+                    details,
+                };
+                jobstore::finish_unsuccessfully(db, &id, JobStatus::Failed, &info).await
+            }
+        };
+        if let Err(e) = res {
+            tracing::error!(job = %id, error = %e, "recording the job's outcome failed");
+        }
+        self.notify_finished();
+    }
+
+    fn spawn_progress_flusher(
+        &self,
+        id: &str,
+        control: Arc<JobControl>,
+    ) -> tokio::task::JoinHandle<()> {
+        let db = self.store.db.clone();
+        let id = id.to_string();
+        let wall = self.cfg.max_job_wall;
+        tokio::spawn(async move {
+            let started = tokio::time::Instant::now();
+            let mut last = (f64::NAN, String::new());
+            let mut tick = tokio::time::interval(Duration::from_millis(250));
+            loop {
+                tick.tick().await;
+                if started.elapsed() > wall {
+                    control.timed_out.store(true, Ordering::Relaxed);
+                }
+                let now = control.snapshot();
+                if now != last {
+                    let _ = jobstore::set_progress(&db, &id, now.0, &now.1).await;
+                    last = now;
+                }
+                // Cancels requested through another process show up only in the database.
+                if let Ok(j) = jobstore::get(&db, &id).await {
+                    if j.cancel_requested {
+                        control.cancel();
+                    }
+                }
+            }
+        })
+    }
+
+    async fn execute_inner(
+        &self,
+        job: &JobRecord,
+        control: Arc<JobControl>,
+    ) -> Result<(), JobError> {
+        let spec = JobSpec::parse(&job.kind, &job.params)?;
+        let mut sources = Vec::new();
+        for (cloud_id, role) in job.inputs.roles() {
+            let rec = clouds::get(&self.store.db, &cloud_id)
+                .await
+                .map_err(|e| store_failure("loading the inputs", e))?;
+            sources.push((role, rec));
+        }
+        let blobs = self.store.blobs.clone();
+        let handle = tokio::runtime::Handle::current();
+        let pool = self.pool.clone();
+        let max_points = self.cfg.max_points;
+        let ctl = control.clone();
+        let computed = tokio::task::spawn_blocking(move || {
+            let mut inputs = LoadedInputs::default();
+            for (role, rec) in &sources {
+                ctl.report(0.0, "loading inputs");
+                let cloud = load_cloud(&blobs, &handle, rec, max_points)?;
+                match role.as_str() {
+                    "cloud" => inputs.cloud = Some(cloud),
+                    "reference" => inputs.reference = Some(cloud),
+                    _ => inputs.epochs.push(cloud),
+                }
+            }
+            ctl.check()?;
+            let ran = pool
+                .install(|| std::panic::catch_unwind(AssertUnwindSafe(|| spec.run(inputs, &*ctl))));
+            match ran {
+                Ok(r) => r,
+                Err(panic) => {
+                    let what = panic
+                        .downcast_ref::<&str>()
+                        .map(|s| s.to_string())
+                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                        .unwrap_or_else(|| "unknown panic".into());
+                    tracing::error!(panic = %what, "a job panicked");
+                    Err(JobError::Failed {
+                        code: "internal",
+                        message: "the job failed with an internal error".into(),
+                    })
+                }
+            }
+        })
+        .await
+        .map_err(|_| JobError::Failed {
+            code: "internal",
+            message: "the job failed with an internal error".into(),
+        })??;
+        control.check()?;
+        control.report(1.0, "storing results");
+        self.store_output(job, computed).await
+    }
+
+    async fn store_output(&self, job: &JobRecord, mut out: JobOutput) -> Result<(), JobError> {
+        let summary = std::mem::take(&mut out.summary);
+        let base = job.name.clone().unwrap_or_else(|| job.kind.clone());
+        let blobs = self.store.blobs.clone();
+        let handle = tokio::runtime::Handle::current();
+        let job_id = job.id.clone();
+        let (new_clouds, artifacts) =
+            tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
+                let mut new_clouds = Vec::new();
+                for oc in &out.clouds {
+                    let info = write_cloud(&blobs, &handle, &oc.cloud, Format::Ply)?;
+                    new_clouds.push(cloud_row(
+                        &oc.cloud,
+                        &info,
+                        format!("{base}-{}", oc.suffix),
+                        Format::Ply,
+                        Some(job_id.clone()),
+                    ));
+                }
+                let mut arts = Vec::new();
+                for a in &out.artifacts {
+                    let w = handle.block_on(blobs.create())?;
+                    let mut sink = BlobSink::new(w, handle.clone());
+                    std::io::Write::write_all(&mut sink, &a.bytes)
+                        .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+                    let info = sink.finish()?;
+                    arts.push(NewArtifact {
+                        name: a.name.clone(),
+                        media_type: a.media_type.clone(),
+                        size_bytes: info.size_bytes,
+                        sha256: info.sha256,
+                        blob_id: info.id,
+                    });
+                }
+                Ok((new_clouds, arts))
+            })
+            .await
+            .map_err(|_| JobError::Failed {
+                code: "internal",
+                message: "storing the results failed".into(),
+            })?
+            .map_err(|e| store_failure("storing the results", e))?;
+        jobstore::succeed(&self.store.db, &job.id, summary, &new_clouds, &artifacts)
+            .await
+            .map_err(|e| store_failure("committing the results", e))?;
+        Ok(())
+    }
+}
+
+fn store_failure(what: &str, e: StoreError) -> JobError {
+    match e {
+        StoreError::NotFound { what: w, id } => {
+            JobError::InvalidInput(format!("{w} {id} no longer exists"))
+        }
+        StoreError::InsufficientStorage(m) => JobError::Failed {
+            code: "insufficient_storage",
+            message: format!("{what}: {m}"),
+        },
+        other => {
+            tracing::error!(error = %other, "{what} failed");
+            JobError::Failed {
+                code: "internal",
+                message: format!("{what} failed with an internal error"),
+            }
+        }
+    }
+}
+
+/// Decodes a stored cloud from its blob. Runs on a blocking thread.
+pub fn load_cloud(
+    blobs: &Arc<dyn crate::store::BlobStore>,
+    handle: &tokio::runtime::Handle,
+    rec: &CloudRecord,
+    max_points: u64,
+) -> Result<PointCloud, JobError> {
+    let format = Format::parse(&rec.format).ok_or_else(|| JobError::Failed {
+        code: "internal",
+        message: format!(
+            "cloud {} has an unknown stored format {}",
+            rec.id, rec.format
+        ),
+    })?;
+    let reader = std::io::BufReader::with_capacity(
+        1 << 20,
+        BlobReader::new(blobs.clone(), handle.clone(), &rec.blob_id),
+    );
+    io::decode(
+        format,
+        reader,
+        DecodeLimits {
+            max_points,
+            body_len: Some(rec.size_bytes),
+        },
+    )
+    .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
+}
+
+/// Encodes a cloud into a new blob. Runs on a blocking thread.
+pub fn write_cloud(
+    blobs: &Arc<dyn crate::store::BlobStore>,
+    handle: &tokio::runtime::Handle,
+    cloud: &PointCloud,
+    format: Format,
+) -> Result<crate::store::BlobInfo, StoreError> {
+    let w = handle.block_on(blobs.create())?;
+    let mut out = BufWriter::with_capacity(1 << 20, BlobSink::new(w, handle.clone()));
+    let res = io::encode(format, cloud, &mut out).and_then(|_| std::io::Write::flush(&mut out));
+    let sink = out
+        .into_inner()
+        .map_err(|e| StoreError::Corrupt(format!("encoding failed: {}", e.error())))?;
+    match res {
+        Ok(()) => sink.finish(),
+        Err(e) => {
+            sink.abort();
+            Err(StoreError::Corrupt(format!("encoding failed: {e}")))
+        }
+    }
+}
+
+/// Metadata row for a cloud held in memory.
+pub fn cloud_row(
+    cloud: &PointCloud,
+    blob: &crate::store::BlobInfo,
+    name: String,
+    format: Format,
+    source_job: Option<String>,
+) -> NewCloud {
+    NewCloud {
+        id: new_id("cld"),
+        name,
+        format: format.as_str().to_string(),
+        point_count: cloud.len() as u64,
+        nan_count: cloud.nan_count() as u64,
+        bounds: cloud
+            .bounds()
+            .map(|(min, max)| crate::store::Bounds { min, max }),
+        fields: cloud
+            .fields
+            .iter()
+            .map(|f| crate::store::FieldInfo {
+                name: f.name.clone(),
+                ty: f.data.scalar_type().name().to_string(),
+            })
+            .collect(),
+        size_bytes: blob.size_bytes,
+        sha256: blob.sha256.clone(),
+        blob_id: blob.id.clone(),
+        source_job,
+    }
+}

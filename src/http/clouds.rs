@@ -1,0 +1,451 @@
+//! Cloud routes: upload (raw or multipart, streamed with the size limit), list, get, download, delete.
+
+use std::sync::Arc;
+
+use axum::body::{Body, Bytes};
+use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use futures_util::{Stream, StreamExt};
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use super::AppState;
+use super::error::{ApiError, ErrorBody};
+use crate::io::{self, DecodeLimits, Format};
+use crate::store::clouds::{self, CloudFilter};
+use crate::store::{BlobWriter, CloudRecord};
+use crate::worker::{cloud_row, load_cloud};
+
+/// Upload options.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct UploadQuery {
+    /// Name of the cloud (default: the multipart file name, or `cloud`).
+    pub name: Option<String>,
+    /// Overrides format sniffing: ply, ply-ascii, ply-be.
+    pub format: Option<String>,
+}
+
+#[utoipa::path(
+    post, path = "/v1/clouds", tag = "clouds",
+    params(UploadQuery),
+    request_body(content = Vec<u8>, description = "The cloud file: a raw body, or multipart/form-data with a `file` part", content_type = "application/octet-stream"),
+    responses(
+        (status = 201, description = "Stored", body = CloudRecord),
+        (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody),
+        (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody),
+        (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody),
+        (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody),
+    )
+)]
+pub async fn upload(
+    State(st): State<AppState>,
+    Query(q): Query<UploadQuery>,
+    headers: HeaderMap,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let limit = st.cfg.max_upload_bytes;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return Err(ApiError::too_large(limit));
+    }
+    let format = match q.format.as_deref() {
+        Some(f) => Some(Format::parse(f).ok_or_else(|| {
+            ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_format",
+                format!("unknown format `{f}`; supported: ply, ply-ascii, ply-be"),
+            )
+            .with_details(serde_json::json!({"field": "format"}))
+        })?),
+        None => None,
+    };
+    let is_multipart = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("multipart/form-data"));
+    let rec = if is_multipart {
+        let mut mp = Multipart::from_request(req, &st)
+            .await
+            .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "invalid_params", e.body_text()))?;
+        loop {
+            let field = mp.next_field().await.map_err(multipart_error(limit))?;
+            let Some(field) = field else {
+                return Err(ApiError::invalid_params(
+                    "multipart upload has no `file` part",
+                    "file",
+                ));
+            };
+            if field.name() != Some("file") {
+                continue;
+            }
+            let name = q
+                .name
+                .clone()
+                .or_else(|| field.file_name().map(strip_extension))
+                .unwrap_or_else(|| "cloud".into());
+            let chunks = futures_util::stream::unfold(field, move |mut f| async move {
+                match f.chunk().await {
+                    Ok(Some(c)) => Some((Ok(c), f)),
+                    Ok(None) => None,
+                    Err(e) => Some((Err(multipart_error(limit)(e)), f)),
+                }
+            });
+            break ingest(&st, Box::pin(chunks), name, format, None).await?;
+        }
+    } else {
+        let name = q.name.clone().unwrap_or_else(|| "cloud".into());
+        let chunks = req
+            .into_body()
+            .into_data_stream()
+            .map(|r| r.map_err(|e| body_error(&e)));
+        ingest(&st, Box::pin(chunks), name, format, declared).await?
+    };
+    let location = format!("/v1/clouds/{}", rec.id);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        axum::Json(rec),
+    )
+        .into_response())
+}
+
+fn strip_extension(file: &str) -> String {
+    let base = file.rsplit(['/', '\\']).next().unwrap_or(file);
+    match base.rsplit_once('.') {
+        Some((stem, _)) if !stem.is_empty() => stem.to_string(),
+        _ => base.to_string(),
+    }
+}
+
+fn multipart_error(limit: u64) -> impl Fn(axum::extract::multipart::MultipartError) -> ApiError {
+    move |e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::too_large(limit)
+        } else {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_params",
+                format!("bad multipart body: {}", e.body_text()),
+            )
+        }
+    }
+}
+
+fn body_error(e: &axum::Error) -> ApiError {
+    ApiError::new(
+        StatusCode::BAD_REQUEST,
+        "invalid_params",
+        format!("reading the body failed: {e}"),
+    )
+}
+
+/// A blocking `Read` fed by the upload stream, so the decoder runs on a blocking thread while bytes arrive.
+struct ChannelReader {
+    rx: tokio::sync::mpsc::Receiver<Bytes>,
+    cur: Bytes,
+}
+
+impl std::io::Read for ChannelReader {
+    fn read(&mut self, out: &mut [u8]) -> std::io::Result<usize> {
+        while self.cur.is_empty() {
+            match self.rx.blocking_recv() {
+                Some(b) => self.cur = b,
+                None => return Ok(0),
+            }
+        }
+        let n = out.len().min(self.cur.len());
+        out[..n].copy_from_slice(&self.cur[..n]);
+        let _ = self.cur.split_to(n);
+        Ok(n)
+    }
+}
+
+/// Streams an upload into a new blob while a decoder validates it on a blocking thread; commits the blob
+/// and the cloud row only when both succeed. Any failure leaves nothing behind.
+async fn ingest(
+    st: &AppState,
+    mut chunks: std::pin::Pin<Box<dyn Stream<Item = Result<Bytes, ApiError>> + Send + '_>>,
+    name: String,
+    format: Option<Format>,
+    body_len: Option<u64>,
+) -> Result<CloudRecord, ApiError> {
+    let limit = st.cfg.max_upload_bytes;
+    // Sniff from the first bytes (one chunk is enough for every magic we know).
+    let mut head = Vec::new();
+    let mut first: Vec<Bytes> = Vec::new();
+    while head.len() < 64 {
+        match chunks.next().await {
+            Some(Ok(c)) => {
+                head.extend_from_slice(&c[..c.len().min(64)]);
+                first.push(c);
+            }
+            Some(Err(e)) => return Err(e),
+            None => break,
+        }
+    }
+    if head.is_empty() {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "malformed_cloud",
+            "the body is empty; expected a cloud file (ply)",
+        )
+        .with_details(serde_json::json!({"byte": 0, "expected": "a file header"})));
+    }
+    let format = match format.or_else(|| io::sniff(&head)) {
+        Some(f) => f,
+        None => {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_format",
+                "the body is not a recognised cloud format; supported: ply (use ?format= to override sniffing)",
+            ));
+        }
+    };
+    let stored_format = io::sniff_encoding(&head).unwrap_or(format);
+    let (tx, rx) = tokio::sync::mpsc::channel::<Bytes>(16);
+    let limits = DecodeLimits {
+        max_points: st.cfg.max_points,
+        body_len,
+    };
+    let decoder = tokio::task::spawn_blocking(move || {
+        let reader = std::io::BufReader::with_capacity(
+            1 << 20,
+            ChannelReader {
+                rx,
+                cur: Bytes::new(),
+            },
+        );
+        io::decode(format, reader, limits)
+    });
+    let mut writer = st.store.blobs.create().await?;
+    let streamed = stream_into(&mut writer, &tx, first, &mut chunks, limit).await;
+    drop(tx);
+    let decoded = decoder.await;
+    let result = match (streamed, decoded) {
+        (Err(e), _) => Err(e),
+        (Ok(()), Err(join)) => Err(ApiError::internal("decoder task", &join)),
+        (Ok(()), Ok(Err(fe))) => Err(ApiError::from(fe)),
+        (Ok(()), Ok(Ok(cloud))) => Ok(cloud),
+    };
+    let cloud = match result {
+        Ok(c) => c,
+        Err(e) => {
+            writer.abort().await;
+            return Err(e);
+        }
+    };
+    let info = writer.finish().await?;
+    let row = cloud_row(&cloud, &info, name, stored_format, None);
+    drop(cloud);
+    Ok(clouds::insert(&st.store.db, &row).await?)
+}
+
+/// Copies chunks into the blob and the decoder, enforcing the byte limit as they arrive. When the decoder
+/// stops early (it found an error), stops reading the body: its error is the answer.
+async fn stream_into(
+    writer: &mut Box<dyn BlobWriter>,
+    tx: &tokio::sync::mpsc::Sender<Bytes>,
+    first: Vec<Bytes>,
+    chunks: &mut std::pin::Pin<Box<dyn Stream<Item = Result<Bytes, ApiError>> + Send + '_>>,
+    limit: u64,
+) -> Result<(), ApiError> {
+    let mut total = 0u64;
+    let mut pending = first.into_iter();
+    loop {
+        let chunk = match pending.next() {
+            Some(c) => c,
+            None => match chunks.next().await {
+                Some(c) => c?,
+                None => return Ok(()),
+            },
+        };
+        total += chunk.len() as u64;
+        if total > limit {
+            return Err(ApiError::too_large(limit));
+        }
+        writer.write(&chunk).await?;
+        if tx.send(chunk).await.is_err() {
+            // The decoder has finished; if it succeeded the remaining bytes are trailing data, which
+            // the decoder has already judged. Either way, its verdict decides.
+            return Ok(());
+        }
+    }
+}
+
+/// Listing filters.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(rename_all = "camelCase")]
+pub struct ListCloudsQuery {
+    /// Exact name.
+    pub name: Option<String>,
+    /// Only clouds produced by this job.
+    pub source_job: Option<String>,
+    /// true: only uploads; false: only job results.
+    pub uploaded: Option<bool>,
+    /// Page size, 1..1000 (default 100).
+    pub limit: Option<u32>,
+    /// The `nextCursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+/// A page of clouds.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct CloudPage {
+    pub items: Vec<CloudRecord>,
+    /// Pass as `cursor` to get the next page; null on the last page.
+    pub next_cursor: Option<String>,
+}
+
+#[utoipa::path(get, path = "/v1/clouds", tag = "clouds", params(ListCloudsQuery),
+    responses((status = 200, body = CloudPage)))]
+pub async fn list(
+    State(st): State<AppState>,
+    Query(q): Query<ListCloudsQuery>,
+) -> Result<axum::Json<CloudPage>, ApiError> {
+    let (items, next_cursor) = clouds::list(
+        &st.store.db,
+        &CloudFilter {
+            name: q.name,
+            source_job: q.source_job,
+            uploaded: q.uploaded,
+            limit: q.limit.unwrap_or(100),
+            cursor: q.cursor,
+        },
+    )
+    .await?;
+    Ok(axum::Json(CloudPage { items, next_cursor }))
+}
+
+#[utoipa::path(get, path = "/v1/clouds/{id}", tag = "clouds", params(("id" = String, Path)),
+    responses((status = 200, body = CloudRecord), (status = 404, body = ErrorBody)))]
+pub async fn get(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<axum::Json<CloudRecord>, ApiError> {
+    Ok(axum::Json(clouds::get(&st.store.db, &id).await?))
+}
+
+/// Download options.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct DownloadQuery {
+    /// ply (binary little-endian), ply-ascii, ply-be. Default: the stored format, byte for byte.
+    pub format: Option<String>,
+}
+
+#[utoipa::path(get, path = "/v1/clouds/{id}/data", tag = "clouds", params(("id" = String, Path), DownloadQuery),
+    responses(
+        (status = 200, description = "The cloud file, streamed", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 404, body = ErrorBody), (status = 415, body = ErrorBody)))]
+pub async fn download(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<DownloadQuery>,
+) -> Result<Response, ApiError> {
+    let rec = clouds::get(&st.store.db, &id).await?;
+    let stored = Format::parse(&rec.format);
+    let wanted = match q.format.as_deref() {
+        Some(f) => Format::parse(f).ok_or_else(|| {
+            ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_format",
+                format!("unknown format `{f}`; supported: ply, ply-ascii, ply-be"),
+            )
+        })?,
+        None => stored.unwrap_or(Format::Ply),
+    };
+    let filename = format!("{}.{}", rec.name, wanted.extension());
+    let headers = [
+        (header::CONTENT_TYPE, wanted.media_type().to_string()),
+        (
+            header::CONTENT_DISPOSITION,
+            format!("attachment; filename=\"{}\"", filename.replace('"', "")),
+        ),
+    ];
+    if Some(wanted) == stored {
+        let body = blob_body(st.store.blobs.clone(), rec.blob_id.clone());
+        let mut resp = (headers, body).into_response();
+        if let Ok(v) = rec.size_bytes.to_string().parse() {
+            resp.headers_mut().insert(header::CONTENT_LENGTH, v);
+        }
+        if let Ok(v) = format!("\"{}\"", rec.sha256).parse() {
+            resp.headers_mut().insert(header::ETAG, v);
+        }
+        return Ok(resp);
+    }
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
+    let blobs = st.store.blobs.clone();
+    let handle = tokio::runtime::Handle::current();
+    let max_points = st.cfg.max_points;
+    tokio::task::spawn_blocking(move || {
+        let cloud = match load_cloud(&blobs, &handle, &rec, max_points) {
+            Ok(c) => c,
+            Err(e) => {
+                let _ = tx.blocking_send(Err(std::io::Error::other(e.to_string())));
+                return;
+            }
+        };
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, ChannelWriter { tx: tx.clone() });
+        let res = io::encode(wanted, &cloud, &mut w).and_then(|_| std::io::Write::flush(&mut w));
+        if let Err(e) = res {
+            tracing::error!(error = %e, "encoding a download failed");
+            let _ = tx.blocking_send(Err(e));
+        }
+    });
+    let stream =
+        futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|x| (x, rx)) });
+    Ok((headers, Body::from_stream(stream)).into_response())
+}
+
+/// A blocking `Write` that forwards chunks to a streaming response.
+struct ChannelWriter {
+    tx: tokio::sync::mpsc::Sender<Result<Bytes, std::io::Error>>,
+}
+
+impl std::io::Write for ChannelWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.tx
+            .blocking_send(Ok(Bytes::copy_from_slice(buf)))
+            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "client went away"))?;
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// Streams a blob chunk by chunk; memory stays at one chunk whatever the blob's size.
+pub fn blob_body(blobs: Arc<dyn crate::store::BlobStore>, blob: String) -> Body {
+    let stream = futures_util::stream::unfold(Some((blobs, blob, 0u64)), |state| async move {
+        let (blobs, blob, seq) = state?;
+        match blobs.read_chunk(&blob, seq).await {
+            Ok(Some(c)) => Some((Ok::<Bytes, std::io::Error>(c), Some((blobs, blob, seq + 1)))),
+            Ok(None) => None,
+            // Ends the stream after the error, so the client sees a truncated body, never a wrong one.
+            Err(e) => Some((Err(std::io::Error::other(e.to_string())), None)),
+        }
+    });
+    Body::from_stream(stream)
+}
+
+#[utoipa::path(delete, path = "/v1/clouds/{id}", tag = "clouds", params(("id" = String, Path)),
+    responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody),
+        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody)))]
+pub async fn delete(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    let blob = clouds::delete(&st.store.db, &id).await?;
+    if let Err(e) = st.store.blobs.delete(&blob).await {
+        // The row is gone; the orphaned blob is swept at the next start.
+        tracing::warn!(error = %e, blob, "deleting a blob failed");
+    }
+    Ok(StatusCode::NO_CONTENT)
+}

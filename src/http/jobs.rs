@@ -1,0 +1,231 @@
+//! Job routes: create (validate, enqueue, wake), list, get with long-poll, cancel, artifacts.
+
+use std::time::Duration;
+
+use axum::body::Bytes;
+use axum::extract::{Path, Query, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use utoipa::{IntoParams, ToSchema};
+
+use super::AppState;
+use super::error::{ApiError, ErrorBody};
+use crate::jobs::JobSpec;
+use crate::store::jobs::{
+    self as jobstore, CancelOutcome, JobFilter, JobInputs, JobRecord, JobStatus, NewJob,
+};
+use crate::store::new_id;
+
+/// A job request.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateJob {
+    /// The job kind, e.g. `downsample`.
+    #[serde(rename = "type")]
+    pub kind: String,
+    #[serde(default)]
+    pub inputs: JobInputs,
+    /// Kind-specific parameters (see the `*Params` schemas); omitted fields take their defaults.
+    #[serde(default)]
+    #[schema(value_type = Object)]
+    pub params: Value,
+    /// Optional label; result clouds are named after it.
+    #[serde(default)]
+    pub name: Option<String>,
+}
+
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = CreateJob,
+    responses(
+        (status = 202, description = "Queued; Location names the job", body = JobRecord),
+        (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
+        (status = 404, description = "An input cloud does not exist", body = ErrorBody),
+        (status = 429, description = "The queue is full (queue_full)", body = ErrorBody)))]
+pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
+    let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "invalid_json",
+            format!("the body is not a valid job request: {e}"),
+        )
+        .with_details(json!({"line": e.line(), "column": e.column()}))
+    })?;
+    let spec = JobSpec::parse(&req.kind, &req.params)?;
+    let need = spec.inputs();
+    if need.cloud && req.inputs.cloud.is_none() {
+        return Err(ApiError::invalid_params(
+            format!("job type {} needs inputs.cloud", req.kind),
+            "inputs.cloud",
+        ));
+    }
+    if !need.cloud && req.inputs.cloud.is_some() {
+        return Err(ApiError::invalid_params(
+            format!("job type {} takes no inputs.cloud", req.kind),
+            "inputs.cloud",
+        ));
+    }
+    if need.reference != req.inputs.reference.is_some() {
+        let msg = if need.reference { "needs" } else { "takes no" };
+        return Err(ApiError::invalid_params(
+            format!("job type {} {msg} inputs.reference", req.kind),
+            "inputs.reference",
+        ));
+    }
+    if req.inputs.epochs.len() < need.min_epochs
+        || (need.min_epochs == 0 && !req.inputs.epochs.is_empty())
+    {
+        return Err(ApiError::invalid_params(
+            format!(
+                "job type {} needs at least {} inputs.epochs, got {}",
+                req.kind,
+                need.min_epochs,
+                req.inputs.epochs.len()
+            ),
+            "inputs.epochs",
+        ));
+    }
+    let job = NewJob {
+        id: new_id("job"),
+        kind: spec.kind().to_string(),
+        name: req.name,
+        params: spec.params_json(),
+        inputs: req.inputs,
+    };
+    let rec = jobstore::enqueue(&st.store.db, &job, st.cfg.max_queued_jobs).await?;
+    st.scheduler.wake();
+    let location = format!("/v1/jobs/{}", rec.id);
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        axum::Json(rec),
+    )
+        .into_response())
+}
+
+/// Listing filters.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ListJobsQuery {
+    /// queued, running, succeeded, failed or canceled.
+    pub status: Option<String>,
+    /// Job kind.
+    #[serde(rename = "type")]
+    #[param(rename = "type")]
+    pub kind: Option<String>,
+    /// Only jobs that read this cloud.
+    pub cloud: Option<String>,
+    /// Page size, 1..1000 (default 100).
+    pub limit: Option<u32>,
+    /// The `nextCursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+/// A page of jobs.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct JobPage {
+    pub items: Vec<JobRecord>,
+    pub next_cursor: Option<String>,
+}
+
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(ListJobsQuery),
+    responses((status = 200, body = JobPage), (status = 400, body = ErrorBody)))]
+pub async fn list(
+    State(st): State<AppState>,
+    Query(q): Query<ListJobsQuery>,
+) -> Result<axum::Json<JobPage>, ApiError> {
+    let status = match q.status.as_deref() {
+        Some(s) => Some(JobStatus::parse(s).ok_or_else(|| {
+            ApiError::invalid_params(
+                format!("status must be queued, running, succeeded, failed or canceled, got `{s}`"),
+                "status",
+            )
+        })?),
+        None => None,
+    };
+    let (items, next_cursor) = jobstore::list(
+        &st.store.db,
+        &JobFilter {
+            status,
+            kind: q.kind,
+            cloud: q.cloud,
+            limit: q.limit.unwrap_or(100),
+            cursor: q.cursor,
+        },
+    )
+    .await?;
+    Ok(axum::Json(JobPage { items, next_cursor }))
+}
+
+/// Long-poll option.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct GetJobQuery {
+    /// Wait up to this many seconds for the job to reach a terminal state (capped by
+    /// POINTD_MAX_WAIT_SECONDS); answers the moment it does.
+    pub wait: Option<f64>,
+}
+
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path), GetJobQuery),
+    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody)))]
+pub async fn get(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<GetJobQuery>,
+) -> Result<axum::Json<JobRecord>, ApiError> {
+    let wait = q.wait.unwrap_or(0.0);
+    if !(wait.is_finite() && wait >= 0.0) {
+        return Err(ApiError::invalid_params(
+            "wait must be a number of seconds >= 0",
+            "wait",
+        ));
+    }
+    let wait = Duration::from_secs_f64(wait.min(st.cfg.max_wait_seconds as f64));
+    let deadline = tokio::time::Instant::now() + wait;
+    // Subscribe before reading, so a finish between the read and the wait is not missed.
+    let mut changes = st.scheduler.subscribe();
+    loop {
+        let job = jobstore::get(&st.store.db, &id).await?;
+        if job.status.is_terminal() || tokio::time::Instant::now() >= deadline {
+            return Ok(axum::Json(job));
+        }
+        tokio::select! {
+            r = changes.changed() => { if r.is_err() { return Ok(axum::Json(job)); } }
+            _ = tokio::time::sleep_until(deadline) => {}
+        }
+    }
+}
+
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path)),
+    responses((status = 202, description = "Canceled if queued; a running job stops at its next cancel check", body = JobRecord),
+        (status = 404, body = ErrorBody)))]
+pub async fn cancel(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    match jobstore::request_cancel(&st.store.db, &id).await? {
+        CancelOutcome::Canceled => st.scheduler.job_changed(),
+        CancelOutcome::Requested => st.scheduler.cancel_running(&id),
+        CancelOutcome::AlreadyFinished => {}
+    }
+    let job = jobstore::get(&st.store.db, &id).await?;
+    Ok((StatusCode::ACCEPTED, axum::Json(job)).into_response())
+}
+
+#[utoipa::path(get, path = "/v1/jobs/{id}/artifacts/{name}", tag = "jobs",
+    params(("id" = String, Path), ("name" = String, Path)),
+    responses((status = 200, description = "The artifact, streamed", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 404, body = ErrorBody)))]
+pub async fn artifact(
+    State(st): State<AppState>,
+    Path((id, name)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let a = jobstore::artifact(&st.store.db, &id, &name).await?;
+    let body = super::clouds::blob_body(st.store.blobs.clone(), a.blob_id);
+    let mut resp = ([(header::CONTENT_TYPE, a.media_type)], body).into_response();
+    if let Ok(v) = a.size_bytes.to_string().parse() {
+        resp.headers_mut().insert(header::CONTENT_LENGTH, v);
+    }
+    Ok(resp)
+}

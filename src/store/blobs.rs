@@ -1,0 +1,319 @@
+//! Blob storage: the `BlobStore` trait and its embedded SQLite backend (4 MiB chunk rows in a file of its own).
+
+use async_trait::async_trait;
+use bytes::Bytes;
+use sha2::{Digest, Sha256};
+use sqlx::SqlitePool;
+
+use super::{StoreError, new_id, now_rfc3339, open_sqlite};
+
+/// Chunk size of the SQLite backend: large enough for throughput, small enough that one write is brief.
+pub const CHUNK_BYTES: usize = 4 << 20;
+
+/// A committed blob.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BlobInfo {
+    pub id: String,
+    pub size_bytes: u64,
+    pub sha256: String,
+}
+
+/// Where payload bytes live. The SQLite backend is the embedded default; a filesystem or object-store
+/// backend implements the same trait for multi-node deployments.
+#[async_trait]
+pub trait BlobStore: Send + Sync {
+    /// Starts a new blob; it is invisible to readers until `finish`.
+    async fn create(&self) -> Result<Box<dyn BlobWriter>, StoreError>;
+    /// Chunk `seq` (0-based) of a complete blob, or `None` past the end.
+    async fn read_chunk(&self, id: &str, seq: u64) -> Result<Option<Bytes>, StoreError>;
+    /// Size and hash of a complete blob.
+    async fn info(&self, id: &str) -> Result<BlobInfo, StoreError>;
+    async fn delete(&self, id: &str) -> Result<(), StoreError>;
+    /// Deletes blobs that were never finished (a crash mid-write); returns how many.
+    async fn sweep_partial(&self) -> Result<u64, StoreError>;
+    /// Ids of all complete blobs (for the orphan sweep).
+    async fn list_complete(&self) -> Result<Vec<String>, StoreError>;
+}
+
+/// An in-progress blob. Bytes are hashed as they arrive; `finish` commits size and sha256 atomically.
+#[async_trait]
+pub trait BlobWriter: Send {
+    fn id(&self) -> &str;
+    async fn write(&mut self, data: &[u8]) -> Result<(), StoreError>;
+    async fn finish(self: Box<Self>) -> Result<BlobInfo, StoreError>;
+    /// Drops what was written. Errors are ignored: the startup sweep removes leftovers anyway.
+    async fn abort(self: Box<Self>);
+}
+
+/// The embedded backend: `blob` and `blob_chunk` tables in their own database file, so a long payload
+/// write never holds the metadata database's write lock.
+pub struct SqliteBlobStore {
+    db: SqlitePool,
+}
+
+impl SqliteBlobStore {
+    pub async fn open(path: &str) -> Result<SqliteBlobStore, StoreError> {
+        let db = open_sqlite(path, 8).await?;
+        sqlx::migrate!("./migrations/blobs").run(&db).await?;
+        Ok(SqliteBlobStore { db })
+    }
+}
+
+#[async_trait]
+impl BlobStore for SqliteBlobStore {
+    async fn create(&self) -> Result<Box<dyn BlobWriter>, StoreError> {
+        let id = new_id("blob");
+        sqlx::query("insert into blob (id, state, created_at) values (?, 'partial', ?)")
+            .bind(&id)
+            .bind(now_rfc3339())
+            .execute(&self.db)
+            .await
+            .map_err(StoreError::classify)?;
+        Ok(Box::new(SqliteBlobWriter {
+            db: self.db.clone(),
+            id,
+            buf: Vec::with_capacity(CHUNK_BYTES),
+            seq: 0,
+            size: 0,
+            hasher: Sha256::new(),
+        }))
+    }
+
+    async fn read_chunk(&self, id: &str, seq: u64) -> Result<Option<Bytes>, StoreError> {
+        let row: Option<Vec<u8>> = sqlx::query_scalar(
+            "select c.data from blob_chunk c join blob b on b.id = c.blob_id \
+             where c.blob_id = ? and c.seq = ? and b.state = 'complete'",
+        )
+        .bind(id)
+        .bind(seq as i64)
+        .fetch_optional(&self.db)
+        .await?;
+        Ok(row.map(Bytes::from))
+    }
+
+    async fn info(&self, id: &str) -> Result<BlobInfo, StoreError> {
+        let row: Option<(i64, Option<String>)> = sqlx::query_as(
+            "select size_bytes, sha256 from blob where id = ? and state = 'complete'",
+        )
+        .bind(id)
+        .fetch_optional(&self.db)
+        .await?;
+        match row {
+            Some((size, Some(sha))) => Ok(BlobInfo {
+                id: id.to_string(),
+                size_bytes: size as u64,
+                sha256: sha,
+            }),
+            _ => Err(StoreError::not_found("blob", id)),
+        }
+    }
+
+    async fn delete(&self, id: &str) -> Result<(), StoreError> {
+        // Chunks first in their own statement: cascading a multi-GB delete is the same work, but this
+        // keeps the intent obvious and works even with foreign keys off.
+        sqlx::query("delete from blob_chunk where blob_id = ?")
+            .bind(id)
+            .execute(&self.db)
+            .await?;
+        sqlx::query("delete from blob where id = ?")
+            .bind(id)
+            .execute(&self.db)
+            .await?;
+        Ok(())
+    }
+
+    async fn sweep_partial(&self) -> Result<u64, StoreError> {
+        let ids: Vec<String> = sqlx::query_scalar("select id from blob where state = 'partial'")
+            .fetch_all(&self.db)
+            .await?;
+        for id in &ids {
+            self.delete(id).await?;
+        }
+        Ok(ids.len() as u64)
+    }
+
+    async fn list_complete(&self) -> Result<Vec<String>, StoreError> {
+        Ok(
+            sqlx::query_scalar("select id from blob where state = 'complete'")
+                .fetch_all(&self.db)
+                .await?,
+        )
+    }
+}
+
+struct SqliteBlobWriter {
+    db: SqlitePool,
+    id: String,
+    buf: Vec<u8>,
+    seq: u64,
+    size: u64,
+    hasher: Sha256,
+}
+
+impl SqliteBlobWriter {
+    async fn flush_chunk(&mut self) -> Result<(), StoreError> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        sqlx::query("insert into blob_chunk (blob_id, seq, data) values (?, ?, ?)")
+            .bind(&self.id)
+            .bind(self.seq as i64)
+            .bind(std::mem::take(&mut self.buf))
+            .execute(&self.db)
+            .await
+            .map_err(StoreError::classify)?;
+        self.buf = Vec::with_capacity(CHUNK_BYTES);
+        self.seq += 1;
+        Ok(())
+    }
+}
+
+#[async_trait]
+impl BlobWriter for SqliteBlobWriter {
+    fn id(&self) -> &str {
+        &self.id
+    }
+
+    async fn write(&mut self, mut data: &[u8]) -> Result<(), StoreError> {
+        self.hasher.update(data);
+        self.size += data.len() as u64;
+        while !data.is_empty() {
+            let room = CHUNK_BYTES - self.buf.len();
+            let take = room.min(data.len());
+            self.buf.extend_from_slice(&data[..take]);
+            data = &data[take..];
+            if self.buf.len() == CHUNK_BYTES {
+                self.flush_chunk().await?;
+            }
+        }
+        Ok(())
+    }
+
+    async fn finish(mut self: Box<Self>) -> Result<BlobInfo, StoreError> {
+        self.flush_chunk().await?;
+        let sha = hex::encode(std::mem::take(&mut self.hasher).finalize());
+        sqlx::query("update blob set state = 'complete', size_bytes = ?, sha256 = ? where id = ?")
+            .bind(self.size as i64)
+            .bind(&sha)
+            .bind(&self.id)
+            .execute(&self.db)
+            .await
+            .map_err(StoreError::classify)?;
+        Ok(BlobInfo {
+            id: self.id.clone(),
+            size_bytes: self.size,
+            sha256: sha,
+        })
+    }
+
+    async fn abort(self: Box<Self>) {
+        let _ = sqlx::query("delete from blob_chunk where blob_id = ?")
+            .bind(&self.id)
+            .execute(&self.db)
+            .await;
+        let _ = sqlx::query("delete from blob where id = ?")
+            .bind(&self.id)
+            .execute(&self.db)
+            .await;
+    }
+}
+
+/// A blocking `Read` over a complete blob, for decoders running on blocking threads. It fetches one
+/// chunk at a time through the runtime handle, so memory stays at one chunk.
+pub struct BlobReader {
+    blobs: std::sync::Arc<dyn BlobStore>,
+    handle: tokio::runtime::Handle,
+    id: String,
+    seq: u64,
+    chunk: Bytes,
+    done: bool,
+}
+
+impl BlobReader {
+    /// Must be used from a blocking thread (spawn_blocking or rayon), never from an async task.
+    pub fn new(
+        blobs: std::sync::Arc<dyn BlobStore>,
+        handle: tokio::runtime::Handle,
+        id: &str,
+    ) -> BlobReader {
+        BlobReader {
+            blobs,
+            handle,
+            id: id.to_string(),
+            seq: 0,
+            chunk: Bytes::new(),
+            done: false,
+        }
+    }
+}
+
+impl std::io::Read for BlobReader {
+    fn read(&mut self, out: &mut [u8]) -> std::io::Result<usize> {
+        while self.chunk.is_empty() {
+            if self.done {
+                return Ok(0);
+            }
+            let next = self
+                .handle
+                .block_on(self.blobs.read_chunk(&self.id, self.seq))
+                .map_err(std::io::Error::other)?;
+            match next {
+                Some(c) => {
+                    self.seq += 1;
+                    self.chunk = c;
+                }
+                None => self.done = true,
+            }
+        }
+        let n = out.len().min(self.chunk.len());
+        out[..n].copy_from_slice(&self.chunk[..n]);
+        let _ = self.chunk.split_to(n);
+        Ok(n)
+    }
+}
+
+/// A blocking `Write` into a blob writer, for encoders running on blocking threads.
+pub struct BlobSink {
+    writer: Option<Box<dyn BlobWriter>>,
+    handle: tokio::runtime::Handle,
+}
+
+impl BlobSink {
+    pub fn new(writer: Box<dyn BlobWriter>, handle: tokio::runtime::Handle) -> BlobSink {
+        BlobSink {
+            writer: Some(writer),
+            handle,
+        }
+    }
+
+    /// Commits the blob.
+    pub fn finish(mut self) -> Result<BlobInfo, StoreError> {
+        match self.writer.take() {
+            Some(w) => self.handle.block_on(w.finish()),
+            None => Err(StoreError::Corrupt("blob sink already finished".into())),
+        }
+    }
+
+    pub fn abort(mut self) {
+        if let Some(w) = self.writer.take() {
+            self.handle.block_on(w.abort());
+        }
+    }
+}
+
+impl std::io::Write for BlobSink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let w = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| std::io::Error::other("blob sink finished"))?;
+        self.handle
+            .block_on(w.write(buf))
+            .map_err(std::io::Error::other)?;
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
