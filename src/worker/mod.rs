@@ -294,23 +294,7 @@ impl Scheduler {
                 }
             }
             ctl.check()?;
-            let ran = pool
-                .install(|| std::panic::catch_unwind(AssertUnwindSafe(|| spec.run(inputs, &*ctl))));
-            match ran {
-                Ok(r) => r,
-                Err(panic) => {
-                    let what = panic
-                        .downcast_ref::<&str>()
-                        .map(|s| s.to_string())
-                        .or_else(|| panic.downcast_ref::<String>().cloned())
-                        .unwrap_or_else(|| "unknown panic".into());
-                    tracing::error!(panic = %what, "a job panicked");
-                    Err(JobError::Failed {
-                        code: "internal",
-                        message: "the job failed with an internal error".into(),
-                    })
-                }
-            }
+            run_guarded(&pool, || spec.run(inputs, &*ctl))
         })
         .await
         .map_err(|_| JobError::Failed {
@@ -386,6 +370,28 @@ fn store_failure(what: &str, e: StoreError) -> JobError {
                 code: "internal",
                 message: format!("{what} failed with an internal error"),
             }
+        }
+    }
+}
+
+/// Runs `f` on the pool, turning a panic into an `internal` failure of this job alone.
+pub fn run_guarded<T: Send>(
+    pool: &rayon::ThreadPool,
+    f: impl FnOnce() -> Result<T, JobError> + Send,
+) -> Result<T, JobError> {
+    match pool.install(|| std::panic::catch_unwind(AssertUnwindSafe(f))) {
+        Ok(r) => r,
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            tracing::error!(panic = %what, "a job panicked");
+            Err(JobError::Failed {
+                code: "internal",
+                message: "the job failed with an internal error".into(),
+            })
         }
     }
 }

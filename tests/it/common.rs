@@ -9,3 +9,146 @@ pub fn data(rel: &str) -> PathBuf {
         .join("tests/data")
         .join(rel)
 }
+
+use std::time::Duration;
+
+use pointd::config::Config;
+
+/// An in-process server on an ephemeral port with its own data directory.
+pub struct TestServer {
+    pub base: String,
+    pub dir: tempfile::TempDir,
+    running: Option<pointd::app::Running>,
+}
+
+impl TestServer {
+    pub async fn start() -> TestServer {
+        Self::start_with(|_| {}).await
+    }
+
+    pub async fn start_with(tweak: impl FnOnce(&mut Config)) -> TestServer {
+        let dir = tempfile::tempdir().expect("tempdir");
+        Self::start_in(dir, tweak).await
+    }
+
+    pub async fn start_in(dir: tempfile::TempDir, tweak: impl FnOnce(&mut Config)) -> TestServer {
+        let mut cfg = Config::for_dir(dir.path());
+        cfg.threads = 2;
+        tweak(&mut cfg);
+        let running = pointd::app::start(cfg).await.expect("server starts");
+        TestServer {
+            base: format!("http://{}", running.addr),
+            dir,
+            running: Some(running),
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    /// Stops the server and hands back its data directory (for restart tests).
+    pub async fn stop(mut self) -> tempfile::TempDir {
+        if let Some(r) = self.running.take() {
+            r.stop().await.expect("clean stop");
+        }
+        self.dir
+    }
+}
+
+pub fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(120))
+        .build()
+        .expect("client")
+}
+
+/// Uploads bytes as a raw body and returns the JSON answer (asserting 201).
+pub async fn upload(srv: &TestServer, bytes: Vec<u8>, name: &str) -> serde_json::Value {
+    let r = client()
+        .post(srv.url(&format!("/v1/clouds?name={name}")))
+        .body(bytes)
+        .send()
+        .await
+        .expect("upload");
+    let status = r.status();
+    let body: serde_json::Value = r.json().await.expect("json");
+    assert_eq!(status, 201, "upload failed: {body}");
+    body
+}
+
+/// Posts a job and waits for it to finish; returns the final job JSON.
+pub async fn run_job(srv: &TestServer, job: serde_json::Value) -> serde_json::Value {
+    let c = client();
+    let r = c.post(srv.url("/v1/jobs")).json(&job).send().await.expect("post job");
+    let status = r.status();
+    let body: serde_json::Value = r.json().await.expect("json");
+    assert_eq!(status, 202, "job rejected: {body}");
+    let id = body["id"].as_str().expect("id").to_string();
+    wait_job(srv, &id).await
+}
+
+pub async fn wait_job(srv: &TestServer, id: &str) -> serde_json::Value {
+    let c = client();
+    for _ in 0..20 {
+        let j: serde_json::Value = c
+            .get(srv.url(&format!("/v1/jobs/{id}?wait=30")))
+            .send()
+            .await
+            .expect("get job")
+            .json()
+            .await
+            .expect("json");
+        let s = j["status"].as_str().unwrap_or("");
+        if matches!(s, "succeeded" | "failed" | "canceled") {
+            return j;
+        }
+    }
+    panic!("job {id} did not finish");
+}
+
+pub async fn download(srv: &TestServer, cloud: &str, format: Option<&str>) -> Vec<u8> {
+    let q = format.map(|f| format!("?format={f}")).unwrap_or_default();
+    let r = client()
+        .get(srv.url(&format!("/v1/clouds/{cloud}/data{q}")))
+        .send()
+        .await
+        .expect("download");
+    assert_eq!(r.status(), 200);
+    r.bytes().await.expect("bytes").to_vec()
+}
+
+/// A deterministic LiDAR-ish test cloud: a ground grid plus a box, with intensity.
+pub fn synthetic_cloud(n: usize, offset: [f64; 3]) -> pointd::cloud::PointCloud {
+    use pointd::cloud::{FieldData, PointCloud, ScalarType};
+    let side = (n as f64).sqrt().ceil() as usize;
+    let mut positions = Vec::with_capacity(n);
+    let mut intensity = Vec::with_capacity(n);
+    let mut state = 0x9e3779b97f4a7c15u64;
+    let mut rnd = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    for i in 0..n {
+        let (gx, gy) = ((i % side) as f64 * 0.05, (i / side) as f64 * 0.05);
+        let z = if gx > 5.0 && gx < 7.0 && gy > 5.0 && gy < 7.0 { 1.5 } else { 0.0 };
+        positions.push([offset[0] + gx + rnd() * 0.01, offset[1] + gy + rnd() * 0.01, offset[2] + z + rnd() * 0.01]);
+        intensity.push((rnd() * 255.0) as f32);
+    }
+    let mut c = PointCloud::from_positions(positions);
+    c.position_type = ScalarType::F64;
+    c.set_field("intensity", FieldData::F32(intensity));
+    c
+}
+
+pub fn encode_ply(cloud: &pointd::cloud::PointCloud) -> Vec<u8> {
+    let mut out = Vec::new();
+    pointd::io::encode(pointd::io::Format::Ply, cloud, &mut out).expect("encode");
+    out
+}
+
+pub fn decode_ply(bytes: &[u8]) -> pointd::cloud::PointCloud {
+    pointd::io::decode(pointd::io::Format::Ply, bytes, pointd::io::DecodeLimits::default()).expect("decode")
+}
