@@ -2,6 +2,7 @@
 //! (enforced by `tests/it/architecture.rs`).
 
 pub mod downsample;
+pub mod ground;
 pub mod spatial;
 
 use std::sync::atomic::{AtomicBool, Ordering};

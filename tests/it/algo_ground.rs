@@ -1,1 +1,314 @@
-//! tests: algo_ground
+//! tests: algo_ground — SMRF scored on the ISPRS samples, plus edge and property tests.
+//!
+//! Fixtures: `tests/data/fixtures/terrain/sampNN.ply`, made by `convert.py` next to them from
+//! `tests/data/pcd/terrain/*.pcd` (binary little-endian, `double x y z`, `uchar ground`).
+//! Run `cargo test --test it algo_ground -- --nocapture` to see the score table.
+//! `SMRF_PARAMS='{"slope":0.2}' cargo test --release --test it algo_ground_score_params -- \
+//! --ignored --nocapture` scores other parameters (e.g. on held-out samples dropped in the
+//! fixture folder as extra `*.ply` files).
+
+use std::time::Instant;
+
+use pointd::algo::ground::{GroundResult, SmrfParams, smrf};
+use pointd::algo::{AlgoError, FlagProgress, NoProgress};
+
+use crate::common::data;
+
+const SAMPLES: [&str; 5] = ["samp11", "samp12", "samp21", "samp31", "samp51"];
+
+/// Mean total error over the five samples with default parameters (measured, rounded up).
+const MEAN_TOTAL_BOUND: f64 = 0.049;
+/// No single sample may be worse than this (samp11, steep and built-up, is the hardest).
+const SAMPLE_TOTAL_BOUND: f64 = 0.15;
+
+struct Sample {
+    name: String,
+    positions: Vec<[f64; 3]>,
+    reference: Vec<bool>,
+}
+
+/// Reads the fixed fixture layout: ascii header, then 25-byte records (3 × f64 LE + u8).
+fn read_fixture(path: &std::path::Path) -> (Vec<[f64; 3]>, Vec<bool>) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let marker = b"end_header\n";
+    let end = bytes
+        .windows(marker.len())
+        .position(|w| w == marker)
+        .expect("no end_header")
+        + marker.len();
+    let header = std::str::from_utf8(&bytes[..end]).expect("header not ascii");
+    assert!(header.contains("format binary_little_endian 1.0"), "{header}");
+    let expected_props = "property double x\nproperty double y\nproperty double z\nproperty uchar ground\n";
+    assert!(header.contains(expected_props), "unexpected layout: {header}");
+    let n: usize = header
+        .lines()
+        .find_map(|l| l.strip_prefix("element vertex "))
+        .expect("no vertex element")
+        .trim()
+        .parse()
+        .expect("bad vertex count");
+    let body = &bytes[end..];
+    assert_eq!(body.len(), n * 25, "{}: body size", path.display());
+    let f = |b: &[u8]| f64::from_le_bytes(b.try_into().expect("8 bytes"));
+    let mut pos = Vec::with_capacity(n);
+    let mut gnd = Vec::with_capacity(n);
+    for r in body.chunks_exact(25) {
+        pos.push([f(&r[0..8]), f(&r[8..16]), f(&r[16..24])]);
+        gnd.push(r[24] == 1);
+    }
+    (pos, gnd)
+}
+
+fn load(name: &str) -> Sample {
+    let (positions, reference) = read_fixture(&data(&format!("fixtures/terrain/{name}.ply")));
+    Sample { name: name.to_string(), positions, reference }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Score {
+    total: f64,
+    type1: f64,
+    type2: f64,
+    kappa: f64,
+}
+
+/// ISPRS scoring (tests/data/README-sources.md) plus Cohen's kappa.
+fn score(reference: &[bool], predicted: &[bool]) -> Score {
+    assert_eq!(reference.len(), predicted.len());
+    let (mut gg, mut go, mut og, mut oo) = (0f64, 0f64, 0f64, 0f64);
+    for (&r, &p) in reference.iter().zip(predicted) {
+        match (r, p) {
+            (true, true) => gg += 1.0,
+            (true, false) => go += 1.0,
+            (false, true) => og += 1.0,
+            (false, false) => oo += 1.0,
+        }
+    }
+    let n = gg + go + og + oo;
+    let po = (gg + oo) / n;
+    let pe = ((gg + go) * (gg + og) + (og + oo) * (go + oo)) / (n * n);
+    Score {
+        total: (go + og) / n,
+        type1: go / (gg + go),
+        type2: og / (og + oo),
+        kappa: (po - pe) / (1.0 - pe),
+    }
+}
+
+fn score_all(params: &SmrfParams, names: &[String]) -> f64 {
+    println!("SMRF {params:?}");
+    println!("{:<8} {:>7} {:>6} {:>8} {:>8} {:>8} {:>7} {:>8}", "sample", "points", "cell", "total%", "typeI%", "typeII%", "kappa", "ms");
+    let mut sum = 0.0;
+    let mut ms_sum = 0.0;
+    for name in names {
+        let s = load(name);
+        let t = Instant::now();
+        let res = smrf(&s.positions, params, &NoProgress).expect("smrf");
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        ms_sum += ms;
+        let sc = score(&s.reference, &res.ground);
+        println!(
+            "{:<8} {:>7} {:>6.2} {:>8.2} {:>8.2} {:>8.2} {:>7.3} {:>8.1}",
+            s.name,
+            s.positions.len(),
+            res.cell_size,
+            100.0 * sc.total,
+            100.0 * sc.type1,
+            100.0 * sc.type2,
+            sc.kappa,
+            ms
+        );
+        assert!(sc.total <= SAMPLE_TOTAL_BOUND, "{}: total error {:.4}", s.name, sc.total);
+        sum += sc.total;
+    }
+    let mean = sum / names.len() as f64;
+    println!("mean total error {:.2}%  ({:.0} ms for all)", 100.0 * mean, ms_sum);
+    mean
+}
+
+#[test]
+fn algo_ground_isprs_default_params() {
+    let names: Vec<String> = SAMPLES.iter().map(|s| s.to_string()).collect();
+    let mean = score_all(&SmrfParams::default(), &names);
+    assert!(mean <= MEAN_TOTAL_BOUND, "mean total error {mean:.4} > {MEAN_TOTAL_BOUND}");
+}
+
+/// Scores the parameters in `SMRF_PARAMS` (camelCase JSON; missing fields = defaults) on every
+/// `*.ply` fixture in the terrain folder. A tool, not a check: ignored by default.
+#[test]
+#[ignore]
+fn algo_ground_score_params() {
+    let params: SmrfParams = match std::env::var("SMRF_PARAMS") {
+        Ok(s) => serde_json::from_str(&s).expect("SMRF_PARAMS is not SmrfParams JSON"),
+        Err(_) => SmrfParams::default(),
+    };
+    let mut names: Vec<String> = std::fs::read_dir(data("fixtures/terrain"))
+        .expect("fixture dir")
+        .filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().to_str()?.strip_suffix(".ply").map(str::to_string))
+        .collect();
+    names.sort();
+    score_all(&params, &names);
+}
+
+#[test]
+fn algo_ground_params_json_and_validation() {
+    let p: SmrfParams = serde_json::from_str(r#"{"cellSize": 2.0, "windowMax": 10}"#).unwrap();
+    assert_eq!(p.cell_size, Some(2.0));
+    assert_eq!(p.window_max, 10.0);
+    assert_eq!(p.slope, SmrfParams::default().slope);
+    let p: SmrfParams = serde_json::from_str("{}").unwrap();
+    assert_eq!(p, SmrfParams::default());
+    let pts = vec![[0.0, 0.0, 0.0]; 3];
+    for bad in [
+        SmrfParams { cell_size: Some(-1.0), ..Default::default() },
+        SmrfParams { cell_size: Some(f64::NAN), ..Default::default() },
+        SmrfParams { slope: -0.1, ..Default::default() },
+        SmrfParams { window_max: 0.0, ..Default::default() },
+        SmrfParams { elevation_threshold: f64::INFINITY, ..Default::default() },
+        SmrfParams { elevation_scaler: -1.0, ..Default::default() },
+    ] {
+        assert!(matches!(smrf(&pts, &bad, &NoProgress), Err(AlgoError::InvalidInput(_))), "{bad:?}");
+    }
+}
+
+#[test]
+fn algo_ground_empty_one_and_nan() {
+    let r = smrf(&[], &SmrfParams::default(), &NoProgress).unwrap();
+    assert!(r.ground.is_empty());
+    assert_eq!(r.ground_points, 0);
+
+    let r = smrf(&[[5.1e5, 5.4e6, 300.0]], &SmrfParams::default(), &NoProgress).unwrap();
+    assert_eq!(r.ground, vec![true]);
+
+    let nan = [f64::NAN, 0.0, 0.0];
+    let inf = [0.0, f64::INFINITY, 0.0];
+    let ninf = [0.0, 0.0, f64::NEG_INFINITY];
+    let r = smrf(&[nan, inf, ninf, nan], &SmrfParams::default(), &NoProgress).unwrap();
+    assert_eq!(r.ground, vec![false; 4]);
+    assert_eq!(r.non_finite_points, 4);
+
+    // Non-finite points mixed into a plane: they are never ground, the rest still are.
+    let mut pts = plane(30, 30, 1.0, 0.0);
+    pts.insert(7, nan);
+    pts.push(inf);
+    let r = smrf(&pts, &SmrfParams::default(), &NoProgress).unwrap();
+    assert!(!r.ground[7] && !r.ground[pts.len() - 1]);
+    assert_eq!(r.ground_points, pts.len() - 2);
+}
+
+#[test]
+fn algo_ground_degenerate_footprints() {
+    // Identical points, a line, a vertical stack: no panic; the lowest point is ground.
+    let same = vec![[1.0, 2.0, 3.0]; 100];
+    assert_eq!(smrf(&same, &SmrfParams::default(), &NoProgress).unwrap().ground_points, 100);
+    let line: Vec<[f64; 3]> = (0..200).map(|i| [i as f64 * 0.5, 0.0, 0.0]).collect();
+    assert_eq!(smrf(&line, &SmrfParams::default(), &NoProgress).unwrap().ground_points, 200);
+    let stack: Vec<[f64; 3]> = (0..10).map(|i| [0.0, 0.0, i as f64]).collect();
+    let r = smrf(&stack, &SmrfParams::default(), &NoProgress).unwrap();
+    assert!(r.ground[0] && !r.ground[9]);
+}
+
+#[test]
+fn algo_ground_huge_grid_is_an_error_not_oom() {
+    let pts = [[0.0, 0.0, 0.0], [1e6, 1e6, 0.0]];
+    let p = SmrfParams { cell_size: Some(0.01), ..Default::default() };
+    assert!(matches!(smrf(&pts, &p, &NoProgress), Err(AlgoError::InvalidInput(_))));
+    // Auto cell size adapts to the extent instead.
+    assert!(smrf(&pts, &SmrfParams::default(), &NoProgress).is_ok());
+}
+
+#[test]
+fn algo_ground_cancel() {
+    let pts = plane(50, 50, 1.0, 0.1);
+    let p = FlagProgress::default();
+    p.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(smrf(&pts, &SmrfParams::default(), &p), Err(AlgoError::Canceled));
+}
+
+/// A jittered grid of points on z = slope·x, spacing `step`, at UTM-like coordinates.
+fn plane(nx: usize, ny: usize, step: f64, slope: f64) -> Vec<[f64; 3]> {
+    let mut v = Vec::new();
+    for j in 0..ny {
+        for i in 0..nx {
+            // Deterministic sub-cell jitter so cells are not perfectly aligned.
+            let jx = ((i * 7 + j * 13) % 10) as f64 * 0.03 * step;
+            let jy = ((i * 11 + j * 3) % 10) as f64 * 0.03 * step;
+            let x = i as f64 * step + jx;
+            v.push([512_000.0 + x, 5_403_000.0 + j as f64 * step + jy, 300.0 + slope * x]);
+        }
+    }
+    v
+}
+
+#[test]
+fn algo_ground_flat_and_sloped_planes_are_all_ground() {
+    for slope in [0.0, 0.1] {
+        let pts = plane(80, 60, 1.0, slope);
+        let r = smrf(&pts, &SmrfParams::default(), &NoProgress).unwrap();
+        assert_eq!(r.ground_points, pts.len(), "slope {slope}: {r:?}", r = summary(&r));
+    }
+}
+
+fn summary(r: &GroundResult) -> String {
+    format!(
+        "ground {} cell {} grid {}x{} objects {} low {}",
+        r.ground_points, r.cell_size, r.grid_width, r.grid_height, r.object_cells, r.low_cells
+    )
+}
+
+#[test]
+fn algo_ground_plane_with_boxes() {
+    // Ground plane at 0.5 m spacing plus three boxes (roofs sampled as densely), up to 20 m wide.
+    let step = 0.5;
+    let mut pts = plane(160, 120, step, 0.0);
+    let n_ground = pts.len();
+    let boxes = [(10.0, 10.0, 8.0, 6.0, 4.0), (40.0, 20.0, 20.0, 20.0, 10.0), (60.0, 45.0, 3.0, 3.0, 2.5)];
+    for &(x0, y0, w, h, top) in &boxes {
+        let (nx, ny) = ((w / step) as usize, (h / step) as usize);
+        for j in 0..=ny {
+            for i in 0..=nx {
+                let (x, y) = (x0 + i as f64 * step, y0 + j as f64 * step);
+                pts.push([512_000.0 + x, 5_403_000.0 + y, 300.0 + top]);
+            }
+        }
+    }
+    let r = smrf(&pts, &SmrfParams::default(), &NoProgress).unwrap();
+    let roofs_ground = r.ground[n_ground..].iter().filter(|&&g| g).count();
+    assert_eq!(roofs_ground, 0, "{}", summary(&r));
+    // Ground points hidden under a box are in the cloud too (they are the minimum there), so
+    // all the plane is ground except maybe a few at the box walls.
+    let plane_missed = r.ground[..n_ground].iter().filter(|&&g| !g).count();
+    assert!(plane_missed * 200 < n_ground, "{plane_missed} of {n_ground} plane points missed; {}", summary(&r));
+}
+
+#[test]
+fn algo_ground_utm_offset_invariance() {
+    let s = load("samp11");
+    let origin = [512_000.0, 5_403_000.0, 0.0];
+    let shifted: Vec<[f64; 3]> = s
+        .positions
+        .iter()
+        .map(|p| [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]])
+        .collect();
+    let a = smrf(&s.positions, &SmrfParams::default(), &NoProgress).unwrap();
+    let b = smrf(&shifted, &SmrfParams::default(), &NoProgress).unwrap();
+    assert_eq!(a.cell_size, b.cell_size);
+    let differ = a.ground.iter().zip(&b.ground).filter(|(x, y)| x != y).count();
+    assert_eq!(differ, 0, "{differ} points classified differently after the shift");
+}
+
+#[test]
+fn algo_ground_permutation_invariance() {
+    // The grid minimum and the per-point test do not depend on point order.
+    let s = load("samp21");
+    let n = s.positions.len();
+    let perm: Vec<usize> = (0..n).map(|i| (i * 7919) % n).collect();
+    assert_eq!(n % 7919 != 0, true);
+    let permuted: Vec<[f64; 3]> = perm.iter().map(|&i| s.positions[i]).collect();
+    let a = smrf(&s.positions, &SmrfParams::default(), &NoProgress).unwrap();
+    let b = smrf(&permuted, &SmrfParams::default(), &NoProgress).unwrap();
+    for (k, &i) in perm.iter().enumerate() {
+        assert_eq!(a.ground[i], b.ground[k]);
+    }
+}

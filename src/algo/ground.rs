@@ -1,0 +1,683 @@
+//! Ground classification: an SMRF-class (Pingel et al. 2013) morphological filter on plain slices; pure math, no io/tokio/sqlx/axum/store/http.
+//!
+//! # Algorithm
+//! 1. **Minimum surface.** Rasterise the finite points into a grid of `cellSize` cells holding
+//!    the lowest z; empty cells are inpainted (harmonic / Laplace membrane, solved coarse to fine).
+//! 2. **Low outliers.** A one-cell morphological test on the inverted surface marks pits deeper
+//!    than 5 m per cell of radius (Pingel's negative-blunder step); they are re-inpainted so
+//!    that they cannot drag the openings below the terrain.
+//! 3. **Objects.** Progressive morphological openings with disk radii 1..=⌈windowMax/cellSize⌉
+//!    cells. At radius r a cell is an object when the opening lowered it by more than
+//!    `slope · r · cellSize` compared with the previous radius: terrain whose slope is at most
+//!    `slope` survives every step, a building or tree is removed once the disk outgrows it.
+//! 4. **Provisional DTM.** The minimum surface restricted to non-empty, non-object, non-low cells,
+//!    inpainted again.
+//! 5. **Points.** A point is ground iff `|z − DTM(x, y)| ≤ elevationThreshold +
+//!    elevationScaler · |∇DTM(x, y)|`, both bilinearly interpolated. The slope term forgives the
+//!    larger interpolation error on steep terrain. Non-finite points are never ground.
+//!
+//! # Defaults and why (one parameter set for all data; nothing is fitted to particular samples)
+//! - `cellSize`: auto = the mean point spacing, √(occupied area / n), with the occupied area
+//!   measured on a grid of twice the naive bbox spacing so that holes and irregular footprints
+//!   do not inflate it. One point per cell on average is the finest grid that still has a real
+//!   minimum in most cells; finer grids mostly hold inpainted values, coarser ones blur edges.
+//! - `windowMax` = 18 m: the radius of the largest object to remove (a 36 m building footprint),
+//!   a property of the scene type (urban/rural), not of the sensor, so it is given in metres.
+//! - `slope` = 0.15 (rise/run), `elevationThreshold` = 0.5 m, `elevationScaler` = 1.25:
+//!   Pingel et al.'s recommended defaults, also PDAL's. The threshold is about twice
+//!   the vertical noise of airborne LiDAR plus grid error; the scaler adds the height error of a
+//!   DTM sampled one cell away on a sloped surface.
+//!
+//! Coordinates are shifted to the bounding-box minimum before any arithmetic, so UTM-scale
+//! input (x≈5e5, y≈5.4e6) classifies the same as the same cloud moved to the origin.
+
+use rayon::prelude::*;
+use serde::Deserialize;
+
+use crate::algo::{AlgoError, Progress};
+
+/// Parameters of [`smrf`]. JSON is camelCase; missing fields take the defaults below.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct SmrfParams {
+    /// Grid cell size in metres. `None` (or 0) = auto: the mean point spacing.
+    pub cell_size: Option<f64>,
+    /// Maximum terrain slope (rise/run) that the openings keep as ground.
+    pub slope: f64,
+    /// Radius in metres of the largest object to remove (the largest opening disk).
+    pub window_max: f64,
+    /// Height (m) above or below the provisional DTM within which a point is ground.
+    pub elevation_threshold: f64,
+    /// Extra height tolerance per unit of DTM slope.
+    pub elevation_scaler: f64,
+}
+
+impl Default for SmrfParams {
+    fn default() -> Self {
+        Self {
+            cell_size: None,
+            slope: 0.15,
+            window_max: 18.0,
+            elevation_threshold: 0.5,
+            elevation_scaler: 1.25,
+        }
+    }
+}
+
+impl SmrfParams {
+    /// Checks every field; the error names the camelCase field.
+    pub fn validate(&self) -> Result<(), AlgoError> {
+        fn bad(field: &str, rule: &str, v: f64) -> AlgoError {
+            AlgoError::InvalidInput(format!("{field} must be {rule}, got {v}"))
+        }
+        if let Some(c) = self.cell_size
+            && !(c.is_finite() && c >= 0.0)
+        {
+            return Err(bad("cellSize", "a finite number > 0 (or 0/absent for auto)", c));
+        }
+        if !(self.slope.is_finite() && self.slope >= 0.0) {
+            return Err(bad("slope", "finite and >= 0", self.slope));
+        }
+        if !(self.window_max.is_finite() && self.window_max > 0.0) {
+            return Err(bad("windowMax", "finite and > 0", self.window_max));
+        }
+        if !(self.elevation_threshold.is_finite() && self.elevation_threshold >= 0.0) {
+            return Err(bad("elevationThreshold", "finite and >= 0", self.elevation_threshold));
+        }
+        if !(self.elevation_scaler.is_finite() && self.elevation_scaler >= 0.0) {
+            return Err(bad("elevationScaler", "finite and >= 0", self.elevation_scaler));
+        }
+        Ok(())
+    }
+}
+
+/// Output of [`smrf`]: one flag per input point, plus what the filter saw.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GroundResult {
+    /// `ground[i]` is true iff point `i` is ground (always false for non-finite points).
+    pub ground: Vec<bool>,
+    /// Number of `true` entries in `ground`.
+    pub ground_points: usize,
+    /// Number of input points with a NaN or infinite coordinate.
+    pub non_finite_points: usize,
+    /// The cell size actually used (the auto value when `cellSize` was not given).
+    pub cell_size: f64,
+    /// Grid dimensions (columns along x, rows along y); 0×0 when there were no finite points.
+    pub grid_width: usize,
+    pub grid_height: usize,
+    /// Grid cells that held at least one point.
+    pub occupied_cells: usize,
+    /// Cells flagged as low outliers.
+    pub low_cells: usize,
+    /// Cells flagged as objects by the progressive openings.
+    pub object_cells: usize,
+}
+
+/// Largest grid we build. 2^26 cells is 512 MiB per f64 layer; beyond that the caller should
+/// pass a larger `cellSize` (or crop) rather than have the job exhaust memory.
+const MAX_CELLS: usize = 1 << 26;
+
+/// Slope (per cell of radius) of the one-cell low-outlier test, as in Pingel et al.
+const LOW_SLOPE: f64 = 5.0;
+
+/// Classifies ground points with the Simple Morphological Filter. See the module docs.
+pub fn smrf(
+    positions: &[[f64; 3]],
+    params: &SmrfParams,
+    progress: &dyn Progress,
+) -> Result<GroundResult, AlgoError> {
+    params.validate()?;
+    let n = positions.len();
+    let finite: Vec<usize> = (0..n)
+        .filter(|&i| positions[i].iter().all(|v| v.is_finite()))
+        .collect();
+    let mut out = GroundResult {
+        ground: vec![false; n],
+        non_finite_points: n - finite.len(),
+        ..GroundResult::default()
+    };
+    if finite.is_empty() {
+        return Ok(out);
+    }
+    progress.report(0.0, "grid");
+
+    // Local coordinates relative to the bbox minimum: exact for float32-sourced UTM values
+    // and the reason the result does not depend on where the cloud sits.
+    let mut min = [f64::INFINITY; 3];
+    let mut max = [f64::NEG_INFINITY; 3];
+    for &i in &finite {
+        for k in 0..3 {
+            min[k] = min[k].min(positions[i][k]);
+            max[k] = max[k].max(positions[i][k]);
+        }
+    }
+    let local: Vec<[f64; 3]> = finite
+        .iter()
+        .map(|&i| {
+            let p = positions[i];
+            [p[0] - min[0], p[1] - min[1], p[2] - min[2]]
+        })
+        .collect();
+    let extent = [max[0] - min[0], max[1] - min[1]];
+    if !(extent[0].is_finite() && extent[1].is_finite()) {
+        return Err(AlgoError::InvalidInput(
+            "point extent overflows f64".to_string(),
+        ));
+    }
+
+    let cell = match params.cell_size {
+        Some(c) if c > 0.0 => c,
+        _ => auto_cell_size(&local, extent),
+    };
+    let nx = (extent[0] / cell).floor() as usize + 1;
+    let ny = (extent[1] / cell).floor() as usize + 1;
+    if nx.checked_mul(ny).is_none_or(|c| c > MAX_CELLS) {
+        return Err(AlgoError::InvalidInput(format!(
+            "cellSize {cell} gives a {nx}×{ny} grid over a {:.1}×{:.1} extent; \
+             the limit is {MAX_CELLS} cells, use a larger cellSize",
+            extent[0], extent[1]
+        )));
+    }
+    let grid = Grid { nx, ny, cell };
+    out.cell_size = cell;
+    out.grid_width = nx;
+    out.grid_height = ny;
+
+    // 1. Minimum surface.
+    let mut zmin = vec![f64::NAN; nx * ny];
+    for p in &local {
+        let c = grid.index_of(p[0], p[1]);
+        // NaN.min(z) == z, so the first point initialises the cell.
+        zmin[c] = zmin[c].min(p[2]);
+    }
+    let occupied: Vec<bool> = zmin.iter().map(|v| v.is_finite()).collect();
+    out.occupied_cells = occupied.iter().filter(|&&o| o).count();
+    let mut surface = zmin.clone();
+    inpaint(&mut surface, &grid, progress)?;
+    progress.report(0.15, "low outliers");
+
+    // 2. Low outliers: pits in the minimum surface (opening of the inverted surface).
+    let inverted: Vec<f64> = surface.iter().map(|v| -v).collect();
+    let low = progressive_filter(&inverted, &grid, LOW_SLOPE, 1, progress, 0.0, 0.0)?;
+    out.low_cells = low.iter().filter(|&&l| l).count();
+    if out.low_cells > 0 {
+        for (c, s) in surface.iter_mut().enumerate() {
+            if low[c] || !occupied[c] {
+                *s = f64::NAN;
+            } else {
+                *s = zmin[c];
+            }
+        }
+        if surface.iter().any(|v| v.is_finite()) {
+            inpaint(&mut surface, &grid, progress)?;
+        } else {
+            // Every occupied cell low is impossible (the highest cell never is); keep going
+            // on the unfiltered surface rather than fail.
+            surface.clone_from(&zmin);
+            inpaint(&mut surface, &grid, progress)?;
+        }
+    }
+    progress.report(0.25, "objects");
+
+    // 3. Objects by progressive opening.
+    let max_radius = ((params.window_max / cell).ceil() as usize).max(1);
+    let object = progressive_filter(&surface, &grid, params.slope, max_radius, progress, 0.25, 0.6)?;
+    out.object_cells = object.iter().filter(|&&o| o).count();
+    progress.report(0.85, "dtm");
+
+    // 4. Provisional DTM from the cells that are neither empty, low nor object.
+    let mut dtm: Vec<f64> = (0..nx * ny)
+        .map(|c| {
+            if occupied[c] && !low[c] && !object[c] {
+                zmin[c]
+            } else {
+                f64::NAN
+            }
+        })
+        .collect();
+    if dtm.iter().any(|v| v.is_finite()) {
+        inpaint(&mut dtm, &grid, progress)?;
+    } else {
+        dtm = surface;
+    }
+    let gradient = slope_magnitude(&dtm, &grid);
+    progress.report(0.95, "classify");
+
+    // 5. Points against the DTM.
+    let thr = params.elevation_threshold;
+    let scaler = params.elevation_scaler;
+    let flags: Vec<bool> = local
+        .par_iter()
+        .map(|p| {
+            let h = grid.bilinear(&dtm, p[0], p[1]);
+            let s = grid.bilinear(&gradient, p[0], p[1]);
+            (p[2] - h).abs() <= thr + scaler * s
+        })
+        .collect();
+    for (&i, &g) in finite.iter().zip(&flags) {
+        out.ground[i] = g;
+    }
+    out.ground_points = flags.iter().filter(|&&g| g).count();
+    progress.report(1.0, "done");
+    Ok(out)
+}
+
+/// Mean point spacing √(area / n) of the (local, finite) points, with the area counted as the
+/// occupied cells of a grid twice as coarse as the naive bbox spacing: about four points per
+/// cell, so few cells inside the footprint are empty by chance, while holes and a
+/// non-rectangular outline are not counted as area.
+fn auto_cell_size(local: &[[f64; 3]], extent: [f64; 2]) -> f64 {
+    let n = local.len() as f64;
+    let w = extent[0].max(0.0);
+    let h = extent[1].max(0.0);
+    // Degenerate footprints (a line or a point) have no area: any positive cell works, and
+    // 1 m keeps the grid small.
+    let naive = if w > 0.0 && h > 0.0 {
+        (w * h / n).sqrt()
+    } else if w.max(h) > 0.0 {
+        w.max(h) / n
+    } else {
+        return 1.0;
+    };
+    let coarse = 2.0 * naive;
+    let cx = (w / coarse).floor() as usize + 1;
+    let cy = (h / coarse).floor() as usize + 1;
+    // cx·cy ≤ n/4 + O(cx + cy) by construction, so this allocation is bounded by the input.
+    let mut seen = vec![false; cx.saturating_mul(cy).min(local.len() * 4 + 16)];
+    let mut occupied = 0usize;
+    for p in local {
+        let ix = ((p[0] / coarse) as usize).min(cx - 1);
+        let iy = ((p[1] / coarse) as usize).min(cy - 1);
+        if let Some(s) = seen.get_mut(iy * cx + ix)
+            && !*s
+        {
+            *s = true;
+            occupied += 1;
+        }
+    }
+    let area = occupied as f64 * coarse * coarse;
+    let spacing = (area / n).sqrt();
+    if spacing.is_finite() && spacing > 0.0 {
+        spacing
+    } else {
+        1.0
+    }
+}
+
+/// A regular grid over the local (bbox-min-relative) xy plane; row-major, rows along y.
+#[derive(Debug, Clone, Copy)]
+struct Grid {
+    nx: usize,
+    ny: usize,
+    cell: f64,
+}
+
+impl Grid {
+    fn index_of(&self, x: f64, y: f64) -> usize {
+        // `as usize` saturates negatives to 0; min() keeps the max edge in the last cell.
+        let ix = ((x / self.cell) as usize).min(self.nx - 1);
+        let iy = ((y / self.cell) as usize).min(self.ny - 1);
+        iy * self.nx + ix
+    }
+
+    /// Bilinear interpolation between cell centres, clamped at the borders.
+    fn bilinear(&self, v: &[f64], x: f64, y: f64) -> f64 {
+        let (i0, i1, tx) = axis_weights(x / self.cell - 0.5, self.nx);
+        let (j0, j1, ty) = axis_weights(y / self.cell - 0.5, self.ny);
+        let a = v[j0 * self.nx + i0] * (1.0 - tx) + v[j0 * self.nx + i1] * tx;
+        let b = v[j1 * self.nx + i0] * (1.0 - tx) + v[j1 * self.nx + i1] * tx;
+        a * (1.0 - ty) + b * ty
+    }
+}
+
+fn axis_weights(f: f64, n: usize) -> (usize, usize, f64) {
+    if f <= 0.0 || n == 1 {
+        return (0, 0, 0.0);
+    }
+    let i0 = (f.floor() as usize).min(n - 1);
+    if i0 + 1 >= n {
+        return (n - 1, n - 1, 0.0);
+    }
+    (i0, i0 + 1, f - i0 as f64)
+}
+
+/// |∇z| per cell by central differences (one-sided at the borders), in rise/run.
+fn slope_magnitude(z: &[f64], g: &Grid) -> Vec<f64> {
+    let (nx, ny) = (g.nx, g.ny);
+    let mut out = vec![0.0; nx * ny];
+    out.par_chunks_mut(nx).enumerate().for_each(|(y, row)| {
+        for (x, o) in row.iter_mut().enumerate() {
+            let d = |a: usize, b: usize, steps: usize| {
+                if steps == 0 {
+                    0.0
+                } else {
+                    (z[b] - z[a]) / (steps as f64 * g.cell)
+                }
+            };
+            let (xl, xr) = (x.saturating_sub(1), (x + 1).min(nx - 1));
+            let (yl, yr) = (y.saturating_sub(1), (y + 1).min(ny - 1));
+            let gx = d(y * nx + xl, y * nx + xr, xr - xl);
+            let gy = d(yl * nx + x, yr * nx + x, yr - yl);
+            *o = (gx * gx + gy * gy).sqrt();
+        }
+    });
+    out
+}
+
+/// Progressive opening (Pingel's step 3): for r = 1..=max_radius, open the previous surface
+/// with a disk of radius r and flag cells lowered by more than `slope · r · cell`.
+/// Reports progress in `[base, base + span]`.
+fn progressive_filter(
+    z: &[f64],
+    g: &Grid,
+    slope: f64,
+    max_radius: usize,
+    progress: &dyn Progress,
+    base: f64,
+    span: f64,
+) -> Result<Vec<bool>, AlgoError> {
+    let mut flagged = vec![false; z.len()];
+    let mut last = z.to_vec();
+    for r in 1..=max_radius {
+        progress.check()?;
+        let eroded = morph(&last, g, r, Extremum::Min, progress)?;
+        let opened = morph(&eroded, g, r, Extremum::Max, progress)?;
+        let thr = slope * r as f64 * g.cell;
+        flagged
+            .par_iter_mut()
+            .zip(last.par_iter().zip(opened.par_iter()))
+            .for_each(|(f, (a, b))| {
+                if a - b > thr {
+                    *f = true;
+                }
+            });
+        last = opened;
+        if span > 0.0 {
+            progress.report(base + span * r as f64 / max_radius as f64, "objects");
+        }
+    }
+    Ok(flagged)
+}
+
+#[derive(Clone, Copy)]
+enum Extremum {
+    Min,
+    Max,
+}
+
+impl Extremum {
+    fn pick(self, a: f64, b: f64) -> f64 {
+        match self {
+            Extremum::Min => a.min(b),
+            Extremum::Max => a.max(b),
+        }
+    }
+    fn identity(self) -> f64 {
+        match self {
+            Extremum::Min => f64::INFINITY,
+            Extremum::Max => f64::NEG_INFINITY,
+        }
+    }
+}
+
+/// Grey erosion (Min) or dilation (Max) with the disk dx² + dy² ≤ r², cells outside the grid
+/// ignored. The disk is a stack of horizontal spans; each span is a 1-D sliding extremum
+/// (van Herk / Gil–Werman, O(1) per cell whatever its width), so the cost is O(cells · r)
+/// rather than O(cells · r²).
+fn morph(
+    z: &[f64],
+    g: &Grid,
+    r: usize,
+    ext: Extremum,
+    progress: &dyn Progress,
+) -> Result<Vec<f64>, AlgoError> {
+    let (nx, ny) = (g.nx, g.ny);
+    let half: Vec<usize> = (0..=r)
+        .map(|dy| ((r * r - dy * dy) as f64).sqrt().floor() as usize)
+        .collect();
+    let mut out = vec![ext.identity(); nx * ny];
+    out.par_chunks_mut(nx)
+        .enumerate()
+        .try_for_each_init(
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(pad, pre, suf), (y, row)| {
+                if y % 64 == 0 {
+                    progress.check()?;
+                }
+                let y0 = y.saturating_sub(r);
+                let y1 = (y + r).min(ny - 1);
+                for sy in y0..=y1 {
+                    let w = half[sy.abs_diff(y)];
+                    sliding(&z[sy * nx..(sy + 1) * nx], w, ext, row, pad, pre, suf);
+                }
+                Ok(())
+            },
+        )?;
+    Ok(out)
+}
+
+/// `acc[x] = ext(acc[x], ext over src[x−w..=x+w])` for a row, in O(len) via block prefix and
+/// suffix extrema over the row padded by `w` identity values on both sides.
+fn sliding(
+    src: &[f64],
+    w: usize,
+    ext: Extremum,
+    acc: &mut [f64],
+    pad: &mut Vec<f64>,
+    pre: &mut Vec<f64>,
+    suf: &mut Vec<f64>,
+) {
+    if w == 0 {
+        for (a, &s) in acc.iter_mut().zip(src) {
+            *a = ext.pick(*a, s);
+        }
+        return;
+    }
+    let k = 2 * w + 1;
+    let id = ext.identity();
+    pad.clear();
+    pad.resize(w, id);
+    pad.extend_from_slice(src);
+    // Pad to a whole number of blocks so every block has a full prefix/suffix.
+    let len = (src.len() + 2 * w).div_ceil(k) * k;
+    pad.resize(len, id);
+    pre.clear();
+    pre.resize(len, id);
+    suf.clear();
+    suf.resize(len, id);
+    for b in (0..len).step_by(k) {
+        let mut m = id;
+        for i in b..b + k {
+            m = ext.pick(m, pad[i]);
+            pre[i] = m;
+        }
+        let mut m = id;
+        for i in (b..b + k).rev() {
+            m = ext.pick(m, pad[i]);
+            suf[i] = m;
+        }
+    }
+    // Output x covers padded [x, x + 2w]: the suffix of its block from x and the prefix of
+    // the next block up to x + 2w (the same block when x is a block start).
+    for (x, a) in acc.iter_mut().enumerate() {
+        let v = ext.pick(suf[x], pre[x + 2 * w]);
+        *a = ext.pick(*a, v);
+    }
+}
+
+/// Fills the NaN cells of `v` with a harmonic (Laplace) membrane through the finite cells.
+/// Coarse to fine: the coarser level (2×2 means of the known cells) is solved first, upsampled
+/// bilinearly as the initial guess, then smoothed by red–black Gauss–Seidel on the unknown
+/// cells only, so large holes (buildings, water) converge in O(cells) work.
+fn inpaint(v: &mut [f64], g: &Grid, progress: &dyn Progress) -> Result<(), AlgoError> {
+    progress.check()?;
+    let (nx, ny) = (g.nx, g.ny);
+    let known: Vec<bool> = v.iter().map(|x| x.is_finite()).collect();
+    let known_count = known.iter().filter(|&&k| k).count();
+    if known_count == known.len() {
+        return Ok(());
+    }
+    if known_count == 0 {
+        // Nothing to interpolate from: the callers never ask, but a flat zero surface is a
+        // harmless answer.
+        v.iter_mut().for_each(|x| *x = 0.0);
+        return Ok(());
+    }
+    if nx <= 2 && ny <= 2 {
+        let mean = v.iter().filter(|x| x.is_finite()).sum::<f64>() / known_count as f64;
+        v.iter_mut().filter(|x| !x.is_finite()).for_each(|x| *x = mean);
+        return Ok(());
+    }
+    // Coarse level.
+    let (cx, cy) = (nx.div_ceil(2), ny.div_ceil(2));
+    let mut coarse = vec![f64::NAN; cx * cy];
+    for j in 0..cy {
+        for i in 0..cx {
+            let mut s = 0.0;
+            let mut c = 0usize;
+            for y in 2 * j..(2 * j + 2).min(ny) {
+                for x in 2 * i..(2 * i + 2).min(nx) {
+                    let val = v[y * nx + x];
+                    if val.is_finite() {
+                        s += val;
+                        c += 1;
+                    }
+                }
+            }
+            if c > 0 {
+                coarse[j * cx + i] = s / c as f64;
+            }
+        }
+    }
+    let cg = Grid {
+        nx: cx,
+        ny: cy,
+        cell: g.cell * 2.0,
+    };
+    inpaint(&mut coarse, &cg, progress)?;
+    // Initial guess: bilinear from the coarse cell centres (fine centre (x+0.5) in coarse
+    // units is (x+0.5)/2, i.e. coarse index (x+0.5)/2 − 0.5).
+    v.par_chunks_mut(nx).enumerate().for_each(|(y, row)| {
+        let (j0, j1, ty) = axis_weights((y as f64 + 0.5) / 2.0 - 0.5, cy);
+        for (x, val) in row.iter_mut().enumerate() {
+            if !val.is_finite() {
+                let (i0, i1, tx) = axis_weights((x as f64 + 0.5) / 2.0 - 0.5, cx);
+                let a = coarse[j0 * cx + i0] * (1.0 - tx) + coarse[j0 * cx + i1] * tx;
+                let b = coarse[j1 * cx + i0] * (1.0 - tx) + coarse[j1 * cx + i1] * tx;
+                *val = a * (1.0 - ty) + b * ty;
+            }
+        }
+    });
+    // Smoothing: enough sweeps to converge the wavelengths the coarse level cannot represent.
+    const SWEEPS: usize = 40;
+    for _ in 0..SWEEPS {
+        for colour in 0..2 {
+            relax(v, &known, nx, ny, colour);
+        }
+    }
+    Ok(())
+}
+
+/// One red–black Gauss–Seidel half-sweep of the Laplace equation on the unknown cells
+/// (mean of the in-grid 4-neighbours; missing neighbours = reflecting border).
+fn relax(v: &mut [f64], known: &[bool], nx: usize, ny: usize, colour: usize) {
+    // Cells of one colour depend only on the other colour, so a snapshot of the other colour
+    // makes the rows independent and parallel.
+    let snapshot = v.to_vec();
+    v.par_chunks_mut(nx).enumerate().for_each(|(y, row)| {
+        let start = (y + colour) % 2;
+        for x in (start..nx).step_by(2) {
+            let c = y * nx + x;
+            if known[c] {
+                continue;
+            }
+            let mut s = 0.0;
+            let mut k = 0.0;
+            if x > 0 {
+                s += snapshot[c - 1];
+                k += 1.0;
+            }
+            if x + 1 < nx {
+                s += snapshot[c + 1];
+                k += 1.0;
+            }
+            if y > 0 {
+                s += snapshot[c - nx];
+                k += 1.0;
+            }
+            if y + 1 < ny {
+                s += snapshot[c + nx];
+                k += 1.0;
+            }
+            if k > 0.0 {
+                row[x] = s / k;
+            }
+        }
+    });
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sliding_matches_brute_force() {
+        let src: Vec<f64> = (0..37).map(|i| ((i * 7919) % 31) as f64).collect();
+        for w in 0..12 {
+            for ext in [Extremum::Min, Extremum::Max] {
+                let mut acc = vec![ext.identity(); src.len()];
+                let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
+                sliding(&src, w, ext, &mut acc, &mut a, &mut b, &mut c);
+                for x in 0..src.len() {
+                    let lo = x.saturating_sub(w);
+                    let hi = (x + w).min(src.len() - 1);
+                    let want = src[lo..=hi].iter().copied().fold(ext.identity(), |m, v| ext.pick(m, v));
+                    assert_eq!(acc[x], want, "w={w} x={x}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn morph_matches_brute_force_disk() {
+        let g = Grid { nx: 13, ny: 9, cell: 1.0 };
+        let z: Vec<f64> = (0..g.nx * g.ny).map(|i| ((i * 104729) % 53) as f64).collect();
+        for r in 1..6 {
+            let e = morph(&z, &g, r, Extremum::Min, &crate::algo::NoProgress).unwrap();
+            for y in 0..g.ny as i64 {
+                for x in 0..g.nx as i64 {
+                    let mut m = f64::INFINITY;
+                    for sy in 0..g.ny as i64 {
+                        for sx in 0..g.nx as i64 {
+                            let d2 = (sx - x).pow(2) + (sy - y).pow(2);
+                            if d2 <= (r * r) as i64 {
+                                m = m.min(z[(sy * g.nx as i64 + sx) as usize]);
+                            }
+                        }
+                    }
+                    assert_eq!(e[(y * g.nx as i64 + x) as usize], m, "r={r} ({x},{y})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn inpaint_reproduces_a_plane() {
+        let g = Grid { nx: 40, ny: 30, cell: 1.0 };
+        let plane = |x: usize, y: usize| 2.0 + 0.1 * x as f64 - 0.05 * y as f64;
+        let mut v: Vec<f64> = (0..g.nx * g.ny)
+            .map(|c| {
+                let (x, y) = (c % g.nx, c / g.nx);
+                // Known: the border and a sparse lattice; a big hole in the middle.
+                let hole = (10..30).contains(&x) && (8..22).contains(&y);
+                if !hole && (x % 3 == 0 || y % 4 == 0) { plane(x, y) } else { f64::NAN }
+            })
+            .collect();
+        inpaint(&mut v, &g, &crate::algo::NoProgress).unwrap();
+        for c in 0..v.len() {
+            let want = plane(c % g.nx, c / g.nx);
+            assert!((v[c] - want).abs() < 0.05, "cell {c}: {} vs {want}", v[c]);
+        }
+    }
+}
