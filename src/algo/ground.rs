@@ -7,9 +7,10 @@
 //!    than 5 m per cell of radius (Pingel's negative-blunder step); they are re-inpainted so
 //!    that they cannot drag the openings below the terrain.
 //! 3. **Objects.** Progressive morphological openings with disk radii 1..=⌈windowMax/cellSize⌉
-//!    cells. At radius r a cell is an object when the opening lowered it by more than
-//!    `slope · r · cellSize` compared with the previous radius: terrain whose slope is at most
-//!    `slope` survives every step, a building or tree is removed once the disk outgrows it.
+//!    cells. At radius r a cell is an object when the opening has lowered it by more than
+//!    `slope · r · cellSize` below the surface of step 2: terrain whose slope is at most
+//!    `slope` can never drop that much (see `progressive_filter`), a building or tree does once
+//!    the disk outgrows it.
 //! 4. **Provisional DTM.** The minimum surface restricted to non-empty, non-object, non-low cells,
 //!    inpainted again.
 //! 5. **Points.** A point is ground iff `|z − DTM(x, y)| ≤ elevationThreshold +
@@ -364,9 +365,15 @@ fn slope_magnitude(z: &[f64], g: &Grid) -> Vec<f64> {
     out
 }
 
-/// Progressive opening (Pingel's step 3): for r = 1..=max_radius, open the previous surface
-/// with a disk of radius r and flag cells lowered by more than `slope · r · cell`.
-/// Reports progress in `[base, base + span]`.
+/// Progressive opening (Pingel's step 3): for r = 1..=max_radius, open the input surface with
+/// a disk of radius r and flag cells that the opening lowers by more than `slope · r · cell`.
+///
+/// Comparing with the input rather than with the previous step's opening (as PDAL does) is the
+/// exact bound for terrain: where the surface has slope ≤ `slope`, every value within r cells
+/// is at least `z − slope·r·cell`, so the opening (≥ the erosion) cannot drop further and such
+/// terrain is never flagged. Anything dropping more stands out of slope-limited terrain, even a
+/// dome-shaped tree crown that the per-step comparison lets through because it sinks only a
+/// little at each radius. Reports progress in `[base, base + span]`.
 fn progressive_filter(
     z: &[f64],
     g: &Grid,
@@ -377,21 +384,19 @@ fn progressive_filter(
     span: f64,
 ) -> Result<Vec<bool>, AlgoError> {
     let mut flagged = vec![false; z.len()];
-    let mut last = z.to_vec();
     for r in 1..=max_radius {
         progress.check()?;
-        let eroded = morph(&last, g, r, Extremum::Min, progress)?;
+        let eroded = morph(z, g, r, Extremum::Min, progress)?;
         let opened = morph(&eroded, g, r, Extremum::Max, progress)?;
         let thr = slope * r as f64 * g.cell;
         flagged
             .par_iter_mut()
-            .zip(last.par_iter().zip(opened.par_iter()))
+            .zip(z.par_iter().zip(opened.par_iter()))
             .for_each(|(f, (a, b))| {
                 if a - b > thr {
                     *f = true;
                 }
             });
-        last = opened;
         if span > 0.0 {
             progress.report(base + span * r as f64 / max_radius as f64, "objects");
         }

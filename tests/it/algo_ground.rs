@@ -16,10 +16,10 @@ use crate::common::data;
 
 const SAMPLES: [&str; 5] = ["samp11", "samp12", "samp21", "samp31", "samp51"];
 
-/// Mean total error over the five samples with default parameters (measured, rounded up).
-const MEAN_TOTAL_BOUND: f64 = 0.049;
-/// No single sample may be worse than this (samp11, steep and built-up, is the hardest).
-const SAMPLE_TOTAL_BOUND: f64 = 0.15;
+/// Mean total error over the five samples with default parameters: measured 3.58%, rounded up.
+const MEAN_TOTAL_BOUND: f64 = 0.036;
+/// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 9.3%).
+const SAMPLE_TOTAL_BOUND: f64 = 0.10;
 
 struct Sample {
     name: String,
@@ -107,6 +107,11 @@ fn score_all(params: &SmrfParams, names: &[String]) -> f64 {
         let ms = t.elapsed().as_secs_f64() * 1e3;
         ms_sum += ms;
         let sc = score(&s.reference, &res.ground);
+        if let Ok(dir) = std::env::var("SMRF_DUMP") {
+            // One byte per point (1 = ground), for looking at where the errors are.
+            let bytes: Vec<u8> = res.ground.iter().map(|&g| g as u8).collect();
+            std::fs::write(std::path::Path::new(&dir).join(format!("{name}.pred")), bytes).expect("dump");
+        }
         println!(
             "{:<8} {:>7} {:>6.2} {:>8.2} {:>8.2} {:>8.2} {:>7.3} {:>8.1}",
             s.name,
@@ -304,7 +309,7 @@ fn algo_ground_permutation_invariance() {
     let s = load("samp21");
     let n = s.positions.len();
     let perm: Vec<usize> = (0..n).map(|i| (i * 7919) % n).collect();
-    assert_eq!(n % 7919 != 0, true);
+    assert_ne!(n % 7919, 0, "7919 must be coprime to n for this to be a permutation");
     let permuted: Vec<[f64; 3]> = perm.iter().map(|&i| s.positions[i]).collect();
     let a = smrf(&s.positions, &SmrfParams::default(), &NoProgress).unwrap();
     let b = smrf(&permuted, &SmrfParams::default(), &NoProgress).unwrap();
