@@ -74,7 +74,11 @@ impl SmrfParams {
         if let Some(c) = self.cell_size
             && !(c.is_finite() && c >= 0.0)
         {
-            return Err(bad("cellSize", "a finite number > 0 (or 0/absent for auto)", c));
+            return Err(bad(
+                "cellSize",
+                "a finite number > 0 (or 0/absent for auto)",
+                c,
+            ));
         }
         if !(self.slope.is_finite() && self.slope >= 0.0) {
             return Err(bad("slope", "finite and >= 0", self.slope));
@@ -83,10 +87,18 @@ impl SmrfParams {
             return Err(bad("windowMax", "finite and > 0", self.window_max));
         }
         if !(self.elevation_threshold.is_finite() && self.elevation_threshold >= 0.0) {
-            return Err(bad("elevationThreshold", "finite and >= 0", self.elevation_threshold));
+            return Err(bad(
+                "elevationThreshold",
+                "finite and >= 0",
+                self.elevation_threshold,
+            ));
         }
         if !(self.elevation_scaler.is_finite() && self.elevation_scaler >= 0.0) {
-            return Err(bad("elevationScaler", "finite and >= 0", self.elevation_scaler));
+            return Err(bad(
+                "elevationScaler",
+                "finite and >= 0",
+                self.elevation_scaler,
+            ));
         }
         Ok(())
     }
@@ -168,7 +180,18 @@ pub fn smrf(
 
     let cell = match params.cell_size {
         Some(c) if c > 0.0 => c,
-        _ => auto_cell_size(&local, extent),
+        _ => {
+            // Auto must always work and stay proportional to the input: a few far outliers
+            // around a dense patch would otherwise ask for a huge, nearly empty grid. Real
+            // surveys have about one cell per point (holes and water add a few), so coarsen
+            // until the grid has at most 16 cells per point.
+            let cap = (16 * local.len() + 4096).min(MAX_CELLS) as f64;
+            let mut c = auto_cell_size(&local, extent);
+            while ((extent[0] / c).floor() + 1.0) * ((extent[1] / c).floor() + 1.0) > cap {
+                c *= 2.0;
+            }
+            c
+        }
     };
     let nx = (extent[0] / cell).floor() as usize + 1;
     let ny = (extent[1] / cell).floor() as usize + 1;
@@ -222,7 +245,15 @@ pub fn smrf(
 
     // 3. Objects by progressive opening.
     let max_radius = ((params.window_max / cell).ceil() as usize).max(1);
-    let object = progressive_filter(&surface, &grid, params.slope, max_radius, progress, 0.25, 0.6)?;
+    let object = progressive_filter(
+        &surface,
+        &grid,
+        params.slope,
+        max_radius,
+        progress,
+        0.25,
+        0.6,
+    )?;
     out.object_cells = object.iter().filter(|&&o| o).count();
     progress.report(0.85, "dtm");
 
@@ -273,18 +304,19 @@ fn auto_cell_size(local: &[[f64; 3]], extent: [f64; 2]) -> f64 {
     let h = extent[1].max(0.0);
     // Degenerate footprints (a line or a point) have no area: any positive cell works, and
     // 1 m keeps the grid small.
-    let naive = if w > 0.0 && h > 0.0 {
-        (w * h / n).sqrt()
-    } else if w.max(h) > 0.0 {
-        w.max(h) / n
-    } else {
+    let long = w.max(h);
+    if long <= 0.0 {
+        // All points share one xy: any positive cell works.
         return 1.0;
-    };
+    }
+    // The 2-D spacing, but never below the 1-D spacing along the long side: a strip narrower
+    // than its point spacing is a line, and this also bounds the count grid below.
+    let naive = (w * h / n).sqrt().max(long / n);
     let coarse = 2.0 * naive;
     let cx = (w / coarse).floor() as usize + 1;
     let cy = (h / coarse).floor() as usize + 1;
-    // cx·cy ≤ n/4 + O(cx + cy) by construction, so this allocation is bounded by the input.
-    let mut seen = vec![false; cx.saturating_mul(cy).min(local.len() * 4 + 16)];
+    // With naive ≥ √(wh/n) and ≥ long/n, cx·cy ≤ n/4 + n/2 + n/2 + 1: bounded by the input.
+    let mut seen = vec![false; cx.saturating_mul(cy).min(2 * local.len() + 16)];
     let mut occupied = 0usize;
     for p in local {
         let ix = ((p[0] / coarse) as usize).min(cx - 1);
@@ -441,23 +473,21 @@ fn morph(
         .map(|dy| ((r * r - dy * dy) as f64).sqrt().floor() as usize)
         .collect();
     let mut out = vec![ext.identity(); nx * ny];
-    out.par_chunks_mut(nx)
-        .enumerate()
-        .try_for_each_init(
-            || (Vec::new(), Vec::new(), Vec::new()),
-            |(pad, pre, suf), (y, row)| {
-                if y % 64 == 0 {
-                    progress.check()?;
-                }
-                let y0 = y.saturating_sub(r);
-                let y1 = (y + r).min(ny - 1);
-                for sy in y0..=y1 {
-                    let w = half[sy.abs_diff(y)];
-                    sliding(&z[sy * nx..(sy + 1) * nx], w, ext, row, pad, pre, suf);
-                }
-                Ok(())
-            },
-        )?;
+    out.par_chunks_mut(nx).enumerate().try_for_each_init(
+        || (Vec::new(), Vec::new(), Vec::new()),
+        |(pad, pre, suf), (y, row)| {
+            if y % 64 == 0 {
+                progress.check()?;
+            }
+            let y0 = y.saturating_sub(r);
+            let y1 = (y + r).min(ny - 1);
+            for sy in y0..=y1 {
+                let w = half[sy.abs_diff(y)];
+                sliding(&z[sy * nx..(sy + 1) * nx], w, ext, row, pad, pre, suf);
+            }
+            Ok(())
+        },
+    )?;
     Ok(out)
 }
 
@@ -530,7 +560,9 @@ fn inpaint(v: &mut [f64], g: &Grid, progress: &dyn Progress) -> Result<(), AlgoE
     }
     if nx <= 2 && ny <= 2 {
         let mean = v.iter().filter(|x| x.is_finite()).sum::<f64>() / known_count as f64;
-        v.iter_mut().filter(|x| !x.is_finite()).for_each(|x| *x = mean);
+        v.iter_mut()
+            .filter(|x| !x.is_finite())
+            .for_each(|x| *x = mean);
         return Ok(());
     }
     // Coarse level.
@@ -634,11 +666,14 @@ mod tests {
                 let mut acc = vec![ext.identity(); src.len()];
                 let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
                 sliding(&src, w, ext, &mut acc, &mut a, &mut b, &mut c);
-                for x in 0..src.len() {
+                for (x, &got) in acc.iter().enumerate() {
                     let lo = x.saturating_sub(w);
                     let hi = (x + w).min(src.len() - 1);
-                    let want = src[lo..=hi].iter().copied().fold(ext.identity(), |m, v| ext.pick(m, v));
-                    assert_eq!(acc[x], want, "w={w} x={x}");
+                    let want = src[lo..=hi]
+                        .iter()
+                        .copied()
+                        .fold(ext.identity(), |m, v| ext.pick(m, v));
+                    assert_eq!(got, want, "w={w} x={x}");
                 }
             }
         }
@@ -646,8 +681,14 @@ mod tests {
 
     #[test]
     fn morph_matches_brute_force_disk() {
-        let g = Grid { nx: 13, ny: 9, cell: 1.0 };
-        let z: Vec<f64> = (0..g.nx * g.ny).map(|i| ((i * 104729) % 53) as f64).collect();
+        let g = Grid {
+            nx: 13,
+            ny: 9,
+            cell: 1.0,
+        };
+        let z: Vec<f64> = (0..g.nx * g.ny)
+            .map(|i| ((i * 104729) % 53) as f64)
+            .collect();
         for r in 1..6 {
             let e = morph(&z, &g, r, Extremum::Min, &crate::algo::NoProgress).unwrap();
             for y in 0..g.ny as i64 {
@@ -669,20 +710,28 @@ mod tests {
 
     #[test]
     fn inpaint_reproduces_a_plane() {
-        let g = Grid { nx: 40, ny: 30, cell: 1.0 };
+        let g = Grid {
+            nx: 40,
+            ny: 30,
+            cell: 1.0,
+        };
         let plane = |x: usize, y: usize| 2.0 + 0.1 * x as f64 - 0.05 * y as f64;
         let mut v: Vec<f64> = (0..g.nx * g.ny)
             .map(|c| {
                 let (x, y) = (c % g.nx, c / g.nx);
                 // Known: the border and a sparse lattice; a big hole in the middle.
                 let hole = (10..30).contains(&x) && (8..22).contains(&y);
-                if !hole && (x % 3 == 0 || y % 4 == 0) { plane(x, y) } else { f64::NAN }
+                if !hole && (x % 3 == 0 || y % 4 == 0) {
+                    plane(x, y)
+                } else {
+                    f64::NAN
+                }
             })
             .collect();
         inpaint(&mut v, &g, &crate::algo::NoProgress).unwrap();
-        for c in 0..v.len() {
+        for (c, &got) in v.iter().enumerate() {
             let want = plane(c % g.nx, c / g.nx);
-            assert!((v[c] - want).abs() < 0.05, "cell {c}: {} vs {want}", v[c]);
+            assert!((got - want).abs() < 0.05, "cell {c}: {got} vs {want}");
         }
     }
 }

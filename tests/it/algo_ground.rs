@@ -7,6 +7,8 @@
 //! --ignored --nocapture` scores other parameters (e.g. on held-out samples dropped in the
 //! fixture folder as extra `*.ply` files).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a failed fixture read should panic
+
 use std::time::Instant;
 
 use pointd::algo::ground::{GroundResult, SmrfParams, smrf};
@@ -37,9 +39,16 @@ fn read_fixture(path: &std::path::Path) -> (Vec<[f64; 3]>, Vec<bool>) {
         .expect("no end_header")
         + marker.len();
     let header = std::str::from_utf8(&bytes[..end]).expect("header not ascii");
-    assert!(header.contains("format binary_little_endian 1.0"), "{header}");
-    let expected_props = "property double x\nproperty double y\nproperty double z\nproperty uchar ground\n";
-    assert!(header.contains(expected_props), "unexpected layout: {header}");
+    assert!(
+        header.contains("format binary_little_endian 1.0"),
+        "{header}"
+    );
+    let expected_props =
+        "property double x\nproperty double y\nproperty double z\nproperty uchar ground\n";
+    assert!(
+        header.contains(expected_props),
+        "unexpected layout: {header}"
+    );
     let n: usize = header
         .lines()
         .find_map(|l| l.strip_prefix("element vertex "))
@@ -61,7 +70,11 @@ fn read_fixture(path: &std::path::Path) -> (Vec<[f64; 3]>, Vec<bool>) {
 
 fn load(name: &str) -> Sample {
     let (positions, reference) = read_fixture(&data(&format!("fixtures/terrain/{name}.ply")));
-    Sample { name: name.to_string(), positions, reference }
+    Sample {
+        name: name.to_string(),
+        positions,
+        reference,
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -97,7 +110,10 @@ fn score(reference: &[bool], predicted: &[bool]) -> Score {
 
 fn score_all(params: &SmrfParams, names: &[String]) -> f64 {
     println!("SMRF {params:?}");
-    println!("{:<8} {:>7} {:>6} {:>8} {:>8} {:>8} {:>7} {:>8}", "sample", "points", "cell", "total%", "typeI%", "typeII%", "kappa", "ms");
+    println!(
+        "{:<8} {:>7} {:>6} {:>8} {:>8} {:>8} {:>7} {:>8}",
+        "sample", "points", "cell", "total%", "typeI%", "typeII%", "kappa", "ms"
+    );
     let mut sum = 0.0;
     let mut ms_sum = 0.0;
     for name in names {
@@ -110,7 +126,11 @@ fn score_all(params: &SmrfParams, names: &[String]) -> f64 {
         if let Ok(dir) = std::env::var("SMRF_DUMP") {
             // One byte per point (1 = ground), for looking at where the errors are.
             let bytes: Vec<u8> = res.ground.iter().map(|&g| g as u8).collect();
-            std::fs::write(std::path::Path::new(&dir).join(format!("{name}.pred")), bytes).expect("dump");
+            std::fs::write(
+                std::path::Path::new(&dir).join(format!("{name}.pred")),
+                bytes,
+            )
+            .expect("dump");
         }
         println!(
             "{:<8} {:>7} {:>6.2} {:>8.2} {:>8.2} {:>8.2} {:>7.3} {:>8.1}",
@@ -123,11 +143,20 @@ fn score_all(params: &SmrfParams, names: &[String]) -> f64 {
             sc.kappa,
             ms
         );
-        assert!(sc.total <= SAMPLE_TOTAL_BOUND, "{}: total error {:.4}", s.name, sc.total);
+        assert!(
+            sc.total <= SAMPLE_TOTAL_BOUND,
+            "{}: total error {:.4}",
+            s.name,
+            sc.total
+        );
         sum += sc.total;
     }
     let mean = sum / names.len() as f64;
-    println!("mean total error {:.2}%  ({:.0} ms for all)", 100.0 * mean, ms_sum);
+    println!(
+        "mean total error {:.2}%  ({:.0} ms for all)",
+        100.0 * mean,
+        ms_sum
+    );
     mean
 }
 
@@ -135,7 +164,10 @@ fn score_all(params: &SmrfParams, names: &[String]) -> f64 {
 fn algo_ground_isprs_default_params() {
     let names: Vec<String> = SAMPLES.iter().map(|s| s.to_string()).collect();
     let mean = score_all(&SmrfParams::default(), &names);
-    assert!(mean <= MEAN_TOTAL_BOUND, "mean total error {mean:.4} > {MEAN_TOTAL_BOUND}");
+    assert!(
+        mean <= MEAN_TOTAL_BOUND,
+        "mean total error {mean:.4} > {MEAN_TOTAL_BOUND}"
+    );
 }
 
 /// Scores the parameters in `SMRF_PARAMS` (camelCase JSON; missing fields = defaults) on every
@@ -150,7 +182,12 @@ fn algo_ground_score_params() {
     let mut names: Vec<String> = std::fs::read_dir(data("fixtures/terrain"))
         .expect("fixture dir")
         .filter_map(|e| e.ok())
-        .filter_map(|e| e.file_name().to_str()?.strip_suffix(".ply").map(str::to_string))
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()?
+                .strip_suffix(".ply")
+                .map(str::to_string)
+        })
         .collect();
     names.sort();
     score_all(&params, &names);
@@ -166,14 +203,38 @@ fn algo_ground_params_json_and_validation() {
     assert_eq!(p, SmrfParams::default());
     let pts = vec![[0.0, 0.0, 0.0]; 3];
     for bad in [
-        SmrfParams { cell_size: Some(-1.0), ..Default::default() },
-        SmrfParams { cell_size: Some(f64::NAN), ..Default::default() },
-        SmrfParams { slope: -0.1, ..Default::default() },
-        SmrfParams { window_max: 0.0, ..Default::default() },
-        SmrfParams { elevation_threshold: f64::INFINITY, ..Default::default() },
-        SmrfParams { elevation_scaler: -1.0, ..Default::default() },
+        SmrfParams {
+            cell_size: Some(-1.0),
+            ..Default::default()
+        },
+        SmrfParams {
+            cell_size: Some(f64::NAN),
+            ..Default::default()
+        },
+        SmrfParams {
+            slope: -0.1,
+            ..Default::default()
+        },
+        SmrfParams {
+            window_max: 0.0,
+            ..Default::default()
+        },
+        SmrfParams {
+            elevation_threshold: f64::INFINITY,
+            ..Default::default()
+        },
+        SmrfParams {
+            elevation_scaler: -1.0,
+            ..Default::default()
+        },
     ] {
-        assert!(matches!(smrf(&pts, &bad, &NoProgress), Err(AlgoError::InvalidInput(_))), "{bad:?}");
+        assert!(
+            matches!(
+                smrf(&pts, &bad, &NoProgress),
+                Err(AlgoError::InvalidInput(_))
+            ),
+            "{bad:?}"
+        );
     }
 }
 
@@ -183,7 +244,12 @@ fn algo_ground_empty_one_and_nan() {
     assert!(r.ground.is_empty());
     assert_eq!(r.ground_points, 0);
 
-    let r = smrf(&[[5.1e5, 5.4e6, 300.0]], &SmrfParams::default(), &NoProgress).unwrap();
+    let r = smrf(
+        &[[5.1e5, 5.4e6, 300.0]],
+        &SmrfParams::default(),
+        &NoProgress,
+    )
+    .unwrap();
     assert_eq!(r.ground, vec![true]);
 
     let nan = [f64::NAN, 0.0, 0.0];
@@ -206,9 +272,19 @@ fn algo_ground_empty_one_and_nan() {
 fn algo_ground_degenerate_footprints() {
     // Identical points, a line, a vertical stack: no panic; the lowest point is ground.
     let same = vec![[1.0, 2.0, 3.0]; 100];
-    assert_eq!(smrf(&same, &SmrfParams::default(), &NoProgress).unwrap().ground_points, 100);
+    assert_eq!(
+        smrf(&same, &SmrfParams::default(), &NoProgress)
+            .unwrap()
+            .ground_points,
+        100
+    );
     let line: Vec<[f64; 3]> = (0..200).map(|i| [i as f64 * 0.5, 0.0, 0.0]).collect();
-    assert_eq!(smrf(&line, &SmrfParams::default(), &NoProgress).unwrap().ground_points, 200);
+    assert_eq!(
+        smrf(&line, &SmrfParams::default(), &NoProgress)
+            .unwrap()
+            .ground_points,
+        200
+    );
     let stack: Vec<[f64; 3]> = (0..10).map(|i| [0.0, 0.0, i as f64]).collect();
     let r = smrf(&stack, &SmrfParams::default(), &NoProgress).unwrap();
     assert!(r.ground[0] && !r.ground[9]);
@@ -217,10 +293,32 @@ fn algo_ground_degenerate_footprints() {
 #[test]
 fn algo_ground_huge_grid_is_an_error_not_oom() {
     let pts = [[0.0, 0.0, 0.0], [1e6, 1e6, 0.0]];
-    let p = SmrfParams { cell_size: Some(0.01), ..Default::default() };
-    assert!(matches!(smrf(&pts, &p, &NoProgress), Err(AlgoError::InvalidInput(_))));
+    let p = SmrfParams {
+        cell_size: Some(0.01),
+        ..Default::default()
+    };
+    assert!(matches!(
+        smrf(&pts, &p, &NoProgress),
+        Err(AlgoError::InvalidInput(_))
+    ));
     // Auto cell size adapts to the extent instead.
     assert!(smrf(&pts, &SmrfParams::default(), &NoProgress).is_ok());
+    // Auto also copes with a dense patch plus a far outlier, and with a thin strip.
+    let mut patch: Vec<[f64; 3]> = (0..40_000)
+        .map(|i| [(i % 200) as f64 * 0.005, (i / 200) as f64 * 0.005, 0.0])
+        .collect();
+    patch.push([1e5, 1e5, 0.0]);
+    let r = smrf(&patch, &SmrfParams::default(), &NoProgress).unwrap();
+    assert!(
+        r.grid_width * r.grid_height <= 16 * patch.len() + 4096,
+        "{}",
+        summary(&r)
+    );
+    let strip: Vec<[f64; 3]> = (0..1000)
+        .map(|i| [i as f64, (i % 3) as f64 * 1e-9, 0.0])
+        .collect();
+    let r = smrf(&strip, &SmrfParams::default(), &NoProgress).unwrap();
+    assert_eq!(r.ground_points, 1000, "{}", summary(&r));
 }
 
 #[test]
@@ -228,7 +326,10 @@ fn algo_ground_cancel() {
     let pts = plane(50, 50, 1.0, 0.1);
     let p = FlagProgress::default();
     p.0.store(true, std::sync::atomic::Ordering::Relaxed);
-    assert_eq!(smrf(&pts, &SmrfParams::default(), &p), Err(AlgoError::Canceled));
+    assert_eq!(
+        smrf(&pts, &SmrfParams::default(), &p),
+        Err(AlgoError::Canceled)
+    );
 }
 
 /// A jittered grid of points on z = slope·x, spacing `step`, at UTM-like coordinates.
@@ -240,7 +341,11 @@ fn plane(nx: usize, ny: usize, step: f64, slope: f64) -> Vec<[f64; 3]> {
             let jx = ((i * 7 + j * 13) % 10) as f64 * 0.03 * step;
             let jy = ((i * 11 + j * 3) % 10) as f64 * 0.03 * step;
             let x = i as f64 * step + jx;
-            v.push([512_000.0 + x, 5_403_000.0 + j as f64 * step + jy, 300.0 + slope * x]);
+            v.push([
+                512_000.0 + x,
+                5_403_000.0 + j as f64 * step + jy,
+                300.0 + slope * x,
+            ]);
         }
     }
     v
@@ -251,7 +356,12 @@ fn algo_ground_flat_and_sloped_planes_are_all_ground() {
     for slope in [0.0, 0.1] {
         let pts = plane(80, 60, 1.0, slope);
         let r = smrf(&pts, &SmrfParams::default(), &NoProgress).unwrap();
-        assert_eq!(r.ground_points, pts.len(), "slope {slope}: {r:?}", r = summary(&r));
+        assert_eq!(
+            r.ground_points,
+            pts.len(),
+            "slope {slope}: {r:?}",
+            r = summary(&r)
+        );
     }
 }
 
@@ -268,7 +378,11 @@ fn algo_ground_plane_with_boxes() {
     let step = 0.5;
     let mut pts = plane(160, 120, step, 0.0);
     let n_ground = pts.len();
-    let boxes = [(10.0, 10.0, 8.0, 6.0, 4.0), (40.0, 20.0, 20.0, 20.0, 10.0), (60.0, 45.0, 3.0, 3.0, 2.5)];
+    let boxes = [
+        (10.0, 10.0, 8.0, 6.0, 4.0),
+        (40.0, 20.0, 20.0, 20.0, 10.0),
+        (60.0, 45.0, 3.0, 3.0, 2.5),
+    ];
     for &(x0, y0, w, h, top) in &boxes {
         let (nx, ny) = ((w / step) as usize, (h / step) as usize);
         for j in 0..=ny {
@@ -284,7 +398,11 @@ fn algo_ground_plane_with_boxes() {
     // Ground points hidden under a box are in the cloud too (they are the minimum there), so
     // all the plane is ground except maybe a few at the box walls.
     let plane_missed = r.ground[..n_ground].iter().filter(|&&g| !g).count();
-    assert!(plane_missed * 200 < n_ground, "{plane_missed} of {n_ground} plane points missed; {}", summary(&r));
+    assert!(
+        plane_missed * 200 < n_ground,
+        "{plane_missed} of {n_ground} plane points missed; {}",
+        summary(&r)
+    );
 }
 
 #[test]
@@ -299,8 +417,16 @@ fn algo_ground_utm_offset_invariance() {
     let a = smrf(&s.positions, &SmrfParams::default(), &NoProgress).unwrap();
     let b = smrf(&shifted, &SmrfParams::default(), &NoProgress).unwrap();
     assert_eq!(a.cell_size, b.cell_size);
-    let differ = a.ground.iter().zip(&b.ground).filter(|(x, y)| x != y).count();
-    assert_eq!(differ, 0, "{differ} points classified differently after the shift");
+    let differ = a
+        .ground
+        .iter()
+        .zip(&b.ground)
+        .filter(|(x, y)| x != y)
+        .count();
+    assert_eq!(
+        differ, 0,
+        "{differ} points classified differently after the shift"
+    );
 }
 
 #[test]
@@ -309,7 +435,11 @@ fn algo_ground_permutation_invariance() {
     let s = load("samp21");
     let n = s.positions.len();
     let perm: Vec<usize> = (0..n).map(|i| (i * 7919) % n).collect();
-    assert_ne!(n % 7919, 0, "7919 must be coprime to n for this to be a permutation");
+    assert_ne!(
+        n % 7919,
+        0,
+        "7919 must be coprime to n for this to be a permutation"
+    );
     let permuted: Vec<[f64; 3]> = perm.iter().map(|&i| s.positions[i]).collect();
     let a = smrf(&s.positions, &SmrfParams::default(), &NoProgress).unwrap();
     let b = smrf(&permuted, &SmrfParams::default(), &NoProgress).unwrap();
