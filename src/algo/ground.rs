@@ -4,30 +4,44 @@
 //! 1. **Minimum surface.** Rasterise the finite points into a grid of `cellSize` cells holding
 //!    the lowest z; empty cells are inpainted (harmonic / Laplace membrane, solved coarse to fine).
 //! 2. **Low outliers.** A one-cell morphological test on the inverted surface marks pits deeper
-//!    than 5 m per cell of radius (Pingel's negative-blunder step); they are re-inpainted so
-//!    that they cannot drag the openings below the terrain.
-//! 3. **Objects.** Progressive morphological openings with disk radii 1..=⌈windowMax/cellSize⌉
-//!    cells. At radius r a cell is an object when the opening has lowered it by more than
-//!    `slope · r · cellSize` below the surface of step 2: terrain whose slope is at most
-//!    `slope` can never drop that much (see `progressive_filter`), a building or tree does once
-//!    the disk outgrows it.
+//!    than 5 · `cellSize` (slope 5 over one cell, Pingel's negative-blunder step); they are
+//!    re-inpainted so that they cannot drag the openings below the terrain.
+//! 3. **Objects.** Morphological openings with disk radii r = 1..=⌈windowMax/cellSize⌉ cells.
+//!    A cell is an object when the radius-r opening lowers it by more than `slope · r · cellSize`:
+//!    terrain whose slope is at most `slope` can never drop that much (see
+//!    `progressive_filter`), a building or tree does once the disk outgrows it.
 //! 4. **Provisional DTM.** The minimum surface restricted to non-empty, non-object, non-low cells,
 //!    inpainted again.
 //! 5. **Points.** A point is ground iff `|z − DTM(x, y)| ≤ elevationThreshold +
-//!    elevationScaler · |∇DTM(x, y)|`, both bilinearly interpolated. The slope term forgives the
-//!    larger interpolation error on steep terrain. Non-finite points are never ground.
+//!    elevationScaler · |∇DTM(x, y)|`, both bilinearly interpolated between cell centres. The
+//!    slope term forgives the larger error of a minimum-based DTM on steep terrain (the cell
+//!    minimum sits on the downhill side of its cell). Non-finite points are never ground.
+//!
+//! Differences from PDAL's `filters.smrf` (own code, same idea): disks rather than iterated
+//! diamonds; the drop of step 3 is measured against the input surface rather than the previous
+//! opening (the exact bound for slope-limited terrain; it also catches dome-shaped crowns that
+//! sink only a little per radius step); inpainting is a harmonic membrane.
 //!
 //! # Defaults and why (one parameter set for all data; nothing is fitted to particular samples)
 //! - `cellSize`: auto = the mean point spacing, √(occupied area / n), with the occupied area
-//!   measured on a grid of twice the naive bbox spacing so that holes and irregular footprints
-//!   do not inflate it. One point per cell on average is the finest grid that still has a real
+//!   counted on a grid of twice the naive bbox spacing so that holes and irregular footprints
+//!   do not inflate it. About one point per cell is the finest grid that still has a real
 //!   minimum in most cells; finer grids mostly hold inpainted values, coarser ones blur edges.
+//!   The grid is capped at 16 cells per point (far outliers coarsen it rather than exhaust memory).
 //! - `windowMax` = 18 m: the radius of the largest object to remove (a 36 m building footprint),
 //!   a property of the scene type (urban/rural), not of the sensor, so it is given in metres.
-//! - `slope` = 0.15 (rise/run), `elevationThreshold` = 0.5 m, `elevationScaler` = 1.25:
-//!   Pingel et al.'s recommended defaults, also PDAL's. The threshold is about twice
-//!   the vertical noise of airborne LiDAR plus grid error; the scaler adds the height error of a
-//!   DTM sampled one cell away on a sloped surface.
+//! - `slope` = 0.15 (rise/run), `elevationThreshold` = 0.5 m, `elevationScaler` = 1.25: the
+//!   published SMRF defaults (PDAL's). The threshold is a few times the vertical noise of
+//!   airborne LiDAR plus the grid error; the scaler adds the height error of a DTM read about one
+//!   cell from the point's true minimum on a sloped surface.
+//!
+//! # Score (ISPRS filter test, samples 11, 12, 21, 31, 51, these defaults)
+//! Mean total error 3.58% (samp11 9.3, samp12 2.9, samp21 1.3, samp31 1.6, samp51 2.9); see
+//! `tests/it/algo_ground.rs`. The defaults sit on a flat optimum: changing any one of slope
+//! (0.1/0.2), threshold (0.4/0.6), scaler (1.0/1.5), window (12/25 m) or a fixed 1 m cell moves
+//! the mean by at most +0.42 and at best −0.01 points, so they are not fitted to these five.
+//! The remaining error is mostly samp11 (steep, built-up hillside: ground ridges and terraces
+//! narrower than the disk are cut) and vegetation on slopes (samp51, type II).
 //!
 //! Coordinates are shifted to the bounding-box minimum before any arithmetic, so UTM-scale
 //! input (x≈5e5, y≈5.4e6) classifies the same as the same cloud moved to the origin.
