@@ -71,7 +71,7 @@ async fn not_found() -> ApiError {
         crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
-        crate::jobs::downsample::Params,
+        crate::jobs::downsample::Params, crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),

@@ -2,6 +2,7 @@
 //! Each kind is one file here plus its algorithm in `algo/`. No SQL, no HTTP.
 
 pub mod downsample;
+pub mod ground;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -61,7 +62,7 @@ impl JobError {
 }
 
 /// Every job type, as written in `type`.
-pub const KINDS: &[&str] = &["downsample"];
+pub const KINDS: &[&str] = &["downsample", "ground"];
 
 /// Which inputs a kind needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,6 +77,7 @@ pub struct InputSpec {
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
     Downsample(downsample::Params),
+    Ground(ground::Params),
 }
 
 /// Inputs loaded in memory, by role.
@@ -147,6 +149,7 @@ impl JobSpec {
     pub fn parse(kind: &str, params: &Value) -> Result<JobSpec, JobError> {
         let spec = match kind {
             "downsample" => JobSpec::Downsample(parse_params(params)?),
+            "ground" => JobSpec::Ground(parse_params(params)?),
             other => return Err(JobError::UnknownType(other.to_string())),
         };
         spec.validate()?;
@@ -156,12 +159,14 @@ impl JobSpec {
     pub fn kind(&self) -> &'static str {
         match self {
             JobSpec::Downsample(_) => "downsample",
+            JobSpec::Ground(_) => "ground",
         }
     }
 
     fn validate(&self) -> Result<(), JobError> {
         match self {
             JobSpec::Downsample(p) => p.validate(),
+            JobSpec::Ground(p) => p.validate(),
         }
     }
 
@@ -169,12 +174,13 @@ impl JobSpec {
     pub fn params_json(&self) -> Value {
         match self {
             JobSpec::Downsample(p) => to_json(p),
+            JobSpec::Ground(p) => to_json(p),
         }
     }
 
     pub fn inputs(&self) -> InputSpec {
         match self {
-            JobSpec::Downsample(_) => InputSpec {
+            JobSpec::Downsample(_) | JobSpec::Ground(_) => InputSpec {
                 cloud: true,
                 reference: false,
                 min_epochs: 0,
@@ -190,6 +196,7 @@ impl JobSpec {
     ) -> Result<JobOutput, JobError> {
         match self {
             JobSpec::Downsample(p) => downsample::run(p, inputs, progress),
+            JobSpec::Ground(p) => ground::run(p, inputs, progress),
         }
     }
 }

@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""Runs the operations of `pointd bench` through Open3D on the same files and prints the ratio.
+
+Usage:
+    pointd bench --sizes 1m --out-dir /tmp/bench      # writes lidar_1000000.ply and pointd.json
+    python3 benches/compare_open3d.py /tmp/bench       # needs: pip install open3d-cpu numpy
+
+Only operations that both sides implement are compared. Times are the best of --repeat runs, wall clock,
+on whatever machine this runs on (state it next to the figures).
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def best_of(repeat, fn):
+    best = float("inf")
+    out = None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("dir", help="directory written by `pointd bench --out-dir`")
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    try:
+        import open3d as o3d  # noqa: F401
+    except ImportError as e:
+        sys.exit(f"open3d is not installed ({e}); pip install open3d-cpu numpy")
+    import open3d as o3d
+
+    with open(os.path.join(args.dir, "pointd.json")) as f:
+        report = json.load(f)
+    rows = report["rows"]
+    params = report.get("params", {})
+    clouds = {}
+
+    def load(path):
+        if path not in clouds:
+            clouds[path] = o3d.io.read_point_cloud(path)
+        return clouds[path]
+
+    # Open3D equivalents of pointd bench operations; each takes the input path.
+    ops = {
+        "ply-read-binary": lambda p: o3d.io.read_point_cloud(p),
+        "voxel": lambda p: load(p).voxel_down_sample(params.get("voxelSize", 0.1)),
+        "sor": lambda p: load(p).remove_statistical_outlier(params.get("sorNeighbors", 20), params.get("sorStdRatio", 2.0)),
+        "ror": lambda p: load(p).remove_radius_outlier(params.get("rorPoints", 8), params.get("rorRadius", 0.3)),
+        "plane": lambda p: load(p).segment_plane(params.get("planeDistance", 0.05), 3, 1000),
+        "dbscan": lambda p: load(p).cluster_dbscan(params.get("dbscanEps", 0.4), params.get("dbscanMinPoints", 10)),
+        "normals": lambda p: load(p).estimate_normals(
+            o3d.geometry.KDTreeSearchParamHybrid(radius=params.get("normalsRadius", 0.3), max_nn=params.get("normalsMaxNn", 30))
+        ),
+    }
+    print(f"{'operation':<18} {'points':>10} {'pointd s':>10} {'open3d s':>10} {'ratio':>8}")
+    for row in rows:
+        op = row["operation"]
+        path = row.get("inputFile")
+        if op not in ops or not path:
+            continue
+        path = os.path.join(args.dir, path)
+        if op != "ply-read-binary":
+            load(path)
+        secs, _ = best_of(args.repeat, lambda: ops[op](path))
+        ratio = secs / row["seconds"] if row["seconds"] > 0 else float("nan")
+        print(f"{op:<18} {row['points']:>10} {row['seconds']:>10.4f} {secs:>10.4f} {ratio:>7.1f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+//! `ground` job: SMRF ground classification, written as the ASPRS `classification` field (2 ground, 1 other).
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use utoipa::ToSchema;
+
+use super::{JobError, JobOutput, LoadedInputs, OutputCloud};
+use crate::algo::Progress;
+use crate::algo::ground::{SmrfParams, smrf};
+use crate::cloud::FieldData;
+
+/// Ground classification method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub enum GroundMethod {
+    /// Simple Morphological Filter (Pingel et al. 2013).
+    #[default]
+    Smrf,
+}
+
+/// Parameters of `ground`. The defaults are one principled set for all clouds (see README: ISPRS score).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "camelCase", default, deny_unknown_fields)]
+pub struct Params {
+    pub method: GroundMethod,
+    /// Grid cell in metres; null = auto (the mean point spacing).
+    pub cell_size: Option<f64>,
+    /// Largest terrain slope (rise/run) kept as ground.
+    pub slope: f64,
+    /// Radius in metres of the largest object (building) to remove.
+    pub window_max: f64,
+    /// Height in metres above the ground surface within which a point is ground.
+    pub elevation_threshold: f64,
+    /// Extra tolerance per unit of local surface slope.
+    pub elevation_scaler: f64,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        let d = SmrfParams::default();
+        Params {
+            method: GroundMethod::Smrf,
+            cell_size: d.cell_size,
+            slope: d.slope,
+            window_max: d.window_max,
+            elevation_threshold: d.elevation_threshold,
+            elevation_scaler: d.elevation_scaler,
+        }
+    }
+}
+
+impl Params {
+    fn smrf(&self) -> SmrfParams {
+        SmrfParams {
+            cell_size: self.cell_size,
+            slope: self.slope,
+            window_max: self.window_max,
+            elevation_threshold: self.elevation_threshold,
+            elevation_scaler: self.elevation_scaler,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), JobError> {
+        self.smrf().validate().map_err(|e| {
+            let msg = e.to_string();
+            let field = msg.split_whitespace().next().unwrap_or("params").to_string();
+            JobError::invalid(&field, format!("params.{msg}"))
+        })
+    }
+}
+
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Result<JobOutput, JobError> {
+    let mut cloud = inputs.take_cloud()?;
+    let r = smrf(&cloud.positions, &p.smrf(), progress)?;
+    let class: Vec<u8> = r.ground.iter().map(|&g| if g { 2 } else { 1 }).collect();
+    cloud.set_field("classification", FieldData::U8(class));
+    Ok(JobOutput {
+        summary: json!({
+            "inputPoints": cloud.len(),
+            "groundPoints": r.ground_points,
+            "nonGroundPoints": cloud.len() - r.ground_points - r.non_finite_points,
+            "nonFinitePoints": r.non_finite_points,
+            "cellSize": r.cell_size,
+            "grid": {"width": r.grid_width, "height": r.grid_height, "occupiedCells": r.occupied_cells,
+                     "lowCells": r.low_cells, "objectCells": r.object_cells},
+        }),
+        clouds: vec![OutputCloud {
+            suffix: "ground".into(),
+            cloud,
+        }],
+        artifacts: vec![],
+    })
+}
