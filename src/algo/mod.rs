@@ -2,6 +2,9 @@
 //! (enforced by `tests/it/architecture.rs`).
 
 pub mod downsample;
+pub mod features;
+pub mod filter;
+pub mod segment;
 pub mod spatial;
 
 use std::sync::atomic::{AtomicBool, Ordering};

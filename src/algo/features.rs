@@ -1,0 +1,402 @@
+//! Local shape features: normals (Open3D hybrid-search semantics), curvature (λmin/Σλ), eigenvalue
+//! features, normal orientation (viewpoint, direction, MST-consistent). Pure math: no io, tokio,
+//! sqlx or axum.
+//!
+//! Covariances are population covariances computed around the neighbourhood mean (two passes),
+//! not Open3D's raw cumulants E[ppᵀ] − E[p]E[p]ᵀ, which cancel catastrophically at UTM scale
+//! (Open3D reports negative curvatures on samp11). Non-finite points get NaN normals and features.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+use nalgebra::{Matrix3, SymmetricEigen};
+use serde::Deserialize;
+
+use super::spatial::{KdIndex, Neighbor, is_finite3, par_map_indexed};
+use super::{AlgoError, Progress};
+
+/// Eigen-decomposition of the population covariance of `points`: eigenvalues ascending and the
+/// matching unit eigenvectors. `None` for an empty input.
+pub fn covariance_eigen(
+    points: impl Iterator<Item = [f64; 3]> + Clone,
+) -> Option<([f64; 3], [[f64; 3]; 3])> {
+    let (mut n, mut m) = (0usize, [0.0f64; 3]);
+    for p in points.clone() {
+        n += 1;
+        m = [m[0] + p[0], m[1] + p[1], m[2] + p[2]];
+    }
+    if n == 0 {
+        return None;
+    }
+    let nf = n as f64;
+    let m = [m[0] / nf, m[1] / nf, m[2] / nf];
+    let mut c = [0.0f64; 6];
+    for p in points {
+        let d = [p[0] - m[0], p[1] - m[1], p[2] - m[2]];
+        c[0] += d[0] * d[0];
+        c[1] += d[0] * d[1];
+        c[2] += d[0] * d[2];
+        c[3] += d[1] * d[1];
+        c[4] += d[1] * d[2];
+        c[5] += d[2] * d[2];
+    }
+    let c = c.map(|v| v / nf);
+    Some(sym_eigen(c))
+}
+
+/// Eigen-decomposition of a symmetric 3×3 given as [xx, xy, xz, yy, yz, zz], sorted ascending
+/// (nalgebra's `SymmetricEigen` leaves them unsorted).
+fn sym_eigen(c: [f64; 6]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let m = Matrix3::new(c[0], c[1], c[2], c[1], c[3], c[4], c[2], c[4], c[5]);
+    let e = SymmetricEigen::new(m);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
+    let vals = order.map(|k| e.eigenvalues[k]);
+    let vecs = order.map(|k| {
+        let v = e.eigenvectors.column(k);
+        [v[0], v[1], v[2]]
+    });
+    (vals, vecs)
+}
+
+/// Total-least-squares plane through `points`: [a, b, c, d] with unit normal (the smallest
+/// eigenvector) through the centroid. `None` for fewer than 3 points or a non-finite result.
+pub fn lstsq_plane(points: impl Iterator<Item = [f64; 3]> + Clone) -> Option<[f64; 4]> {
+    let n = points.clone().count();
+    if n < 3 {
+        return None;
+    }
+    let mut m = [0.0; 3];
+    for p in points.clone() {
+        m = [m[0] + p[0], m[1] + p[1], m[2] + p[2]];
+    }
+    let m = m.map(|v| v / n as f64);
+    let (_, vecs) = covariance_eigen(points)?;
+    let nv = vecs[0];
+    let d = -(nv[0] * m[0] + nv[1] * m[1] + nv[2] * m[2]);
+    let out = [nv[0], nv[1], nv[2], d];
+    out.iter().all(|v| v.is_finite()).then_some(out)
+}
+
+/// Neighbourhood search: Open3D's hybrid (kNN truncated at d < radius) when `radius` is set,
+/// plain kNN otherwise. The point itself is one of the neighbours.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct SearchParams {
+    pub radius: Option<f64>,
+    pub max_nn: usize,
+}
+
+impl Default for SearchParams {
+    fn default() -> Self {
+        SearchParams {
+            radius: None,
+            max_nn: 30,
+        }
+    }
+}
+
+impl SearchParams {
+    fn validate(&self) -> Result<(), AlgoError> {
+        if self.max_nn == 0 {
+            return Err(AlgoError::InvalidInput("maxNn must be >= 1, got 0".into()));
+        }
+        if let Some(r) = self.radius
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(AlgoError::InvalidInput(format!(
+                "radius must be > 0, got {r}"
+            )));
+        }
+        Ok(())
+    }
+
+    fn search(&self, index: &KdIndex, q: &[f64; 3], out: &mut Vec<Neighbor>) {
+        match self.radius {
+            Some(r) => index.hybrid(q, self.max_nn, r, out),
+            None => index.knn(q, self.max_nn, out),
+        }
+    }
+}
+
+/// The local covariance of one point's neighbourhood.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalShape {
+    /// Unit eigenvector of the smallest eigenvalue; (0, 0, 1) below 3 neighbours (Open3D); NaN for
+    /// a non-finite point.
+    pub normal: [f64; 3],
+    /// Covariance eigenvalues ascending; [1, 1, 1] below 3 neighbours (Open3D's identity covariance).
+    pub eigenvalues: [f64; 3],
+    /// Neighbourhood size, the point itself included.
+    pub neighbors: u32,
+}
+
+const NAN3: [f64; 3] = [f64::NAN; 3];
+
+impl LocalShape {
+    /// Surface variation λmin / Σλ (the seed's curvature). 0 when all eigenvalues are 0 (duplicates).
+    pub fn curvature(&self) -> f64 {
+        let [l0, l1, l2] = self.eigenvalues;
+        let s = l0 + l1 + l2;
+        if s > 0.0 {
+            l0 / s
+        } else if s == 0.0 {
+            0.0
+        } else {
+            f64::NAN
+        }
+    }
+}
+
+/// Covariance, normal and eigenvalues of every point's neighbourhood, in parallel.
+pub fn local_shapes(
+    positions: &[[f64; 3]],
+    search: SearchParams,
+    progress: &dyn Progress,
+) -> Result<Vec<LocalShape>, AlgoError> {
+    search.validate()?;
+    let index = KdIndex::new(positions)?;
+    thread_local! { static BUF: std::cell::RefCell<Vec<Neighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
+    par_map_indexed(positions.len(), progress, "features: covariances", |i| {
+        let p = &positions[i];
+        if !is_finite3(p) {
+            return LocalShape {
+                normal: NAN3,
+                eigenvalues: NAN3,
+                neighbors: 0,
+            };
+        }
+        BUF.with(|b| {
+            let mut nb = b.borrow_mut();
+            search.search(&index, p, &mut nb);
+            let k = nb.len() as u32;
+            if nb.len() < 3 {
+                return LocalShape {
+                    normal: [0.0, 0.0, 1.0],
+                    eigenvalues: [1.0; 3],
+                    neighbors: k,
+                };
+            }
+            match covariance_eigen(nb.iter().map(|n| positions[n.index])) {
+                Some((vals, vecs)) => LocalShape {
+                    normal: vecs[0],
+                    eigenvalues: vals,
+                    neighbors: k,
+                },
+                None => LocalShape {
+                    normal: [0.0, 0.0, 1.0],
+                    eigenvalues: [1.0; 3],
+                    neighbors: k,
+                },
+            }
+        })
+    })
+}
+
+/// How to choose the sign of each normal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "camelCase")]
+pub enum Orient {
+    /// Whatever the eigen-solver returns (Open3D without prior normals: arbitrary).
+    #[default]
+    None,
+    /// n · (viewpoint − p) ≥ 0 (Open3D `orient_normals_towards_camera_location`).
+    Viewpoint,
+    /// n · direction ≥ 0 (Open3D `orient_normals_to_align_with_direction`).
+    Direction,
+    /// Propagated along a minimum spanning tree of the kNN graph (Hoppe et al. 1992).
+    Consistent,
+}
+
+/// Parameters of [`normals`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct NormalParams {
+    #[serde(flatten)]
+    pub search: SearchParams,
+    pub orient: Orient,
+    pub viewpoint: [f64; 3],
+    pub direction: [f64; 3],
+    /// k of the kNN graph for `consistent`.
+    pub consistent_k: usize,
+}
+
+impl Default for NormalParams {
+    fn default() -> Self {
+        NormalParams {
+            search: SearchParams::default(),
+            orient: Orient::None,
+            viewpoint: [0.0; 3],
+            direction: [0.0, 0.0, 1.0],
+            consistent_k: 10,
+        }
+    }
+}
+
+/// Normals and curvature (λmin/Σλ) per point, oriented as asked.
+pub fn normals(
+    positions: &[[f64; 3]],
+    params: NormalParams,
+    progress: &dyn Progress,
+) -> Result<(Vec<[f64; 3]>, Vec<f64>), AlgoError> {
+    let shapes = local_shapes(positions, params.search, progress)?;
+    let curv: Vec<f64> = shapes.iter().map(LocalShape::curvature).collect();
+    let mut n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
+    match params.orient {
+        Orient::None => {}
+        Orient::Viewpoint => orient_towards(positions, &mut n, params.viewpoint),
+        Orient::Direction => orient_along(&mut n, params.direction),
+        Orient::Consistent => orient_consistent(positions, &mut n, params.consistent_k, progress)?,
+    }
+    Ok((n, curv))
+}
+
+#[inline]
+fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Flips normals so that n · (viewpoint − p) ≥ 0.
+pub fn orient_towards(positions: &[[f64; 3]], normals: &mut [[f64; 3]], viewpoint: [f64; 3]) {
+    for (n, p) in normals.iter_mut().zip(positions) {
+        let v = [
+            viewpoint[0] - p[0],
+            viewpoint[1] - p[1],
+            viewpoint[2] - p[2],
+        ];
+        if dot(n, &v) < 0.0 {
+            *n = n.map(|c| -c);
+        }
+    }
+}
+
+/// Flips normals so that n · direction ≥ 0.
+pub fn orient_along(normals: &mut [[f64; 3]], direction: [f64; 3]) {
+    for n in normals.iter_mut() {
+        if dot(n, &direction) < 0.0 {
+            *n = n.map(|c| -c);
+        }
+    }
+}
+
+/// Consistent orientation: Prim's MST over the symmetric kNN graph with weight 1 − |nᵢ·nⱼ|, one tree
+/// per connected component, rooted at its highest point (normal turned to +z), each child flipped to
+/// agree with its parent. Neighbourhoods are re-queried on demand; O(n·k) heap in the worst case.
+pub fn orient_consistent(
+    positions: &[[f64; 3]],
+    normals: &mut [[f64; 3]],
+    k: usize,
+    progress: &dyn Progress,
+) -> Result<(), AlgoError> {
+    let n = positions.len();
+    if normals.len() != n {
+        return Err(AlgoError::InvalidInput(
+            "one normal per point is required".into(),
+        ));
+    }
+    let k = k.max(2);
+    let index = KdIndex::new(positions)?;
+    let okv: Vec<bool> = (0..n)
+        .map(|i| is_finite3(&positions[i]) && is_finite3(&normals[i]))
+        .collect();
+    let ok = |i: usize| okv[i];
+    let mut done = vec![false; n];
+    let mut roots: Vec<usize> = (0..n).filter(|&i| ok(i)).collect();
+    // Highest first, so each component is rooted at its highest point.
+    roots.sort_by(|&a, &b| positions[b][2].total_cmp(&positions[a][2]).then(a.cmp(&b)));
+    let mut heap: BinaryHeap<Reverse<(u64, usize, usize)>> = BinaryHeap::new();
+    let mut nb = Vec::new();
+    let mut popped = 0usize;
+    for &root in &roots {
+        if done[root] {
+            continue;
+        }
+        if normals[root][2] < 0.0 {
+            normals[root] = normals[root].map(|c| -c);
+        }
+        heap.push(Reverse((0, root, root)));
+        while let Some(Reverse((_, v, parent))) = heap.pop() {
+            if done[v] {
+                continue;
+            }
+            done[v] = true;
+            popped += 1;
+            if popped.is_multiple_of(4096) {
+                progress.check()?;
+                progress.report(
+                    popped as f64 / roots.len() as f64,
+                    "features: orienting normals",
+                );
+            }
+            if v != parent && dot(&normals[v], &normals[parent]) < 0.0 {
+                normals[v] = normals[v].map(|c| -c);
+            }
+            index.knn(&positions[v], k, &mut nb);
+            for m in nb.iter() {
+                let j = m.index;
+                if !done[j] && ok(j) {
+                    let w = 1.0 - dot(&normals[v], &normals[j]).abs();
+                    // Non-negative floats order like their bit patterns.
+                    heap.push(Reverse((w.max(0.0).to_bits(), j, v)));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Eigenvalue features of one neighbourhood (Weinmann et al.), from λ1 ≥ λ2 ≥ λ3.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EigenFeatures {
+    pub linearity: f64,
+    pub planarity: f64,
+    pub sphericity: f64,
+    pub omnivariance: f64,
+    pub anisotropy: f64,
+    pub eigenentropy: f64,
+    /// 1 − |n_z|.
+    pub verticality: f64,
+}
+
+/// Eigen features: linearity (λ1−λ2)/λ1, planarity (λ2−λ3)/λ1, sphericity λ3/λ1, anisotropy
+/// (λ1−λ3)/λ1, omnivariance ∛(e1e2e3) and eigenentropy −Σ eᵢ ln eᵢ with eᵢ = λᵢ/Σλ. Negative
+/// round-off eigenvalues are clamped to 0; all-zero eigenvalues (duplicates) give all zeros
+/// except verticality. NaN for a non-finite point.
+pub fn eigen_features(shape: &LocalShape) -> EigenFeatures {
+    let [a, b, c] = shape.eigenvalues;
+    if !(a.is_finite() && b.is_finite() && c.is_finite()) {
+        let x = f64::NAN;
+        return EigenFeatures {
+            linearity: x,
+            planarity: x,
+            sphericity: x,
+            omnivariance: x,
+            anisotropy: x,
+            eigenentropy: x,
+            verticality: x,
+        };
+    }
+    let (l3, l2, l1) = (a.max(0.0), b.max(0.0), c.max(0.0));
+    let verticality = 1.0 - shape.normal[2].abs();
+    let s = l1 + l2 + l3;
+    if l1 <= 0.0 || s <= 0.0 {
+        return EigenFeatures {
+            verticality,
+            ..EigenFeatures::default()
+        };
+    }
+    let e = [l1 / s, l2 / s, l3 / s];
+    EigenFeatures {
+        linearity: (l1 - l2) / l1,
+        planarity: (l2 - l3) / l1,
+        sphericity: l3 / l1,
+        omnivariance: (e[0] * e[1] * e[2]).cbrt(),
+        anisotropy: (l1 - l3) / l1,
+        eigenentropy: -e
+            .iter()
+            .filter(|&&x| x > 0.0)
+            .map(|&x| x * x.ln())
+            .sum::<f64>(),
+        verticality,
+    }
+}

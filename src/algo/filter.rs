@@ -1,0 +1,226 @@
+//! Point filters returning an outlier mask (true = would be removed): statistical and radius
+//! outlier removal (Open3D-exact), pass-through, crop box and non-finite. Pure math: no io,
+//! tokio, sqlx or axum.
+//!
+//! Non-finite points (NaN/inf in any coordinate) are always flagged `true`: they are never anyone's
+//! neighbour and never count towards the statistics. Memory is O(n): one neighbourhood per thread.
+
+use serde::Deserialize;
+
+use super::spatial::{KdIndex, Neighbor, is_finite3, par_map_indexed};
+use super::{AlgoError, Progress};
+
+/// Parameters of [`statistical_outlier`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct StatisticalParams {
+    /// k of the kNN search; the point itself is one of the k (Open3D).
+    pub nb_neighbors: usize,
+    pub std_ratio: f64,
+    /// Reproduce Open3D's quirk: points whose k neighbours are all at distance 0 (exact duplicates)
+    /// are dropped, and they are left out of the standard deviation.
+    pub drop_zero_distance: bool,
+}
+
+impl Default for StatisticalParams {
+    fn default() -> Self {
+        StatisticalParams {
+            nb_neighbors: 20,
+            std_ratio: 2.0,
+            drop_zero_distance: false,
+        }
+    }
+}
+
+/// Open3D `remove_statistical_outlier`. For each finite point, avg = mean distance to its k nearest
+/// (itself included, so k−1 real neighbours). Threshold = mean(avg) + stdRatio · sampleStd(avg);
+/// a point is kept iff avg < threshold.
+///
+/// With `drop_zero_distance` the statistics are exactly Open3D's: avg == 0 points add 0 to the mean
+/// (still counted in its denominator), are skipped in the variance sum, and are dropped.
+/// Without it (the default) every finite point enters mean and variance, avg == 0 points are kept,
+/// and when all avgs are equal (std = 0) nothing is an outlier (Open3D would drop everything).
+/// The sums run in index order like Open3D's, so kept sets match bit for bit.
+pub fn statistical_outlier(
+    positions: &[[f64; 3]],
+    params: StatisticalParams,
+    progress: &dyn Progress,
+) -> Result<Vec<bool>, AlgoError> {
+    let StatisticalParams {
+        nb_neighbors,
+        std_ratio,
+        drop_zero_distance,
+    } = params;
+    if nb_neighbors == 0 {
+        return Err(AlgoError::InvalidInput(
+            "nbNeighbors must be >= 1, got 0".into(),
+        ));
+    }
+    if !std_ratio.is_finite() {
+        return Err(AlgoError::InvalidInput(format!(
+            "stdRatio must be finite, got {std_ratio}"
+        )));
+    }
+    let index = KdIndex::new(positions)?;
+    // avg < 0 marks "no value" (non-finite point), like Open3D's -1.
+    let avg: Vec<f64> = {
+        let stage = "statistical outlier: kNN";
+        thread_local! { static BUF: std::cell::RefCell<Vec<Neighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
+        par_map_indexed(positions.len(), progress, stage, |i| {
+            let p = &positions[i];
+            if !is_finite3(p) {
+                return -1.0;
+            }
+            BUF.with(|b| {
+                let mut nb = b.borrow_mut();
+                index.knn(p, nb_neighbors, &mut nb);
+                // Ascending order, summed like std::accumulate over nanoflann's sorted result.
+                let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
+                s / nb.len() as f64
+            })
+        })?
+    };
+    progress.check()?;
+    let valid = avg.iter().filter(|&&a| a >= 0.0).count();
+    if valid == 0 {
+        return Ok(vec![true; positions.len()]);
+    }
+    let outlier = if drop_zero_distance {
+        // Open3D, literally: sums skip non-positive entries but divide by the count of valid ones.
+        let mean = avg
+            .iter()
+            .fold(0.0, |x, &y| if y > 0.0 { x + y } else { x })
+            / valid as f64;
+        let sq = avg.iter().fold(0.0, |x, &y| {
+            if y > 0.0 {
+                x + (y - mean) * (y - mean)
+            } else {
+                x
+            }
+        });
+        let std = (sq / (valid as f64 - 1.0)).sqrt();
+        let thr = mean + std_ratio * std;
+        avg.iter().map(|&a| !(a > 0.0 && a < thr)).collect()
+    } else {
+        let mean = avg
+            .iter()
+            .fold(0.0, |x, &y| if y >= 0.0 { x + y } else { x })
+            / valid as f64;
+        let sq = avg.iter().fold(0.0, |x, &y| {
+            if y >= 0.0 {
+                x + (y - mean) * (y - mean)
+            } else {
+                x
+            }
+        });
+        let std = if valid > 1 {
+            (sq / (valid as f64 - 1.0)).sqrt()
+        } else {
+            0.0
+        };
+        let thr = mean + std_ratio * std;
+        avg.iter()
+            .map(|&a| !(a >= 0.0 && (a < thr || std == 0.0)))
+            .collect()
+    };
+    progress.report(1.0, "statistical outlier");
+    Ok(outlier)
+}
+
+/// Parameters of [`radius_outlier`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct RadiusParams {
+    pub nb_points: usize,
+    pub radius: f64,
+}
+
+impl Default for RadiusParams {
+    fn default() -> Self {
+        RadiusParams {
+            nb_points: 16,
+            radius: 0.05,
+        }
+    }
+}
+
+/// Open3D `remove_radius_outlier`: count the finite points with d < radius (the point itself
+/// included); keep iff count > nbPoints.
+pub fn radius_outlier(
+    positions: &[[f64; 3]],
+    params: RadiusParams,
+    progress: &dyn Progress,
+) -> Result<Vec<bool>, AlgoError> {
+    let RadiusParams { nb_points, radius } = params;
+    if !(radius.is_finite() && radius > 0.0) {
+        return Err(AlgoError::InvalidInput(format!(
+            "radius must be > 0, got {radius}"
+        )));
+    }
+    let index = KdIndex::new(positions)?;
+    par_map_indexed(positions.len(), progress, "radius outlier", |i| {
+        let p = &positions[i];
+        !(is_finite3(p) && index.radius_count(p, radius) > nb_points)
+    })
+}
+
+/// Pass-through on one scalar per point (a coordinate or any field): flags values outside
+/// `[min, max]` (inclusive, as PCL's PassThrough) and NaN values.
+pub fn pass_through(values: &[f64], min: f64, max: f64) -> Result<Vec<bool>, AlgoError> {
+    if min.is_nan() || max.is_nan() || min > max {
+        return Err(AlgoError::InvalidInput(format!(
+            "min must be <= max, got min {min}, max {max}"
+        )));
+    }
+    Ok(values.iter().map(|&v| !(v >= min && v <= max)).collect())
+}
+
+/// Parameters of [`crop_box`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct CropBoxParams {
+    pub min_bound: [f64; 3],
+    pub max_bound: [f64; 3],
+    /// Flag the points inside instead of those outside.
+    pub invert: bool,
+}
+
+impl Default for CropBoxParams {
+    fn default() -> Self {
+        CropBoxParams {
+            min_bound: [f64::NEG_INFINITY; 3],
+            max_bound: [f64::INFINITY; 3],
+            invert: false,
+        }
+    }
+}
+
+/// Axis-aligned crop (Open3D `crop`, bounds inclusive): flags points outside the box, or inside it
+/// with `invert`. Non-finite points are flagged either way.
+pub fn crop_box(positions: &[[f64; 3]], params: CropBoxParams) -> Result<Vec<bool>, AlgoError> {
+    let CropBoxParams {
+        min_bound: lo,
+        max_bound: hi,
+        invert,
+    } = params;
+    if (0..3).any(|a| lo[a].is_nan() || hi[a].is_nan() || lo[a] > hi[a]) {
+        return Err(AlgoError::InvalidInput(format!(
+            "minBound must be <= maxBound, got {lo:?} and {hi:?}"
+        )));
+    }
+    Ok(positions
+        .iter()
+        .map(|p| {
+            if !is_finite3(p) {
+                return true;
+            }
+            let inside = (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
+            inside == invert
+        })
+        .collect())
+}
+
+/// Flags the points with a NaN or infinite coordinate.
+pub fn non_finite(positions: &[[f64; 3]]) -> Vec<bool> {
+    positions.iter().map(|p| !is_finite3(p)).collect()
+}

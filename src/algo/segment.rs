@@ -1,0 +1,694 @@
+//! Segmentation into i32 labels (−1 = noise/unassigned): DBSCAN (Open3D-exact partition), RANSAC
+//! planes, PCL Euclidean clusters, PCL region growing and voxel connected components.
+//! Pure math: no io, tokio, sqlx or axum.
+//!
+//! Non-finite points always get label −1. Neighbourhoods are re-queried instead of stored, so extra
+//! memory is O(n) (Open3D's DBSCAN stores all of them: its issue #1600).
+
+use std::sync::atomic::{AtomicU32, Ordering};
+
+use rayon::prelude::*;
+use serde::Deserialize;
+
+use super::downsample::voxel_groups;
+use super::features::lstsq_plane;
+use super::spatial::{KdIndex, Neighbor, SplitMix64, is_finite3, par_map_indexed};
+use super::{AlgoError, Progress};
+
+/// Lock-free union-find whose roots are always the smallest index of their set: links go from the
+/// larger root to the smaller, so parents only decrease and concurrent unions cannot form cycles.
+/// The final partition does not depend on the order of the unions, hence on the thread count.
+struct MinUnionFind {
+    parent: Vec<AtomicU32>,
+}
+
+impl MinUnionFind {
+    fn new(n: usize) -> Self {
+        MinUnionFind {
+            parent: (0..n as u32).map(AtomicU32::new).collect(),
+        }
+    }
+
+    fn find(&self, mut x: u32) -> u32 {
+        loop {
+            let p = self.parent[x as usize].load(Ordering::Relaxed);
+            if p == x {
+                return x;
+            }
+            let g = self.parent[p as usize].load(Ordering::Relaxed);
+            if g != p {
+                // Path halving; losing the race is harmless (someone else moved it closer to the root).
+                let _ = self.parent[x as usize].compare_exchange_weak(
+                    p,
+                    g,
+                    Ordering::Relaxed,
+                    Ordering::Relaxed,
+                );
+            }
+            x = g;
+        }
+    }
+
+    fn union(&self, a: u32, b: u32) {
+        loop {
+            let (ra, rb) = (self.find(a), self.find(b));
+            if ra == rb {
+                return;
+            }
+            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            if self.parent[hi as usize]
+                .compare_exchange(hi, lo, Ordering::AcqRel, Ordering::Relaxed)
+                .is_ok()
+            {
+                return;
+            }
+        }
+    }
+}
+
+fn check_len(n: usize) -> Result<(), AlgoError> {
+    if n >= u32::MAX as usize {
+        return Err(AlgoError::InvalidInput(format!("too many points: {n}")));
+    }
+    Ok(())
+}
+
+/// Parameters of [`dbscan`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct DbscanParams {
+    pub eps: f64,
+    /// Minimum neighbourhood size of a core point, the point itself included.
+    pub min_points: usize,
+}
+
+impl Default for DbscanParams {
+    fn default() -> Self {
+        DbscanParams {
+            eps: 0.05,
+            min_points: 10,
+        }
+    }
+}
+
+/// DBSCAN with Open3D's semantics (strict d < eps; minPoints counts the point itself).
+/// Clusters are numbered 0.. in order of their first core point; a border point reachable from
+/// several clusters joins the lowest-numbered one, which is what Open3D's sequential expansion
+/// does. Core flags come from parallel radius counts, clusters from a parallel union-find over
+/// core–core pairs, border labels from a second parallel pass: no neighbourhood is stored.
+pub fn dbscan(
+    positions: &[[f64; 3]],
+    params: DbscanParams,
+    progress: &dyn Progress,
+) -> Result<Vec<i32>, AlgoError> {
+    let DbscanParams { eps, min_points } = params;
+    if !(eps.is_finite() && eps > 0.0) {
+        return Err(AlgoError::InvalidInput(format!(
+            "eps must be > 0, got {eps}"
+        )));
+    }
+    check_len(positions.len())?;
+    let n = positions.len();
+    let index = KdIndex::new(positions)?;
+    let core: Vec<bool> = par_map_indexed(n, progress, "dbscan: core points", |i| {
+        let p = &positions[i];
+        is_finite3(p) && index.radius_count(p, eps) >= min_points
+    })?;
+    let uf = MinUnionFind::new(n);
+    // Each core–core pair is united from its larger index only: half the unions.
+    par_map_indexed(n, progress, "dbscan: clusters", |i| {
+        if core[i] {
+            index.radius_visit(&positions[i], eps, |j, _| {
+                if j < i && core[j] {
+                    uf.union(i as u32, j as u32);
+                }
+            });
+        }
+    })?;
+    let mut labels = vec![-1i32; n];
+    let mut next = 0i32;
+    for i in 0..n {
+        if core[i] {
+            let r = uf.find(i as u32) as usize;
+            if r == i {
+                labels[i] = next;
+                next += 1;
+            } else {
+                // r < i is a core point already labelled: roots are the smallest index of their set.
+                labels[i] = labels[r];
+            }
+        }
+    }
+    let border: Vec<i32> = par_map_indexed(n, progress, "dbscan: border points", |i| {
+        if core[i] || !is_finite3(&positions[i]) {
+            return labels[i];
+        }
+        let mut best = i32::MAX;
+        index.radius_visit(&positions[i], eps, |j, _| {
+            if core[j] {
+                best = best.min(labels[j]);
+            }
+        });
+        if best == i32::MAX { -1 } else { best }
+    })?;
+    progress.report(1.0, "dbscan");
+    Ok(border)
+}
+
+/// Parameters of [`segment_plane`] / [`segment_planes`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct PlaneParams {
+    pub distance_threshold: f64,
+    pub ransac_n: usize,
+    pub num_iterations: usize,
+    pub probability: f64,
+    pub max_planes: usize,
+    /// `segment_planes` stops at the first plane with fewer inliers than this.
+    pub min_inliers: usize,
+    pub seed: u64,
+}
+
+impl Default for PlaneParams {
+    fn default() -> Self {
+        PlaneParams {
+            distance_threshold: 0.01,
+            ransac_n: 3,
+            num_iterations: 1000,
+            probability: 0.999_999_99,
+            max_planes: 1,
+            min_inliers: 0,
+            seed: 0,
+        }
+    }
+}
+
+/// A fitted plane: `model` = [a, b, c, d] with unit (a, b, c), `inliers` ascending input indices.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plane {
+    pub model: [f64; 4],
+    pub inliers: Vec<usize>,
+    /// Root mean square of the inliers' distances to `model`.
+    pub rmse: f64,
+}
+
+fn plane_from_points(pts: &[[f64; 3]]) -> Option<[f64; 4]> {
+    if pts.len() == 3 {
+        // Open3D's ComputeTrianglePlane.
+        let (a, b, c) = (pts[0], pts[1], pts[2]);
+        let e0 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let e1 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let n = [
+            e0[1] * e1[2] - e0[2] * e1[1],
+            e0[2] * e1[0] - e0[0] * e1[2],
+            e0[0] * e1[1] - e0[1] * e1[0],
+        ];
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        if !(len > 0.0 && len.is_finite()) {
+            return None;
+        }
+        let n = [n[0] / len, n[1] / len, n[2] / len];
+        Some([n[0], n[1], n[2], -(n[0] * a[0] + n[1] * a[1] + n[2] * a[2])])
+    } else {
+        lstsq_plane(pts.iter().copied())
+    }
+}
+
+#[inline]
+fn plane_dist(m: &[f64; 4], p: &[f64; 3]) -> f64 {
+    (m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]).abs()
+}
+
+/// RANSAC plane over the finite points among `candidates` (Open3D `segment_plane`): inlier iff
+/// |n·p + d| < t; best = most inliers, ties by lower RMSE; adaptive stop once
+/// `log(1 − probability) / log(1 − fitness^ransacN)` iterations are done. The samples are drawn
+/// from `seed` up front and evaluated in parallel batches whose results are merged in iteration
+/// order, so the answer depends on the seed only (not on the thread count).
+/// The returned model is refit by least squares on the inliers of the best sample (whose inliers
+/// are returned, as Open3D does). `Ok(None)` if there are fewer than ransacN candidates or no
+/// sample spans a plane.
+pub fn segment_plane_among(
+    positions: &[[f64; 3]],
+    candidates: &[usize],
+    params: PlaneParams,
+    progress: &dyn Progress,
+) -> Result<Option<Plane>, AlgoError> {
+    let PlaneParams {
+        distance_threshold: t,
+        ransac_n,
+        num_iterations,
+        probability,
+        seed,
+        ..
+    } = params;
+    if !(t.is_finite() && t > 0.0) {
+        return Err(AlgoError::InvalidInput(format!(
+            "distanceThreshold must be > 0, got {t}"
+        )));
+    }
+    if ransac_n < 3 {
+        return Err(AlgoError::InvalidInput(format!(
+            "ransacN must be >= 3, got {ransac_n}"
+        )));
+    }
+    if !(0.0..=1.0).contains(&probability) {
+        return Err(AlgoError::InvalidInput(format!(
+            "probability must be in [0, 1], got {probability}"
+        )));
+    }
+    let cand: Vec<usize> = candidates
+        .iter()
+        .copied()
+        .filter(|&i| is_finite3(&positions[i]))
+        .collect();
+    if cand.len() < ransac_n {
+        return Ok(None);
+    }
+    let mut rng = SplitMix64(seed);
+    let samples: Vec<Vec<usize>> = (0..num_iterations)
+        .map(|_| {
+            let mut s: Vec<usize> = Vec::with_capacity(ransac_n);
+            while s.len() < ransac_n {
+                let c = cand[rng.below(cand.len())];
+                if !s.contains(&c) {
+                    s.push(c);
+                }
+            }
+            s
+        })
+        .collect();
+    let evaluate = |m: &[f64; 4]| -> (usize, f64) {
+        let (cnt, err) = cand
+            .par_chunks(1 << 14)
+            .map(|ch| {
+                let mut cnt = 0usize;
+                let mut err = 0.0;
+                for &i in ch {
+                    let d = plane_dist(m, &positions[i]);
+                    if d < t {
+                        cnt += 1;
+                        err += d * d;
+                    }
+                }
+                (cnt, err)
+            })
+            .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        (
+            cnt,
+            if cnt > 0 {
+                (err / cnt as f64).sqrt()
+            } else {
+                0.0
+            },
+        )
+    };
+    let mut best: Option<([f64; 4], usize, f64)> = None;
+    let mut break_at = num_iterations;
+    const BATCH: usize = 16;
+    let mut it = 0;
+    while it < num_iterations.min(break_at) {
+        progress.check()?;
+        progress.report(it as f64 / num_iterations as f64, "plane: ransac");
+        let hi = (it + BATCH).min(num_iterations);
+        let results: Vec<Option<([f64; 4], usize, f64)>> = samples[it..hi]
+            .par_iter()
+            .map(|s| {
+                let pts: Vec<[f64; 3]> = s.iter().map(|&i| positions[i]).collect();
+                plane_from_points(&pts).map(|m| {
+                    let (c, r) = evaluate(&m);
+                    (m, c, r)
+                })
+            })
+            .collect();
+        for (k, r) in results.into_iter().enumerate() {
+            if it + k >= break_at {
+                break;
+            }
+            let Some((m, c, rmse)) = r else { continue };
+            let better = match best {
+                None => c > 0,
+                Some((_, bc, br)) => c > bc || (c == bc && rmse < br),
+            };
+            if better {
+                best = Some((m, c, rmse));
+                let fitness = c as f64 / cand.len() as f64;
+                break_at = if fitness < 1.0 {
+                    let b = (1.0 - probability).ln() / (1.0 - fitness.powi(ransac_n as i32)).ln();
+                    if b.is_finite() {
+                        (b.max(0.0) as usize).min(num_iterations)
+                    } else {
+                        num_iterations
+                    }
+                } else {
+                    0
+                };
+            }
+        }
+        it = hi;
+    }
+    let Some((m, _, _)) = best else {
+        return Ok(None);
+    };
+    let inliers: Vec<usize> = cand
+        .iter()
+        .copied()
+        .filter(|&i| plane_dist(&m, &positions[i]) < t)
+        .collect();
+    let mut model = lstsq_plane(inliers.iter().map(|&i| positions[i])).unwrap_or(m);
+    // Keep the sampled plane's orientation so the sign is stable across refits.
+    if model[0] * m[0] + model[1] * m[1] + model[2] * m[2] < 0.0 {
+        model = model.map(|v| -v);
+    }
+    let rmse = if inliers.is_empty() {
+        0.0
+    } else {
+        (inliers
+            .iter()
+            .map(|&i| plane_dist(&model, &positions[i]).powi(2))
+            .sum::<f64>()
+            / inliers.len() as f64)
+            .sqrt()
+    };
+    Ok(Some(Plane {
+        model,
+        inliers,
+        rmse,
+    }))
+}
+
+/// One RANSAC plane over all finite points (see [`segment_plane_among`]).
+pub fn segment_plane(
+    positions: &[[f64; 3]],
+    params: PlaneParams,
+    progress: &dyn Progress,
+) -> Result<Option<Plane>, AlgoError> {
+    let all: Vec<usize> = (0..positions.len()).collect();
+    segment_plane_among(positions, &all, params, progress)
+}
+
+/// Up to `maxPlanes` planes extracted one after another, each from the points no earlier plane
+/// took; plane k labels its inliers k. Plane k > 0 uses a seed derived from (seed, k). Stops early
+/// when a plane has fewer than `minInliers` inliers (that plane is discarded).
+pub fn segment_planes(
+    positions: &[[f64; 3]],
+    params: PlaneParams,
+    progress: &dyn Progress,
+) -> Result<(Vec<i32>, Vec<Plane>), AlgoError> {
+    let mut labels = vec![-1i32; positions.len()];
+    let mut planes = Vec::new();
+    let mut remaining: Vec<usize> = (0..positions.len())
+        .filter(|&i| is_finite3(&positions[i]))
+        .collect();
+    for k in 0..params.max_planes.max(1) {
+        let seed = if k == 0 {
+            params.seed
+        } else {
+            SplitMix64(params.seed ^ (k as u64).wrapping_mul(0x9E37_79B9)).next_u64()
+        };
+        let Some(plane) = segment_plane_among(
+            positions,
+            &remaining,
+            PlaneParams { seed, ..params },
+            progress,
+        )?
+        else {
+            break;
+        };
+        if plane.inliers.len() < params.min_inliers.max(1) {
+            break;
+        }
+        for &i in &plane.inliers {
+            labels[i] = k as i32;
+        }
+        remaining.retain(|&i| labels[i] < 0);
+        planes.push(plane);
+    }
+    Ok((labels, planes))
+}
+
+/// Parameters of [`euclidean`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct EuclideanParams {
+    pub tolerance: f64,
+    pub min_size: usize,
+    pub max_size: usize,
+}
+
+impl Default for EuclideanParams {
+    fn default() -> Self {
+        EuclideanParams {
+            tolerance: 0.02,
+            min_size: 1,
+            max_size: usize::MAX,
+        }
+    }
+}
+
+/// PCL's Euclidean cluster extraction: connected components of the graph d < tolerance; clusters
+/// outside [minSize, maxSize] are dropped (label −1, not split). Labels follow PCL's order: by size
+/// descending, ties by lowest point index.
+pub fn euclidean(
+    positions: &[[f64; 3]],
+    params: EuclideanParams,
+    progress: &dyn Progress,
+) -> Result<Vec<i32>, AlgoError> {
+    let EuclideanParams {
+        tolerance,
+        min_size,
+        max_size,
+    } = params;
+    if !(tolerance.is_finite() && tolerance > 0.0) {
+        return Err(AlgoError::InvalidInput(format!(
+            "tolerance must be > 0, got {tolerance}"
+        )));
+    }
+    check_len(positions.len())?;
+    let n = positions.len();
+    let index = KdIndex::new(positions)?;
+    let uf = MinUnionFind::new(n);
+    par_map_indexed(n, progress, "euclidean clusters", |i| {
+        if is_finite3(&positions[i]) {
+            index.radius_visit(&positions[i], tolerance, |j, _| {
+                if j < i {
+                    uf.union(i as u32, j as u32);
+                }
+            });
+        }
+    })?;
+    let roots: Vec<Option<usize>> = (0..n)
+        .map(|i| {
+            if is_finite3(&positions[i]) {
+                Some(uf.find(i as u32) as usize)
+            } else {
+                None
+            }
+        })
+        .collect();
+    Ok(label_components(&roots, min_size, max_size))
+}
+
+/// Turns per-point component roots (the smallest index of each component) into labels ordered by
+/// size descending then root; components outside [min, max] get −1.
+fn label_components(roots: &[Option<usize>], min_size: usize, max_size: usize) -> Vec<i32> {
+    let n = roots.len();
+    let mut size = vec![0usize; n];
+    for r in roots.iter().flatten() {
+        size[*r] += 1;
+    }
+    let mut comps: Vec<usize> = (0..n)
+        .filter(|&r| size[r] > 0 && size[r] >= min_size && size[r] <= max_size)
+        .collect();
+    comps.sort_by(|&a, &b| size[b].cmp(&size[a]).then(a.cmp(&b)));
+    let mut label_of = vec![-1i32; n];
+    for (l, &r) in comps.iter().enumerate() {
+        label_of[r] = l as i32;
+    }
+    roots
+        .iter()
+        .map(|r| r.map_or(-1, |r| label_of[r]))
+        .collect()
+}
+
+/// Parameters of [`region_growing`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct RegionGrowingParams {
+    pub knn: usize,
+    pub angle_threshold_deg: f64,
+    pub curvature_threshold: f64,
+    pub min_size: usize,
+    pub max_size: usize,
+}
+
+impl Default for RegionGrowingParams {
+    fn default() -> Self {
+        RegionGrowingParams {
+            knn: 30,
+            // PCL's RegionGrowing defaults.
+            angle_threshold_deg: 30.0,
+            curvature_threshold: 0.05,
+            min_size: 1,
+            max_size: usize::MAX,
+        }
+    }
+}
+
+/// PCL's normal-based region growing (smooth mode). Seeds are taken in ascending curvature order;
+/// a kNN neighbour joins the region iff |n_current · n_neighbour| ≥ cos(angle), and grows it further
+/// only if its curvature ≤ curvatureThreshold. Regions outside [minSize, maxSize] get −1; the rest
+/// are numbered in creation order. Points with non-finite position, normal or curvature get −1.
+pub fn region_growing(
+    positions: &[[f64; 3]],
+    normals: &[[f64; 3]],
+    curvature: &[f64],
+    params: RegionGrowingParams,
+    progress: &dyn Progress,
+) -> Result<Vec<i32>, AlgoError> {
+    let RegionGrowingParams {
+        knn,
+        angle_threshold_deg,
+        curvature_threshold,
+        min_size,
+        max_size,
+    } = params;
+    let n = positions.len();
+    if normals.len() != n || curvature.len() != n {
+        return Err(AlgoError::InvalidInput(
+            "normals and curvature must have one entry per point".into(),
+        ));
+    }
+    if knn == 0 {
+        return Err(AlgoError::InvalidInput("knn must be >= 1, got 0".into()));
+    }
+    if !angle_threshold_deg.is_finite() {
+        return Err(AlgoError::InvalidInput(format!(
+            "angleThresholdDeg must be finite, got {angle_threshold_deg}"
+        )));
+    }
+    let cos_t = angle_threshold_deg.to_radians().cos();
+    let ok =
+        |i: usize| is_finite3(&positions[i]) && is_finite3(&normals[i]) && curvature[i].is_finite();
+    let index = KdIndex::new(positions)?;
+    let mut order: Vec<usize> = (0..n).filter(|&i| ok(i)).collect();
+    order.sort_by(|&a, &b| curvature[a].total_cmp(&curvature[b]).then(a.cmp(&b)));
+    let mut region = vec![-1i64; n];
+    let mut sizes: Vec<usize> = Vec::new();
+    let mut queue: Vec<usize> = Vec::new();
+    let mut nb: Vec<Neighbor> = Vec::new();
+    let mut visited = 0usize;
+    for (s, &seed) in order.iter().enumerate() {
+        if s.is_multiple_of(1024) {
+            progress.check()?;
+            progress.report(visited as f64 / order.len().max(1) as f64, "region growing");
+        }
+        if region[seed] >= 0 {
+            continue;
+        }
+        let r = sizes.len() as i64;
+        region[seed] = r;
+        let mut size = 1usize;
+        queue.clear();
+        queue.push(seed);
+        let mut head = 0;
+        while head < queue.len() {
+            let cur = queue[head];
+            head += 1;
+            index.knn(&positions[cur], knn, &mut nb);
+            let nc = normals[cur];
+            for &Neighbor { index: j, .. } in nb.iter() {
+                if region[j] >= 0 || !ok(j) {
+                    continue;
+                }
+                let d =
+                    (nc[0] * normals[j][0] + nc[1] * normals[j][1] + nc[2] * normals[j][2]).abs();
+                if d < cos_t {
+                    continue;
+                }
+                region[j] = r;
+                size += 1;
+                if curvature[j] <= curvature_threshold {
+                    queue.push(j);
+                }
+            }
+        }
+        visited += size;
+        sizes.push(size);
+    }
+    let mut label_of = vec![-1i32; sizes.len()];
+    let mut next = 0;
+    for (r, &sz) in sizes.iter().enumerate() {
+        if sz >= min_size && sz <= max_size {
+            label_of[r] = next;
+            next += 1;
+        }
+    }
+    Ok(region
+        .iter()
+        .map(|&r| if r < 0 { -1 } else { label_of[r as usize] })
+        .collect())
+}
+
+/// Parameters of [`connected_components`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct ComponentsParams {
+    pub voxel_size: f64,
+    /// Minimum component size in points.
+    pub min_size: usize,
+}
+
+impl Default for ComponentsParams {
+    fn default() -> Self {
+        ComponentsParams {
+            voxel_size: 0.1,
+            min_size: 1,
+        }
+    }
+}
+
+/// Connected components of the occupied voxels (Open3D's grid) under 26-connectivity. Labels are
+/// ordered by size descending then lowest point index; components below `minSize` points get −1.
+pub fn connected_components(
+    positions: &[[f64; 3]],
+    params: ComponentsParams,
+    progress: &dyn Progress,
+) -> Result<Vec<i32>, AlgoError> {
+    let groups = voxel_groups(positions, params.voxel_size, progress)?;
+    let m = groups.len();
+    check_len(m)?;
+    let uf = MinUnionFind::new(m);
+    // Keys are sorted, so a neighbour voxel is found by binary search: no hash map needed.
+    (0..m).into_par_iter().for_each(|g| {
+        let k = groups.keys[g];
+        for dx in -1..=1i64 {
+            for dy in -1..=1i64 {
+                for dz in -1..=1i64 {
+                    let q = [k[0] + dx, k[1] + dy, k[2] + dz];
+                    if q < k
+                        && let Ok(h) = groups.keys.binary_search(&q)
+                    {
+                        uf.union(g as u32, h as u32);
+                    }
+                }
+            }
+        }
+    });
+    progress.check()?;
+    let mut roots: Vec<Option<usize>> = vec![None; positions.len()];
+    // Root each point at the smallest point index of its component so label_components orders ties
+    // by point index.
+    let mut comp_min = vec![usize::MAX; m];
+    for g in 0..m {
+        let r = uf.find(g as u32) as usize;
+        let first = groups.group(g)[0] as usize;
+        comp_min[r] = comp_min[r].min(first);
+    }
+    for g in 0..m {
+        let r = comp_min[uf.find(g as u32) as usize];
+        for &i in groups.group(g) {
+            roots[i as usize] = Some(r);
+        }
+    }
+    Ok(label_components(&roots, params.min_size, usize::MAX))
+}
