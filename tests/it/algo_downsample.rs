@@ -187,3 +187,35 @@ fn algo_renormalize_unit_and_zero() {
     assert_eq!(n[1], [0.0, 0.0, 0.0]);
     assert!((n[2][0] - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-15);
 }
+
+#[test]
+fn algo_voxel_matches_open3d_references() {
+    use crate::common::{REFERENCE_CLOUDS, load_positions, reference};
+    for (name, path) in REFERENCE_CLOUDS {
+        let pts = load_positions(path);
+        let r = reference(name, "voxel");
+        let v = r["params"]["voxel_size"].as_f64().unwrap();
+        let g = voxel_groups(&pts, v, &NoProgress).unwrap();
+        let c = group_mean3(&pts, &g);
+        let want: Vec<[f64; 3]> = serde_json::from_value(r["points"].clone()).unwrap();
+        assert_eq!(c.len(), want.len(), "{name}: voxel count");
+        // Match each centroid to its nearest reference point (the reference is rounded to 1e-7, so
+        // a lexicographic sort could order ties differently); the matching must be one-to-one.
+        let idx = pointd::algo::spatial::KdIndex::new(&want).unwrap();
+        let mut used = vec![false; want.len()];
+        for p in &c {
+            let q = idx.nearest(p).unwrap();
+            let w = want[q.index];
+            for k in 0..3 {
+                assert!(
+                    (p[k] - w[k]).abs() <= 1e-6 * w[k].abs().max(1.0),
+                    "{name}: {p:?} vs {w:?}"
+                );
+            }
+            assert!(
+                !std::mem::replace(&mut used[q.index], true),
+                "{name}: {w:?} matched twice"
+            );
+        }
+    }
+}
