@@ -1,1 +1,300 @@
-//! placeholder
+//! The benchmark harness behind `pointd bench`: named cases timed on generated clouds, as a table.
+//! May use every library module; nothing but the CLI uses it.
+//!
+//! A case is a name, a group (for `--only`) and a `prepare` function that gets the generated
+//! cloud and returns the closure to time, so a new operation is one more entry in `CASES`.
+
+use std::cell::OnceCell;
+use std::hint::black_box;
+use std::io::Write;
+use std::time::Instant;
+
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+
+use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
+use crate::io::DecodeLimits;
+use crate::io::ply::{self, Encoding};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Generated cloud sizes, e.g. `100k,1m,10m`.
+    #[arg(long, value_delimiter = ',', default_value = "1m,10m", value_parser = parse_size)]
+    pub sizes: Vec<usize>,
+    /// Run only the cases whose name or group contains one of these words (e.g. `ply`, `ply-read`).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+    /// Runs per case; the best is reported.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// Seed of the generated clouds.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+}
+
+impl Default for BenchArgs {
+    fn default() -> Self {
+        BenchArgs {
+            sizes: vec![1_000_000, 10_000_000],
+            only: Vec::new(),
+            repeat: 3,
+            seed: 42,
+        }
+    }
+}
+
+/// Parses `100k`, `1m`, `2.5M`, `10000`.
+pub fn parse_size(s: &str) -> Result<usize, String> {
+    let t = s.trim().to_ascii_lowercase();
+    let (num, mult) = match t.as_bytes().last() {
+        Some(b'k') => (&t[..t.len() - 1], 1e3),
+        Some(b'm') => (&t[..t.len() - 1], 1e6),
+        Some(b'g') => (&t[..t.len() - 1], 1e9),
+        _ => (t.as_str(), 1.0),
+    };
+    let n: f64 = num
+        .parse()
+        .map_err(|_| format!("bad size '{s}': use e.g. 100k, 1m, 10m"))?;
+    if !(n.is_finite() && n > 0.0) {
+        return Err(format!("bad size '{s}': must be positive"));
+    }
+    Ok((n * mult).round() as usize)
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error("no benchmark case matches --only {0:?}")]
+    NoCase(Vec<String>),
+    #[error("case {case} failed: {message}")]
+    Case { case: &'static str, message: String },
+    #[error("i/o error: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// One line of the result table.
+#[derive(Debug, Clone)]
+pub struct Row {
+    pub operation: &'static str,
+    pub input: String,
+    pub points: usize,
+    /// Best of the runs.
+    pub seconds: f64,
+    /// Bytes processed per run, for MB/s (parsers and writers).
+    pub bytes: Option<u64>,
+}
+
+impl Row {
+    pub fn points_per_second(&self) -> f64 {
+        self.points as f64 / self.seconds
+    }
+
+    pub fn mb_per_second(&self) -> Option<f64> {
+        self.bytes.map(|b| b as f64 / 1e6 / self.seconds)
+    }
+}
+
+/// The generated input of one size, with its encodings made on first use and shared by cases.
+pub struct Fixture {
+    pub cloud: PointCloud,
+    ply_le: OnceCell<Vec<u8>>,
+    ply_ascii: OnceCell<Vec<u8>>,
+}
+
+impl Fixture {
+    pub fn new(points: usize, seed: u64) -> Fixture {
+        Fixture {
+            cloud: lidar_cloud(points, seed),
+            ply_le: OnceCell::new(),
+            ply_ascii: OnceCell::new(),
+        }
+    }
+
+    pub fn ply(&self, encoding: Encoding) -> Result<&[u8], String> {
+        let cell = match encoding {
+            Encoding::Ascii => &self.ply_ascii,
+            _ => &self.ply_le,
+        };
+        if let Some(b) = cell.get() {
+            return Ok(b);
+        }
+        let mut out = Vec::new();
+        ply::write(&self.cloud, encoding, &mut out).map_err(|e| e.to_string())?;
+        Ok(cell.get_or_init(|| out))
+    }
+}
+
+/// What a case's `prepare` returns: a description of the input and the closure to time.
+pub struct Prepared<'a> {
+    pub input: String,
+    pub bytes: Option<u64>,
+    pub run: Box<dyn FnMut() -> Result<(), String> + 'a>,
+}
+
+pub struct Case {
+    pub name: &'static str,
+    pub group: &'static str,
+    pub prepare: for<'a> fn(&'a Fixture) -> Result<Prepared<'a>, String>,
+}
+
+/// Every benchmark, in the order they run.
+pub const CASES: &[Case] = &[
+    Case {
+        name: "ply-read-binary",
+        group: "ply",
+        prepare: |f| ply_read(f, Encoding::BinaryLittleEndian),
+    },
+    Case {
+        name: "ply-read-ascii",
+        group: "ply",
+        prepare: |f| ply_read(f, Encoding::Ascii),
+    },
+    Case {
+        name: "ply-write-binary",
+        group: "ply",
+        prepare: |f| ply_write(f, Encoding::BinaryLittleEndian),
+    },
+    Case {
+        name: "ply-write-ascii",
+        group: "ply",
+        prepare: |f| ply_write(f, Encoding::Ascii),
+    },
+];
+
+fn describe(what: &str, bytes: usize) -> String {
+    format!(
+        "lidar xyz+intensity f32, {what} ({:.1} MB)",
+        bytes as f64 / 1e6
+    )
+}
+
+fn encoding_name(e: Encoding) -> &'static str {
+    match e {
+        Encoding::Ascii => "ascii PLY",
+        Encoding::BinaryLittleEndian => "binary LE PLY",
+        Encoding::BinaryBigEndian => "binary BE PLY",
+    }
+}
+
+fn ply_read(f: &Fixture, encoding: Encoding) -> Result<Prepared<'_>, String> {
+    let bytes = f.ply(encoding)?;
+    let limits = DecodeLimits {
+        max_points: u64::MAX,
+        body_len: Some(bytes.len() as u64),
+    };
+    Ok(Prepared {
+        input: describe(encoding_name(encoding), bytes.len()),
+        bytes: Some(bytes.len() as u64),
+        run: Box::new(move || {
+            let cloud = ply::read(bytes, limits).map_err(|e| e.to_string())?;
+            black_box(cloud);
+            Ok(())
+        }),
+    })
+}
+
+fn ply_write(f: &Fixture, encoding: Encoding) -> Result<Prepared<'_>, String> {
+    let size = f.ply(encoding)?.len();
+    let mut out = Vec::with_capacity(size);
+    Ok(Prepared {
+        input: describe(encoding_name(encoding), size),
+        bytes: Some(size as u64),
+        run: Box::new(move || {
+            out.clear();
+            ply::write(&f.cloud, encoding, &mut out).map_err(|e| e.to_string())?;
+            black_box(&out);
+            Ok(())
+        }),
+    })
+}
+
+/// A street-like scan: ground with noise, a few box "buildings", intensity in [0, 1); all f32.
+pub fn lidar_cloud(points: usize, seed: u64) -> PointCloud {
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let mut positions = Vec::with_capacity(points);
+    let mut intensity = Vec::with_capacity(points);
+    for _ in 0..points {
+        let x: f32 = rng.random_range(-50.0..50.0);
+        let y: f32 = rng.random_range(-50.0..50.0);
+        let on_box = (x.rem_euclid(20.0) < 6.0) && (y.rem_euclid(25.0) < 8.0);
+        let z: f32 = if on_box {
+            rng.random_range(0.0..12.0)
+        } else {
+            rng.random_range(-0.03..0.03)
+        };
+        positions.push([x as f64, y as f64, z as f64]);
+        intensity.push(rng.random::<f32>());
+    }
+    PointCloud {
+        positions,
+        position_type: ScalarType::F32,
+        fields: vec![Field {
+            name: "intensity".into(),
+            data: FieldData::F32(intensity),
+        }],
+    }
+}
+
+fn selected(case: &Case, only: &[String]) -> bool {
+    only.is_empty()
+        || only
+            .iter()
+            .any(|w| case.name.contains(w.as_str()) || case.group.contains(w.as_str()))
+}
+
+/// Runs the selected cases on every size and prints the table to stdout.
+pub fn run(args: BenchArgs) -> Result<Vec<Row>, BenchError> {
+    run_to(&args, &mut std::io::stdout().lock())
+}
+
+/// Like `run`, printing to `out` (one line per case as it finishes).
+pub fn run_to(args: &BenchArgs, out: &mut impl Write) -> Result<Vec<Row>, BenchError> {
+    let cases: Vec<&Case> = CASES.iter().filter(|c| selected(c, &args.only)).collect();
+    if cases.is_empty() {
+        return Err(BenchError::NoCase(args.only.clone()));
+    }
+    writeln!(
+        out,
+        "{:<18} {:<52} {:>11} {:>10} {:>14} {:>9}",
+        "operation", "input", "points", "seconds", "points/s", "MB/s"
+    )?;
+    let mut rows = Vec::new();
+    for &size in &args.sizes {
+        let fixture = Fixture::new(size, args.seed);
+        for case in &cases {
+            let fail = |message: String| BenchError::Case {
+                case: case.name,
+                message,
+            };
+            let mut prepared = (case.prepare)(&fixture).map_err(fail)?;
+            let mut best = f64::INFINITY;
+            for _ in 0..args.repeat.max(1) {
+                let t = Instant::now();
+                (prepared.run)().map_err(fail)?;
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            let row = Row {
+                operation: case.name,
+                input: prepared.input,
+                points: size,
+                seconds: best,
+                bytes: prepared.bytes,
+            };
+            let mbs = row
+                .mb_per_second()
+                .map(|m| format!("{m:.0}"))
+                .unwrap_or_else(|| "-".into());
+            writeln!(
+                out,
+                "{:<18} {:<52} {:>11} {:>10.4} {:>14.0} {:>9}",
+                row.operation,
+                row.input,
+                row.points,
+                row.seconds,
+                row.points_per_second(),
+                mbs
+            )?;
+            rows.push(row);
+        }
+    }
+    Ok(rows)
+}

@@ -7,7 +7,9 @@ use std::io::{Read, Write};
 use crate::cloud::PointCloud;
 
 /// A file format the service reads or writes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Format {
     /// PLY, binary little-endian on output.
@@ -104,7 +106,11 @@ pub fn sniff(head: &[u8]) -> Option<Format> {
 
 /// Decodes a whole cloud from a reader, streaming. `format` comes from `sniff` or a `?format=` override;
 /// any PLY variant reads every PLY encoding.
-pub fn decode(format: Format, reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+pub fn decode(
+    format: Format,
+    reader: impl Read,
+    limits: DecodeLimits,
+) -> Result<PointCloud, FormatError> {
     match format {
         Format::Ply | Format::PlyAscii | Format::PlyBe => ply::read(reader, limits),
     }
