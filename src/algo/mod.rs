@@ -2,7 +2,10 @@
 //! (enforced by `tests/it/architecture.rs`).
 
 pub mod downsample;
+pub mod features;
+pub mod filter;
 pub mod ground;
+pub mod segment;
 pub mod spatial;
 
 use std::sync::atomic::{AtomicBool, Ordering};
