@@ -1,4 +1,5 @@
-//! `downsample` job: voxel grid (Open3D `voxel_down_sample`), averaging every field.
+//! `downsample` job: voxel grid (Open3D `voxel_down_sample`, every field averaged), nearest-to-centroid,
+//! uniform, random and farthest-point sampling.
 
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -7,72 +8,144 @@ use utoipa::ToSchema;
 use super::{JobError, JobOutput, LoadedInputs, OutputCloud};
 use crate::algo::Progress;
 use crate::algo::downsample as ds;
-use crate::cloud::{Field, FieldData, PointCloud, names};
+use crate::cloud::{Field, FieldData, PointCloud, ScalarType, names};
 
-/// Parameters of `downsample`, tagged by `method`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(
-    tag = "method",
-    rename_all = "camelCase",
-    rename_all_fields = "camelCase",
-    deny_unknown_fields
-)]
-pub enum Params {
-    /// Open3D `voxel_down_sample`: one point per occupied voxel, the mean of its points (positions,
-    /// normals renormalised, colours and every other field averaged).
-    Voxel {
-        /// Voxel edge length, > 0, in the cloud's units.
-        voxel_size: f64,
-    },
+/// How to downsample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub enum Method {
+    /// One point per occupied voxel: the mean of its points (Open3D `voxel_down_sample`). Needs `voxelSize`.
+    #[default]
+    Voxel,
+    /// One real point per voxel: the one nearest the voxel's centroid. Needs `voxelSize`.
+    VoxelNearest,
+    /// Every k-th point (indices 0, k, 2k, ...), as Open3D `uniform_down_sample`. Needs `everyK`.
+    Uniform,
+    /// A seeded random subset of `ratio` of the points (Open3D `random_down_sample`).
+    Random,
+    /// Farthest-point sampling of `count` points (Open3D `farthest_point_down_sample`).
+    FarthestPoint,
+}
+
+/// Parameters of `downsample`. Only the fields of the chosen `method` may be given.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "camelCase", default, deny_unknown_fields)]
+pub struct Params {
+    pub method: Method,
+    /// Voxel edge length (> 0) for `voxel` and `voxelNearest`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub voxel_size: Option<f64>,
+    /// Keep every k-th point (k ≥ 1) for `uniform`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub every_k: Option<usize>,
+    /// Fraction in [0, 1] to keep for `random`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ratio: Option<f64>,
+    /// Number of points for `farthestPoint`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub count: Option<usize>,
+    /// Seed of `random` (default 0) and of `farthestPoint`'s start (default: the first point, as Open3D).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
 }
 
 impl Params {
     pub fn validate(&self) -> Result<(), JobError> {
-        match *self {
-            Params::Voxel { voxel_size } => {
-                if !(voxel_size.is_finite() && voxel_size > 0.0) {
-                    return Err(JobError::invalid(
-                        "voxelSize",
-                        format!("params.voxelSize must be a finite number > 0, got {voxel_size}"),
-                    ));
-                }
+        let allowed: &[&str] = match self.method {
+            Method::Voxel | Method::VoxelNearest => &["voxelSize"],
+            Method::Uniform => &["everyK"],
+            Method::Random => &["ratio", "seed"],
+            Method::FarthestPoint => &["count", "seed"],
+        };
+        let given = [
+            ("voxelSize", self.voxel_size.is_some()),
+            ("everyK", self.every_k.is_some()),
+            ("ratio", self.ratio.is_some()),
+            ("count", self.count.is_some()),
+            ("seed", self.seed.is_some()),
+        ];
+        for (name, present) in given {
+            if present && !allowed.contains(&name) {
+                return Err(JobError::invalid(
+                    name,
+                    format!("params.{name} is not a parameter of method {:?}; it takes {allowed:?}", self.method),
+                ));
             }
+        }
+        match self.method {
+            Method::Voxel | Method::VoxelNearest => match self.voxel_size {
+                Some(v) if v.is_finite() && v > 0.0 => {}
+                Some(v) => {
+                    return Err(JobError::invalid("voxelSize", format!("params.voxelSize must be > 0, got {v}")));
+                }
+                None => return Err(JobError::invalid("voxelSize", "params.voxelSize is required")),
+            },
+            Method::Uniform => match self.every_k {
+                Some(k) if k >= 1 => {}
+                Some(_) => return Err(JobError::invalid("everyK", "params.everyK must be >= 1, got 0")),
+                None => return Err(JobError::invalid("everyK", "params.everyK is required")),
+            },
+            Method::Random => match self.ratio {
+                Some(r) if (0.0..=1.0).contains(&r) => {}
+                Some(r) => return Err(JobError::invalid("ratio", format!("params.ratio must be in [0, 1], got {r}"))),
+                None => return Err(JobError::invalid("ratio", "params.ratio is required")),
+            },
+            Method::FarthestPoint => match self.count {
+                Some(c) if c >= 1 => {}
+                Some(_) => return Err(JobError::invalid("count", "params.count must be >= 1, got 0")),
+                None => return Err(JobError::invalid("count", "params.count is required")),
+            },
         }
         Ok(())
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Result<JobOutput, JobError> {
     let cloud = inputs.take_cloud()?;
-    match *p {
-        Params::Voxel { voxel_size } => {
-            progress.report(0.0, "voxel grid");
-            let groups = ds::voxel_groups(&cloud.positions, voxel_size, progress)?;
-            progress.report(0.7, "averaging");
-            let out = average_groups(&cloud, &groups);
-            progress.report(1.0, "done");
-            Ok(JobOutput {
-                summary: json!({"inputPoints": cloud.len(), "outputPoints": out.len(), "voxelSize": voxel_size}),
-                clouds: vec![OutputCloud {
-                    suffix: "voxel".into(),
-                    cloud: out,
-                }],
-                artifacts: vec![],
-            })
+    progress.report(0.0, "downsampling");
+    let (out, suffix) = match p.method {
+        Method::Voxel => {
+            let groups = ds::voxel_groups(&cloud.positions, p.voxel_size.unwrap_or(1.0), progress)?;
+            progress.check()?;
+            (average_groups(&cloud, &groups), "voxel")
         }
-    }
+        Method::VoxelNearest => {
+            let keep = ds::voxel_nearest(&cloud.positions, p.voxel_size.unwrap_or(1.0), progress)?;
+            (cloud.select(&keep), "voxel-nearest")
+        }
+        Method::Uniform => (cloud.select(&ds::uniform(&cloud.positions, p.every_k.unwrap_or(1))?), "uniform"),
+        Method::Random => {
+            let params = ds::RandomParams {
+                ratio: p.ratio.unwrap_or(0.5),
+                seed: p.seed.unwrap_or(0),
+            };
+            (cloud.select(&ds::random(&cloud.positions, params)?), "random")
+        }
+        Method::FarthestPoint => {
+            let params = ds::FarthestParams {
+                count: p.count.unwrap_or(1),
+                seed: p.seed,
+            };
+            let keep = ds::farthest_point(&cloud.positions, params, progress)?;
+            (cloud.select(&keep), "farthest")
+        }
+    };
+    progress.report(1.0, "done");
+    Ok(JobOutput {
+        summary: json!({"inputPoints": cloud.len(), "outputPoints": out.len(), "method": p.method}),
+        clouds: vec![OutputCloud {
+            suffix: suffix.into(),
+            cloud: out,
+        }],
+        artifacts: vec![],
+    })
 }
 
-/// One output point per group: mean position and mean of every field (integer fields rounded);
-/// normals are renormalised because a mean of unit vectors is shorter than unit.
+/// One output point per group: the mean position and the mean of every field (integer fields rounded).
+/// Normals are renormalised because a mean of unit vectors is shorter than unit (Open3D leaves them so).
 fn average_groups(cloud: &PointCloud, groups: &ds::Groups) -> PointCloud {
-    let positions = ds::group_mean3(&cloud.positions, groups);
     let mut out = PointCloud {
-        positions,
+        positions: ds::group_mean3(&cloud.positions, groups),
         position_type: cloud.position_type,
         fields: Vec::with_capacity(cloud.fields.len()),
     };
@@ -88,19 +161,9 @@ fn average_groups(cloud: &PointCloud, groups: &ds::Groups) -> PointCloud {
             data: col,
         });
     }
-    if let Some(n) = out.normals() {
-        let unit: Vec<[f64; 3]> = n
-            .iter()
-            .map(|v| {
-                let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                if len > 0.0 {
-                    [v[0] / len, v[1] / len, v[2] / len]
-                } else {
-                    *v
-                }
-            })
-            .collect();
-        out.set_triple(names::NORMALS, &unit, crate::cloud::ScalarType::F32);
+    if let Some(mut n) = out.normals() {
+        ds::renormalize(&mut n);
+        out.set_triple(names::NORMALS, &n, ScalarType::F32);
     }
     out
 }

@@ -213,7 +213,7 @@ fn page(
 
 /// Deletes a cloud's row; refuses (409) while a queued or running job reads it. Returns the blob id to free.
 pub async fn delete(db: &SqlitePool, id: &str) -> Result<String, StoreError> {
-    let mut tx = db.begin().await?;
+    let mut tx = super::write_tx(db).await?;
     let blob: Option<String> = sqlx::query_scalar("select blob_id from cloud where id = ?")
         .bind(id)
         .fetch_optional(&mut *tx)

@@ -227,7 +227,7 @@ pub async fn enqueue(
     job: &NewJob,
     max_queued: u64,
 ) -> Result<JobRecord, StoreError> {
-    let mut tx = db.begin().await?;
+    let mut tx = super::write_tx(db).await?;
     let queued: i64 = sqlx::query_scalar("select count(*) from job where status = 'queued'")
         .fetch_one(&mut *tx)
         .await?;
@@ -367,7 +367,7 @@ pub async fn succeed(
     new_clouds: &[NewCloud],
     artifacts: &[NewArtifact],
 ) -> Result<Vec<CloudRecord>, StoreError> {
-    let mut tx = db.begin().await?;
+    let mut tx = super::write_tx(db).await?;
     let mut records = Vec::with_capacity(new_clouds.len());
     for c in new_clouds {
         records.push(clouds::insert(&mut *tx, c).await?);
@@ -482,7 +482,7 @@ pub async fn recover_interrupted(
     db: &SqlitePool,
     max_attempts: u32,
 ) -> Result<(u64, u64), StoreError> {
-    let mut tx = db.begin().await?;
+    let mut tx = super::write_tx(db).await?;
     let err = serde_json::json!(ErrorInfo {
         code: "interrupted".into(),
         message: format!(

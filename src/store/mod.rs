@@ -126,6 +126,13 @@ impl Store {
     }
 }
 
+/// Begins a write transaction that takes SQLite's write lock up front. A deferred transaction that reads
+/// and then writes fails at once with SQLITE_BUSY when another writer got in between; an immediate one
+/// waits for the lock under busy_timeout instead.
+pub async fn write_tx(db: &SqlitePool) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>, StoreError> {
+    Ok(db.begin_with("begin immediate").await?)
+}
+
 /// A sortable unique id: a prefix, 12 hex digits of milliseconds, 8 random hex digits.
 pub fn new_id(prefix: &str) -> String {
     let ms = std::time::SystemTime::now()

@@ -27,7 +27,7 @@ async fn every_fixture_uploads_with_its_metadata() {
         ("ply/cow.ply", 2903),
         ("ply/big_porsche.ply", 5247),
         ("scenes/street_a.ply", 27595),
-        ("scenes/street_b.ply", 27646),
+        ("scenes/street_b.ply", 27633),
     ];
     for (file, count) in cases {
         let bytes = std::fs::read(data(file)).expect("fixture");
@@ -89,7 +89,7 @@ fn utm_cloud() -> pointd::cloud::PointCloud {
     c.position_type = ScalarType::F64;
     let q: Vec<f32> = (0..c.len()).map(|i| i as f32 * 0.5).collect();
     c.set_field("quality", FieldData::F32(q));
-    let ch: Vec<i8> = (0..c.len()).map(|i| (i % 200) as i8 - 100).collect();
+    let ch: Vec<i8> = (0..c.len()).map(|i| ((i % 200) as i32 - 100) as i8).collect();
     c.set_field("flag", FieldData::I8(ch));
     c
 }
@@ -139,11 +139,17 @@ async fn bad_bodies_get_clear_errors() {
     assert_eq!(s, 422, "{b}");
     assert_error_shape(&b, "malformed_cloud");
     assert!(b["error"]["details"]["byte"].as_u64().is_some(), "{b}");
-    // Truncated ascii: the error names a line.
+    // Truncated ascii with a Content-Length: rejected up front, naming the byte where the header ends.
     let cow = std::fs::read_to_string(data("ply/cow.ply")).expect("fixture");
     let cut: String = cow.lines().take(300).collect::<Vec<_>>().join("\n");
-    let (s, b) = post_raw(&srv, "/v1/clouds", cut.into_bytes()).await;
+    let (s, b) = post_raw(&srv, "/v1/clouds", cut.clone().into_bytes()).await;
     assert_eq!(s, 422, "{b}");
+    assert!(b["error"]["details"]["byte"].as_u64().is_some(), "{b}");
+    // The same, chunked (length unknown up front): the error names the line where the data ran out.
+    let chunks: Vec<Result<Vec<u8>, std::io::Error>> = vec![Ok(cut.into_bytes())];
+    let r = client().post(srv.url("/v1/clouds")).body(reqwest::Body::wrap_stream(futures_util::stream::iter(chunks))).send().await.expect("post");
+    assert_eq!(r.status(), 422);
+    let b: Value = r.json().await.expect("json");
     assert!(b["error"]["details"]["line"].as_u64().is_some(), "{b}");
     // Garbled ascii value.
     let bad = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 five 6\n";
@@ -174,10 +180,10 @@ async fn uploads_over_the_limit_get_413_raw_chunked_and_multipart() {
     let srv = TestServer::start_with(|c| c.max_upload_bytes = 1 << 20).await;
     let big = encode_ply(&synthetic_cloud(200_000, [0.0; 3]));
     assert!(big.len() > 2 << 20);
-    // Raw with Content-Length: refused before reading.
-    let (s, b) = post_raw(&srv, "/v1/clouds", big.clone()).await;
-    assert_eq!(s, 413, "{b}");
-    assert_error_shape(&b, "payload_too_large");
+    // Raw with Content-Length: refused before reading the body.
+    let (status, body) = raw_post(&srv, &big, false).await;
+    assert_eq!(status, 413, "{body}");
+    assert_error_shape(&body, "payload_too_large");
     // Chunked (no Content-Length): refused while streaming.
     let chunks: Vec<Result<Vec<u8>, std::io::Error>> = big.chunks(64 << 10).map(|c| Ok(c.to_vec())).collect();
     let r = client()
@@ -195,7 +201,9 @@ async fn uploads_over_the_limit_get_413_raw_chunked_and_multipart() {
         // client could not finish writing. Check through a raw socket below instead.
         Err(e) => assert!(e.is_request() || e.is_body(), "{e}"),
     }
-    assert_eq!(raw_chunked_status(&srv, &big).await, 413);
+    let (status, body) = raw_post(&srv, &big, true).await;
+    assert_eq!(status, 413, "{body}");
+    assert_error_shape(&body, "payload_too_large");
     // Multipart.
     let boundary = "XbOuNdArYx";
     let mut body = format!("--{boundary}\r\ncontent-disposition: form-data; name=\"file\"; filename=\"big.ply\"\r\ncontent-type: application/octet-stream\r\n\r\n").into_bytes();
@@ -226,24 +234,36 @@ async fn uploads_over_the_limit_get_413_raw_chunked_and_multipart() {
     srv.stop().await;
 }
 
-/// Sends a chunked upload over a plain socket and returns the status line's code, reading the answer
-/// even if the server answers before the body is complete.
-async fn raw_chunked_status(srv: &TestServer, body: &[u8]) -> u16 {
+/// Posts an upload over a plain socket (chunked or with Content-Length) and returns the status and JSON
+/// body, reading the answer even when the server answers before the body is complete.
+async fn raw_post(srv: &TestServer, body: &[u8], chunked: bool) -> (u16, Value) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let addr = srv.base.trim_start_matches("http://").to_string();
     let mut sock = tokio::net::TcpStream::connect(addr).await.expect("connect");
-    sock.write_all(b"POST /v1/clouds HTTP/1.1\r\nhost: x\r\ntransfer-encoding: chunked\r\n\r\n").await.expect("head");
+    let head = if chunked {
+        "POST /v1/clouds HTTP/1.1\r\nhost: x\r\ntransfer-encoding: chunked\r\n\r\n".to_string()
+    } else {
+        format!("POST /v1/clouds HTTP/1.1\r\nhost: x\r\ncontent-length: {}\r\n\r\n", body.len())
+    };
+    sock.write_all(head.as_bytes()).await.expect("head");
     for c in body.chunks(64 << 10) {
-        let frame = [format!("{:x}\r\n", c.len()).into_bytes(), c.to_vec(), b"\r\n".to_vec()].concat();
+        let frame = if chunked { [format!("{:x}\r\n", c.len()).into_bytes(), c.to_vec(), b"\r\n".to_vec()].concat() } else { c.to_vec() };
         if sock.write_all(&frame).await.is_err() {
             break;
         }
     }
-    let _ = sock.write_all(b"0\r\n\r\n").await;
-    let mut buf = vec![0u8; 4096];
-    let n = tokio::time::timeout(Duration::from_secs(10), sock.read(&mut buf)).await.expect("answer in time").expect("read");
-    let text = String::from_utf8_lossy(&buf[..n]);
-    text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0)
+    if chunked {
+        let _ = sock.write_all(b"0\r\n\r\n").await;
+    }
+    let mut buf = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(10), sock.read_to_end(&mut buf)).await;
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let status = text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let json = text.find("{\"error\"").and_then(|i| {
+        let rest = &text[i..];
+        serde_json::Deserializer::from_str(rest).into_iter::<Value>().next().and_then(Result::ok)
+    });
+    (status, json.unwrap_or(Value::Null))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

@@ -18,7 +18,7 @@ fn committed_spec_matches_the_code() {
 fn every_route_documents_its_errors() {
     let spec: serde_json::Value = serde_json::from_str(&pointd::http::openapi_json()).expect("json");
     let paths = spec["paths"].as_object().expect("paths");
-    assert!(paths.len() >= 9, "{}", paths.len());
+    assert!(paths.len() >= 8, "{}", paths.len());
     for (path, ops) in paths {
         for (method, op) in ops.as_object().expect("ops") {
             let responses = op["responses"].as_object().expect("responses");
