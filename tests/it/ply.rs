@@ -485,6 +485,29 @@ fn big_endian_values_decode() {
 }
 
 #[test]
+fn binary_mixed_axis_types_decode() {
+    let mut body = Vec::new();
+    for k in 0..3i16 {
+        body.extend_from_slice(&(512_345.25 + k as f64).to_le_bytes());
+        body.extend_from_slice(&(k as f32 * 0.5).to_le_bytes());
+        body.extend_from_slice(&(-7 * k).to_le_bytes());
+        body.push(k as u8);
+    }
+    let header = "element vertex 3\nproperty double x\nproperty float y\nproperty int16 z\nproperty uchar tag\n";
+    let c = read_ok(&binary_ply(false, header, &body));
+    assert_eq!(c.position_type, ScalarType::F64);
+    assert_eq!(
+        c.positions,
+        vec![
+            [512_345.25, 0.0, 0.0],
+            [512_346.25, 0.5, -7.0],
+            [512_347.25, 1.0, -14.0]
+        ]
+    );
+    assert_eq!(c.field("tag").unwrap().data, FieldData::U8(vec![0, 1, 2]));
+}
+
+#[test]
 fn mesh_writer_output_reads_back() {
     let mesh = TriMesh {
         vertices: vec![

@@ -247,9 +247,7 @@ fn binary_fixed<R: Read, const BE: bool>(
         }
         let n = (have / rs).min(usize::try_from(el.count - done).unwrap_or(usize::MAX));
         let chunk = &input.avail()[..n * rs];
-        let start = sink.positions.len();
-        sink.positions.resize(start + n, [0.0; 3]);
-        decode_positions::<BE>(axes, chunk, rs, &mut sink.positions[start..]);
+        decode_positions::<BE>(axes, chunk, rs, &mut sink.positions);
         for &(i, off) in &columns {
             with_column!(&mut sink.fields[i], v => decode_column::<_, BE>(chunk, rs, off, v));
         }
@@ -263,14 +261,17 @@ fn decode_positions<const BE: bool>(
     axes: [(ScalarType, usize); 3],
     chunk: &[u8],
     rs: usize,
-    dst: &mut [[f64; 3]],
+    dst: &mut Vec<[f64; 3]>,
 ) {
     let [(tx, ox), (ty, oy), (tz, oz)] = axes;
     if tx == ty && ty == tz {
         with_type!(tx, T => decode_xyz::<T, BE>(chunk, rs, [ox, oy, oz], dst));
     } else {
+        // Mixed axis types are rare: zero-fill, then one pass per axis.
+        let start = dst.len();
+        dst.resize(start + chunk.len() / rs, [0.0; 3]);
         for (k, (t, off)) in axes.into_iter().enumerate() {
-            with_type!(t, T => decode_axis::<T, BE>(chunk, rs, off, k, dst));
+            with_type!(t, T => decode_axis::<T, BE>(chunk, rs, off, k, &mut dst[start..]));
         }
     }
 }
@@ -280,15 +281,15 @@ fn decode_xyz<T: Scalar, const BE: bool>(
     chunk: &[u8],
     rs: usize,
     off: [usize; 3],
-    dst: &mut [[f64; 3]],
+    dst: &mut Vec<[f64; 3]>,
 ) {
-    for (r, p) in chunk.chunks_exact(rs).zip(dst) {
-        *p = [
+    dst.extend(chunk.chunks_exact(rs).map(|r| {
+        [
             T::read::<BE>(&r[off[0]..]).to_f64(),
             T::read::<BE>(&r[off[1]..]).to_f64(),
             T::read::<BE>(&r[off[2]..]).to_f64(),
-        ];
-    }
+        ]
+    }));
 }
 
 #[inline(always)]
