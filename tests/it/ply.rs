@@ -866,3 +866,40 @@ proptest! {
         }
     }
 }
+
+// ---------- bench harness ----------
+
+#[test]
+fn bench_harness_runs_the_ply_cases() {
+    use pointd::bench::{BenchArgs, parse_size, run_to};
+    assert_eq!(parse_size("100k"), Ok(100_000));
+    assert_eq!(parse_size("10M"), Ok(10_000_000));
+    assert_eq!(parse_size("2500"), Ok(2500));
+    assert!(parse_size("ten").is_err() && parse_size("-1k").is_err());
+
+    let args = BenchArgs {
+        sizes: vec![2000],
+        only: vec!["ply-read".into()],
+        repeat: 1,
+        seed: 7,
+    };
+    let mut out = Vec::new();
+    let rows = run_to(&args, &mut out).unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r.operation).collect();
+    assert_eq!(names, ["ply-read-binary", "ply-read-ascii"]);
+    assert!(
+        rows.iter()
+            .all(|r| r.points == 2000 && r.mb_per_second().is_some_and(|m| m > 0.0))
+    );
+    let table = String::from_utf8(out).unwrap();
+    assert!(
+        table.starts_with("operation") && table.contains("MB/s"),
+        "{table}"
+    );
+
+    let none = BenchArgs {
+        only: vec!["no-such-case".into()],
+        ..args
+    };
+    assert!(run_to(&none, &mut Vec::new()).is_err());
+}
