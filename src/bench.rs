@@ -30,6 +30,10 @@ pub struct BenchArgs {
     /// Seed of the generated clouds.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
+    /// Also write each generated input (`lidar_N.ply`) and the results (`pointd.json`) here, for
+    /// `benches/compare_open3d.py`.
+    #[arg(long)]
+    pub out_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for BenchArgs {
@@ -39,6 +43,7 @@ impl Default for BenchArgs {
             only: Vec::new(),
             repeat: 3,
             seed: 42,
+            out_dir: None,
         }
     }
 }
@@ -158,7 +163,30 @@ pub const CASES: &[Case] = &[
         group: "ply",
         prepare: |f| ply_write(f, Encoding::Ascii),
     },
+    Case {
+        name: "voxel",
+        group: "downsample",
+        prepare: |f| {
+            Ok(Prepared {
+                input: format!("lidar scene, voxelSize {VOXEL_SIZE}"),
+                bytes: None,
+                run: Box::new(move || {
+                    let out = crate::jobs::downsample::voxel_cloud(&f.cloud, VOXEL_SIZE, &crate::algo::NoProgress)
+                        .map_err(|e| e.to_string())?;
+                    black_box(out);
+                    Ok(())
+                }),
+            })
+        },
+    },
 ];
+
+/// Parameters of the algorithm cases; `compare_open3d.py` reads them from `pointd.json`.
+pub const VOXEL_SIZE: f64 = 0.2;
+
+fn params_json() -> serde_json::Value {
+    serde_json::json!({ "voxelSize": VOXEL_SIZE })
+}
 
 fn describe(what: &str, bytes: usize) -> String {
     format!(
@@ -258,8 +286,16 @@ pub fn run_to(args: &BenchArgs, out: &mut impl Write) -> Result<Vec<Row>, BenchE
         "operation", "input", "points", "seconds", "points/s", "MB/s"
     )?;
     let mut rows = Vec::new();
+    let mut files = Vec::new();
     for &size in &args.sizes {
         let fixture = Fixture::new(size, args.seed);
+        if let Some(dir) = &args.out_dir {
+            std::fs::create_dir_all(dir)?;
+            let name = format!("lidar_{size}.ply");
+            let bytes = fixture.ply(Encoding::BinaryLittleEndian).map_err(|m| BenchError::Case { case: "write inputs", message: m })?;
+            std::fs::write(dir.join(&name), bytes)?;
+            files.push((size, name));
+        }
         for case in &cases {
             let fail = |message: String| BenchError::Case {
                 case: case.name,
@@ -295,6 +331,19 @@ pub fn run_to(args: &BenchArgs, out: &mut impl Write) -> Result<Vec<Row>, BenchE
             )?;
             rows.push(row);
         }
+    }
+    if let Some(dir) = &args.out_dir {
+        let json_rows: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|r| {
+                let file = files.iter().find(|(n, _)| *n == r.points).map(|(_, f)| f.clone());
+                serde_json::json!({"operation": r.operation, "points": r.points, "seconds": r.seconds,
+                    "pointsPerSecond": r.points_per_second(), "mbPerSecond": r.mb_per_second(), "inputFile": file})
+            })
+            .collect();
+        let threads = rayon::current_num_threads();
+        let report = serde_json::json!({"threads": threads, "params": params_json(), "rows": json_rows});
+        std::fs::write(dir.join("pointd.json"), serde_json::to_string_pretty(&report).unwrap_or_default())?;
     }
     Ok(rows)
 }

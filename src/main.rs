@@ -32,6 +32,8 @@ enum Command {
     Run(RunArgs),
     /// Print the OpenAPI document.
     Openapi,
+    /// Time every operation on generated LiDAR-like clouds and print points/s (and MB/s for I/O).
+    Bench(pointd::bench::BenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -92,6 +94,13 @@ fn main() -> ExitCode {
             println!("{}", pointd::http::openapi_json());
             ExitCode::SUCCESS
         }
+        Command::Bench(args) => match pointd::bench::run(args) {
+            Ok(_) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("pointd bench: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Command::Run(args) => match run_job(&args) {
             Ok(()) => ExitCode::SUCCESS,
             Err((code, err)) => {

@@ -104,11 +104,7 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Res
     let cloud = inputs.take_cloud()?;
     progress.report(0.0, "downsampling");
     let (out, suffix) = match p.method {
-        Method::Voxel => {
-            let groups = ds::voxel_groups(&cloud.positions, p.voxel_size.unwrap_or(1.0), progress)?;
-            progress.check()?;
-            (average_groups(&cloud, &groups), "voxel")
-        }
+        Method::Voxel => (voxel_cloud(&cloud, p.voxel_size.unwrap_or(1.0), progress)?, "voxel"),
         Method::VoxelNearest => {
             let keep = ds::voxel_nearest(&cloud.positions, p.voxel_size.unwrap_or(1.0), progress)?;
             (cloud.select(&keep), "voxel-nearest")
@@ -139,6 +135,13 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Res
         }],
         artifacts: vec![],
     })
+}
+
+/// Open3D `voxel_down_sample` on a whole cloud, every field averaged.
+pub fn voxel_cloud(cloud: &PointCloud, voxel_size: f64, progress: &dyn Progress) -> Result<PointCloud, JobError> {
+    let groups = ds::voxel_groups(&cloud.positions, voxel_size, progress)?;
+    progress.check()?;
+    Ok(average_groups(cloud, &groups))
 }
 
 /// One output point per group: the mean position and the mean of every field (integer fields rounded).
