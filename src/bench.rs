@@ -171,8 +171,12 @@ pub const CASES: &[Case] = &[
                 input: format!("lidar scene, voxelSize {VOXEL_SIZE}"),
                 bytes: None,
                 run: Box::new(move || {
-                    let out = crate::jobs::downsample::voxel_cloud(&f.cloud, VOXEL_SIZE, &crate::algo::NoProgress)
-                        .map_err(|e| e.to_string())?;
+                    let out = crate::jobs::downsample::voxel_cloud(
+                        &f.cloud,
+                        VOXEL_SIZE,
+                        &crate::algo::NoProgress,
+                    )
+                    .map_err(|e| e.to_string())?;
                     black_box(out);
                     Ok(())
                 }),
@@ -292,7 +296,13 @@ pub fn run_to(args: &BenchArgs, out: &mut impl Write) -> Result<Vec<Row>, BenchE
         if let Some(dir) = &args.out_dir {
             std::fs::create_dir_all(dir)?;
             let name = format!("lidar_{size}.ply");
-            let bytes = fixture.ply(Encoding::BinaryLittleEndian).map_err(|m| BenchError::Case { case: "write inputs", message: m })?;
+            let bytes =
+                fixture
+                    .ply(Encoding::BinaryLittleEndian)
+                    .map_err(|m| BenchError::Case {
+                        case: "write inputs",
+                        message: m,
+                    })?;
             std::fs::write(dir.join(&name), bytes)?;
             files.push((size, name));
         }
@@ -342,8 +352,12 @@ pub fn run_to(args: &BenchArgs, out: &mut impl Write) -> Result<Vec<Row>, BenchE
             })
             .collect();
         let threads = rayon::current_num_threads();
-        let report = serde_json::json!({"threads": threads, "params": params_json(), "rows": json_rows});
-        std::fs::write(dir.join("pointd.json"), serde_json::to_string_pretty(&report).unwrap_or_default())?;
+        let report =
+            serde_json::json!({"threads": threads, "params": params_json(), "rows": json_rows});
+        std::fs::write(
+            dir.join("pointd.json"),
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        )?;
     }
     Ok(rows)
 }

@@ -111,11 +111,13 @@ impl FieldData {
     }
 
     /// Value `i` widened to f64 (exact for every type).
+    #[allow(clippy::unnecessary_cast)] // the macro casts the f64 column too
     pub fn get_f64(&self, i: usize) -> f64 {
         each_variant!(self, v => v[i] as f64)
     }
 
     /// The column widened to f64.
+    #[allow(clippy::unnecessary_cast)]
     pub fn to_f64_vec(&self) -> Vec<f64> {
         each_variant!(self, v => v.iter().map(|&x| x as f64).collect())
     }

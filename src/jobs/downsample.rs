@@ -68,7 +68,10 @@ impl Params {
             if present && !allowed.contains(&name) {
                 return Err(JobError::invalid(
                     name,
-                    format!("params.{name} is not a parameter of method {:?}; it takes {allowed:?}", self.method),
+                    format!(
+                        "params.{name} is not a parameter of method {:?}; it takes {allowed:?}",
+                        self.method
+                    ),
                 ));
             }
         }
@@ -76,23 +79,46 @@ impl Params {
             Method::Voxel | Method::VoxelNearest => match self.voxel_size {
                 Some(v) if v.is_finite() && v > 0.0 => {}
                 Some(v) => {
-                    return Err(JobError::invalid("voxelSize", format!("params.voxelSize must be > 0, got {v}")));
+                    return Err(JobError::invalid(
+                        "voxelSize",
+                        format!("params.voxelSize must be > 0, got {v}"),
+                    ));
                 }
-                None => return Err(JobError::invalid("voxelSize", "params.voxelSize is required")),
+                None => {
+                    return Err(JobError::invalid(
+                        "voxelSize",
+                        "params.voxelSize is required",
+                    ));
+                }
             },
             Method::Uniform => match self.every_k {
                 Some(k) if k >= 1 => {}
-                Some(_) => return Err(JobError::invalid("everyK", "params.everyK must be >= 1, got 0")),
+                Some(_) => {
+                    return Err(JobError::invalid(
+                        "everyK",
+                        "params.everyK must be >= 1, got 0",
+                    ));
+                }
                 None => return Err(JobError::invalid("everyK", "params.everyK is required")),
             },
             Method::Random => match self.ratio {
                 Some(r) if (0.0..=1.0).contains(&r) => {}
-                Some(r) => return Err(JobError::invalid("ratio", format!("params.ratio must be in [0, 1], got {r}"))),
+                Some(r) => {
+                    return Err(JobError::invalid(
+                        "ratio",
+                        format!("params.ratio must be in [0, 1], got {r}"),
+                    ));
+                }
                 None => return Err(JobError::invalid("ratio", "params.ratio is required")),
             },
             Method::FarthestPoint => match self.count {
                 Some(c) if c >= 1 => {}
-                Some(_) => return Err(JobError::invalid("count", "params.count must be >= 1, got 0")),
+                Some(_) => {
+                    return Err(JobError::invalid(
+                        "count",
+                        "params.count must be >= 1, got 0",
+                    ));
+                }
                 None => return Err(JobError::invalid("count", "params.count is required")),
             },
         }
@@ -100,22 +126,35 @@ impl Params {
     }
 }
 
-pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Result<JobOutput, JobError> {
+pub fn run(
+    p: &Params,
+    mut inputs: LoadedInputs,
+    progress: &dyn Progress,
+) -> Result<JobOutput, JobError> {
     let cloud = inputs.take_cloud()?;
     progress.report(0.0, "downsampling");
     let (out, suffix) = match p.method {
-        Method::Voxel => (voxel_cloud(&cloud, p.voxel_size.unwrap_or(1.0), progress)?, "voxel"),
+        Method::Voxel => (
+            voxel_cloud(&cloud, p.voxel_size.unwrap_or(1.0), progress)?,
+            "voxel",
+        ),
         Method::VoxelNearest => {
             let keep = ds::voxel_nearest(&cloud.positions, p.voxel_size.unwrap_or(1.0), progress)?;
             (cloud.select(&keep), "voxel-nearest")
         }
-        Method::Uniform => (cloud.select(&ds::uniform(&cloud.positions, p.every_k.unwrap_or(1))?), "uniform"),
+        Method::Uniform => (
+            cloud.select(&ds::uniform(&cloud.positions, p.every_k.unwrap_or(1))?),
+            "uniform",
+        ),
         Method::Random => {
             let params = ds::RandomParams {
                 ratio: p.ratio.unwrap_or(0.5),
                 seed: p.seed.unwrap_or(0),
             };
-            (cloud.select(&ds::random(&cloud.positions, params)?), "random")
+            (
+                cloud.select(&ds::random(&cloud.positions, params)?),
+                "random",
+            )
         }
         Method::FarthestPoint => {
             let params = ds::FarthestParams {
@@ -138,7 +177,11 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Res
 }
 
 /// Open3D `voxel_down_sample` on a whole cloud, every field averaged.
-pub fn voxel_cloud(cloud: &PointCloud, voxel_size: f64, progress: &dyn Progress) -> Result<PointCloud, JobError> {
+pub fn voxel_cloud(
+    cloud: &PointCloud,
+    voxel_size: f64,
+    progress: &dyn Progress,
+) -> Result<PointCloud, JobError> {
     let groups = ds::voxel_groups(&cloud.positions, voxel_size, progress)?;
     progress.check()?;
     Ok(average_groups(cloud, &groups))

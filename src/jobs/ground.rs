@@ -63,13 +63,21 @@ impl Params {
     pub fn validate(&self) -> Result<(), JobError> {
         self.smrf().validate().map_err(|e| {
             let msg = e.to_string();
-            let field = msg.split_whitespace().next().unwrap_or("params").to_string();
+            let field = msg
+                .split_whitespace()
+                .next()
+                .unwrap_or("params")
+                .to_string();
             JobError::invalid(&field, format!("params.{msg}"))
         })
     }
 }
 
-pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Result<JobOutput, JobError> {
+pub fn run(
+    p: &Params,
+    mut inputs: LoadedInputs,
+    progress: &dyn Progress,
+) -> Result<JobOutput, JobError> {
     let mut cloud = inputs.take_cloud()?;
     let r = smrf(&cloud.positions, &p.smrf(), progress)?;
     let class: Vec<u8> = r.ground.iter().map(|&g| if g { 2 } else { 1 }).collect();

@@ -129,7 +129,9 @@ impl Store {
 /// Begins a write transaction that takes SQLite's write lock up front. A deferred transaction that reads
 /// and then writes fails at once with SQLITE_BUSY when another writer got in between; an immediate one
 /// waits for the lock under busy_timeout instead.
-pub async fn write_tx(db: &SqlitePool) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>, StoreError> {
+pub async fn write_tx(
+    db: &SqlitePool,
+) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>, StoreError> {
     Ok(db.begin_with("begin immediate").await?)
 }
 

@@ -255,10 +255,10 @@ impl Scheduler {
                     last = now;
                 }
                 // Cancels requested through another process show up only in the database.
-                if let Ok(j) = jobstore::get(&db, &id).await {
-                    if j.cancel_requested {
-                        control.cancel();
-                    }
+                if let Ok(j) = jobstore::get(&db, &id).await
+                    && j.cancel_requested
+                {
+                    control.cancel();
                 }
             }
         })

@@ -8,11 +8,21 @@ use crate::common::*;
 
 fn assert_error_shape(body: &Value, code: &str) {
     assert_eq!(body["error"]["code"], code, "unexpected error body: {body}");
-    assert!(body["error"]["message"].as_str().is_some_and(|m| !m.is_empty()), "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .is_some_and(|m| !m.is_empty()),
+        "{body}"
+    );
 }
 
 async fn post_raw(srv: &TestServer, path: &str, body: Vec<u8>) -> (u16, Value) {
-    let r = client().post(srv.url(path)).body(body).send().await.expect("post");
+    let r = client()
+        .post(srv.url(path))
+        .body(body)
+        .send()
+        .await
+        .expect("post");
     let s = r.status().as_u16();
     (s, r.json().await.unwrap_or(Value::Null))
 }
@@ -42,7 +52,12 @@ async fn every_fixture_uploads_with_its_metadata() {
             assert_eq!(rec["bounds"]["min"][k].as_f64(), Some(lo[k]), "{file}");
             assert_eq!(rec["bounds"]["max"][k].as_f64(), Some(hi[k]), "{file}");
         }
-        let names: Vec<&str> = rec["fields"].as_array().expect("fields").iter().map(|f| f["name"].as_str().unwrap_or("")).collect();
+        let names: Vec<&str> = rec["fields"]
+            .as_array()
+            .expect("fields")
+            .iter()
+            .map(|f| f["name"].as_str().unwrap_or(""))
+            .collect();
         let local_names: Vec<&str> = local.fields.iter().map(|f| f.name.as_str()).collect();
         assert_eq!(names, local_names, "{file}");
         if file.starts_with("scenes/") {
@@ -59,7 +74,14 @@ async fn every_fixture_uploads_with_its_metadata() {
             hex::encode(sha2::Sha256::digest(&back))
         };
         assert_eq!(rec["sha256"].as_str(), Some(sha.as_str()));
-        let got: Value = client().get(srv.url(&format!("/v1/clouds/{}", rec["id"].as_str().unwrap_or("")))).send().await.expect("get").json().await.expect("json");
+        let got: Value = client()
+            .get(srv.url(&format!("/v1/clouds/{}", rec["id"].as_str().unwrap_or(""))))
+            .send()
+            .await
+            .expect("get")
+            .json()
+            .await
+            .expect("json");
         assert_eq!(got, rec);
     }
     srv.stop().await;
@@ -89,7 +111,9 @@ fn utm_cloud() -> pointd::cloud::PointCloud {
     c.position_type = ScalarType::F64;
     let q: Vec<f32> = (0..c.len()).map(|i| i as f32 * 0.5).collect();
     c.set_field("quality", FieldData::F32(q));
-    let ch: Vec<i8> = (0..c.len()).map(|i| ((i % 200) as i32 - 100) as i8).collect();
+    let ch: Vec<i8> = (0..c.len())
+        .map(|i| ((i % 200) as i32 - 100) as i8)
+        .collect();
     c.set_field("flag", FieldData::I8(ch));
     c
 }
@@ -108,7 +132,14 @@ async fn utm_coordinates_survive_upload_voxel_download() {
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["result"]["summary"]["outputPoints"], 2000);
     let out_id = job["result"]["clouds"][0].as_str().expect("result cloud");
-    let meta: Value = client().get(srv.url(&format!("/v1/clouds/{out_id}"))).send().await.expect("get").json().await.expect("json");
+    let meta: Value = client()
+        .get(srv.url(&format!("/v1/clouds/{out_id}")))
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(meta["sourceJob"], job["id"]);
     let out = decode_ply(&download(&srv, out_id, None).await);
     assert_eq!(out.position_type, pointd::cloud::ScalarType::F64);
@@ -116,10 +147,21 @@ async fn utm_coordinates_survive_upload_voxel_download() {
     want.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
     let mut got = out.positions.clone();
     got.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-    let worst = want.iter().zip(&got).flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs())).fold(0.0, f64::max);
-    assert!(worst <= 1e-4, "worst coordinate error {worst} m exceeds 0.1 mm");
+    let worst = want
+        .iter()
+        .zip(&got)
+        .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+        .fold(0.0, f64::max);
+    assert!(
+        worst <= 1e-4,
+        "worst coordinate error {worst} m exceeds 0.1 mm"
+    );
     // Extra fields of every type come out of a job too.
-    assert!(out.field("quality").is_some() && out.field("flag").is_some() && out.field("intensity").is_some());
+    assert!(
+        out.field("quality").is_some()
+            && out.field("flag").is_some()
+            && out.field("intensity").is_some()
+    );
     srv.stop().await;
 }
 
@@ -129,7 +171,12 @@ async fn bad_bodies_get_clear_errors() {
     let (s, b) = post_raw(&srv, "/v1/clouds", Vec::new()).await;
     assert_eq!(s, 422);
     assert_error_shape(&b, "malformed_cloud");
-    let (s, b) = post_raw(&srv, "/v1/clouds", b"\x00\x01garbage that is not a cloud".to_vec()).await;
+    let (s, b) = post_raw(
+        &srv,
+        "/v1/clouds",
+        b"\x00\x01garbage that is not a cloud".to_vec(),
+    )
+    .await;
     assert_eq!(s, 415);
     assert_error_shape(&b, "unsupported_format");
     // Truncated binary: the error names a byte offset.
@@ -147,7 +194,14 @@ async fn bad_bodies_get_clear_errors() {
     assert!(b["error"]["details"]["byte"].as_u64().is_some(), "{b}");
     // The same, chunked (length unknown up front): the error names the line where the data ran out.
     let chunks: Vec<Result<Vec<u8>, std::io::Error>> = vec![Ok(cut.into_bytes())];
-    let r = client().post(srv.url("/v1/clouds")).body(reqwest::Body::wrap_stream(futures_util::stream::iter(chunks))).send().await.expect("post");
+    let r = client()
+        .post(srv.url("/v1/clouds"))
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
+            chunks,
+        )))
+        .send()
+        .await
+        .expect("post");
     assert_eq!(r.status(), 422);
     let b: Value = r.json().await.expect("json");
     assert!(b["error"]["details"]["line"].as_u64().is_some(), "{b}");
@@ -157,7 +211,14 @@ async fn bad_bodies_get_clear_errors() {
     assert_eq!(s, 422, "{b}");
     assert_eq!(b["error"]["details"]["line"], 9, "{b}");
     // Nothing was stored by any of these.
-    let list: Value = client().get(srv.url("/v1/clouds")).send().await.expect("list").json().await.expect("json");
+    let list: Value = client()
+        .get(srv.url("/v1/clouds"))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(list["items"], json!([]));
     srv.stop().await;
 }
@@ -185,10 +246,13 @@ async fn uploads_over_the_limit_get_413_raw_chunked_and_multipart() {
     assert_eq!(status, 413, "{body}");
     assert_error_shape(&body, "payload_too_large");
     // Chunked (no Content-Length): refused while streaming.
-    let chunks: Vec<Result<Vec<u8>, std::io::Error>> = big.chunks(64 << 10).map(|c| Ok(c.to_vec())).collect();
+    let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
+        big.chunks(64 << 10).map(|c| Ok(c.to_vec())).collect();
     let r = client()
         .post(srv.url("/v1/clouds"))
-        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(chunks)))
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
+            chunks,
+        )))
         .send()
         .await;
     match r {
@@ -209,11 +273,17 @@ async fn uploads_over_the_limit_get_413_raw_chunked_and_multipart() {
     let mut body = format!("--{boundary}\r\ncontent-disposition: form-data; name=\"file\"; filename=\"big.ply\"\r\ncontent-type: application/octet-stream\r\n\r\n").into_bytes();
     body.extend_from_slice(&big);
     body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
-    let chunks: Vec<Result<Vec<u8>, std::io::Error>> = body.chunks(64 << 10).map(|c| Ok(c.to_vec())).collect();
+    let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
+        body.chunks(64 << 10).map(|c| Ok(c.to_vec())).collect();
     let r = client()
         .post(srv.url("/v1/clouds"))
-        .header("content-type", format!("multipart/form-data; boundary={boundary}"))
-        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(chunks)))
+        .header(
+            "content-type",
+            format!("multipart/form-data; boundary={boundary}"),
+        )
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
+            chunks,
+        )))
         .send()
         .await;
     if let Ok(r) = r {
@@ -223,14 +293,33 @@ async fn uploads_over_the_limit_get_413_raw_chunked_and_multipart() {
     }
     // A multipart upload under the limit works and takes its name from the file name.
     let small = std::fs::read(data("ply/airplane.ply")).expect("fixture");
-    let form = reqwest::multipart::Form::new().part("file", reqwest::multipart::Part::bytes(small).file_name("airplane.ply"));
-    let r = client().post(srv.url("/v1/clouds")).multipart(form).send().await.expect("multipart");
+    let form = reqwest::multipart::Form::new().part(
+        "file",
+        reqwest::multipart::Part::bytes(small).file_name("airplane.ply"),
+    );
+    let r = client()
+        .post(srv.url("/v1/clouds"))
+        .multipart(form)
+        .send()
+        .await
+        .expect("multipart");
     assert_eq!(r.status(), 201);
     let rec: Value = r.json().await.expect("json");
     assert_eq!(rec["name"], "airplane");
     assert_eq!(rec["pointCount"], 1335);
-    let list: Value = client().get(srv.url("/v1/clouds")).send().await.expect("list").json().await.expect("json");
-    assert_eq!(list["items"].as_array().map(Vec::len), Some(1), "rejected uploads must leave nothing");
+    let list: Value = client()
+        .get(srv.url("/v1/clouds"))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
+    assert_eq!(
+        list["items"].as_array().map(Vec::len),
+        Some(1),
+        "rejected uploads must leave nothing"
+    );
     srv.stop().await;
 }
 
@@ -243,11 +332,23 @@ async fn raw_post(srv: &TestServer, body: &[u8], chunked: bool) -> (u16, Value) 
     let head = if chunked {
         "POST /v1/clouds HTTP/1.1\r\nhost: x\r\ntransfer-encoding: chunked\r\n\r\n".to_string()
     } else {
-        format!("POST /v1/clouds HTTP/1.1\r\nhost: x\r\ncontent-length: {}\r\n\r\n", body.len())
+        format!(
+            "POST /v1/clouds HTTP/1.1\r\nhost: x\r\ncontent-length: {}\r\n\r\n",
+            body.len()
+        )
     };
     sock.write_all(head.as_bytes()).await.expect("head");
     for c in body.chunks(64 << 10) {
-        let frame = if chunked { [format!("{:x}\r\n", c.len()).into_bytes(), c.to_vec(), b"\r\n".to_vec()].concat() } else { c.to_vec() };
+        let frame = if chunked {
+            [
+                format!("{:x}\r\n", c.len()).into_bytes(),
+                c.to_vec(),
+                b"\r\n".to_vec(),
+            ]
+            .concat()
+        } else {
+            c.to_vec()
+        };
         if sock.write_all(&frame).await.is_err() {
             break;
         }
@@ -258,10 +359,17 @@ async fn raw_post(srv: &TestServer, body: &[u8], chunked: bool) -> (u16, Value) 
     let mut buf = Vec::new();
     let _ = tokio::time::timeout(Duration::from_secs(10), sock.read_to_end(&mut buf)).await;
     let text = String::from_utf8_lossy(&buf).to_string();
-    let status = text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
     let json = text.find("{\"error\"").and_then(|i| {
         let rest = &text[i..];
-        serde_json::Deserializer::from_str(rest).into_iter::<Value>().next().and_then(Result::ok)
+        serde_json::Deserializer::from_str(rest)
+            .into_iter::<Value>()
+            .next()
+            .and_then(Result::ok)
     });
     (status, json.unwrap_or(Value::Null))
 }
@@ -269,30 +377,69 @@ async fn raw_post(srv: &TestServer, body: &[u8], chunked: bool) -> (u16, Value) 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn bad_jobs_get_400_naming_the_field() {
     let srv = TestServer::start().await;
-    let rec = upload(&srv, std::fs::read(data("ply/airplane.ply")).expect("fixture"), "a").await;
+    let rec = upload(
+        &srv,
+        std::fs::read(data("ply/airplane.ply")).expect("fixture"),
+        "a",
+    )
+    .await;
     let id = rec["id"].as_str().expect("id");
     let cases = [
         (json!({"type": "teleport", "inputs": {"cloud": id}}), "type"),
-        (json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": -1}}), "voxelSize"),
-        (json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": "big"}}), "voxelSize"),
-        (json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": 1, "colour": 2}}), "colour"),
-        (json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "cubes"}}), "method"),
-        (json!({"type": "downsample", "inputs": {}, "params": {"method": "voxel", "voxelSize": 1}}), "inputs.cloud"),
+        (
+            json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": -1}}),
+            "voxelSize",
+        ),
+        (
+            json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": "big"}}),
+            "voxelSize",
+        ),
+        (
+            json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": 1, "colour": 2}}),
+            "colour",
+        ),
+        (
+            json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "cubes"}}),
+            "method",
+        ),
+        (
+            json!({"type": "downsample", "inputs": {}, "params": {"method": "voxel", "voxelSize": 1}}),
+            "inputs.cloud",
+        ),
     ];
     for (job, field) in cases {
-        let r = client().post(srv.url("/v1/jobs")).json(&job).send().await.expect("post");
+        let r = client()
+            .post(srv.url("/v1/jobs"))
+            .json(&job)
+            .send()
+            .await
+            .expect("post");
         assert_eq!(r.status(), 400, "{job}");
         let b: Value = r.json().await.expect("json");
         assert_error_shape(&b, "invalid_params");
         let text = b.to_string();
-        assert!(text.contains(field), "error for {job} does not name {field}: {b}");
+        assert!(
+            text.contains(field),
+            "error for {job} does not name {field}: {b}"
+        );
     }
-    let r = client().post(srv.url("/v1/jobs")).body("{not json").header("content-type", "application/json").send().await.expect("post");
+    let r = client()
+        .post(srv.url("/v1/jobs"))
+        .body("{not json")
+        .header("content-type", "application/json")
+        .send()
+        .await
+        .expect("post");
     assert_eq!(r.status(), 400);
     assert_error_shape(&r.json().await.expect("json"), "invalid_json");
     let r = client().post(srv.url("/v1/jobs")).json(&json!({"type": "downsample", "inputs": {"cloud": "cld_nope"}, "params": {"method": "voxel", "voxelSize": 1}})).send().await.expect("post");
     assert_eq!(r.status(), 404);
-    for path in ["/v1/clouds/cld_nope", "/v1/jobs/job_nope", "/v1/clouds/cld_nope/data", "/v1/nothing"] {
+    for path in [
+        "/v1/clouds/cld_nope",
+        "/v1/jobs/job_nope",
+        "/v1/clouds/cld_nope/data",
+        "/v1/nothing",
+    ] {
         let r = client().get(srv.url(path)).send().await.expect("get");
         assert_eq!(r.status(), 404, "{path}");
         assert_error_shape(&r.json().await.expect("json"), "not_found");
@@ -315,7 +462,12 @@ async fn queue_full_answers_429_and_delete_in_use_409() {
     let mut statuses = Vec::new();
     let mut ids = Vec::new();
     for _ in 0..6 {
-        let r = client().post(srv.url("/v1/jobs")).json(&job).send().await.expect("post");
+        let r = client()
+            .post(srv.url("/v1/jobs"))
+            .json(&job)
+            .send()
+            .await
+            .expect("post");
         statuses.push(r.status().as_u16());
         let b: Value = r.json().await.expect("json");
         if r_is_429(&b) {
@@ -325,17 +477,32 @@ async fn queue_full_answers_429_and_delete_in_use_409() {
         }
     }
     assert!(statuses.contains(&429), "{statuses:?}");
-    let r = client().delete(srv.url(&format!("/v1/clouds/{id}"))).send().await.expect("delete");
+    let r = client()
+        .delete(srv.url(&format!("/v1/clouds/{id}")))
+        .send()
+        .await
+        .expect("delete");
     assert_eq!(r.status(), 409);
     assert_error_shape(&r.json().await.expect("json"), "conflict");
     for j in &ids {
-        client().post(srv.url(&format!("/v1/jobs/{j}/cancel"))).send().await.expect("cancel");
+        client()
+            .post(srv.url(&format!("/v1/jobs/{j}/cancel")))
+            .send()
+            .await
+            .expect("cancel");
     }
     for j in &ids {
         let done = wait_job(&srv, j).await;
-        assert!(matches!(done["status"].as_str(), Some("canceled" | "succeeded")), "{done}");
+        assert!(
+            matches!(done["status"].as_str(), Some("canceled" | "succeeded")),
+            "{done}"
+        );
     }
-    let r = client().delete(srv.url(&format!("/v1/clouds/{id}"))).send().await.expect("delete");
+    let r = client()
+        .delete(srv.url(&format!("/v1/clouds/{id}")))
+        .send()
+        .await
+        .expect("delete");
     assert_eq!(r.status(), 204);
     srv.stop().await;
 }
@@ -347,33 +514,91 @@ fn r_is_429(b: &Value) -> bool {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
     let srv = TestServer::start_with(|c| c.workers = 1).await;
-    let rec = upload(&srv, encode_ply(&synthetic_cloud(3_000_000, [0.0; 3])), "big").await;
+    let rec = upload(
+        &srv,
+        encode_ply(&synthetic_cloud(3_000_000, [0.0; 3])),
+        "big",
+    )
+    .await;
     let id = rec["id"].as_str().expect("id");
     let job = json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": 0.01}});
     let c = client();
-    let first: Value = c.post(srv.url("/v1/jobs")).json(&job).send().await.expect("post").json().await.expect("json");
-    let second: Value = c.post(srv.url("/v1/jobs")).json(&job).send().await.expect("post").json().await.expect("json");
-    let (a, b) = (first["id"].as_str().expect("id"), second["id"].as_str().expect("id"));
+    let first: Value = c
+        .post(srv.url("/v1/jobs"))
+        .json(&job)
+        .send()
+        .await
+        .expect("post")
+        .json()
+        .await
+        .expect("json");
+    let second: Value = c
+        .post(srv.url("/v1/jobs"))
+        .json(&job)
+        .send()
+        .await
+        .expect("post")
+        .json()
+        .await
+        .expect("json");
+    let (a, b) = (
+        first["id"].as_str().expect("id"),
+        second["id"].as_str().expect("id"),
+    );
     // The second waits behind the first (one worker): cancel it while queued.
-    let r: Value = c.post(srv.url(&format!("/v1/jobs/{b}/cancel"))).send().await.expect("cancel").json().await.expect("json");
+    let r: Value = c
+        .post(srv.url(&format!("/v1/jobs/{b}/cancel")))
+        .send()
+        .await
+        .expect("cancel")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(r["status"], "canceled", "{r}");
     // Wait for the first to be running, then cancel it.
     for _ in 0..500 {
-        let j: Value = c.get(srv.url(&format!("/v1/jobs/{a}"))).send().await.expect("get").json().await.expect("json");
+        let j: Value = c
+            .get(srv.url(&format!("/v1/jobs/{a}")))
+            .send()
+            .await
+            .expect("get")
+            .json()
+            .await
+            .expect("json");
         if j["status"] != "queued" {
             break;
         }
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
     let t = Instant::now();
-    let r = c.post(srv.url(&format!("/v1/jobs/{a}/cancel"))).send().await.expect("cancel");
+    let r = c
+        .post(srv.url(&format!("/v1/jobs/{a}/cancel")))
+        .send()
+        .await
+        .expect("cancel");
     assert_eq!(r.status(), 202);
-    let done: Value = c.get(srv.url(&format!("/v1/jobs/{a}?wait=60"))).send().await.expect("get").json().await.expect("json");
+    let done: Value = c
+        .get(srv.url(&format!("/v1/jobs/{a}?wait=60")))
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(done["status"], "canceled", "{done}");
     assert_eq!(done["error"]["code"], "canceled");
-    assert!(t.elapsed() < Duration::from_secs(20), "cancel took {:?}", t.elapsed());
+    assert!(
+        t.elapsed() < Duration::from_secs(20),
+        "cancel took {:?}",
+        t.elapsed()
+    );
     // ?wait returns as soon as a job finishes, not at the end of the wait.
-    let small = upload(&srv, std::fs::read(data("ply/airplane.ply")).expect("fixture"), "a").await;
+    let small = upload(
+        &srv,
+        std::fs::read(data("ply/airplane.ply")).expect("fixture"),
+        "a",
+    )
+    .await;
     let j: Value = c
         .post(srv.url("/v1/jobs"))
         .json(&json!({"type": "downsample", "inputs": {"cloud": small["id"]}, "params": {"method": "voxel", "voxelSize": 20}}))
@@ -384,19 +609,57 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
         .await
         .expect("json");
     let t = Instant::now();
-    let done: Value = c.get(srv.url(&format!("/v1/jobs/{}?wait=30", j["id"].as_str().unwrap_or("")))).send().await.expect("get").json().await.expect("json");
+    let done: Value = c
+        .get(srv.url(&format!(
+            "/v1/jobs/{}?wait=30",
+            j["id"].as_str().unwrap_or("")
+        )))
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(done["status"], "succeeded", "{done}");
-    assert!(t.elapsed() < Duration::from_secs(10), "wait did not return promptly: {:?}", t.elapsed());
+    assert!(
+        t.elapsed() < Duration::from_secs(10),
+        "wait did not return promptly: {:?}",
+        t.elapsed()
+    );
     assert!(done["durationMs"].as_i64().is_some());
     assert_eq!(done["attempts"], 1);
-    assert_eq!(done["params"], json!({"method": "voxel", "voxelSize": 20.0}));
+    assert_eq!(
+        done["params"],
+        json!({"method": "voxel", "voxelSize": 20.0})
+    );
     // Listing by status and cloud.
-    let list: Value = c.get(srv.url("/v1/jobs?status=canceled")).send().await.expect("list").json().await.expect("json");
+    let list: Value = c
+        .get(srv.url("/v1/jobs?status=canceled"))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(list["items"].as_array().map(Vec::len), Some(2), "{list}");
-    let list: Value = c.get(srv.url(&format!("/v1/jobs?cloud={id}&limit=1"))).send().await.expect("list").json().await.expect("json");
+    let list: Value = c
+        .get(srv.url(&format!("/v1/jobs?cloud={id}&limit=1")))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(list["items"].as_array().map(Vec::len), Some(1));
     let next = list["nextCursor"].as_str().expect("cursor");
-    let list2: Value = c.get(srv.url(&format!("/v1/jobs?cloud={id}&limit=1&cursor={next}"))).send().await.expect("list").json().await.expect("json");
+    let list2: Value = c
+        .get(srv.url(&format!("/v1/jobs?cloud={id}&limit=1&cursor={next}")))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(list2["items"].as_array().map(Vec::len), Some(1));
     assert_ne!(list2["items"][0]["id"], list["items"][0]["id"]);
     srv.stop().await;
@@ -428,7 +691,11 @@ async fn fifty_concurrent_uploads_and_jobs_while_health_stays_fast() {
     let mut tasks = Vec::new();
     for i in 0..50 {
         let srv = srv.clone();
-        let (bytes, voxel) = if i % 2 == 0 { (airplane.clone(), 20.0) } else { (street.clone(), 0.2) };
+        let (bytes, voxel) = if i % 2 == 0 {
+            (airplane.clone(), 20.0)
+        } else {
+            (street.clone(), 0.2)
+        };
         tasks.push(tokio::spawn(async move {
             let rec = upload(&srv, bytes, &format!("c{i}")).await;
             let job = run_job(&srv, json!({"type": "downsample", "inputs": {"cloud": rec["id"]}, "params": {"method": "voxel", "voxelSize": voxel}})).await;
@@ -441,17 +708,41 @@ async fn fifty_concurrent_uploads_and_jobs_while_health_stays_fast() {
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let (worst, n) = prober.await.expect("prober");
     assert!(n > 5, "health was probed only {n} times");
-    assert!(worst < Duration::from_millis(50), "slowest health answer took {worst:?}");
-    let list: Value = client().get(srv.url("/v1/jobs?status=succeeded&limit=1000")).send().await.expect("list").json().await.expect("json");
+    assert!(
+        worst < Duration::from_millis(50),
+        "slowest health answer took {worst:?}"
+    );
+    let list: Value = client()
+        .get(srv.url("/v1/jobs?status=succeeded&limit=1000"))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(list["items"].as_array().map(Vec::len), Some(50));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn health_openapi_and_docs_are_served() {
     let srv = TestServer::start().await;
-    let h: Value = client().get(srv.url("/v1/health")).send().await.expect("health").json().await.expect("json");
+    let h: Value = client()
+        .get(srv.url("/v1/health"))
+        .send()
+        .await
+        .expect("health")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(h["status"], "ok");
-    let spec: Value = client().get(srv.url("/v1/openapi.json")).send().await.expect("spec").json().await.expect("json");
+    let spec: Value = client()
+        .get(srv.url("/v1/openapi.json"))
+        .send()
+        .await
+        .expect("spec")
+        .json()
+        .await
+        .expect("json");
     assert!(spec["paths"]["/v1/jobs/{id}"].is_object());
     let docs = client().get(srv.url("/docs/")).send().await.expect("docs");
     assert_eq!(docs.status(), 200);

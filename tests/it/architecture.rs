@@ -21,7 +21,18 @@ fn src(rel: &str) -> PathBuf {
 
 #[test]
 fn algo_imports_only_math() {
-    let banned = ["tokio", "sqlx", "axum", "crate::store", "crate::http", "crate::io", "crate::worker", "crate::jobs", "std::fs", "std::net"];
+    let banned = [
+        "tokio",
+        "sqlx",
+        "axum",
+        "crate::store",
+        "crate::http",
+        "crate::io",
+        "crate::worker",
+        "crate::jobs",
+        "std::fs",
+        "std::net",
+    ];
     let files = rust_files(&src("algo"));
     assert!(files.len() >= 2);
     for f in files {
@@ -29,7 +40,9 @@ fn algo_imports_only_math() {
         for line in text.lines() {
             let code = line.split("//").next().unwrap_or("");
             for b in banned {
-                let used = code.contains(&format!("{b}::")) || code.contains(&format!("use {b}")) || code.contains(&format!("{b} ")) && code.contains("use ");
+                let used = code.contains(&format!("{b}::"))
+                    || code.contains(&format!("use {b}"))
+                    || code.contains(&format!("{b} ")) && code.contains("use ");
                 assert!(!used, "{} uses `{b}`: {line}", f.display());
             }
         }
@@ -44,7 +57,11 @@ fn sql_lives_only_in_store() {
         }
         let text = std::fs::read_to_string(&f).expect("read");
         for needle in ["sqlx::query", "query_as(", "query_scalar("] {
-            assert!(!text.contains(needle), "{} runs SQL ({needle}); move it to store/", f.display());
+            assert!(
+                !text.contains(needle),
+                "{} runs SQL ({needle}); move it to store/",
+                f.display()
+            );
         }
     }
 }
@@ -53,6 +70,10 @@ fn sql_lives_only_in_store() {
 fn every_module_starts_with_a_doc_line() {
     for f in rust_files(&src("")) {
         let text = std::fs::read_to_string(&f).expect("read");
-        assert!(text.trim_start().starts_with("//!"), "{} lacks a leading //! line", f.display());
+        assert!(
+            text.trim_start().starts_with("//!"),
+            "{} lacks a leading //! line",
+            f.display()
+        );
     }
 }

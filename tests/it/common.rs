@@ -80,7 +80,12 @@ pub async fn upload(srv: &TestServer, bytes: Vec<u8>, name: &str) -> serde_json:
 /// Posts a job and waits for it to finish; returns the final job JSON.
 pub async fn run_job(srv: &TestServer, job: serde_json::Value) -> serde_json::Value {
     let c = client();
-    let r = c.post(srv.url("/v1/jobs")).json(&job).send().await.expect("post job");
+    let r = c
+        .post(srv.url("/v1/jobs"))
+        .json(&job)
+        .send()
+        .await
+        .expect("post job");
     let status = r.status();
     let body: serde_json::Value = r.json().await.expect("json");
     assert_eq!(status, 202, "job rejected: {body}");
@@ -133,8 +138,16 @@ pub fn synthetic_cloud(n: usize, offset: [f64; 3]) -> pointd::cloud::PointCloud 
     };
     for i in 0..n {
         let (gx, gy) = ((i % side) as f64 * 0.05, (i / side) as f64 * 0.05);
-        let z = if gx > 5.0 && gx < 7.0 && gy > 5.0 && gy < 7.0 { 1.5 } else { 0.0 };
-        positions.push([offset[0] + gx + rnd() * 0.01, offset[1] + gy + rnd() * 0.01, offset[2] + z + rnd() * 0.01]);
+        let z = if gx > 5.0 && gx < 7.0 && gy > 5.0 && gy < 7.0 {
+            1.5
+        } else {
+            0.0
+        };
+        positions.push([
+            offset[0] + gx + rnd() * 0.01,
+            offset[1] + gy + rnd() * 0.01,
+            offset[2] + z + rnd() * 0.01,
+        ]);
         intensity.push((rnd() * 255.0) as f32);
     }
     let mut c = PointCloud::from_positions(positions);
@@ -150,7 +163,12 @@ pub fn encode_ply(cloud: &pointd::cloud::PointCloud) -> Vec<u8> {
 }
 
 pub fn decode_ply(bytes: &[u8]) -> pointd::cloud::PointCloud {
-    pointd::io::decode(pointd::io::Format::Ply, bytes, pointd::io::DecodeLimits::default()).expect("decode")
+    pointd::io::decode(
+        pointd::io::Format::Ply,
+        bytes,
+        pointd::io::DecodeLimits::default(),
+    )
+    .expect("decode")
 }
 
 /// The eight reference clouds: (name in `tests/data/reference`, path under `tests/data`).

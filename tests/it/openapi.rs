@@ -10,20 +10,29 @@ fn committed_spec_matches_the_code() {
             std::fs::write(&path, generated + "\n").expect("write spec");
             return;
         }
-        panic!("openapi/openapi.json is stale: run `cargo run -- openapi > openapi/openapi.json` (or POINTD_BLESS=1 cargo test openapi)");
+        panic!(
+            "openapi/openapi.json is stale: run `cargo run -- openapi > openapi/openapi.json` (or POINTD_BLESS=1 cargo test openapi)"
+        );
     }
 }
 
 #[test]
 fn every_route_documents_its_errors() {
-    let spec: serde_json::Value = serde_json::from_str(&pointd::http::openapi_json()).expect("json");
+    let spec: serde_json::Value =
+        serde_json::from_str(&pointd::http::openapi_json()).expect("json");
     let paths = spec["paths"].as_object().expect("paths");
     assert!(paths.len() >= 8, "{}", paths.len());
     for (path, ops) in paths {
         for (method, op) in ops.as_object().expect("ops") {
             let responses = op["responses"].as_object().expect("responses");
-            if path != "/v1/health" && !(path == "/v1/clouds" && method == "get") && !(path == "/v1/jobs" && method == "get") {
-                assert!(responses.keys().any(|k| k.starts_with('4')), "{method} {path} documents no 4xx");
+            if path != "/v1/health"
+                && !(path == "/v1/clouds" && method == "get")
+                && !(path == "/v1/jobs" && method == "get")
+            {
+                assert!(
+                    responses.keys().any(|k| k.starts_with('4')),
+                    "{method} {path} documents no 4xx"
+                );
             }
         }
     }

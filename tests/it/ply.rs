@@ -882,6 +882,7 @@ fn bench_harness_runs_the_ply_cases() {
         only: vec!["ply-read".into()],
         repeat: 1,
         seed: 7,
+        out_dir: None,
     };
     let mut out = Vec::new();
     let rows = run_to(&args, &mut out).unwrap();

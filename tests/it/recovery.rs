@@ -9,12 +9,24 @@ use serde_json::{Value, json};
 use crate::common::*;
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .expect("bind")
+        .local_addr()
+        .expect("addr")
+        .port()
 }
 
 fn spawn_server(dir: &std::path::Path, port: u16) -> Child {
     Command::new(env!("CARGO_BIN_EXE_pointd"))
-        .args(["serve", "--bind", &format!("127.0.0.1:{port}"), "--workers", "1", "--threads", "2"])
+        .args([
+            "serve",
+            "--bind",
+            &format!("127.0.0.1:{port}"),
+            "--workers",
+            "1",
+            "--threads",
+            "2",
+        ])
         .arg("--data-dir")
         .arg(dir)
         .env("POINTD_LOG", "warn")
@@ -27,10 +39,10 @@ fn spawn_server(dir: &std::path::Path, port: u16) -> Child {
 async fn wait_healthy(base: &str) {
     let t = Instant::now();
     while t.elapsed() < Duration::from_secs(30) {
-        if let Ok(r) = client().get(format!("{base}/v1/health")).send().await {
-            if r.status() == 200 {
-                return;
-            }
+        if let Ok(r) = client().get(format!("{base}/v1/health")).send().await
+            && r.status() == 200
+        {
+            return;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -46,7 +58,15 @@ async fn a_job_killed_mid_run_completes_after_restart() {
     wait_healthy(&base).await;
     let c = client();
     let bytes = encode_ply(&synthetic_cloud(4_000_000, [0.0; 3]));
-    let rec: Value = c.post(format!("{base}/v1/clouds?name=big")).body(bytes).send().await.expect("upload").json().await.expect("json");
+    let rec: Value = c
+        .post(format!("{base}/v1/clouds?name=big"))
+        .body(bytes)
+        .send()
+        .await
+        .expect("upload")
+        .json()
+        .await
+        .expect("json");
     let job: Value = c
         .post(format!("{base}/v1/jobs"))
         .json(&json!({"type": "downsample", "inputs": {"cloud": rec["id"]}, "params": {"method": "voxel", "voxelSize": 0.01}}))
@@ -58,11 +78,20 @@ async fn a_job_killed_mid_run_completes_after_restart() {
         .expect("json");
     let id = job["id"].as_str().expect("id").to_string();
     loop {
-        let j: Value = c.get(format!("{base}/v1/jobs/{id}")).send().await.expect("get").json().await.expect("json");
+        let j: Value = c
+            .get(format!("{base}/v1/jobs/{id}"))
+            .send()
+            .await
+            .expect("get")
+            .json()
+            .await
+            .expect("json");
         match j["status"].as_str() {
             Some("queued") => tokio::time::sleep(Duration::from_millis(2)).await,
             Some("running") => break,
-            other => panic!("job finished before it could be killed ({other:?}); make the input bigger"),
+            other => {
+                panic!("job finished before it could be killed ({other:?}); make the input bigger")
+            }
         }
     }
     child.kill().expect("SIGKILL");
@@ -73,7 +102,14 @@ async fn a_job_killed_mid_run_completes_after_restart() {
     let done: Value = {
         let mut j = Value::Null;
         for _ in 0..10 {
-            j = c.get(format!("{base}/v1/jobs/{id}?wait=30")).send().await.expect("get").json().await.expect("json");
+            j = c
+                .get(format!("{base}/v1/jobs/{id}?wait=30"))
+                .send()
+                .await
+                .expect("get")
+                .json()
+                .await
+                .expect("json");
             if j["status"] == "succeeded" || j["status"] == "failed" {
                 break;
             }
@@ -83,16 +119,46 @@ async fn a_job_killed_mid_run_completes_after_restart() {
     assert_eq!(done["status"], "succeeded", "{done}");
     assert_eq!(done["attempts"], 2, "{done}");
     let out = done["result"]["clouds"][0].as_str().expect("result");
-    let meta: Value = c.get(format!("{base}/v1/clouds/{out}")).send().await.expect("meta").json().await.expect("json");
-    let body = c.get(format!("{base}/v1/clouds/{out}/data")).send().await.expect("data").bytes().await.expect("bytes");
+    let meta: Value = c
+        .get(format!("{base}/v1/clouds/{out}"))
+        .send()
+        .await
+        .expect("meta")
+        .json()
+        .await
+        .expect("json");
+    let body = c
+        .get(format!("{base}/v1/clouds/{out}/data"))
+        .send()
+        .await
+        .expect("data")
+        .bytes()
+        .await
+        .expect("bytes");
     let sha = {
         use sha2::Digest;
         hex::encode(sha2::Sha256::digest(&body))
     };
-    assert_eq!(meta["sha256"].as_str(), Some(sha.as_str()), "blob does not verify");
-    assert_eq!(decode_ply(&body).len() as u64, done["result"]["summary"]["outputPoints"].as_u64().expect("count"));
+    assert_eq!(
+        meta["sha256"].as_str(),
+        Some(sha.as_str()),
+        "blob does not verify"
+    );
+    assert_eq!(
+        decode_ply(&body).len() as u64,
+        done["result"]["summary"]["outputPoints"]
+            .as_u64()
+            .expect("count")
+    );
     // Exactly one result cloud: the killed attempt left nothing behind.
-    let list: Value = c.get(format!("{base}/v1/clouds?uploaded=false")).send().await.expect("list").json().await.expect("json");
+    let list: Value = c
+        .get(format!("{base}/v1/clouds?uploaded=false"))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
     assert_eq!(list["items"].as_array().map(Vec::len), Some(1), "{list}");
     let _ = child.kill();
     let _ = child.wait();

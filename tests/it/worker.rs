@@ -7,7 +7,10 @@ use pointd::worker::{MAX_ATTEMPTS, run_guarded};
 
 #[test]
 fn a_panicking_job_fails_alone_and_the_pool_lives_on() {
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("pool");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .expect("pool");
     let r: Result<u32, JobError> = run_guarded(&pool, || panic!("boom in an algorithm"));
     match r {
         Err(JobError::Failed { code, message }) => {
@@ -19,9 +22,18 @@ fn a_panicking_job_fails_alone_and_the_pool_lives_on() {
     // A panic deep inside a parallel loop is caught the same way.
     let r: Result<u32, JobError> = run_guarded(&pool, || {
         use rayon::prelude::*;
-        Ok((0..1000u32).into_par_iter().map(|i| if i == 777 { panic!("inner") } else { i }).sum())
+        Ok((0..1000u32)
+            .into_par_iter()
+            .map(|i| if i == 777 { panic!("inner") } else { i })
+            .sum())
     });
-    assert!(matches!(r, Err(JobError::Failed { code: "internal", .. })));
+    assert!(matches!(
+        r,
+        Err(JobError::Failed {
+            code: "internal",
+            ..
+        })
+    ));
     let ok = run_guarded(&pool, || Ok(21 * 2));
     assert_eq!(ok, Ok(42));
 }
@@ -45,13 +57,24 @@ async fn interrupted_jobs_requeue_then_fail_after_three_attempts() {
     .await
     .expect("enqueue");
     for attempt in 1..=MAX_ATTEMPTS {
-        let claimed = jobstore::claim_next(&store.db).await.expect("claim").expect("a job");
+        let claimed = jobstore::claim_next(&store.db)
+            .await
+            .expect("claim")
+            .expect("a job");
         assert_eq!(claimed.id, id);
         assert_eq!(claimed.attempts, attempt);
         assert_eq!(claimed.status, JobStatus::Running);
-        assert!(jobstore::claim_next(&store.db).await.expect("claim").is_none(), "claimed twice");
+        assert!(
+            jobstore::claim_next(&store.db)
+                .await
+                .expect("claim")
+                .is_none(),
+            "claimed twice"
+        );
         // Simulated crash: the process dies with the job running; the next start recovers it.
-        jobstore::recover_interrupted(&store.db, MAX_ATTEMPTS).await.expect("recover");
+        jobstore::recover_interrupted(&store.db, MAX_ATTEMPTS)
+            .await
+            .expect("recover");
         let j = jobstore::get(&store.db, &id).await.expect("get");
         if attempt < MAX_ATTEMPTS {
             assert_eq!(j.status, JobStatus::Queued, "attempt {attempt}");
@@ -70,7 +93,15 @@ async fn blobs_are_invisible_until_committed_and_partial_ones_are_swept() {
     let id = w.id().to_string();
     let payload: Vec<u8> = (0..(9u32 << 20)).map(|i| (i % 251) as u8).collect();
     w.write(&payload[..5 << 20]).await.expect("write");
-    assert!(store.blobs.read_chunk(&id, 0).await.expect("read").is_none(), "partial blob visible");
+    assert!(
+        store
+            .blobs
+            .read_chunk(&id, 0)
+            .await
+            .expect("read")
+            .is_none(),
+        "partial blob visible"
+    );
     w.write(&payload[5 << 20..]).await.expect("write");
     let info = w.finish().await.expect("finish");
     assert_eq!(info.size_bytes, payload.len() as u64);
