@@ -71,7 +71,12 @@ async fn not_found() -> ApiError {
         crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
-        crate::jobs::downsample::Params, crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
+        crate::jobs::downsample::Params, crate::jobs::downsample::Method,
+        crate::jobs::filter::Params, crate::jobs::filter::Method, crate::jobs::filter::Mode,
+        crate::jobs::segment::Params, crate::jobs::segment::Method,
+        crate::jobs::features::Params, crate::jobs::features::Feature, crate::jobs::features::Orient,
+        crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
+        crate::jobs::pipeline::PipelineRequest, crate::jobs::pipeline::StepRequest,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),

@@ -12,6 +12,7 @@ use crate::cloud::{Field, FieldData, PointCloud, ScalarType, names};
 
 /// How to downsample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[schema(as = DownsampleMethod)]
 #[serde(rename_all = "camelCase")]
 pub enum Method {
     /// One point per occupied voxel: the mean of its points (Open3D `voxel_down_sample`). Needs `voxelSize`.
@@ -29,6 +30,7 @@ pub enum Method {
 
 /// Parameters of `downsample`. Only the fields of the chosen `method` may be given.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[schema(as = DownsampleParams)]
 #[serde(rename_all = "camelCase", default, deny_unknown_fields)]
 pub struct Params {
     pub method: Method,

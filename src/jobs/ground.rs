@@ -20,6 +20,7 @@ pub enum GroundMethod {
 
 /// Parameters of `ground`. The defaults are one principled set for all clouds (see README: ISPRS score).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(as = GroundParams)]
 #[serde(rename_all = "camelCase", default, deny_unknown_fields)]
 pub struct Params {
     pub method: GroundMethod,

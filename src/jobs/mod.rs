@@ -2,7 +2,11 @@
 //! Each kind is one file here plus its algorithm in `algo/`. No SQL, no HTTP.
 
 pub mod downsample;
+pub mod features;
+pub mod filter;
 pub mod ground;
+pub mod pipeline;
+pub mod segment;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -62,7 +66,14 @@ impl JobError {
 }
 
 /// Every job type, as written in `type`.
-pub const KINDS: &[&str] = &["downsample", "ground"];
+pub const KINDS: &[&str] = &[
+    "downsample",
+    "features",
+    "filter",
+    "ground",
+    "pipeline",
+    "segment",
+];
 
 /// Which inputs a kind needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -73,11 +84,21 @@ pub struct InputSpec {
     pub min_epochs: usize,
 }
 
+const ONE_CLOUD: InputSpec = InputSpec {
+    cloud: true,
+    reference: false,
+    min_epochs: 0,
+};
+
 /// A job's parameters, parsed and validated. One variant per kind.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
     Downsample(downsample::Params),
+    Features(features::Params),
+    Filter(filter::Params),
     Ground(ground::Params),
+    Pipeline(pipeline::Pipeline),
+    Segment(segment::Params),
 }
 
 /// Inputs loaded in memory, by role.
@@ -145,28 +166,47 @@ fn to_json<T: Serialize>(v: &T) -> Value {
 }
 
 impl JobSpec {
-    /// Parses and validates `params` for `kind`.
+    /// Parses and validates `params` for `kind`, filling defaults.
     pub fn parse(kind: &str, params: &Value) -> Result<JobSpec, JobError> {
-        let spec = match kind {
-            "downsample" => JobSpec::Downsample(parse_params(params)?),
-            "ground" => JobSpec::Ground(parse_params(params)?),
+        Ok(match kind {
+            "downsample" => {
+                let p: downsample::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::Downsample(p)
+            }
+            "features" => {
+                let p: features::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::Features(p)
+            }
+            "filter" => {
+                let mut p: filter::Params = parse_params(params)?;
+                p.normalise()?;
+                JobSpec::Filter(p)
+            }
+            "ground" => {
+                let p: ground::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::Ground(p)
+            }
+            "pipeline" => JobSpec::Pipeline(pipeline::Pipeline::parse(params)?),
+            "segment" => {
+                let mut p: segment::Params = parse_params(params)?;
+                p.normalise()?;
+                JobSpec::Segment(p)
+            }
             other => return Err(JobError::UnknownType(other.to_string())),
-        };
-        spec.validate()?;
-        Ok(spec)
+        })
     }
 
     pub fn kind(&self) -> &'static str {
         match self {
             JobSpec::Downsample(_) => "downsample",
+            JobSpec::Features(_) => "features",
+            JobSpec::Filter(_) => "filter",
             JobSpec::Ground(_) => "ground",
-        }
-    }
-
-    fn validate(&self) -> Result<(), JobError> {
-        match self {
-            JobSpec::Downsample(p) => p.validate(),
-            JobSpec::Ground(p) => p.validate(),
+            JobSpec::Pipeline(_) => "pipeline",
+            JobSpec::Segment(_) => "segment",
         }
     }
 
@@ -174,18 +214,16 @@ impl JobSpec {
     pub fn params_json(&self) -> Value {
         match self {
             JobSpec::Downsample(p) => to_json(p),
+            JobSpec::Features(p) => to_json(p),
+            JobSpec::Filter(p) => to_json(p),
             JobSpec::Ground(p) => to_json(p),
+            JobSpec::Pipeline(p) => p.to_json(),
+            JobSpec::Segment(p) => to_json(p),
         }
     }
 
     pub fn inputs(&self) -> InputSpec {
-        match self {
-            JobSpec::Downsample(_) | JobSpec::Ground(_) => InputSpec {
-                cloud: true,
-                reference: false,
-                min_epochs: 0,
-            },
-        }
+        ONE_CLOUD
     }
 
     /// Runs the job on loaded inputs. Called on the rayon pool; never panics on user input.
@@ -196,7 +234,47 @@ impl JobSpec {
     ) -> Result<JobOutput, JobError> {
         match self {
             JobSpec::Downsample(p) => downsample::run(p, inputs, progress),
+            JobSpec::Features(p) => features::run(p, inputs, progress),
+            JobSpec::Filter(p) => filter::run(p, inputs, progress),
             JobSpec::Ground(p) => ground::run(p, inputs, progress),
+            JobSpec::Pipeline(p) => pipeline::run(p, inputs, progress),
+            JobSpec::Segment(p) => segment::run(p, inputs, progress),
         }
+    }
+}
+
+/// Rejects params that the chosen method does not take: `given` lists (name, present) pairs.
+pub(crate) fn only_fields(
+    method: &str,
+    allowed: &[&str],
+    given: &[(&str, bool)],
+) -> Result<(), JobError> {
+    for (name, present) in given {
+        if *present && !allowed.contains(name) {
+            return Err(JobError::invalid(
+                name,
+                format!(
+                    "params.{name} is not a parameter of method {method}; it takes {allowed:?}"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The value of a required parameter, or an error naming it.
+pub(crate) fn required<T: Copy>(name: &str, v: Option<T>) -> Result<T, JobError> {
+    v.ok_or_else(|| JobError::invalid(name, format!("params.{name} is required")))
+}
+
+/// Checks a finite, strictly positive number.
+pub(crate) fn positive(name: &str, v: f64) -> Result<(), JobError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(JobError::invalid(
+            name,
+            format!("params.{name} must be a finite number > 0, got {v}"),
+        ))
     }
 }

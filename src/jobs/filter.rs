@@ -1,0 +1,263 @@
+//! `filter` job: statistical and radius outlier removal (Open3D-exact), pass-through, crop box, non-finite.
+//! `mode: remove` keeps the inliers; `mode: label` keeps every point and adds a u8 `outlier` field.
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use utoipa::ToSchema;
+
+use super::{JobError, JobOutput, LoadedInputs, OutputCloud, only_fields, positive, required};
+use crate::algo::Progress;
+use crate::algo::filter as f;
+use crate::cloud::FieldData;
+
+/// Which points count as outliers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[schema(as = FilterMethod)]
+#[serde(rename_all = "camelCase")]
+pub enum Method {
+    /// Open3D `remove_statistical_outlier(nbNeighbors, stdRatio)`.
+    #[default]
+    StatisticalOutlier,
+    /// Open3D `remove_radius_outlier(nbPoints, radius)`: keep iff more than nbPoints points (itself
+    /// included) lie at d < radius.
+    RadiusOutlier,
+    /// Keep points whose `axis` (x, y, z or a field name) is within [min, max].
+    PassThrough,
+    /// Keep points inside [minBound, maxBound] (or outside, with invert).
+    CropBox,
+    /// Drop points with a NaN or infinite coordinate.
+    NonFinite,
+}
+
+/// What to do with outliers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[schema(as = FilterMode)]
+#[serde(rename_all = "camelCase")]
+pub enum Mode {
+    /// Output only the kept points, in input order.
+    #[default]
+    Remove,
+    /// Output every point, in input order, with a u8 field `outlier` (1 = would be removed).
+    Label,
+}
+
+/// Parameters of `filter`. Only the fields of the chosen `method` may be given.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[schema(as = FilterParams)]
+#[serde(rename_all = "camelCase", default, deny_unknown_fields)]
+pub struct Params {
+    pub method: Method,
+    pub mode: Mode,
+    /// statisticalOutlier: k of the kNN, the point included (default 20).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub nb_neighbors: Option<usize>,
+    /// statisticalOutlier: threshold in standard deviations (default 2.0).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub std_ratio: Option<f64>,
+    /// statisticalOutlier: also drop exact duplicates (zero mean distance), as Open3D does (default false).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub drop_zero_distance: Option<bool>,
+    /// radiusOutlier: required neighbour count (required).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub nb_points: Option<usize>,
+    /// radiusOutlier: search radius (required).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub radius: Option<f64>,
+    /// passThrough: `x`, `y`, `z` or the name of a scalar field (required).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
+    /// passThrough: lower bound, inclusive (default -infinity).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min: Option<f64>,
+    /// passThrough: upper bound, inclusive (default +infinity).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max: Option<f64>,
+    /// cropBox: lower corner (required).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min_bound: Option<[f64; 3]>,
+    /// cropBox: upper corner (required).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_bound: Option<[f64; 3]>,
+    /// cropBox: keep the points outside the box instead (default false).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub invert: Option<bool>,
+}
+
+impl Params {
+    /// Validates and fills the method's defaults, so stored params show what ran.
+    pub fn normalise(&mut self) -> Result<(), JobError> {
+        let given = [
+            ("nbNeighbors", self.nb_neighbors.is_some()),
+            ("stdRatio", self.std_ratio.is_some()),
+            ("dropZeroDistance", self.drop_zero_distance.is_some()),
+            ("nbPoints", self.nb_points.is_some()),
+            ("radius", self.radius.is_some()),
+            ("axis", self.axis.is_some()),
+            ("min", self.min.is_some()),
+            ("max", self.max.is_some()),
+            ("minBound", self.min_bound.is_some()),
+            ("maxBound", self.max_bound.is_some()),
+            ("invert", self.invert.is_some()),
+        ];
+        match self.method {
+            Method::StatisticalOutlier => {
+                only_fields(
+                    "statisticalOutlier",
+                    &["nbNeighbors", "stdRatio", "dropZeroDistance"],
+                    &given,
+                )?;
+                let k = *self.nb_neighbors.get_or_insert(20);
+                if k == 0 {
+                    return Err(JobError::invalid(
+                        "nbNeighbors",
+                        "params.nbNeighbors must be >= 1, got 0",
+                    ));
+                }
+                let r = *self.std_ratio.get_or_insert(2.0);
+                if !r.is_finite() {
+                    return Err(JobError::invalid(
+                        "stdRatio",
+                        format!("params.stdRatio must be finite, got {r}"),
+                    ));
+                }
+                self.drop_zero_distance.get_or_insert(false);
+            }
+            Method::RadiusOutlier => {
+                only_fields("radiusOutlier", &["nbPoints", "radius"], &given)?;
+                required("nbPoints", self.nb_points)?;
+                positive("radius", required("radius", self.radius)?)?;
+            }
+            Method::PassThrough => {
+                only_fields("passThrough", &["axis", "min", "max"], &given)?;
+                if self.axis.is_none() {
+                    return Err(JobError::invalid(
+                        "axis",
+                        "params.axis is required (x, y, z or a field name)",
+                    ));
+                }
+                let (lo, hi) = (
+                    self.min.unwrap_or(f64::NEG_INFINITY),
+                    self.max.unwrap_or(f64::INFINITY),
+                );
+                if lo.is_nan() || hi.is_nan() || lo > hi {
+                    return Err(JobError::invalid(
+                        "min",
+                        format!("params.min must be <= params.max, got {lo} > {hi}"),
+                    ));
+                }
+            }
+            Method::CropBox => {
+                only_fields("cropBox", &["minBound", "maxBound", "invert"], &given)?;
+                let lo = required("minBound", self.min_bound)?;
+                let hi = required("maxBound", self.max_bound)?;
+                if (0..3).any(|a| lo[a].is_nan() || hi[a].is_nan() || lo[a] > hi[a]) {
+                    return Err(JobError::invalid(
+                        "minBound",
+                        "params.minBound must be <= params.maxBound on every axis",
+                    ));
+                }
+                self.invert.get_or_insert(false);
+            }
+            Method::NonFinite => only_fields("nonFinite", &[], &given)?,
+        }
+        Ok(())
+    }
+}
+
+pub fn run(
+    p: &Params,
+    mut inputs: LoadedInputs,
+    progress: &dyn Progress,
+) -> Result<JobOutput, JobError> {
+    let cloud = inputs.take_cloud()?;
+    progress.report(0.0, "filtering");
+    let outlier = match p.method {
+        Method::StatisticalOutlier => f::statistical_outlier(
+            &cloud.positions,
+            f::StatisticalParams {
+                nb_neighbors: p.nb_neighbors.unwrap_or(20),
+                std_ratio: p.std_ratio.unwrap_or(2.0),
+                drop_zero_distance: p.drop_zero_distance.unwrap_or(false),
+            },
+            progress,
+        )?,
+        Method::RadiusOutlier => f::radius_outlier(
+            &cloud.positions,
+            f::RadiusParams {
+                nb_points: p.nb_points.unwrap_or(0),
+                radius: p.radius.unwrap_or(1.0),
+            },
+            progress,
+        )?,
+        Method::PassThrough => {
+            let axis = p.axis.as_deref().unwrap_or("z");
+            let values: Vec<f64> = match axis {
+                "x" | "y" | "z" => {
+                    let k = usize::from(axis == "y") + 2 * usize::from(axis == "z");
+                    cloud.positions.iter().map(|q| q[k]).collect()
+                }
+                name => match cloud.field(name) {
+                    Some(field) => field.data.to_f64_vec(),
+                    None => {
+                        let known: Vec<&str> =
+                            cloud.fields.iter().map(|f| f.name.as_str()).collect();
+                        return Err(JobError::InvalidInput(format!(
+                            "params.axis: the cloud has no field `{name}`; it has x, y, z and {known:?}"
+                        )));
+                    }
+                },
+            };
+            let mut out = f::pass_through(
+                &values,
+                p.min.unwrap_or(f64::NEG_INFINITY),
+                p.max.unwrap_or(f64::INFINITY),
+            )?;
+            // A point with a non-finite coordinate is never kept by a geometric filter.
+            for (i, o) in out.iter_mut().enumerate() {
+                *o |= !cloud.is_finite(i);
+            }
+            out
+        }
+        Method::CropBox => f::crop_box(
+            &cloud.positions,
+            f::CropBoxParams {
+                min_bound: p.min_bound.unwrap_or([f64::NEG_INFINITY; 3]),
+                max_bound: p.max_bound.unwrap_or([f64::INFINITY; 3]),
+                invert: p.invert.unwrap_or(false),
+            },
+        )?,
+        Method::NonFinite => f::non_finite(&cloud.positions),
+    };
+    progress.check()?;
+    let outliers = outlier.iter().filter(|&&o| o).count();
+    let summary = json!({
+        "inputPoints": cloud.len(),
+        "outliers": outliers,
+        "outputPoints": match p.mode { Mode::Remove => cloud.len() - outliers, Mode::Label => cloud.len() },
+        "method": p.method,
+        "mode": p.mode,
+    });
+    let out = match p.mode {
+        Mode::Remove => {
+            let keep: Vec<usize> = (0..cloud.len()).filter(|&i| !outlier[i]).collect();
+            cloud.select(&keep)
+        }
+        Mode::Label => {
+            let mut c = cloud;
+            c.set_field(
+                "outlier",
+                FieldData::U8(outlier.iter().map(|&o| u8::from(o)).collect()),
+            );
+            c
+        }
+    };
+    progress.report(1.0, "done");
+    Ok(JobOutput {
+        summary,
+        clouds: vec![OutputCloud {
+            suffix: "filtered".into(),
+            cloud: out,
+        }],
+        artifacts: vec![],
+    })
+}
