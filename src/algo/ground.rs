@@ -16,6 +16,11 @@
 //!    elevationScaler · |∇DTM(x, y)|`, both bilinearly interpolated between cell centres. The
 //!    slope term forgives the larger error of a minimum-based DTM on steep terrain (the cell
 //!    minimum sits on the downhill side of its cell). Non-finite points are never ground.
+//! 6. **Refinement** (`refine`). Every point is re-tested against a least-squares plane through
+//!    its 12 nearest accepted neighbours: accepted points more than 0.4 m + 1.0 · slope above it
+//!    are dropped (low vegetation that the slope term of step 5 let through), rejected points
+//!    within 0.4 m of it are taken back (ground at the rim of cut terrain). The plane is a
+//!    surface at the point spacing with no cell-minimum bias, so it can be stricter than step 5.
 //!
 //! Differences from PDAL's `filters.smrf` (own code, same idea): disks rather than iterated
 //! diamonds; the drop of step 3 is measured against the input surface rather than the previous
@@ -34,18 +39,26 @@
 //!   published SMRF defaults (PDAL's). The threshold is a few times the vertical noise of
 //!   airborne LiDAR plus the grid error; the scaler adds the height error of a DTM read about one
 //!   cell from the point's true minimum on a sloped surface.
+//! - Refinement (constants, not parameters: they describe LiDAR noise and the fit, not the
+//!   scene): 12 neighbours, 0.4 m, 1.0 m per unit slope; see [`REFINE_THRESHOLD`] and its
+//!   neighbours for the reasons.
 //!
 //! # Score (ISPRS filter test, samples 11, 12, 21, 31, 51, these defaults)
-//! Mean total error 3.58% (samp11 9.3, samp12 2.9, samp21 1.3, samp31 1.6, samp51 2.9); see
-//! `tests/it/algo_ground.rs`. The defaults sit on a flat optimum: changing any one of slope
-//! (0.1/0.2), threshold (0.4/0.6), scaler (1.0/1.5), window (12/25 m) or a fixed 1 m cell moves
-//! the mean by at most +0.42 and at best −0.01 points, so they are not fitted to these five.
-//! The remaining error is mostly samp11 (steep, built-up hillside: ground ridges and terraces
-//! narrower than the disk are cut) and vegetation on slopes (samp51, type II).
+//! Mean total error 3.14% (samp11 8.6, samp12 2.7, samp21 1.2, samp31 1.5, samp51 1.6); see
+//! `tests/it/algo_ground.rs`. Without step 6 it is 3.58% (samp51 2.9: low vegetation on
+//! slopes). The defaults sit on a flat optimum: moving any one of slope, threshold, scaler,
+//! window or the three refinement constants by ±25% moves the mean by −0.01 to +0.25 points
+//! (slope −25% is the worst), so they are not fitted to these five.
+//! What remains is mostly samp11 (a steep, built-up hillside): ground ridges and terrace rims
+//! narrower than the opening disk are cut by the openings (type I), and low objects within
+//! 0.4 m of the ground cannot be told from it by height alone (type II, all samples).
 //!
 //! Coordinates are shifted to the bounding-box minimum before any arithmetic, so UTM-scale
 //! input (x≈5e5, y≈5.4e6) classifies the same as the same cloud moved to the origin.
 
+use std::num::NonZeroUsize;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use serde::Deserialize;
 
@@ -300,12 +313,136 @@ pub fn smrf(
             (p[2] - h).abs() <= thr + scaler * s
         })
         .collect();
+    progress.report(0.97, "refine");
+    let flags = refine(&local, &flags, progress)?;
     for (&i, &g) in finite.iter().zip(&flags) {
         out.ground[i] = g;
     }
     out.ground_points = flags.iter().filter(|&&g| g).count();
     progress.report(1.0, "done");
     Ok(out)
+}
+
+/// Neighbours of the local ground plane in [`refine`]. A count rather than a radius so that it
+/// adapts to the point density: 12 neighbours span about two point spacings around the point,
+/// local enough to follow breaklines, enough to average the vertical noise of a plane fit.
+const REFINE_NEIGHBORS: usize = 12;
+/// Height (m) above the local ground plane beyond which a grid-accepted point is rejected, and
+/// within which a grid-rejected point is taken back: a few times the vertical noise of airborne
+/// LiDAR (≈ 0.1 m), below the 0.5 m grid tolerance because the plane has no grid error.
+const REFINE_THRESHOLD: f64 = 0.4;
+/// Extra allowance (m per unit slope) above the local plane: on steep terrain a plane through
+/// ~12 points misses the surface's curvature and roughness in proportion to the slope.
+const REFINE_SCALER: f64 = 1.0;
+/// Points per parallel work unit of [`refine`] (well under the cancel-check budget).
+const REFINE_CHUNK: usize = 4096;
+
+/// Point-level second pass. The grid DTM is a cell-minimum surface: on slopes (and on coarse
+/// grids, when the data are sparse) it lies up to slope · cell below the terrain, which the
+/// `elevationScaler` term must forgive, and that tolerance lets low vegetation on slopes
+/// through. Here every point is re-tested against a least-squares plane through its
+/// [`REFINE_NEIGHBORS`] nearest (in xy) grid-accepted points, itself excluded: a surface at the
+/// point spacing rather than the cell size, without the minimum's downhill bias.
+/// - An accepted point stays ground iff it is at most `REFINE_THRESHOLD + REFINE_SCALER · slope`
+///   above that plane. Below is always fine: a low point among ground points is ground (real
+///   pits were removed on the grid).
+/// - A rejected point becomes ground iff it is within `REFINE_THRESHOLD` of the plane: a ground
+///   point the grid missed next to accepted ground, e.g. at the rim of a cut terrace.
+///
+/// One pass only: iterating lets the re-acceptance creep into low objects step by step.
+fn refine(
+    local: &[[f64; 3]],
+    ground: &[bool],
+    progress: &dyn Progress,
+) -> Result<Vec<bool>, AlgoError> {
+    let idx: Vec<usize> = (0..local.len()).filter(|&i| ground[i]).collect();
+    // Fewer than 3 ground points define no plane; kiddo stores u32 items.
+    if idx.len() < 3 || idx.len() > u32::MAX as usize {
+        return Ok(ground.to_vec());
+    }
+    let pts: Vec<[f64; 2]> = idx.iter().map(|&i| [local[i][0], local[i][1]]).collect();
+    let tree: ImmutableKdTree<f64, 2> = ImmutableKdTree::new_from_slice(&pts)
+        .map_err(|e| AlgoError::InvalidInput(format!("kd-tree construction failed: {e:?}")))?;
+    // One extra neighbour because an accepted point finds itself.
+    let kq = NonZeroUsize::new((REFINE_NEIGHBORS + 1).min(idx.len())).unwrap_or(NonZeroUsize::MIN);
+    let chunks: Result<Vec<Vec<bool>>, AlgoError> = local
+        .par_chunks(REFINE_CHUNK)
+        .enumerate()
+        .map(|(ci, chunk)| {
+            progress.check()?;
+            Ok(chunk
+                .iter()
+                .enumerate()
+                .map(|(j, p)| {
+                    let i = ci * REFINE_CHUNK + j;
+                    let found = tree
+                        .query(&[p[0], p[1]])
+                        .nearest_n::<SquaredEuclidean<f64>>(kq)
+                        .execute();
+                    let nb = found
+                        .iter()
+                        .map(|r| idx[r.item as usize])
+                        .filter(|&q| q != i)
+                        .take(REFINE_NEIGHBORS)
+                        .map(|q| local[q]);
+                    match local_plane(p, nb) {
+                        Some((h, slope)) if ground[i] => {
+                            p[2] - h <= REFINE_THRESHOLD + REFINE_SCALER * slope
+                        }
+                        Some((h, _)) => (p[2] - h).abs() <= REFINE_THRESHOLD,
+                        None => ground[i],
+                    }
+                })
+                .collect())
+        })
+        .collect();
+    Ok(chunks?.concat())
+}
+
+/// Least-squares plane z = a + b·dx + c·dy through `nb`, in coordinates relative to `p` (well
+/// conditioned whatever the cloud's offset): returns the plane's height at `p` and its slope
+/// √(b² + c²), or `None` with fewer than 3 neighbours.
+fn local_plane(p: &[f64; 3], nb: impl Iterator<Item = [f64; 3]>) -> Option<(f64, f64)> {
+    let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut sz, mut sxz, mut syz) =
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for q in nb {
+        let (x, y, z) = (q[0] - p[0], q[1] - p[1], q[2] - p[2]);
+        n += 1.0;
+        sx += x;
+        sy += y;
+        sxx += x * x;
+        sxy += x * y;
+        syy += y * y;
+        sz += z;
+        sxz += x * z;
+        syz += y * z;
+    }
+    if n < 3.0 {
+        return None;
+    }
+    // Collinear (a road centre line, a scan line) or coincident neighbours leave the slope along
+    // one direction undetermined; the ridge makes it 0 there instead of dividing by ~0.
+    let ridge = 1e-9 * (sxx + syy) + 1e-12;
+    let m = [[n, sx, sy], [sx, sxx + ridge, sxy], [sy, sxy, syy + ridge]];
+    let v = [sz, sxz, syz];
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(&m);
+    if !(d.is_finite() && d.abs() > 0.0) {
+        return Some((p[2] + sz / n, 0.0));
+    }
+    let col = |k: usize| {
+        let mut mk = m;
+        for r in 0..3 {
+            mk[r][k] = v[r];
+        }
+        det(&mk) / d
+    };
+    let (a, b, c) = (col(0), col(1), col(2));
+    Some((p[2] + a, (b * b + c * c).sqrt()))
 }
 
 /// Mean point spacing √(area / n) of the (local, finite) points, with the area counted as the
@@ -720,6 +857,33 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn local_plane_fits_planes_and_survives_degenerate_neighbours() {
+        let p = [10.0, 20.0, 0.0];
+        let plane = |x: f64, y: f64| 3.0 + 0.5 * x - 0.25 * y;
+        let nb: Vec<[f64; 3]> = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.5), (0.3, -1.2), (2.0, 2.0)]
+            .iter()
+            .map(|&(dx, dy)| [p[0] + dx, p[1] + dy, plane(p[0] + dx, p[1] + dy)])
+            .collect();
+        let (h, s) = local_plane(&p, nb.iter().copied()).unwrap();
+        assert!((h - plane(p[0], p[1])).abs() < 1e-6, "{h}");
+        assert!(
+            (s - (0.5f64.powi(2) + 0.25f64.powi(2)).sqrt()).abs() < 1e-6,
+            "{s}"
+        );
+        // Collinear: the slope across the line is 0, the height along it is still exact.
+        let line: Vec<[f64; 3]> = (1..6)
+            .map(|i| [p[0] + i as f64, p[1], 0.1 * i as f64])
+            .collect();
+        let (h, s) = local_plane(&p, line.into_iter()).unwrap();
+        assert!(h.abs() < 1e-6 && (s - 0.1).abs() < 1e-6, "{h} {s}");
+        // Coincident: the mean height, slope 0.
+        let same = vec![[p[0], p[1], 2.0]; 4];
+        let (h, s) = local_plane(&p, same.into_iter()).unwrap();
+        assert!((h - 2.0).abs() < 1e-9 && s.abs() < 1e-9, "{h} {s}");
+        assert_eq!(local_plane(&p, nb[..2].iter().copied()), None);
     }
 
     #[test]

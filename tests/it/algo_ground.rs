@@ -18,10 +18,10 @@ use crate::common::data;
 
 const SAMPLES: [&str; 5] = ["samp11", "samp12", "samp21", "samp31", "samp51"];
 
-/// Mean total error over the five samples with default parameters: measured 3.58%, rounded up.
-const MEAN_TOTAL_BOUND: f64 = 0.036;
-/// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 9.3%).
-const SAMPLE_TOTAL_BOUND: f64 = 0.10;
+/// Mean total error over the five samples with default parameters: measured 3.14%, rounded up.
+const MEAN_TOTAL_BOUND: f64 = 0.032;
+/// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 8.6%).
+const SAMPLE_TOTAL_BOUND: f64 = 0.09;
 
 struct Sample {
     name: String,
