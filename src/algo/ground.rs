@@ -47,8 +47,10 @@
 //! Mean total error 3.14% (samp11 8.6, samp12 2.7, samp21 1.2, samp31 1.5, samp51 1.6); see
 //! `tests/it/algo_ground.rs`. Without step 6 it is 3.58% (samp51 2.9: low vegetation on
 //! slopes). The defaults sit on a flat optimum: moving any one of slope, threshold, scaler,
-//! window or the three refinement constants by ±25% moves the mean by −0.01 to +0.25 points
-//! (slope −25% is the worst), so they are not fitted to these five.
+//! window or the three refinement constants by ±25% moves the mean by at best −0.004 and at
+//! worst +0.26 points (windowMax 13.5 m; slope 0.11 gives +0.23; the refinement constants
+//! stay within +0.05), so they are not fitted to these five. Choosing the refinement
+//! threshold and scaler on four samples and scoring the fifth gives a held-out mean of 3.24%.
 //! What remains is mostly samp11 (a steep, built-up hillside): ground ridges and terrace rims
 //! narrower than the opening disk are cut by the openings (type I), and low objects within
 //! 0.4 m of the ground cannot be told from it by height alone (type II, all samples).
