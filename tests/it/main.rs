@@ -8,6 +8,7 @@ mod algo_segment;
 mod api;
 mod architecture;
 mod common;
+mod jobs;
 mod openapi;
 mod ply;
 mod recovery;
