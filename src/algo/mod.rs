@@ -1,7 +1,9 @@
 //! Pure point-cloud algorithms. Only math crates (nalgebra, kiddo, rayon): no io, tokio, sqlx or axum
 //! (enforced by `tests/it/architecture.rs`).
 
+pub mod delaunay;
 pub mod downsample;
+pub mod mesh;
 pub mod spatial;
 
 use std::sync::atomic::{AtomicBool, Ordering};

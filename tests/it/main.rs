@@ -3,6 +3,7 @@ mod algo_downsample;
 mod algo_features;
 mod algo_filter;
 mod algo_ground;
+mod algo_mesh;
 mod algo_segment;
 mod api;
 mod architecture;
