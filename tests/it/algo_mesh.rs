@@ -81,11 +81,15 @@ fn check_reference(name: &str) {
     );
 }
 
-/// Known difference: on these clouds (CAD vertices, quantised scans) many points are exactly
-/// cospherical. Qhull ("d Qbb Qt") merges those Delaunay cells and triangulates them as fans,
-/// which creates flat tetrahedra (airplane: 125, lamppost: 4) that Open3D then skips ("invalid
-/// tetra"), leaving extra faces; it also re-triangulates nearly cospherical cells. Our exact
-/// Delaunay has no flat cells, so we emit slightly fewer triangles. Bound the gap instead.
+/// Known difference, two Open3D artefacts (checked by recounting Open3D's own tetrahedra in
+/// Python with an accurate circumradius):
+/// - Qhull ("d Qbb Qt") triangulates exactly cospherical cells (CAD vertices, quantised scans) as
+///   fans with flat tetrahedra, which Open3D skips ("invalid tetra"), leaving extra faces
+///   (lamppost: all of the gap; airplane: 154 flat tets);
+/// - Open3D's circumradius (4x4 determinants on raw coordinates) cancels catastrophically for
+///   small cells, so it keeps cells bigger than alpha (milk: all of the gap; also on a generated
+///   0..50 m scene: 417666 vs 389810 triangles from identical tetrahedra).
+/// Our Delaunay is exact and our radius accurate, so bound the gap instead of matching it.
 fn check_reference_close(name: &str) {
     let (ours, o3d) = run_reference(name);
     let rel = |a: f64, b: f64| ((a - b) / b).abs();
@@ -569,6 +573,12 @@ fn bench_alpha() {
                 check_delaunay_local(&pts, &dt);
                 eprintln!("locally Delaunay: ok");
             }
+            let kept = dt
+                .tets
+                .iter()
+                .filter(|t| pointd::algo::mesh::circumradius(t.map(|v| &pts[v as usize])) <= alpha)
+                .count();
+            eprintln!("kept tets: {kept}");
             let m = alpha_shape(&pts, alpha, &NoProgress).unwrap();
             let total = t0.elapsed().as_secs_f64() - t_dt;
             eprintln!(
