@@ -89,6 +89,7 @@ fn check_reference(name: &str) {
 /// - Open3D's circumradius (4x4 determinants on raw coordinates) cancels catastrophically for
 ///   small cells, so it keeps cells bigger than alpha (milk: all of the gap; also on a generated
 ///   0..50 m scene: 417666 vs 389810 triangles from identical tetrahedra).
+///
 /// Our Delaunay is exact and our radius accurate, so bound the gap instead of matching it.
 fn check_reference_close(name: &str) {
     let (ours, o3d) = run_reference(name);

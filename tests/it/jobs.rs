@@ -17,7 +17,12 @@ async fn result_cloud(srv: &TestServer, job: &Value) -> pointd::cloud::PointClou
 }
 
 fn kept_from_reference(name: &str, op: &str) -> Vec<usize> {
-    reference(name, op)["kept"].as_array().expect("kept").iter().map(|v| v.as_u64().expect("index") as usize).collect()
+    reference(name, op)["kept"]
+        .as_array()
+        .expect("kept")
+        .iter()
+        .map(|v| v.as_u64().expect("index") as usize)
+        .collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -25,25 +30,41 @@ async fn filter_label_mode_matches_open3d_and_remove_mode_keeps_them() {
     let srv = TestServer::start().await;
     let id = cloud_id(&srv, "scenes/street_a.ply").await;
     let job = run_job(&srv, json!({"type": "filter", "inputs": {"cloud": id}, "params": {"method": "statisticalOutlier", "mode": "label"}})).await;
-    assert_eq!(job["params"], json!({"method": "statisticalOutlier", "mode": "label", "nbNeighbors": 20, "stdRatio": 2.0, "dropZeroDistance": false}));
+    assert_eq!(
+        job["params"],
+        json!({"method": "statisticalOutlier", "mode": "label", "nbNeighbors": 20, "stdRatio": 2.0, "dropZeroDistance": false})
+    );
     let labelled = result_cloud(&srv, &job).await;
     assert_eq!(labelled.len(), 27595);
     let outlier = labelled.field("outlier").expect("outlier field");
     assert_eq!(outlier.data.scalar_type(), pointd::cloud::ScalarType::U8);
-    let kept: Vec<usize> = (0..labelled.len()).filter(|&i| outlier.data.get_f64(i) == 0.0).collect();
+    let kept: Vec<usize> = (0..labelled.len())
+        .filter(|&i| outlier.data.get_f64(i) == 0.0)
+        .collect();
     assert_eq!(kept, kept_from_reference("street_a", "sor"));
     let job = run_job(&srv, json!({"type": "filter", "inputs": {"cloud": id}, "params": {"method": "radiusOutlier", "nbPoints": 8, "radius": 0.3}})).await;
     let removed = result_cloud(&srv, &job).await;
     assert_eq!(removed.len(), kept_from_reference("street_a", "ror").len());
-    assert_eq!(job["result"]["summary"]["outputPoints"].as_u64(), Some(removed.len() as u64));
-    assert!(removed.field("intensity").is_some(), "fields survive filtering");
+    assert_eq!(
+        job["result"]["summary"]["outputPoints"].as_u64(),
+        Some(removed.len() as u64)
+    );
+    assert!(
+        removed.field("intensity").is_some(),
+        "fields survive filtering"
+    );
     // Pass-through on a field, and crop box.
     let job = run_job(&srv, json!({"type": "filter", "inputs": {"cloud": id}, "params": {"method": "passThrough", "axis": "z", "min": -0.5, "max": 0.5}})).await;
     let low = result_cloud(&srv, &job).await;
     assert!(low.positions.iter().all(|p| p[2] >= -0.5 && p[2] <= 0.5) && !low.is_empty());
     let job = run_job(&srv, json!({"type": "filter", "inputs": {"cloud": id}, "params": {"method": "cropBox", "minBound": [-5, -5, -1], "maxBound": [5, 5, 3]}})).await;
     let boxed = result_cloud(&srv, &job).await;
-    assert!(boxed.positions.iter().all(|p| p[0].abs() <= 5.0 && p[1].abs() <= 5.0));
+    assert!(
+        boxed
+            .positions
+            .iter()
+            .all(|p| p[0].abs() <= 5.0 && p[1].abs() <= 5.0)
+    );
     srv.stop().await;
 }
 
@@ -54,20 +75,42 @@ async fn segment_dbscan_and_plane_report_labels_and_summaries() {
     let job = run_job(&srv, json!({"type": "segment", "inputs": {"cloud": id}, "params": {"method": "dbscan", "eps": 0.4, "minPoints": 10}})).await;
     let out = result_cloud(&srv, &job).await;
     let labels = out.field("label").expect("label").data.to_f64_vec();
-    let reference: Vec<i64> = reference("street_a", "dbscan")["labels"].as_array().expect("labels").iter().map(|v| v.as_i64().expect("label")).collect();
+    let reference: Vec<i64> = reference("street_a", "dbscan")["labels"]
+        .as_array()
+        .expect("labels")
+        .iter()
+        .map(|v| v.as_i64().expect("label"))
+        .collect();
     assert_eq!(labels.len(), reference.len());
     let noise = labels.iter().filter(|&&l| l < 0.0).count();
     assert_eq!(noise, reference.iter().filter(|&&l| l < 0).count());
-    assert_eq!(job["result"]["summary"]["noise"].as_u64(), Some(noise as u64));
+    assert_eq!(
+        job["result"]["summary"]["noise"].as_u64(),
+        Some(noise as u64)
+    );
     let clusters = reference.iter().copied().max().unwrap_or(-1) + 1;
-    assert_eq!(job["result"]["summary"]["clusters"].as_i64(), Some(clusters));
+    assert_eq!(
+        job["result"]["summary"]["clusters"].as_i64(),
+        Some(clusters)
+    );
     let plane = run_job(&srv, json!({"type": "segment", "inputs": {"cloud": id}, "params": {"method": "plane", "distanceThreshold": 0.05, "seed": 7}})).await;
     assert_eq!(plane["status"], "succeeded", "{plane}");
     let p = &plane["result"]["summary"]["planes"][0];
-    let model: Vec<f64> = p["model"].as_array().expect("model").iter().map(|v| v.as_f64().expect("f")).collect();
-    assert!(model[2].abs() > 0.99, "street ground plane should be horizontal: {model:?}");
+    let model: Vec<f64> = p["model"]
+        .as_array()
+        .expect("model")
+        .iter()
+        .map(|v| v.as_f64().expect("f"))
+        .collect();
+    assert!(
+        model[2].abs() > 0.99,
+        "street ground plane should be horizontal: {model:?}"
+    );
     let again = run_job(&srv, json!({"type": "segment", "inputs": {"cloud": id}, "params": {"method": "plane", "distanceThreshold": 0.05, "seed": 7}})).await;
-    assert_eq!(again["result"]["summary"]["planes"], plane["result"]["summary"]["planes"], "same seed, same plane");
+    assert_eq!(
+        again["result"]["summary"]["planes"], plane["result"]["summary"]["planes"],
+        "same seed, same plane"
+    );
     srv.stop().await;
 }
 
@@ -77,17 +120,43 @@ async fn features_ground_and_pipeline_run_through_the_api() {
     let id = cloud_id(&srv, "scenes/street_a.ply").await;
     let job = run_job(&srv, json!({"type": "features", "inputs": {"cloud": id}, "params": {"features": ["normals", "curvature", "eigen"], "radius": 0.3, "orient": "direction"}})).await;
     let out = result_cloud(&srv, &job).await;
-    for f in ["nx", "ny", "nz", "curvature", "linearity", "planarity", "sphericity", "omnivariance", "anisotropy", "eigenentropy", "verticality"] {
+    for f in [
+        "nx",
+        "ny",
+        "nz",
+        "curvature",
+        "linearity",
+        "planarity",
+        "sphericity",
+        "omnivariance",
+        "anisotropy",
+        "eigenentropy",
+        "verticality",
+    ] {
         assert!(out.field(f).is_some(), "missing {f}");
     }
     let nz = out.field("nz").expect("nz").data.to_f64_vec();
-    assert!(nz.iter().all(|&z| z >= 0.0), "orient: direction (+z) leaves no normal pointing down");
+    assert!(
+        nz.iter().all(|&z| z >= 0.0),
+        "orient: direction (+z) leaves no normal pointing down"
+    );
     let job = run_job(&srv, json!({"type": "ground", "inputs": {"cloud": id}})).await;
     let out = result_cloud(&srv, &job).await;
-    let class = out.field("classification").expect("classification").data.to_f64_vec();
+    let class = out
+        .field("classification")
+        .expect("classification")
+        .data
+        .to_f64_vec();
     let ground = class.iter().filter(|&&c| c == 2.0).count();
-    assert_eq!(job["result"]["summary"]["groundPoints"].as_u64(), Some(ground as u64));
-    assert!(ground > out.len() / 2, "a street scan is mostly ground: {ground} of {}", out.len());
+    assert_eq!(
+        job["result"]["summary"]["groundPoints"].as_u64(),
+        Some(ground as u64)
+    );
+    assert!(
+        ground > out.len() / 2,
+        "a street scan is mostly ground: {ground} of {}",
+        out.len()
+    );
     let job = run_job(
         &srv,
         json!({"type": "pipeline", "inputs": {"cloud": id}, "params": {"steps": [
@@ -98,8 +167,15 @@ async fn features_ground_and_pipeline_run_through_the_api() {
     )
     .await;
     assert_eq!(job["status"], "succeeded", "{job}");
-    assert_eq!(job["result"]["clouds"].as_array().map(Vec::len), Some(2), "final + kept step");
-    assert_eq!(job["params"]["steps"][0]["params"]["nbNeighbors"], 20, "step params are normalised");
+    assert_eq!(
+        job["result"]["clouds"].as_array().map(Vec::len),
+        Some(2),
+        "final + kept step"
+    );
+    assert_eq!(
+        job["params"]["steps"][0]["params"]["nbNeighbors"], 20,
+        "step params are normalised"
+    );
     let fin = result_cloud(&srv, &job).await;
     assert!(fin.field("label").is_some() && fin.len() < 27595);
     let steps = job["result"]["summary"]["steps"].as_array().expect("steps");
@@ -122,17 +198,40 @@ async fn method_specific_params_are_checked() {
     let srv = TestServer::start().await;
     let id = cloud_id(&srv, "ply/airplane.ply").await;
     let cases = [
-        (json!({"type": "filter", "params": {"method": "radiusOutlier", "radius": 1}}), "nbPoints"),
-        (json!({"type": "filter", "params": {"method": "statisticalOutlier", "radius": 1}}), "radius"),
-        (json!({"type": "segment", "params": {"method": "dbscan"}}), "eps"),
-        (json!({"type": "segment", "params": {"method": "plane", "distanceThreshold": 0.1, "eps": 1}}), "eps"),
-        (json!({"type": "features", "params": {"features": ["normals"], "maxNn": 0}}), "maxNn"),
-        (json!({"type": "features", "params": {"features": ["wings"]}}), "features"),
+        (
+            json!({"type": "filter", "params": {"method": "radiusOutlier", "radius": 1}}),
+            "nbPoints",
+        ),
+        (
+            json!({"type": "filter", "params": {"method": "statisticalOutlier", "radius": 1}}),
+            "radius",
+        ),
+        (
+            json!({"type": "segment", "params": {"method": "dbscan"}}),
+            "eps",
+        ),
+        (
+            json!({"type": "segment", "params": {"method": "plane", "distanceThreshold": 0.1, "eps": 1}}),
+            "eps",
+        ),
+        (
+            json!({"type": "features", "params": {"features": ["normals"], "maxNn": 0}}),
+            "maxNn",
+        ),
+        (
+            json!({"type": "features", "params": {"features": ["wings"]}}),
+            "features",
+        ),
         (json!({"type": "ground", "params": {"slope": -1}}), "slope"),
     ];
     for (mut job, field) in cases {
         job["inputs"] = json!({"cloud": id});
-        let r = client().post(srv.url("/v1/jobs")).json(&job).send().await.expect("post");
+        let r = client()
+            .post(srv.url("/v1/jobs"))
+            .json(&job)
+            .send()
+            .await
+            .expect("post");
         assert_eq!(r.status(), 400, "{job}");
         let b: Value = r.json().await.expect("json");
         assert!(b.to_string().contains(field), "{job} → {b}");
@@ -144,26 +243,84 @@ async fn method_specific_params_are_checked() {
 fn pointd_run_executes_a_job_on_files_with_exit_codes() {
     let dir = tempfile::tempdir().expect("tempdir");
     let job = dir.path().join("job.json");
-    std::fs::write(&job, r#"{"type":"downsample","params":{"method":"voxel","voxelSize":0.2}}"#).expect("job");
+    std::fs::write(
+        &job,
+        r#"{"type":"downsample","params":{"method":"voxel","voxelSize":0.2}}"#,
+    )
+    .expect("job");
     let out = dir.path().join("out.ply");
     let summary = dir.path().join("summary.json");
-    let run = |args: &[&std::ffi::OsStr]| std::process::Command::new(env!("CARGO_BIN_EXE_pointd")).arg("run").args(args).output().expect("run");
-    let r = run(&["--job".as_ref(), job.as_os_str(), "--input".as_ref(), data("scenes/street_a.ply").as_os_str(), "--output".as_ref(), out.as_os_str(), "--summary".as_ref(), summary.as_os_str()]);
+    let run = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
+            .arg("run")
+            .args(args)
+            .output()
+            .expect("run")
+    };
+    let r = run(&[
+        "--job".as_ref(),
+        job.as_os_str(),
+        "--input".as_ref(),
+        data("scenes/street_a.ply").as_os_str(),
+        "--output".as_ref(),
+        out.as_os_str(),
+        "--summary".as_ref(),
+        summary.as_os_str(),
+    ]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let s: Value = serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    let s: Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
     let written = decode_ply(&std::fs::read(&out).expect("output"));
     assert_eq!(s["outputPoints"].as_u64(), Some(written.len() as u64));
-    assert_eq!(written.len() as u64, reference("street_a", "voxel")["count"].as_u64().expect("count"));
+    assert_eq!(
+        written.len() as u64,
+        reference("street_a", "voxel")["count"]
+            .as_u64()
+            .expect("count")
+    );
     // Bad params: exit 2 with the error JSON on stderr.
-    std::fs::write(&job, r#"{"type":"downsample","params":{"method":"voxel","voxelSize":-3}}"#).expect("job");
-    let r = run(&["--job".as_ref(), job.as_os_str(), "--input".as_ref(), data("scenes/street_a.ply").as_os_str()]);
+    std::fs::write(
+        &job,
+        r#"{"type":"downsample","params":{"method":"voxel","voxelSize":-3}}"#,
+    )
+    .expect("job");
+    let r = run(&[
+        "--job".as_ref(),
+        job.as_os_str(),
+        "--input".as_ref(),
+        data("scenes/street_a.ply").as_os_str(),
+    ]);
     assert_eq!(r.status.code(), Some(2));
-    let e: Value = serde_json::from_str(String::from_utf8_lossy(&r.stderr).lines().last().unwrap_or("")).expect("error json");
+    let e: Value = serde_json::from_str(
+        String::from_utf8_lossy(&r.stderr)
+            .lines()
+            .last()
+            .unwrap_or(""),
+    )
+    .expect("error json");
     assert_eq!(e["error"]["code"], "invalid_params");
     // Unreadable input: exit 3.
-    std::fs::write(&job, r#"{"type":"downsample","params":{"method":"voxel","voxelSize":1}}"#).expect("job");
+    std::fs::write(
+        &job,
+        r#"{"type":"downsample","params":{"method":"voxel","voxelSize":1}}"#,
+    )
+    .expect("job");
     let junk = dir.path().join("junk.ply");
-    std::fs::write(&junk, "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n").expect("junk");
-    let r = run(&["--job".as_ref(), job.as_os_str(), "--input".as_ref(), junk.as_os_str()]);
-    assert_eq!(r.status.code(), Some(3), "{}", String::from_utf8_lossy(&r.stderr));
+    std::fs::write(
+        &junk,
+        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n",
+    )
+    .expect("junk");
+    let r = run(&[
+        "--job".as_ref(),
+        job.as_os_str(),
+        "--input".as_ref(),
+        junk.as_os_str(),
+    ]);
+    assert_eq!(
+        r.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
 }
