@@ -63,7 +63,9 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
     if swept > 0 {
         tracing::info!(swept, "removed orphaned blobs");
     }
-    let mut pool = rayon::ThreadPoolBuilder::new().thread_name(|i| format!("pointd-compute-{i}"));
+    let mut pool = rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("pointd-compute-{i}"))
+        .start_handler(|_| crate::worker::lower_thread_priority());
     if cfg.threads > 0 {
         pool = pool.num_threads(cfg.threads);
     }

@@ -213,6 +213,7 @@ async fn ingest(
         body_len,
     };
     let decoder = tokio::task::spawn_blocking(move || {
+        crate::worker::lower_thread_priority();
         let reader = std::io::BufReader::with_capacity(
             1 << 20,
             ChannelReader {
@@ -385,6 +386,7 @@ pub async fn download(
     let handle = tokio::runtime::Handle::current();
     let max_points = st.cfg.max_points;
     tokio::task::spawn_blocking(move || {
+        crate::worker::lower_thread_priority();
         let cloud = match load_cloud(&blobs, &handle, &rec, max_points) {
             Ok(c) => c,
             Err(e) => {

@@ -1,6 +1,7 @@
 //! Job kinds: typed params (parsed and validated once, at the edge), and `run` on in-memory inputs.
 //! Each kind is one file here plus its algorithm in `algo/`. No SQL, no HTTP.
 
+pub mod alpha_shape;
 pub mod downsample;
 pub mod features;
 pub mod filter;
@@ -93,6 +94,7 @@ const ONE_CLOUD: InputSpec = InputSpec {
 /// A job's parameters, parsed and validated. One variant per kind.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
+    AlphaShape(alpha_shape::Params),
     Downsample(downsample::Params),
     Features(features::Params),
     Filter(filter::Params),
@@ -169,6 +171,11 @@ impl JobSpec {
     /// Parses and validates `params` for `kind`, filling defaults.
     pub fn parse(kind: &str, params: &Value) -> Result<JobSpec, JobError> {
         Ok(match kind {
+            "alphaShape" => {
+                let p: alpha_shape::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::AlphaShape(p)
+            }
             "downsample" => {
                 let p: downsample::Params = parse_params(params)?;
                 p.validate()?;
@@ -201,6 +208,7 @@ impl JobSpec {
 
     pub fn kind(&self) -> &'static str {
         match self {
+            JobSpec::AlphaShape(_) => "alphaShape",
             JobSpec::Downsample(_) => "downsample",
             JobSpec::Features(_) => "features",
             JobSpec::Filter(_) => "filter",
@@ -213,6 +221,7 @@ impl JobSpec {
     /// The normalised params (defaults filled in), as stored and returned.
     pub fn params_json(&self) -> Value {
         match self {
+            JobSpec::AlphaShape(p) => to_json(p),
             JobSpec::Downsample(p) => to_json(p),
             JobSpec::Features(p) => to_json(p),
             JobSpec::Filter(p) => to_json(p),
@@ -226,6 +235,11 @@ impl JobSpec {
         ONE_CLOUD
     }
 
+    /// Whether the job's first output is a cloud (so it can be a pipeline step).
+    pub fn produces_cloud(&self) -> bool {
+        !matches!(self, JobSpec::AlphaShape(_))
+    }
+
     /// Runs the job on loaded inputs. Called on the rayon pool; never panics on user input.
     pub fn run(
         &self,
@@ -233,6 +247,7 @@ impl JobSpec {
         progress: &dyn Progress,
     ) -> Result<JobOutput, JobError> {
         match self {
+            JobSpec::AlphaShape(p) => alpha_shape::run(p, inputs, progress),
             JobSpec::Downsample(p) => downsample::run(p, inputs, progress),
             JobSpec::Features(p) => features::run(p, inputs, progress),
             JobSpec::Filter(p) => filter::run(p, inputs, progress),

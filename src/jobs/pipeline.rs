@@ -74,7 +74,7 @@ impl Pipeline {
                 return Err(JobError::invalid(
                     &format!("steps[{i}].type"),
                     format!(
-                        "steps[{i}]: `{}` cannot be a pipeline step (steps take exactly one cloud)",
+                        "steps[{i}]: `{}` cannot be a pipeline step (steps take one cloud and produce one)",
                         step.kind
                     ),
                 ));

@@ -283,6 +283,7 @@ impl Scheduler {
         let max_points = self.cfg.max_points;
         let ctl = control.clone();
         let computed = tokio::task::spawn_blocking(move || {
+            lower_thread_priority();
             let mut inputs = LoadedInputs::default();
             for (role, rec) in &sources {
                 ctl.report(0.0, "loading inputs");
@@ -314,6 +315,7 @@ impl Scheduler {
         let job_id = job.id.clone();
         let (new_clouds, artifacts) =
             tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
+                lower_thread_priority();
                 let mut new_clouds = Vec::new();
                 for oc in &out.clouds {
                     let info = write_cloud(&blobs, &handle, &oc.cloud, Format::Ply)?;
@@ -371,6 +373,18 @@ fn store_failure(what: &str, e: StoreError) -> JobError {
                 message: format!("{what} failed with an internal error"),
             }
         }
+    }
+}
+
+/// Lowers the calling thread's scheduling priority (Linux nice +10). Compute threads call it so that
+/// when the cores are saturated, the async runtime's threads (health checks, polls, status updates)
+/// still get the CPU first. Elsewhere it does nothing.
+pub fn lower_thread_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority takes plain integers; on Linux, PRIO_PROCESS with id 0 targets the calling
+    // thread only. Failure (e.g. a seccomp policy) just leaves the priority as it was.
+    unsafe {
+        libc::setpriority(libc::PRIO_PROCESS, 0, 10);
     }
 }
 

@@ -671,21 +671,29 @@ async fn fifty_concurrent_uploads_and_jobs_while_health_stays_fast() {
     let airplane = std::fs::read(data("ply/airplane.ply")).expect("fixture");
     let street = std::fs::read(data("scenes/street_a.ply")).expect("fixture");
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // The prober runs on its own thread and runtime, so it measures the server, not this test's
+    // client tasks competing for the same runtime threads.
     let prober = {
-        let (srv, stop) = (srv.clone(), stop.clone());
-        tokio::spawn(async move {
-            let c = client();
-            let mut worst = Duration::ZERO;
-            let mut n = 0;
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                let t = Instant::now();
-                let r = c.get(srv.url("/v1/health")).send().await.expect("health");
-                assert_eq!(r.status(), 200);
-                worst = worst.max(t.elapsed());
-                n += 1;
-                tokio::time::sleep(Duration::from_millis(10)).await;
-            }
-            (worst, n)
+        let (url, stop) = (srv.url("/v1/health"), stop.clone());
+        std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .expect("runtime");
+            rt.block_on(async move {
+                let c = client();
+                let mut worst = Duration::ZERO;
+                let mut n = 0;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let t = Instant::now();
+                    let r = c.get(&url).send().await.expect("health");
+                    assert_eq!(r.status(), 200);
+                    worst = worst.max(t.elapsed());
+                    n += 1;
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
+                (worst, n)
+            })
         })
     };
     let mut tasks = Vec::new();
@@ -706,7 +714,7 @@ async fn fifty_concurrent_uploads_and_jobs_while_health_stays_fast() {
         t.await.expect("task");
     }
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let (worst, n) = prober.await.expect("prober");
+    let (worst, n) = prober.join().expect("prober");
     assert!(n > 5, "health was probed only {n} times");
     assert!(
         worst < Duration::from_millis(50),

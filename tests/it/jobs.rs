@@ -324,3 +324,79 @@ fn pointd_run_executes_a_job_on_files_with_exit_codes() {
         String::from_utf8_lossy(&r.stderr)
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn alpha_shape_job_serves_its_mesh_as_ply_obj_and_glb() {
+    let srv = TestServer::start().await;
+    let id = cloud_id(&srv, "ply/cow.ply").await;
+    let job = run_job(
+        &srv,
+        json!({"type": "alphaShape", "inputs": {"cloud": id}, "params": {"alpha": 0.2}}),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let want = reference("cow", "alpha");
+    let s = &job["result"]["summary"];
+    assert_eq!(s["vertices"], want["vertices"], "{s}");
+    assert_eq!(s["triangles"], want["triangles"], "{s}");
+    let area = s["surfaceArea"].as_f64().expect("area");
+    let ref_area = want["surface_area"].as_f64().expect("ref area");
+    assert!(
+        ((area - ref_area) / ref_area).abs() < 1e-6,
+        "{area} vs {ref_area}"
+    );
+    assert_eq!(job["result"]["clouds"], json!([]));
+    let arts = job["result"]["artifacts"].as_array().expect("artifacts");
+    let names: Vec<&str> = arts
+        .iter()
+        .map(|a| a["name"].as_str().unwrap_or(""))
+        .collect();
+    assert_eq!(names, ["mesh.ply", "mesh.obj", "mesh.glb"]);
+    for a in arts {
+        let r = client()
+            .get(srv.url(a["href"].as_str().expect("href")))
+            .send()
+            .await
+            .expect("artifact");
+        assert_eq!(r.status(), 200);
+        assert_eq!(
+            r.headers()["content-type"],
+            a["mediaType"].as_str().expect("media")
+        );
+        let body = r.bytes().await.expect("bytes");
+        assert_eq!(body.len() as u64, a["sizeBytes"].as_u64().expect("size"));
+        match a["name"].as_str() {
+            Some("mesh.ply") => {
+                let text = String::from_utf8_lossy(&body[..600.min(body.len())]).to_string();
+                assert!(
+                    text.contains(&format!("element face {}", want["triangles"])),
+                    "{text}"
+                );
+            }
+            Some("mesh.obj") => {
+                let t = String::from_utf8_lossy(&body);
+                assert_eq!(
+                    t.lines().filter(|l| l.starts_with("f ")).count() as u64,
+                    want["triangles"].as_u64().expect("n")
+                );
+            }
+            _ => {
+                assert_eq!(&body[..4], b"glTF");
+                assert_eq!(
+                    u32::from_le_bytes([body[8], body[9], body[10], body[11]]) as usize,
+                    body.len()
+                );
+            }
+        }
+    }
+    let r = client()
+        .get(srv.url(&format!(
+            "/v1/jobs/{}/artifacts/nope.ply",
+            job["id"].as_str().unwrap_or("")
+        )))
+        .send()
+        .await
+        .expect("get");
+    assert_eq!(r.status(), 404);
+    srv.stop().await;
+}

@@ -1,0 +1,65 @@
+//! `alphaShape` job: Open3D `create_from_point_cloud_alpha_shape` on an exact Delaunay tetrahedralisation;
+//! the mesh is an artifact in PLY (binary, with faces), OBJ and GLB.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, positive};
+use crate::algo::Progress;
+use crate::algo::mesh::{alpha_shape, mesh_stats};
+use crate::io::mesh::{write_glb, write_obj};
+use crate::io::ply::{Encoding, write_mesh};
+
+/// Parameters of `alphaShape`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(as = AlphaShapeParams)]
+#[serde(rename_all = "camelCase", deny_unknown_fields)]
+pub struct Params {
+    /// Keep the tetrahedra whose circumradius is <= alpha (in the cloud's units; required).
+    pub alpha: f64,
+}
+
+impl Params {
+    pub fn validate(&self) -> Result<(), JobError> {
+        positive("alpha", self.alpha)
+    }
+}
+
+pub fn run(
+    p: &Params,
+    mut inputs: LoadedInputs,
+    progress: &dyn Progress,
+) -> Result<JobOutput, JobError> {
+    let cloud = inputs.take_cloud()?;
+    progress.report(0.0, "tetrahedralising");
+    let mesh = alpha_shape(&cloud.positions, p.alpha, progress)?;
+    progress.report(0.9, "encoding");
+    let stats = mesh_stats(&mesh);
+    let encode = |name: &str, media: &str, f: &dyn Fn(&mut Vec<u8>) -> std::io::Result<()>| {
+        let mut bytes = Vec::new();
+        f(&mut bytes).map_err(|e| JobError::Failed {
+            code: "internal",
+            message: format!("encoding {name} failed: {e}"),
+        })?;
+        Ok::<_, JobError>(OutputArtifact {
+            name: name.into(),
+            media_type: media.into(),
+            bytes,
+        })
+    };
+    let artifacts = vec![
+        encode("mesh.ply", "application/x-ply", &|b| {
+            write_mesh(&mesh, Encoding::BinaryLittleEndian, b)
+        })?,
+        encode("mesh.obj", "model/obj", &|b| write_obj(&mesh, b))?,
+        encode("mesh.glb", "model/gltf-binary", &|b| write_glb(&mesh, b))?,
+    ];
+    let mut summary = serde_json::to_value(stats).unwrap_or_default();
+    summary["inputPoints"] = cloud.len().into();
+    summary["alpha"] = p.alpha.into();
+    Ok(JobOutput {
+        summary,
+        clouds: vec![],
+        artifacts,
+    })
+}
