@@ -183,13 +183,103 @@ pub const CASES: &[Case] = &[
             })
         },
     },
+    Case {
+        name: "sor",
+        group: "filter",
+        prepare: |f| {
+            algo_case(f, "statisticalOutlier 20 / 2.0", |p| {
+                let params = crate::algo::filter::StatisticalParams::default();
+                crate::algo::filter::statistical_outlier(p, params, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
+    Case {
+        name: "ror",
+        group: "filter",
+        prepare: |f| {
+            algo_case(f, "radiusOutlier 8 / 0.3", |p| {
+                let params = crate::algo::filter::RadiusParams {
+                    nb_points: ROR_POINTS,
+                    radius: ROR_RADIUS,
+                };
+                crate::algo::filter::radius_outlier(p, params, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
+    Case {
+        name: "plane",
+        group: "segment",
+        prepare: |f| {
+            algo_case(f, "segment_plane t 0.05, 1000 iterations", |p| {
+                let params = crate::algo::segment::PlaneParams {
+                    distance_threshold: PLANE_DISTANCE,
+                    ..Default::default()
+                };
+                crate::algo::segment::segment_plane(p, params, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
+    Case {
+        name: "dbscan",
+        group: "segment",
+        prepare: |f| {
+            algo_case(f, "dbscan eps 0.4, minPoints 10", |p| {
+                let params = crate::algo::segment::DbscanParams {
+                    eps: DBSCAN_EPS,
+                    min_points: DBSCAN_MIN_POINTS,
+                };
+                crate::algo::segment::dbscan(p, params, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
+    Case {
+        name: "normals",
+        group: "features",
+        prepare: |f| {
+            algo_case(f, "normals+curvature radius 0.3, maxNn 30", |p| {
+                let params = crate::algo::features::NormalParams {
+                    search: crate::algo::features::SearchParams {
+                        radius: Some(NORMALS_RADIUS),
+                        max_nn: NORMALS_MAX_NN,
+                    },
+                    ..Default::default()
+                };
+                crate::algo::features::normals(p, params, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
 ];
 
 /// Parameters of the algorithm cases; `compare_open3d.py` reads them from `pointd.json`.
 pub const VOXEL_SIZE: f64 = 0.2;
+const ROR_POINTS: usize = 8;
+const ROR_RADIUS: f64 = 0.3;
+const PLANE_DISTANCE: f64 = 0.05;
+const DBSCAN_EPS: f64 = 0.4;
+const DBSCAN_MIN_POINTS: usize = 10;
+const NORMALS_RADIUS: f64 = 0.3;
+const NORMALS_MAX_NN: usize = 30;
 
 fn params_json() -> serde_json::Value {
-    serde_json::json!({ "voxelSize": VOXEL_SIZE })
+    serde_json::json!({
+        "voxelSize": VOXEL_SIZE, "sorNeighbors": 20, "sorStdRatio": 2.0,
+        "rorPoints": ROR_POINTS, "rorRadius": ROR_RADIUS, "planeDistance": PLANE_DISTANCE,
+        "dbscanEps": DBSCAN_EPS, "dbscanMinPoints": DBSCAN_MIN_POINTS,
+        "normalsRadius": NORMALS_RADIUS, "normalsMaxNn": NORMALS_MAX_NN,
+    })
+}
+
+/// A case timing one algorithm on the fixture's positions.
+fn algo_case<'a>(
+    f: &'a Fixture,
+    what: &str,
+    op: fn(&[[f64; 3]]) -> Result<(), crate::algo::AlgoError>,
+) -> Result<Prepared<'a>, String> {
+    Ok(Prepared {
+        input: format!("lidar scene, {what}"),
+        bytes: None,
+        run: Box::new(move || op(&f.cloud.positions).map_err(|e| e.to_string())),
+    })
 }
 
 fn describe(what: &str, bytes: usize) -> String {
