@@ -189,7 +189,8 @@ pub const CASES: &[Case] = &[
         prepare: |f| {
             algo_case(f, "statisticalOutlier 20 / 2.0", |p| {
                 let params = crate::algo::filter::StatisticalParams::default();
-                crate::algo::filter::statistical_outlier(p, params, &crate::algo::NoProgress).map(drop)
+                crate::algo::filter::statistical_outlier(p, params, &crate::algo::NoProgress)
+                    .map(drop)
             })
         },
     },

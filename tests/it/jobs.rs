@@ -400,3 +400,48 @@ async fn alpha_shape_job_serves_its_mesh_as_ply_obj_and_glb() {
     assert_eq!(r.status(), 404);
     srv.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn voxel_job_results_equal_open3d_through_the_api() {
+    let srv = TestServer::start().await;
+    for (name, file) in [
+        ("airplane", "ply/airplane.ply"),
+        ("cow", "ply/cow.ply"),
+        ("big_porsche", "ply/big_porsche.ply"),
+        ("street_a", "scenes/street_a.ply"),
+        ("samp11-utm", "fixtures/samp11-utm.ply"),
+    ] {
+        let want = reference(name, "voxel");
+        let voxel = want["params"]["voxel_size"]
+            .as_f64()
+            .or_else(|| want["voxel_size"].as_f64())
+            .expect("voxel size in reference");
+        let id = cloud_id(&srv, file).await;
+        let job = run_job(&srv, json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": voxel}})).await;
+        let out = result_cloud(&srv, &job).await;
+        assert_eq!(
+            out.len() as u64,
+            want["count"].as_u64().expect("count"),
+            "{name}"
+        );
+        // One-to-one matching: each reference centroid's nearest output point, within 1e-6 relative.
+        let index = pointd::algo::spatial::KdIndex::new(&out.positions).expect("index");
+        let mut used = vec![false; out.len()];
+        for w in want["points"].as_array().expect("points") {
+            let q = [0, 1, 2].map(|k| w[k].as_f64().expect("coord"));
+            let hit = index.nearest(&q).expect("nearest");
+            let g = out.positions[hit.index];
+            for k in 0..3 {
+                assert!(
+                    (g[k] - q[k]).abs() <= 1e-6 * q[k].abs().max(1.0),
+                    "{name}: {g:?} vs {q:?}"
+                );
+            }
+            assert!(
+                !std::mem::replace(&mut used[hit.index], true),
+                "{name}: two centroids matched one point"
+            );
+        }
+    }
+    srv.stop().await;
+}
