@@ -224,8 +224,9 @@ fn plane_dist(m: &[f64; 4], p: &[f64; 3]) -> f64 {
 /// `log(1 − probability) / log(1 − fitness^ransacN)` iterations are done. The samples are drawn
 /// from `seed` up front and evaluated in parallel batches whose results are merged in iteration
 /// order, so the answer depends on the seed only (not on the thread count).
-/// The returned model is refit by least squares on the inliers of the best sample (whose inliers
-/// are returned, as Open3D does). `Ok(None)` if there are fewer than ransacN candidates or no
+/// The best sample is then refit by least squares on its inliers, and (beyond Open3D) refit again
+/// on the refit plane's inliers for as long as that gains inliers; the returned inliers are those
+/// the returned model was fitted to. `Ok(None)` if there are fewer than ransacN candidates or no
 /// sample spans a plane.
 pub fn segment_plane_among(
     positions: &[[f64; 3]],
@@ -349,15 +350,33 @@ pub fn segment_plane_among(
     let Some((m, _, _)) = best else {
         return Ok(None);
     };
-    let inliers: Vec<usize> = cand
-        .iter()
-        .copied()
-        .filter(|&i| plane_dist(&m, &positions[i]) < t)
-        .collect();
-    let mut model = lstsq_plane(inliers.iter().map(|&i| positions[i])).unwrap_or(m);
-    // Keep the sampled plane's orientation so the sign is stable across refits.
-    if model[0] * m[0] + model[1] * m[1] + model[2] * m[2] < 0.0 {
-        model = model.map(|v| -v);
+    let inliers_of = |m: &[f64; 4]| -> Vec<usize> {
+        cand.iter()
+            .copied()
+            .filter(|&i| plane_dist(m, &positions[i]) < t)
+            .collect()
+    };
+    let refit = |inl: &[usize], prev: [f64; 4]| -> [f64; 4] {
+        let mut model = lstsq_plane(inl.iter().map(|&i| positions[i])).unwrap_or(prev);
+        // Keep the previous orientation so the sign is stable across refits.
+        if model[0] * prev[0] + model[1] * prev[1] + model[2] * prev[2] < 0.0 {
+            model = model.map(|v| -v);
+        }
+        model
+    };
+    let mut inliers = inliers_of(&m);
+    let mut model = refit(&inliers, m);
+    // Local optimisation (LO-RANSAC): while the refit plane gathers more inliers than the one it
+    // was fitted to, take them and refit again. Open3D stops after the first refit; this only
+    // ever adds inliers, and makes the count far less dependent on the luck of the samples.
+    for _ in 0..10 {
+        progress.check()?;
+        let next = inliers_of(&model);
+        if next.len() <= inliers.len() {
+            break;
+        }
+        inliers = next;
+        model = refit(&inliers, model);
     }
     let rmse = if inliers.is_empty() {
         0.0

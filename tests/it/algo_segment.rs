@@ -1,1 +1,285 @@
-//! tests: algo_segment
+//! tests: algo_segment — DBSCAN vs brute force and Open3D, RANSAC planes, Euclidean clusters,
+//! region growing and voxel connected components.
+
+use std::collections::HashMap;
+
+use pointd::algo::NoProgress;
+use pointd::algo::segment::{
+    ComponentsParams, DbscanParams, EuclideanParams, PlaneParams, RegionGrowingParams,
+    connected_components, dbscan, euclidean, region_growing, segment_plane, segment_planes,
+};
+use proptest::prelude::*;
+
+use crate::algo_filter::cloud;
+use crate::common::{REFERENCE_CLOUDS, load_positions, reference};
+
+fn d2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}
+
+fn fin(p: &[f64; 3]) -> bool {
+    p.iter().all(|c| c.is_finite())
+}
+
+/// Open3D's DBSCAN, transcribed (sequential expansion with stored neighbourhoods).
+fn open3d_dbscan(pts: &[[f64; 3]], eps: f64, min_points: usize) -> Vec<i32> {
+    let n = pts.len();
+    let nbs: Vec<Vec<usize>> = (0..n)
+        .map(|i| {
+            if fin(&pts[i]) {
+                (0..n)
+                    .filter(|&j| fin(&pts[j]) && d2(&pts[i], &pts[j]) < eps * eps)
+                    .collect()
+            } else {
+                vec![]
+            }
+        })
+        .collect();
+    let mut labels = vec![-2i32; n];
+    let mut c = 0;
+    for i in 0..n {
+        if labels[i] != -2 {
+            continue;
+        }
+        if !fin(&pts[i]) || nbs[i].len() < min_points {
+            labels[i] = -1;
+            continue;
+        }
+        labels[i] = c;
+        let mut next: Vec<usize> = nbs[i].clone();
+        let mut visited = vec![false; n];
+        visited[i] = true;
+        while let Some(nb) = next.pop() {
+            visited[nb] = true;
+            if labels[nb] == -1 {
+                labels[nb] = c;
+            }
+            if labels[nb] != -2 {
+                continue;
+            }
+            labels[nb] = c;
+            if nbs[nb].len() >= min_points {
+                next.extend(nbs[nb].iter().copied().filter(|&q| !visited[q]));
+            }
+        }
+        c += 1;
+    }
+    labels
+}
+
+/// Same partition up to renaming, and the same noise set.
+fn same_partition(a: &[i32], b: &[i32]) -> Result<(), String> {
+    if a.len() != b.len() {
+        return Err(format!("lengths {} vs {}", a.len(), b.len()));
+    }
+    let (mut ab, mut ba) = (HashMap::new(), HashMap::new());
+    let mut bad = 0;
+    for (&x, &y) in a.iter().zip(b) {
+        if (x < 0) != (y < 0)
+            || (x >= 0 && (*ab.entry(x).or_insert(y) != y || *ba.entry(y).or_insert(x) != x))
+        {
+            bad += 1;
+        }
+    }
+    if bad == 0 {
+        Ok(())
+    } else {
+        Err(format!("{bad} of {} points disagree", a.len()))
+    }
+}
+
+proptest! {
+    #[test]
+    fn algo_dbscan_matches_open3d_transcription(pts in cloud(90), eps in 0.3f64..1.5, min_points in 0usize..7) {
+        let got = dbscan(&pts, DbscanParams { eps, min_points }, &NoProgress).unwrap();
+        // Exactly Open3D's labels, numbering included (border points go to the first cluster).
+        prop_assert_eq!(got, open3d_dbscan(&pts, eps, min_points));
+    }
+
+    #[test]
+    fn algo_euclidean_is_connected_components(pts in cloud(60), tol in 0.3f64..1.5, min_size in 1usize..4) {
+        let got = euclidean(&pts, EuclideanParams { tolerance: tol, min_size, max_size: 20 }, &NoProgress).unwrap();
+        // min_points = 1 DBSCAN is exactly the d < tol connectivity; compare the kept partition.
+        let comp = open3d_dbscan(&pts, tol, 1);
+        let mut size: HashMap<i32, usize> = HashMap::new();
+        for &c in &comp { *size.entry(c).or_default() += 1; }
+        let want: Vec<i32> = comp.iter().map(|&c| if c >= 0 && (min_size..=20).contains(&size[&c]) { c } else { -1 }).collect();
+        prop_assert!(same_partition(&got, &want).is_ok());
+        // Labels are ordered by size, largest first.
+        let mut gs: HashMap<i32, usize> = HashMap::new();
+        for &c in got.iter().filter(|&&c| c >= 0) { *gs.entry(c).or_default() += 1; }
+        for l in 1..gs.len() as i32 { prop_assert!(gs[&(l - 1)] >= gs[&l]); }
+    }
+}
+
+#[test]
+fn algo_dbscan_matches_open3d_references() {
+    for (name, path) in REFERENCE_CLOUDS {
+        let pts = load_positions(path);
+        let r = reference(name, "dbscan");
+        let p = DbscanParams {
+            eps: r["params"]["eps"].as_f64().unwrap(),
+            min_points: r["params"]["min_points"].as_u64().unwrap() as usize,
+        };
+        let want: Vec<i32> = serde_json::from_value(r["labels"].clone()).unwrap();
+        let got = dbscan(&pts, p, &NoProgress).unwrap();
+        same_partition(&got, &want).unwrap_or_else(|e| panic!("{name}: {e}"));
+        if name == "samp11-utm" {
+            let shifted: Vec<[f64; 3]> = pts
+                .iter()
+                .map(|p| [p[0] - 512_000.0, p[1] - 5_403_000.0, p[2]])
+                .collect();
+            assert_eq!(
+                dbscan(&shifted, p, &NoProgress).unwrap(),
+                got,
+                "UTM vs shifted"
+            );
+        }
+    }
+}
+
+fn angle_deg(a: &[f64], b: &[f64]) -> f64 {
+    let d = (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]).abs();
+    let na = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    let nb = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]).sqrt();
+    (d / (na * nb)).min(1.0).acos().to_degrees()
+}
+
+#[test]
+fn algo_plane_matches_open3d_references() {
+    for (name, path) in REFERENCE_CLOUDS {
+        let pts = load_positions(path);
+        let r = reference(name, "plane");
+        let p = PlaneParams {
+            distance_threshold: r["params"]["distance_threshold"].as_f64().unwrap(),
+            seed: 42,
+            ..Default::default()
+        };
+        let want = r["inlier_count"].as_u64().unwrap() as f64;
+        let model: Vec<f64> = serde_json::from_value(r["model"].clone()).unwrap();
+        let got = segment_plane(&pts, p, &NoProgress).unwrap().unwrap();
+        let ratio = got.inliers.len() as f64 / want;
+        let ang = angle_deg(&got.model, &model);
+        eprintln!(
+            "{name}: inliers {} vs {want} ({ratio:.3}), angle {ang:.2}°",
+            got.inliers.len()
+        );
+        assert!(
+            ratio >= 0.97,
+            "{name}: {} inliers vs Open3D {want}",
+            got.inliers.len()
+        );
+        if name == "street_a" || name == "min_cut_segmentation_tutorial" {
+            assert!(ang <= 2.0, "{name}: normal {ang}° off");
+        }
+        assert_eq!(
+            segment_plane(&pts, p, &NoProgress).unwrap().unwrap(),
+            got,
+            "{name}: same seed, same plane"
+        );
+    }
+}
+
+#[test]
+fn algo_planes_sequential_and_edge_cases() {
+    // Two parallel planes 1 apart plus a NaN: two planes, labels 0/1, NaN unassigned.
+    let mut pts = Vec::new();
+    for i in 0..20 {
+        for j in 0..20 {
+            pts.push([i as f64 * 0.1, j as f64 * 0.1, 0.0]);
+            pts.push([i as f64 * 0.1, j as f64 * 0.1 + 0.05, 1.0]);
+        }
+    }
+    pts.push([f64::NAN; 3]);
+    let p = PlaneParams {
+        distance_threshold: 0.01,
+        max_planes: 3,
+        min_inliers: 10,
+        ..Default::default()
+    };
+    let (labels, planes) = segment_planes(&pts, p, &NoProgress).unwrap();
+    assert_eq!(planes.len(), 2);
+    assert_eq!(planes[0].inliers.len(), 400);
+    assert_eq!(planes[1].inliers.len(), 400);
+    assert_eq!(labels[pts.len() - 1], -1);
+    for pl in &planes {
+        assert!(pl.model[2].abs() > 0.999_999 && pl.rmse < 1e-9, "{pl:?}");
+    }
+    assert!(segment_plane(&pts[..2], p, &NoProgress).unwrap().is_none());
+    assert!(
+        segment_plane(&[[0.0; 3]; 10], p, &NoProgress)
+            .unwrap()
+            .is_none(),
+        "all duplicates span no plane"
+    );
+    assert!(
+        segment_plane(
+            &pts,
+            PlaneParams {
+                distance_threshold: 0.0,
+                ..p
+            },
+            &NoProgress
+        )
+        .is_err()
+    );
+    assert!(
+        dbscan(
+            &pts,
+            DbscanParams {
+                eps: -1.0,
+                min_points: 3
+            },
+            &NoProgress
+        )
+        .is_err()
+    );
+    assert!(
+        dbscan(&[], DbscanParams::default(), &NoProgress)
+            .unwrap()
+            .is_empty()
+    );
+}
+
+#[test]
+fn algo_region_growing_and_components() {
+    // Two perpendicular planes meeting at an edge: region growing with exact normals separates them.
+    let mut pts = Vec::new();
+    let mut nrm = Vec::new();
+    for i in 0..15 {
+        for j in 0..15 {
+            pts.push([i as f64 * 0.1, j as f64 * 0.1, 0.0]);
+            nrm.push([0.0, 0.0, 1.0]);
+            pts.push([i as f64 * 0.1, -0.1, j as f64 * 0.1 + 0.1]);
+            nrm.push([0.0, 1.0, 0.0]);
+        }
+    }
+    let curv = vec![0.0; pts.len()];
+    let p = RegionGrowingParams {
+        knn: 10,
+        min_size: 5,
+        ..Default::default()
+    };
+    let labels = region_growing(&pts, &nrm, &curv, p, &NoProgress).unwrap();
+    for (k, &l) in labels.iter().enumerate() {
+        assert_eq!(l, labels[k % 2], "point {k}");
+    }
+    assert_ne!(labels[0], labels[1]);
+    assert!(labels[0] >= 0 && labels[1] >= 0);
+    // Voxel components: two blobs far apart plus one lonely point below minSize.
+    let mut c: Vec<[f64; 3]> = (0..50).map(|i| [i as f64 * 0.05, 0.0, 0.0]).collect();
+    c.extend((0..30).map(|i| [10.0 + i as f64 * 0.05, 0.0, 0.0]));
+    c.push([5.0, 5.0, 5.0]);
+    let l = connected_components(
+        &c,
+        ComponentsParams {
+            voxel_size: 0.2,
+            min_size: 2,
+        },
+        &NoProgress,
+    )
+    .unwrap();
+    assert!(l[..50].iter().all(|&x| x == 0));
+    assert!(l[50..80].iter().all(|&x| x == 1));
+    assert_eq!(l[80], -1);
+}
