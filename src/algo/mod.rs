@@ -4,6 +4,7 @@
 pub mod downsample;
 pub mod features;
 pub mod filter;
+pub mod ground;
 pub mod segment;
 pub mod spatial;
 

@@ -104,6 +104,23 @@ pub fn sniff(head: &[u8]) -> Option<Format> {
     }
 }
 
+/// The precise PLY encoding from the header's `format` line, when it is within `head`.
+pub fn sniff_encoding(head: &[u8]) -> Option<Format> {
+    if !head.starts_with(b"ply") {
+        return None;
+    }
+    let text = String::from_utf8_lossy(head);
+    let line = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("format "))?;
+    match line.split_whitespace().nth(1)? {
+        "ascii" => Some(Format::PlyAscii),
+        "binary_little_endian" => Some(Format::Ply),
+        "binary_big_endian" => Some(Format::PlyBe),
+        _ => None,
+    }
+}
+
 /// Decodes a whole cloud from a reader, streaming. `format` comes from `sniff` or a `?format=` override;
 /// any PLY variant reads every PLY encoding.
 pub fn decode(

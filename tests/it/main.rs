@@ -1,9 +1,15 @@
 //! Integration tests: one binary, one module per area.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 mod algo_downsample;
-mod algo_filter;
-mod algo_segment;
 mod algo_features;
+mod algo_filter;
 mod algo_ground;
+mod algo_segment;
+mod api;
 mod architecture;
 mod common;
+mod openapi;
 mod ply;
+mod recovery;
+mod walkthrough;
+mod worker;

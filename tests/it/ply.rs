@@ -485,6 +485,29 @@ fn big_endian_values_decode() {
 }
 
 #[test]
+fn binary_mixed_axis_types_decode() {
+    let mut body = Vec::new();
+    for k in 0..3i16 {
+        body.extend_from_slice(&(512_345.25 + k as f64).to_le_bytes());
+        body.extend_from_slice(&(k as f32 * 0.5).to_le_bytes());
+        body.extend_from_slice(&(-7 * k).to_le_bytes());
+        body.push(k as u8);
+    }
+    let header = "element vertex 3\nproperty double x\nproperty float y\nproperty int16 z\nproperty uchar tag\n";
+    let c = read_ok(&binary_ply(false, header, &body));
+    assert_eq!(c.position_type, ScalarType::F64);
+    assert_eq!(
+        c.positions,
+        vec![
+            [512_345.25, 0.0, 0.0],
+            [512_346.25, 0.5, -7.0],
+            [512_347.25, 1.0, -14.0]
+        ]
+    );
+    assert_eq!(c.field("tag").unwrap().data, FieldData::U8(vec![0, 1, 2]));
+}
+
+#[test]
 fn mesh_writer_output_reads_back() {
     let mesh = TriMesh {
         vertices: vec![
@@ -842,4 +865,42 @@ proptest! {
             prop_assert!(r.is_err(), "a file cut at {} of {} bytes must not decode", cut, bytes.len());
         }
     }
+}
+
+// ---------- bench harness ----------
+
+#[test]
+fn bench_harness_runs_the_ply_cases() {
+    use pointd::bench::{BenchArgs, parse_size, run_to};
+    assert_eq!(parse_size("100k"), Ok(100_000));
+    assert_eq!(parse_size("10M"), Ok(10_000_000));
+    assert_eq!(parse_size("2500"), Ok(2500));
+    assert!(parse_size("ten").is_err() && parse_size("-1k").is_err());
+
+    let args = BenchArgs {
+        sizes: vec![2000],
+        only: vec!["ply-read".into()],
+        repeat: 1,
+        seed: 7,
+        out_dir: None,
+    };
+    let mut out = Vec::new();
+    let rows = run_to(&args, &mut out).unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r.operation).collect();
+    assert_eq!(names, ["ply-read-binary", "ply-read-ascii"]);
+    assert!(
+        rows.iter()
+            .all(|r| r.points == 2000 && r.mb_per_second().is_some_and(|m| m > 0.0))
+    );
+    let table = String::from_utf8(out).unwrap();
+    assert!(
+        table.starts_with("operation") && table.contains("MB/s"),
+        "{table}"
+    );
+
+    let none = BenchArgs {
+        only: vec!["no-such-case".into()],
+        ..args
+    };
+    assert!(run_to(&none, &mut Vec::new()).is_err());
 }
