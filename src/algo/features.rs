@@ -12,7 +12,7 @@ use std::collections::BinaryHeap;
 use nalgebra::{Matrix3, SymmetricEigen};
 use serde::Deserialize;
 
-use super::spatial::{KdIndex, Neighbor, is_finite3, par_map_indexed};
+use super::spatial::{KdIndex, SlotNeighbor, is_finite3};
 use super::{AlgoError, Progress};
 
 /// Eigen-decomposition of the population covariance of `points`: eigenvalues ascending and the
@@ -110,13 +110,6 @@ impl SearchParams {
         }
         Ok(())
     }
-
-    fn search(&self, index: &KdIndex, q: &[f64; 3], out: &mut Vec<Neighbor>) {
-        match self.radius {
-            Some(r) => index.hybrid(q, self.max_nn, r, out),
-            None => index.knn(q, self.max_nn, out),
-        }
-    }
 }
 
 /// The local covariance of one point's neighbourhood.
@@ -156,41 +149,45 @@ pub fn local_shapes(
 ) -> Result<Vec<LocalShape>, AlgoError> {
     search.validate()?;
     let index = KdIndex::new(positions)?;
-    thread_local! { static BUF: std::cell::RefCell<Vec<Neighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
-    par_map_indexed(positions.len(), progress, "features: covariances", |i| {
-        let p = &positions[i];
-        if !is_finite3(p) {
-            return LocalShape {
-                normal: NAN3,
-                eigenvalues: NAN3,
-                neighbors: 0,
-            };
-        }
-        BUF.with(|b| {
-            let mut nb = b.borrow_mut();
-            search.search(&index, p, &mut nb);
-            let k = nb.len() as u32;
-            if nb.len() < 3 {
-                return LocalShape {
+    thread_local! { static BUF: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
+    let missing = LocalShape {
+        normal: NAN3,
+        eigenvalues: NAN3,
+        neighbors: 0,
+    };
+    let pts = index.points();
+    // Hybrid search = the maxNn nearest among the points with d < radius: the radius bounds the
+    // kNN search from the start.
+    let bound2 = search.radius.map(|r| r * r);
+    index.par_map_slots(
+        positions.len(),
+        missing,
+        progress,
+        "features: covariances",
+        |_, p| {
+            BUF.with(|b| {
+                let mut nb = b.borrow_mut();
+                index.knn_slots(p, search.max_nn, bound2, &mut nb);
+                let k = nb.len() as u32;
+                let identity = LocalShape {
                     normal: [0.0, 0.0, 1.0],
                     eigenvalues: [1.0; 3],
                     neighbors: k,
                 };
-            }
-            match covariance_eigen(nb.iter().map(|n| positions[n.index])) {
-                Some((vals, vecs)) => LocalShape {
-                    normal: vecs[0],
-                    eigenvalues: vals,
-                    neighbors: k,
-                },
-                None => LocalShape {
-                    normal: [0.0, 0.0, 1.0],
-                    eigenvalues: [1.0; 3],
-                    neighbors: k,
-                },
-            }
-        })
-    })
+                if nb.len() < 3 {
+                    return identity;
+                }
+                match covariance_eigen(nb.iter().map(|n| pts[n.slot as usize])) {
+                    Some((vals, vecs)) => LocalShape {
+                        normal: vecs[0],
+                        eigenvalues: vals,
+                        neighbors: k,
+                    },
+                    None => identity,
+                }
+            })
+        },
+    )
 }
 
 /// How to choose the sign of each normal.

@@ -7,7 +7,7 @@
 
 use serde::Deserialize;
 
-use super::spatial::{KdIndex, Neighbor, is_finite3, par_map_indexed};
+use super::spatial::{KdIndex, SlotNeighbor, is_finite3};
 use super::{AlgoError, Progress};
 
 /// Parameters of [`statistical_outlier`].
@@ -63,23 +63,22 @@ pub fn statistical_outlier(
     }
     let index = KdIndex::new(positions)?;
     // avg < 0 marks "no value" (non-finite point), like Open3D's -1.
-    let avg: Vec<f64> = {
-        let stage = "statistical outlier: kNN";
-        thread_local! { static BUF: std::cell::RefCell<Vec<Neighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
-        par_map_indexed(positions.len(), progress, stage, |i| {
-            let p = &positions[i];
-            if !is_finite3(p) {
-                return -1.0;
-            }
+    thread_local! { static BUF: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
+    let avg: Vec<f64> = index.par_map_slots(
+        positions.len(),
+        -1.0,
+        progress,
+        "statistical outlier: kNN",
+        |_, p| {
             BUF.with(|b| {
                 let mut nb = b.borrow_mut();
-                index.knn(p, nb_neighbors, &mut nb);
+                index.knn_slots(p, nb_neighbors, None, &mut nb);
                 // Ascending order, summed like std::accumulate over nanoflann's sorted result.
                 let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
                 s / nb.len() as f64
             })
-        })?
-    };
+        },
+    )?;
     progress.check()?;
     let valid = avg.iter().filter(|&&a| a >= 0.0).count();
     if valid == 0 {
@@ -158,9 +157,11 @@ pub fn radius_outlier(
         )));
     }
     let index = KdIndex::new(positions)?;
-    par_map_indexed(positions.len(), progress, "radius outlier", |i| {
-        let p = &positions[i];
-        !(is_finite3(p) && index.radius_count(p, radius) > nb_points)
+    let r2 = radius * radius;
+    // Counting stops as soon as the point is known to stay.
+    let cap = nb_points.saturating_add(1);
+    index.par_map_slots(positions.len(), true, progress, "radius outlier", |_, p| {
+        index.radius_count_capped(p, r2, cap) < cap
     })
 }
 

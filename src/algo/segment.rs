@@ -110,47 +110,67 @@ pub fn dbscan(
     check_len(positions.len())?;
     let n = positions.len();
     let index = KdIndex::new(positions)?;
-    let core: Vec<bool> = par_map_indexed(n, progress, "dbscan: core points", |i| {
-        let p = &positions[i];
-        is_finite3(p) && index.radius_count(p, eps) >= min_points
+    let r2 = eps * eps;
+    // Everything runs in slot (tree) order, where neighbours are adjacent in memory; only the
+    // numbering goes back to input order. Counting stops at minPoints: that decides "core".
+    let m = index.len();
+    let core: Vec<bool> = par_map_indexed(m, progress, "dbscan: core points", |s| {
+        index.radius_count_capped(&index.points()[s], r2, min_points) >= min_points
     })?;
-    let uf = MinUnionFind::new(n);
-    // Each core–core pair is united from its larger index only: half the unions.
-    par_map_indexed(n, progress, "dbscan: clusters", |i| {
-        if core[i] {
-            index.radius_visit(&positions[i], eps, |j, _| {
-                if j < i && core[j] {
-                    uf.union(i as u32, j as u32);
+    let uf = MinUnionFind::new(m);
+    // Each core–core pair is united from its larger slot only: half the unions.
+    par_map_indexed(m, progress, "dbscan: clusters", |s| {
+        if core[s] {
+            // The root of s is cached: in slot order most neighbours already share it, so a
+            // neighbour usually costs one `find` and no write.
+            let mut rs = uf.find(s as u32);
+            index.slots_within(&index.points()[s], r2, s, |t| {
+                if core[t as usize] {
+                    let rt = uf.find(t);
+                    if rt != rs {
+                        uf.union(rs, rt);
+                        rs = uf.find(rs);
+                    }
                 }
             });
         }
     })?;
-    let mut labels = vec![-1i32; n];
+    progress.check()?;
+    // Clusters are numbered in order of their first core point by INPUT index.
+    let ids = index.slot_ids();
+    let mut slot_of = vec![u32::MAX; n];
+    for (s, &i) in ids.iter().enumerate() {
+        slot_of[i as usize] = s as u32;
+    }
+    let mut root_label = vec![-1i32; m];
+    let mut label = vec![-1i32; m];
     let mut next = 0i32;
-    for i in 0..n {
-        if core[i] {
-            let r = uf.find(i as u32) as usize;
-            if r == i {
-                labels[i] = next;
+    for &s in &slot_of {
+        let s = s as usize;
+        if s < m && core[s] {
+            let r = uf.find(s as u32) as usize;
+            if root_label[r] < 0 {
+                root_label[r] = next;
                 next += 1;
-            } else {
-                // r < i is a core point already labelled: roots are the smallest index of their set.
-                labels[i] = labels[r];
             }
+            label[s] = root_label[r];
         }
     }
-    let border: Vec<i32> = par_map_indexed(n, progress, "dbscan: border points", |i| {
-        if core[i] || !is_finite3(&positions[i]) {
-            return labels[i];
-        }
-        let mut best = i32::MAX;
-        index.radius_visit(&positions[i], eps, |j, _| {
-            if core[j] {
-                best = best.min(labels[j]);
+    drop(root_label);
+    // A border point joins the lowest-numbered cluster among its core neighbours.
+    let border: Vec<i32> =
+        index.par_map_slots(n, -1, progress, "dbscan: border points", |s, p| {
+            if core[s] {
+                return label[s];
             }
-        });
-        if best == i32::MAX { -1 } else { best }
-    })?;
+            let mut best = i32::MAX;
+            index.slots_within(p, r2, m, |t| {
+                if core[t as usize] {
+                    best = best.min(label[t as usize]);
+                }
+            });
+            if best == i32::MAX { -1 } else { best }
+        })?;
     progress.report(1.0, "dbscan");
     Ok(border)
 }

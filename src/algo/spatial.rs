@@ -1,13 +1,10 @@
-//! Spatial indexing shared by all algorithms: kd-trees (kiddo ImmutableKdTree) and voxel hashing.
+//! Spatial indexing shared by all algorithms: an own f64 kd-tree ([`KdIndex`]) and voxel hashing.
 //! Pure math: no io, tokio, sqlx or axum.
 //!
 //! Distance semantics follow Open3D (nanoflann): squared distances are `dx²+dy²+dz²` computed in
 //! f64 on the raw coordinates, and every radius test is strict (`d² < r²`). Non-finite points
 //! (NaN/inf in any coordinate) are never put in the index, so they are never anyone's neighbour.
 
-use std::num::NonZeroUsize;
-
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
 use super::{AlgoError, Progress};
@@ -38,18 +35,190 @@ pub struct Neighbor {
     pub dist2: f64,
 }
 
-/// A kd-tree over the finite points of a slice. Tree items are positions in `finite`, which maps
-/// them back to indices in the caller's slice.
+/// A neighbour in tree order: the point's slot in [`KdIndex::points`] and its squared distance.
+/// Algorithms that run every point's query work in slots, so neighbours are contiguous in memory.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlotNeighbor {
+    pub slot: u32,
+    pub dist2: f64,
+}
+
+/// Most points per leaf (leaves hold about LEAF/2 to LEAF). On the 1M bench scene 12..48 were
+/// within noise of each other for 20-NN, radius counts and DBSCAN; 6 and 96 were ~15% slower.
+const LEAF: usize = 32;
+
+/// A balanced kd-tree over the finite points of a slice, written for the all-points queries of
+/// this crate (kiddo's per-query result `Vec`s and generic visitors cost ~10× here).
+///
+/// The finite points are copied in leaf order (each leaf's points are contiguous, and leaves that
+/// are close in space are close in memory), so running every point's query in slot order is
+/// cache-friendly. The tree is implicit (heap numbering, every split at the median position), so
+/// a node's point range follows from its number; each node stores only its tight bounding box,
+/// which prunes much better than split planes on flat scenes. Distances are exact f64 `dist2` on
+/// the original coordinates, so every result is what a brute-force scan would give.
 pub struct KdIndex {
-    tree: Option<ImmutableKdTree<f64, 3>>,
+    /// Finite points in leaf order.
+    pts: Vec<[f64; 3]>,
+    /// Original index of each slot.
+    ids: Vec<u32>,
+    /// Original indices of the finite points, ascending.
     finite: Vec<u32>,
+    /// Bounding box per node, heap-numbered (children of k are 2k+1 and 2k+2): [lo, hi].
+    boxes: Vec<[[f64; 3]; 2]>,
+    /// Number of internal levels: nodes `>= 2^depth − 1` are leaves.
+    depth: u32,
+}
+
+/// Lower bound of the squared distance from `q` to any point in box `b`. Rounding is monotone, so
+/// it is never above the `dist2` of a point inside the box: pruning on it is exact.
+#[inline]
+fn box_min2(q: &[f64; 3], b: &[[f64; 3]; 2]) -> f64 {
+    let mut s = 0.0;
+    for a in 0..3 {
+        let d = if q[a] < b[0][a] {
+            b[0][a] - q[a]
+        } else if q[a] > b[1][a] {
+            q[a] - b[1][a]
+        } else {
+            0.0
+        };
+        s += d * d;
+    }
+    s
+}
+
+/// Upper bound of the squared distance from `q` to any point in box `b` (same monotonicity).
+#[inline]
+fn box_max2(q: &[f64; 3], b: &[[f64; 3]; 2]) -> f64 {
+    let mut s = 0.0;
+    for a in 0..3 {
+        let d = (q[a] - b[0][a]).abs().max((b[1][a] - q[a]).abs());
+        s += d * d;
+    }
+    s
+}
+
+fn bbox_of(pts: &[([f64; 3], u32)]) -> [[f64; 3]; 2] {
+    let mut b = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+    for (p, _) in pts {
+        for a in 0..3 {
+            b[0][a] = b[0][a].min(p[a]);
+            b[1][a] = b[1][a].max(p[a]);
+        }
+    }
+    b
+}
+
+/// Recursively partitions `items` at the median of its widest axis, `levels` times.
+fn partition(items: &mut [([f64; 3], u32)], levels: u32) {
+    if levels == 0 || items.len() < 2 {
+        return;
+    }
+    let b = bbox_of(items);
+    let ext = [b[1][0] - b[0][0], b[1][1] - b[0][1], b[1][2] - b[0][2]];
+    let axis = if ext[0] >= ext[1] && ext[0] >= ext[2] {
+        0
+    } else if ext[1] >= ext[2] {
+        1
+    } else {
+        2
+    };
+    let mid = items.len() / 2;
+    items.select_nth_unstable_by(mid, |x, y| x.0[axis].total_cmp(&y.0[axis]));
+    let (l, r) = items.split_at_mut(mid);
+    // Parallel only where a subtree is big enough to pay for the task.
+    if l.len() > 1 << 15 {
+        rayon::join(|| partition(l, levels - 1), || partition(r, levels - 1));
+    } else {
+        partition(l, levels - 1);
+        partition(r, levels - 1);
+    }
+}
+
+/// A tree node during traversal: its heap number, its slot range and its depth.
+#[derive(Debug, Clone, Copy)]
+struct At {
+    node: usize,
+    lo: usize,
+    hi: usize,
+    level: u32,
+}
+
+impl At {
+    fn root(n: usize) -> At {
+        At {
+            node: 0,
+            lo: 0,
+            hi: n,
+            level: 0,
+        }
+    }
+
+    /// The two children: the build split every range at its middle.
+    #[inline]
+    fn children(self) -> [At; 2] {
+        let mid = self.lo + (self.hi - self.lo) / 2;
+        let level = self.level + 1;
+        [
+            At {
+                node: 2 * self.node + 1,
+                lo: self.lo,
+                hi: mid,
+                level,
+            },
+            At {
+                node: 2 * self.node + 2,
+                lo: mid,
+                hi: self.hi,
+                level,
+            },
+        ]
+    }
+}
+
+/// kNN scratch state: the best `k` so far, ascending, admitted only below `bound`.
+struct Knn<'a> {
+    out: &'a mut Vec<SlotNeighbor>,
+    k: usize,
+    /// A point (or box) is admitted iff its squared distance is `< worst`, or always while `fill`.
+    worst: f64,
+    /// Without a radius, everything is admitted until there are `k` (even an overflowed `inf`).
+    fill: bool,
+}
+
+impl Knn<'_> {
+    #[inline]
+    fn admits(&self, d: f64) -> bool {
+        d < self.worst || self.fill
+    }
+
+    /// Inserts an admitted point, keeping `out` ascending and at most `k` long.
+    #[inline]
+    fn push(&mut self, slot: u32, d: f64) {
+        let item = SlotNeighbor { slot, dist2: d };
+        let mut i = self.out.len();
+        if i == self.k {
+            i -= 1;
+            self.out[i] = item;
+        } else {
+            self.out.push(item);
+        }
+        while i > 0 && self.out[i - 1].dist2 > d {
+            self.out.swap(i - 1, i);
+            i -= 1;
+        }
+        if self.out.len() == self.k {
+            self.fill = false;
+            self.worst = self.out[self.k - 1].dist2;
+        }
+    }
 }
 
 impl KdIndex {
     /// Builds the index over the finite points of `positions`.
-    /// Fails only if there are more than `u32::MAX` points (kiddo stores u32 items).
+    /// Fails only if there are more than `u32::MAX` points.
     pub fn new(positions: &[[f64; 3]]) -> Result<KdIndex, AlgoError> {
-        if positions.len() > u32::MAX as usize {
+        if positions.len() >= u32::MAX as usize {
             return Err(AlgoError::InvalidInput(format!(
                 "too many points for the kd-tree: {}",
                 positions.len()
@@ -59,19 +228,46 @@ impl KdIndex {
             .filter(|&i| is_finite3(&positions[i]))
             .map(|i| i as u32)
             .collect();
-        if finite.is_empty() {
-            return Ok(KdIndex { tree: None, finite });
+        let mut items: Vec<([f64; 3], u32)> =
+            finite.iter().map(|&i| (positions[i as usize], i)).collect();
+        // Enough levels that every leaf holds at most LEAF points.
+        let mut depth = 0u32;
+        while (items.len() >> depth) > LEAF {
+            depth += 1;
         }
-        let tree = if finite.len() == positions.len() {
-            ImmutableKdTree::new_from_slice(positions)
-        } else {
-            let pts: Vec<[f64; 3]> = finite.iter().map(|&i| positions[i as usize]).collect();
-            ImmutableKdTree::new_from_slice(&pts)
+        partition(&mut items, depth);
+        let n_nodes = (1usize << (depth + 1)) - 1;
+        let first_leaf = (1usize << depth) - 1;
+        let mut boxes = vec![[[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]]; n_nodes];
+        boxes[first_leaf..]
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(l, b)| {
+                let (lo, hi) = leaf_range(items.len(), depth, l);
+                *b = bbox_of(&items[lo..hi]);
+            });
+        for k in (0..first_leaf).rev() {
+            let (l, r) = (boxes[2 * k + 1], boxes[2 * k + 2]);
+            boxes[k] = [
+                [
+                    l[0][0].min(r[0][0]),
+                    l[0][1].min(r[0][1]),
+                    l[0][2].min(r[0][2]),
+                ],
+                [
+                    l[1][0].max(r[1][0]),
+                    l[1][1].max(r[1][1]),
+                    l[1][2].max(r[1][2]),
+                ],
+            ];
         }
-        .map_err(|e| AlgoError::InvalidInput(format!("kd-tree construction failed: {e:?}")))?;
+        let (pts, ids) = items.into_iter().unzip();
         Ok(KdIndex {
-            tree: Some(tree),
+            pts,
+            ids,
             finite,
+            boxes,
+            depth,
         })
     }
 
@@ -89,59 +285,241 @@ impl KdIndex {
         &self.finite
     }
 
+    /// The indexed points in slot (leaf) order.
+    pub fn points(&self) -> &[[f64; 3]] {
+        &self.pts
+    }
+
+    /// The original index of each slot.
+    pub fn slot_ids(&self) -> &[u32] {
+        &self.ids
+    }
+
+    /// kNN in slots: the `k` nearest with `d² < bound2` (`None`: no bound), ascending, into `out`.
+    pub fn knn_slots(
+        &self,
+        q: &[f64; 3],
+        k: usize,
+        bound2: Option<f64>,
+        out: &mut Vec<SlotNeighbor>,
+    ) {
+        out.clear();
+        if k == 0 || self.pts.is_empty() || bound2.is_some_and(|b| b.is_nan() || b <= 0.0) {
+            return;
+        }
+        let mut st = Knn {
+            out,
+            k,
+            worst: bound2.unwrap_or(f64::INFINITY),
+            fill: bound2.is_none(),
+        };
+        self.knn_node(At::root(self.pts.len()), q, &mut st);
+    }
+
+    fn knn_node(&self, at: At, q: &[f64; 3], st: &mut Knn) {
+        if at.level == self.depth {
+            for s in at.lo..at.hi {
+                let d = dist2(q, &self.pts[s]);
+                if st.admits(d) {
+                    st.push(s as u32, d);
+                }
+            }
+            return;
+        }
+        let [(a, da), (b, db)] = self.children_nearer_first(at, q);
+        if st.admits(da) {
+            self.knn_node(a, q, st);
+        }
+        if st.admits(db) {
+            self.knn_node(b, q, st);
+        }
+    }
+
+    /// The two children of internal node `at` with their box distance² to `q`, the nearer first:
+    /// descending it first tightens kNN bounds and reaches count caps sooner.
     #[inline]
-    fn orig(&self, item: u32) -> usize {
-        self.finite[item as usize] as usize
+    fn children_nearer_first(&self, at: At, q: &[f64; 3]) -> [(At, f64); 2] {
+        let [l, r] = at.children();
+        let (dl, dr) = (
+            box_min2(q, &self.boxes[l.node]),
+            box_min2(q, &self.boxes[r.node]),
+        );
+        if dl <= dr {
+            [(l, dl), (r, dr)]
+        } else {
+            [(r, dr), (l, dl)]
+        }
+    }
+
+    /// Calls `f(slot, d²)` for every indexed point with `d² < r2`, in no particular order.
+    #[inline]
+    pub fn radius_visit_slots(&self, q: &[f64; 3], r2: f64, mut f: impl FnMut(u32, f64)) {
+        if self.pts.is_empty() || r2.is_nan() || r2 <= 0.0 {
+            return;
+        }
+        self.within_node::<true>(At::root(self.pts.len()), q, r2, usize::MAX, &mut f);
+    }
+
+    /// Calls `f(slot)` for every indexed point with `d² < r2` and `slot < below`, in no particular
+    /// order. Boxes entirely inside the ball are taken whole, without a distance per point, and
+    /// subtrees whose slots are all `>= below` are skipped (DBSCAN unites each pair once).
+    #[inline]
+    pub fn slots_within(&self, q: &[f64; 3], r2: f64, below: usize, mut f: impl FnMut(u32)) {
+        if self.pts.is_empty() || r2.is_nan() || r2 <= 0.0 {
+            return;
+        }
+        self.within_node::<false>(At::root(self.pts.len()), q, r2, below, &mut |s, _| f(s));
+    }
+
+    /// The radius traversal. Without `DIST` the callback's distance is meaningless (NaN), which
+    /// lets boxes inside the ball skip the per-point distances.
+    fn within_node<const DIST: bool>(
+        &self,
+        at: At,
+        q: &[f64; 3],
+        r2: f64,
+        below: usize,
+        f: &mut impl FnMut(u32, f64),
+    ) {
+        if at.lo >= below {
+            return;
+        }
+        let b = &self.boxes[at.node];
+        if box_min2(q, b) >= r2 {
+            return;
+        }
+        let hi = at.hi.min(below);
+        if !DIST && box_max2(q, b) < r2 {
+            for s in at.lo..hi {
+                f(s as u32, f64::NAN);
+            }
+            return;
+        }
+        if at.level == self.depth {
+            for s in at.lo..hi {
+                let d = dist2(q, &self.pts[s]);
+                if d < r2 {
+                    f(s as u32, d);
+                }
+            }
+            return;
+        }
+        for c in at.children() {
+            self.within_node::<DIST>(c, q, r2, below, f);
+        }
+    }
+
+    /// Number of indexed points with `d² < r2`, counting stops once it reaches `cap`.
+    /// Boxes entirely inside the ball are counted without looking at their points, and the nearer
+    /// child is counted first so the cap is reached early.
+    #[inline]
+    pub fn radius_count_capped(&self, q: &[f64; 3], r2: f64, cap: usize) -> usize {
+        if self.pts.is_empty() || r2.is_nan() || r2 <= 0.0 || cap == 0 {
+            return 0;
+        }
+        if box_min2(q, &self.boxes[0]) >= r2 {
+            return 0;
+        }
+        let mut n = 0;
+        self.count_node(At::root(self.pts.len()), q, r2, cap, &mut n);
+        n.min(cap)
+    }
+
+    /// Counts node `at` (already known to intersect the ball) into `n`.
+    fn count_node(&self, at: At, q: &[f64; 3], r2: f64, cap: usize, n: &mut usize) {
+        if box_max2(q, &self.boxes[at.node]) < r2 {
+            *n += at.hi - at.lo;
+            return;
+        }
+        if at.level == self.depth {
+            for s in at.lo..at.hi {
+                if dist2(q, &self.pts[s]) < r2 {
+                    *n += 1;
+                }
+            }
+            return;
+        }
+        let [(a, da), (b, db)] = self.children_nearer_first(at, q);
+        if da < r2 {
+            self.count_node(a, q, r2, cap, n);
+        }
+        if db < r2 && *n < cap {
+            self.count_node(b, q, r2, cap, n);
+        }
+    }
+
+    /// Runs `f(slot, point)` for every indexed point in parallel chunks of [`CHUNK`] slots, in slot
+    /// order (neighbouring queries touch the same tree nodes), and returns the results by ORIGINAL
+    /// index, with `missing` for the non-finite points. Checks `progress` once per chunk.
+    pub fn par_map_slots<T, F>(
+        &self,
+        n: usize,
+        missing: T,
+        progress: &dyn Progress,
+        stage: &str,
+        f: F,
+    ) -> Result<Vec<T>, AlgoError>
+    where
+        T: Send + Sync + Clone,
+        F: Fn(usize, &[f64; 3]) -> T + Sync,
+    {
+        let by_slot = par_map_indexed(self.pts.len(), progress, stage, |s| f(s, &self.pts[s]))?;
+        let mut out = vec![missing; n];
+        for (s, v) in by_slot.into_iter().enumerate() {
+            if let Some(o) = out.get_mut(self.ids[s] as usize) {
+                *o = v;
+            }
+        }
+        Ok(out)
     }
 
     /// The `k` nearest indexed points to `q` (the query point itself included if indexed),
     /// ascending by distance, written into `out` (cleared first).
     pub fn knn(&self, q: &[f64; 3], k: usize, out: &mut Vec<Neighbor>) {
-        out.clear();
-        let (Some(tree), Some(k)) = (&self.tree, NonZeroUsize::new(k.min(self.finite.len())))
-        else {
-            return;
-        };
-        let res = tree
-            .query(q)
-            .nearest_n::<SquaredEuclidean<f64>>(k)
-            .execute();
-        out.extend(res.iter().map(|r| Neighbor {
-            index: self.orig(r.item),
-            dist2: r.distance,
-        }));
+        SLOTS.with(|b| {
+            let mut buf = b.borrow_mut();
+            self.knn_slots(q, k, None, &mut buf);
+            self.to_neighbors(&buf, out);
+        });
     }
 
     /// Open3D's hybrid search: the `k` nearest, truncated to those with `d < radius`, ascending.
+    /// Searching for the `k` nearest among the points with `d² < r²` is the same set, and prunes
+    /// far more.
     pub fn hybrid(&self, q: &[f64; 3], k: usize, radius: f64, out: &mut Vec<Neighbor>) {
-        self.knn(q, k, out);
-        let r2 = radius * radius;
-        // Open3D truncates with lower_bound(r²) on the sorted distances: keeps d² < r².
-        let keep = out.partition_point(|n| n.dist2 < r2);
-        out.truncate(keep);
+        SLOTS.with(|b| {
+            let mut buf = b.borrow_mut();
+            self.knn_slots(q, k, Some(radius * radius), &mut buf);
+            self.to_neighbors(&buf, out);
+        });
+    }
+
+    fn to_neighbors(&self, slots: &[SlotNeighbor], out: &mut Vec<Neighbor>) {
+        out.clear();
+        out.extend(slots.iter().map(|s| Neighbor {
+            index: self.ids[s.slot as usize] as usize,
+            dist2: s.dist2,
+        }));
     }
 
     /// Calls `f(original_index, d²)` for every indexed point with `d < radius`, in no particular order.
     #[inline]
     pub fn radius_visit(&self, q: &[f64; 3], radius: f64, mut f: impl FnMut(usize, f64)) {
-        let Some(tree) = &self.tree else { return };
         if radius.is_nan() || radius <= 0.0 {
             return;
         }
-        let r2 = radius * radius;
-        tree.query(q)
-            .within::<SquaredEuclidean<f64>>(r2)
-            .unsorted()
-            .exclusive_boundaries()
-            .visit(|r| f(self.finite[r.item as usize] as usize, r.distance));
+        self.radius_visit_slots(q, radius * radius, |s, d| {
+            f(self.ids[s as usize] as usize, d)
+        });
     }
 
     /// Number of indexed points with `d < radius` (the query point itself counts if indexed).
     #[inline]
     pub fn radius_count(&self, q: &[f64; 3], radius: f64) -> usize {
-        let mut n = 0usize;
-        self.radius_visit(q, radius, |_, _| n += 1);
-        n
+        if radius.is_nan() || radius <= 0.0 {
+            return 0;
+        }
+        self.radius_count_capped(q, radius * radius, usize::MAX)
     }
 
     /// All indexed points with `d < radius`, ascending by distance then index, into `out`.
@@ -155,16 +533,35 @@ impl KdIndex {
 
     /// The nearest indexed point to `q`, if any.
     pub fn nearest(&self, q: &[f64; 3]) -> Option<Neighbor> {
-        let tree = self.tree.as_ref()?;
-        let r = tree
-            .query(q)
-            .nearest_one::<SquaredEuclidean<f64>>()
-            .execute();
-        Some(Neighbor {
-            index: self.orig(r.item),
-            dist2: r.distance,
+        SLOTS.with(|b| {
+            let mut buf = b.borrow_mut();
+            self.knn_slots(q, 1, None, &mut buf);
+            buf.first().map(|s| Neighbor {
+                index: self.ids[s.slot as usize] as usize,
+                dist2: s.dist2,
+            })
         })
     }
+}
+
+thread_local! {
+    /// Per-thread kNN scratch for the index-returning wrappers: no allocation per query.
+    static SLOTS: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Point range `[lo, hi)` of leaf number `l` (0-based among the leaves) of a tree over `n` points
+/// with `depth` levels: the same median halving as the build.
+fn leaf_range(n: usize, depth: u32, l: usize) -> (usize, usize) {
+    let (mut lo, mut hi) = (0, n);
+    for level in (0..depth).rev() {
+        let mid = lo + (hi - lo) / 2;
+        if (l >> level) & 1 == 0 {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    (lo, hi)
 }
 
 /// Runs `f(i)` for every `i` in `0..n` in parallel chunks of [`CHUNK`], collecting the results in

@@ -105,6 +105,40 @@ proptest! {
         }
     }
 
+    /// Clouds big enough for a deep tree (LEAF is 32): the slot-order queries the algorithms use.
+    #[test]
+    fn algo_kdindex_slot_queries_match_brute_force(pts in cloud(700), k in 1usize..40, r in 0.05f64..2.0, cap in 0usize..30, below_frac in 0.0f64..1.0) {
+        let idx = KdIndex::new(&pts).unwrap();
+        let sp = idx.points();
+        let ids = idx.slot_ids();
+        prop_assert_eq!(sp.len(), idx.len());
+        for (s, &i) in ids.iter().enumerate() {
+            prop_assert_eq!(sp[s], pts[i as usize]);
+        }
+        let r2 = r * r;
+        let below = (below_frac * sp.len() as f64) as usize;
+        let mut out = Vec::new();
+        for q in sp.iter().step_by(7) {
+            let mut all: Vec<f64> = sp.iter().map(|p| d2(q, p)).collect();
+            all.sort_by(f64::total_cmp);
+            idx.knn_slots(q, k, Some(r2), &mut out);
+            let want: Vec<f64> = all.iter().copied().filter(|&d| d < r2).take(k).collect();
+            prop_assert_eq!(out.iter().map(|n| n.dist2).collect::<Vec<_>>(), want);
+            for n in &out {
+                prop_assert_eq!(n.dist2, d2(q, &sp[n.slot as usize]));
+            }
+            idx.knn_slots(q, k, None, &mut out);
+            prop_assert_eq!(out.iter().map(|n| n.dist2).collect::<Vec<_>>(), all.iter().copied().take(k).collect::<Vec<_>>());
+            let within = all.iter().filter(|&&d| d < r2).count();
+            prop_assert_eq!(idx.radius_count_capped(q, r2, cap), within.min(cap));
+            let mut got = Vec::new();
+            idx.slots_within(q, r2, below, |s| got.push(s as usize));
+            got.sort_unstable();
+            let want: Vec<usize> = (0..below).filter(|&s| d2(q, &sp[s]) < r2).collect();
+            prop_assert_eq!(got, want);
+        }
+    }
+
     #[test]
     fn algo_sor_ror_match_brute_force(pts in cloud(70), k in 1usize..10, ratio in -1.0f64..3.0, nb in 0usize..6, r in 0.2f64..2.0, dz: bool) {
         let got = statistical_outlier(&pts, StatisticalParams { nb_neighbors: k, std_ratio: ratio, drop_zero_distance: dz }, &NoProgress).unwrap();
