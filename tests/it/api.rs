@@ -132,14 +132,7 @@ async fn utm_coordinates_survive_upload_voxel_download() {
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["result"]["summary"]["outputPoints"], 2000);
     let out_id = job["result"]["clouds"][0].as_str().expect("result cloud");
-    let meta: Value = client()
-        .get(srv.url(&format!("/v1/clouds/{out_id}")))
-        .send()
-        .await
-        .expect("get")
-        .json()
-        .await
-        .expect("json");
+    let meta: Value = get_json(&srv, &format!("/v1/clouds/{out_id}")).await;
     assert_eq!(meta["sourceJob"], job["id"]);
     let out = decode_ply(&download(&srv, out_id, None).await);
     assert_eq!(out.position_type, pointd::cloud::ScalarType::F64);
@@ -211,14 +204,7 @@ async fn bad_bodies_get_clear_errors() {
     assert_eq!(s, 422, "{b}");
     assert_eq!(b["error"]["details"]["line"], 9, "{b}");
     // Nothing was stored by any of these.
-    let list: Value = client()
-        .get(srv.url("/v1/clouds"))
-        .send()
-        .await
-        .expect("list")
-        .json()
-        .await
-        .expect("json");
+    let list: Value = get_json(&srv, "/v1/clouds").await;
     assert_eq!(list["items"], json!([]));
     srv.stop().await;
 }
@@ -307,14 +293,7 @@ async fn uploads_over_the_limit_get_413_raw_chunked_and_multipart() {
     let rec: Value = r.json().await.expect("json");
     assert_eq!(rec["name"], "airplane");
     assert_eq!(rec["pointCount"], 1335);
-    let list: Value = client()
-        .get(srv.url("/v1/clouds"))
-        .send()
-        .await
-        .expect("list")
-        .json()
-        .await
-        .expect("json");
+    let list: Value = get_json(&srv, "/v1/clouds").await;
     assert_eq!(
         list["items"].as_array().map(Vec::len),
         Some(1),
@@ -557,14 +536,7 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
     assert_eq!(r["status"], "canceled", "{r}");
     // Wait for the first to be running, then cancel it.
     for _ in 0..500 {
-        let j: Value = c
-            .get(srv.url(&format!("/v1/jobs/{a}")))
-            .send()
-            .await
-            .expect("get")
-            .json()
-            .await
-            .expect("json");
+        let j: Value = get_json(&srv, &format!("/v1/jobs/{a}")).await;
         if j["status"] != "queued" {
             break;
         }
@@ -577,14 +549,7 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
         .await
         .expect("cancel");
     assert_eq!(r.status(), 202);
-    let done: Value = c
-        .get(srv.url(&format!("/v1/jobs/{a}?wait=60")))
-        .send()
-        .await
-        .expect("get")
-        .json()
-        .await
-        .expect("json");
+    let done: Value = get_json(&srv, &format!("/v1/jobs/{a}?wait=60")).await;
     assert_eq!(done["status"], "canceled", "{done}");
     assert_eq!(done["error"]["code"], "canceled");
     assert!(
@@ -633,33 +598,12 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
         json!({"method": "voxel", "voxelSize": 20.0})
     );
     // Listing by status and cloud.
-    let list: Value = c
-        .get(srv.url("/v1/jobs?status=canceled"))
-        .send()
-        .await
-        .expect("list")
-        .json()
-        .await
-        .expect("json");
+    let list: Value = get_json(&srv, "/v1/jobs?status=canceled").await;
     assert_eq!(list["items"].as_array().map(Vec::len), Some(2), "{list}");
-    let list: Value = c
-        .get(srv.url(&format!("/v1/jobs?cloud={id}&limit=1")))
-        .send()
-        .await
-        .expect("list")
-        .json()
-        .await
-        .expect("json");
+    let list: Value = get_json(&srv, &format!("/v1/jobs?cloud={id}&limit=1")).await;
     assert_eq!(list["items"].as_array().map(Vec::len), Some(1));
     let next = list["nextCursor"].as_str().expect("cursor");
-    let list2: Value = c
-        .get(srv.url(&format!("/v1/jobs?cloud={id}&limit=1&cursor={next}")))
-        .send()
-        .await
-        .expect("list")
-        .json()
-        .await
-        .expect("json");
+    let list2: Value = get_json(&srv, &format!("/v1/jobs?cloud={id}&limit=1&cursor={next}")).await;
     assert_eq!(list2["items"].as_array().map(Vec::len), Some(1));
     assert_ne!(list2["items"][0]["id"], list["items"][0]["id"]);
     srv.stop().await;
@@ -720,37 +664,16 @@ async fn fifty_concurrent_uploads_and_jobs_while_health_stays_fast() {
         worst < Duration::from_millis(50),
         "slowest health answer took {worst:?}"
     );
-    let list: Value = client()
-        .get(srv.url("/v1/jobs?status=succeeded&limit=1000"))
-        .send()
-        .await
-        .expect("list")
-        .json()
-        .await
-        .expect("json");
+    let list: Value = get_json(&srv, "/v1/jobs?status=succeeded&limit=1000").await;
     assert_eq!(list["items"].as_array().map(Vec::len), Some(50));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn health_openapi_and_docs_are_served() {
     let srv = TestServer::start().await;
-    let h: Value = client()
-        .get(srv.url("/v1/health"))
-        .send()
-        .await
-        .expect("health")
-        .json()
-        .await
-        .expect("json");
+    let h: Value = get_json(&srv, "/v1/health").await;
     assert_eq!(h["status"], "ok");
-    let spec: Value = client()
-        .get(srv.url("/v1/openapi.json"))
-        .send()
-        .await
-        .expect("spec")
-        .json()
-        .await
-        .expect("json");
+    let spec: Value = get_json(&srv, "/v1/openapi.json").await;
     assert!(spec["paths"]["/v1/jobs/{id}"].is_object());
     let docs = client().get(srv.url("/docs/")).send().await.expect("docs");
     assert_eq!(docs.status(), 200);

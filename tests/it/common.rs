@@ -209,3 +209,15 @@ pub fn load_ply(rel: &str) -> pointd::cloud::PointCloud {
     )
     .unwrap()
 }
+
+/// GETs a path and decodes the JSON body.
+pub async fn get_json(srv: &TestServer, path: &str) -> serde_json::Value {
+    client()
+        .get(srv.url(path))
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json")
+}
