@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use serde_json::{Value, json};
 
-use pointd::algo::Progress;
+use pointd::algo::NoProgress;
 use pointd::config::Config;
 use pointd::io::{self, DecodeLimits, Format};
 use pointd::jobs::{JobError, JobSpec, LoadedInputs};
@@ -165,15 +165,6 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
     })
 }
 
-struct CliProgress;
-
-impl Progress for CliProgress {
-    fn report(&self, _fraction: f64, _stage: &str) {}
-    fn is_canceled(&self) -> bool {
-        false
-    }
-}
-
 fn run_job(args: &RunArgs) -> Result<(), RunError> {
     let mut text = String::new();
     std::fs::File::open(&args.job)
@@ -229,7 +220,7 @@ fn run_job(args: &RunArgs) -> Result<(), RunError> {
         .build()
         .map_err(|e| (1, error("internal", e.to_string())))?;
     let out = pool
-        .install(|| spec.run(inputs, &CliProgress))
+        .install(|| spec.run(inputs, &NoProgress))
         .map_err(|e| (1, job_error(&e)))?;
     if let Some(path) = &args.output {
         let format = match args.output_format.as_deref() {

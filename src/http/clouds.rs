@@ -214,14 +214,19 @@ async fn ingest(
     };
     let decoder = tokio::task::spawn_blocking(move || {
         crate::worker::lower_thread_priority();
-        let reader = std::io::BufReader::with_capacity(
+        let mut reader = std::io::BufReader::with_capacity(
             1 << 20,
             ChannelReader {
                 rx,
                 cur: Bytes::new(),
             },
         );
-        io::decode(format, reader, limits)
+        let cloud = io::decode(format, &mut reader, limits)?;
+        // Keep consuming whatever follows the last element, so the stored blob holds every uploaded
+        // byte (downloads in the upload's format are byte-exact) rather than stopping short.
+        std::io::copy(&mut reader, &mut std::io::sink())
+            .map_err(|e| io::FormatError::Io(e.to_string()))?;
+        Ok::<_, io::FormatError>(cloud)
     });
     let mut writer = st.store.blobs.create().await?;
     let streamed = stream_into(&mut writer, &tx, first, &mut chunks, limit).await;
@@ -271,8 +276,8 @@ async fn stream_into(
         }
         writer.write(&chunk).await?;
         if tx.send(chunk).await.is_err() {
-            // The decoder has finished; if it succeeded the remaining bytes are trailing data, which
-            // the decoder has already judged. Either way, its verdict decides.
+            // The decoder only stops reading early when it has found an error; its verdict is the
+            // answer, so the rest of the body is not read.
             return Ok(());
         }
     }

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud};
+use super::{JobError, JobOutput, LoadedInputs, OutputCloud, only_fields, positive, required};
 use crate::algo::Progress;
 use crate::algo::downsample as ds;
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType, names};
@@ -53,12 +53,6 @@ pub struct Params {
 
 impl Params {
     pub fn validate(&self) -> Result<(), JobError> {
-        let allowed: &[&str] = match self.method {
-            Method::Voxel | Method::VoxelNearest => &["voxelSize"],
-            Method::Uniform => &["everyK"],
-            Method::Random => &["ratio", "seed"],
-            Method::FarthestPoint => &["count", "seed"],
-        };
         let given = [
             ("voxelSize", self.voxel_size.is_some()),
             ("everyK", self.every_k.is_some()),
@@ -66,65 +60,48 @@ impl Params {
             ("count", self.count.is_some()),
             ("seed", self.seed.is_some()),
         ];
-        for (name, present) in given {
-            if present && !allowed.contains(&name) {
-                return Err(JobError::invalid(
-                    name,
-                    format!(
-                        "params.{name} is not a parameter of method {:?}; it takes {allowed:?}",
-                        self.method
-                    ),
-                ));
-            }
-        }
         match self.method {
-            Method::Voxel | Method::VoxelNearest => match self.voxel_size {
-                Some(v) if v.is_finite() && v > 0.0 => {}
-                Some(v) => {
-                    return Err(JobError::invalid(
-                        "voxelSize",
-                        format!("params.voxelSize must be > 0, got {v}"),
-                    ));
-                }
-                None => {
-                    return Err(JobError::invalid(
-                        "voxelSize",
-                        "params.voxelSize is required",
-                    ));
-                }
-            },
-            Method::Uniform => match self.every_k {
-                Some(k) if k >= 1 => {}
-                Some(_) => {
+            Method::Voxel | Method::VoxelNearest => {
+                let name = if self.method == Method::Voxel {
+                    "voxel"
+                } else {
+                    "voxelNearest"
+                };
+                only_fields(name, &["voxelSize"], &given)?;
+                positive("voxelSize", required("voxelSize", self.voxel_size)?)
+            }
+            Method::Uniform => {
+                only_fields("uniform", &["everyK"], &given)?;
+                if required("everyK", self.every_k)? == 0 {
                     return Err(JobError::invalid(
                         "everyK",
                         "params.everyK must be >= 1, got 0",
                     ));
                 }
-                None => return Err(JobError::invalid("everyK", "params.everyK is required")),
-            },
-            Method::Random => match self.ratio {
-                Some(r) if (0.0..=1.0).contains(&r) => {}
-                Some(r) => {
+                Ok(())
+            }
+            Method::Random => {
+                only_fields("random", &["ratio", "seed"], &given)?;
+                let r = required("ratio", self.ratio)?;
+                if !(0.0..=1.0).contains(&r) {
                     return Err(JobError::invalid(
                         "ratio",
                         format!("params.ratio must be in [0, 1], got {r}"),
                     ));
                 }
-                None => return Err(JobError::invalid("ratio", "params.ratio is required")),
-            },
-            Method::FarthestPoint => match self.count {
-                Some(c) if c >= 1 => {}
-                Some(_) => {
+                Ok(())
+            }
+            Method::FarthestPoint => {
+                only_fields("farthestPoint", &["count", "seed"], &given)?;
+                if required("count", self.count)? == 0 {
                     return Err(JobError::invalid(
                         "count",
                         "params.count must be >= 1, got 0",
                     ));
                 }
-                None => return Err(JobError::invalid("count", "params.count is required")),
-            },
+                Ok(())
+            }
         }
-        Ok(())
     }
 }
 

@@ -529,11 +529,3 @@ pub async fn artifact(db: &SqlitePool, job: &str, name: &str) -> Result<NewArtif
         blob_id,
     })
 }
-
-/// Number of jobs currently queued.
-pub async fn queued_count(db: &SqlitePool) -> Result<u64, StoreError> {
-    let n: i64 = sqlx::query_scalar("select count(*) from job where status = 'queued'")
-        .fetch_one(db)
-        .await?;
-    Ok(n as u64)
-}

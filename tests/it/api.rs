@@ -680,3 +680,19 @@ async fn health_openapi_and_docs_are_served() {
     assert!(docs.text().await.expect("html").contains("swagger"));
     srv.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn bytes_after_the_last_element_are_stored_too() {
+    // Some writers pad files; a same-format download must still return exactly what was uploaded.
+    let srv = TestServer::start().await;
+    let mut bytes = std::fs::read(data("scenes/street_a.ply")).expect("fixture");
+    bytes.extend(std::iter::repeat_n(0u8, 3 << 20));
+    let rec = upload(&srv, bytes.clone(), "padded").await;
+    assert_eq!(rec["pointCount"], 27595);
+    assert_eq!(rec["sizeBytes"].as_u64(), Some(bytes.len() as u64));
+    assert_eq!(
+        download(&srv, rec["id"].as_str().expect("id"), None).await,
+        bytes
+    );
+    srv.stop().await;
+}
