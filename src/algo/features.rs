@@ -97,7 +97,7 @@ impl Default for SearchParams {
 }
 
 impl SearchParams {
-    fn validate(&self) -> Result<(), AlgoError> {
+    pub(crate) fn validate(&self) -> Result<(), AlgoError> {
         if self.max_nn == 0 {
             return Err(AlgoError::InvalidInput("maxNn must be >= 1, got 0".into()));
         }
@@ -249,8 +249,17 @@ pub fn normals(
 }
 
 #[inline]
-fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+pub(crate) fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+#[inline]
+pub(crate) fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 /// Flips normals so that n · (viewpoint − p) ≥ 0.
@@ -396,4 +405,146 @@ pub fn eigen_features(shape: &LocalShape) -> EigenFeatures {
             .sum::<f64>(),
         verticality,
     }
+}
+
+/// Parameters of [`edges`].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct EdgeParams {
+    /// A point is on a boundary when the largest angular gap between its neighbours, projected on
+    /// the tangent plane, exceeds this (PCL `BoundaryEstimation`'s default π/2).
+    pub edge_angle_deg: f64,
+    /// A point is on a sharp feature when its curvature λmin/Σλ exceeds this.
+    pub curvature_threshold: f64,
+}
+
+impl Default for EdgeParams {
+    fn default() -> Self {
+        EdgeParams {
+            edge_angle_deg: 90.0,
+            curvature_threshold: 0.05,
+        }
+    }
+}
+
+/// Eigen's `unitOrthogonal` (PCL's u axis of the tangent plane).
+pub(crate) fn unit_orthogonal(n: &[f64; 3]) -> [f64; 3] {
+    let v = if n[0].abs() > n[2].abs() || n[1].abs() > n[2].abs() {
+        [-n[1], n[0], 0.0]
+    } else {
+        [0.0, -n[2], n[1]]
+    };
+    let l = dot(&v, &v).sqrt();
+    v.map(|c| c / l)
+}
+
+/// PCL `BoundaryEstimation::isBoundaryPoint`: the largest gap between the sorted tangent-plane
+/// angles of the neighbours (`nb`, positions; coincident points skipped), wrap-around included.
+/// 0 with no usable neighbour.
+pub fn max_angular_gap(q: &[f64; 3], normal: &[f64; 3], nb: &[[f64; 3]]) -> f64 {
+    let u = unit_orthogonal(normal);
+    let v = cross(normal, &u);
+    let mut angles: Vec<f64> = nb
+        .iter()
+        .filter_map(|p| {
+            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+            (d != [0.0; 3]).then(|| dot(&v, &d).atan2(dot(&u, &d)))
+        })
+        .collect();
+    if angles.is_empty() {
+        return 0.0;
+    }
+    angles.sort_by(f64::total_cmp);
+    let mut gap = 0.0f64;
+    for w in angles.windows(2) {
+        gap = gap.max(w[1] - w[0]);
+    }
+    let last = angles[angles.len() - 1];
+    gap.max(2.0 * std::f64::consts::PI - last + angles[0])
+}
+
+/// Edge flags: a point is an edge when its curvature exceeds `curvatureThreshold` or when the
+/// largest angular gap among its neighbours (same search as `shapes`) exceeds `edgeAngleDeg`.
+/// Points with fewer than 3 neighbours (their normal is undefined) and non-finite points are not
+/// edges. `shapes` must come from [`local_shapes`] with the same `search`.
+pub fn edges(
+    positions: &[[f64; 3]],
+    shapes: &[LocalShape],
+    search: SearchParams,
+    params: EdgeParams,
+    progress: &dyn Progress,
+) -> Result<Vec<bool>, AlgoError> {
+    search.validate()?;
+    if shapes.len() != positions.len() {
+        return Err(AlgoError::InvalidInput(
+            "one local shape per point is required".into(),
+        ));
+    }
+    if !params.edge_angle_deg.is_finite() || !params.curvature_threshold.is_finite() {
+        return Err(AlgoError::InvalidInput(
+            "edgeAngleDeg and curvatureThreshold must be finite".into(),
+        ));
+    }
+    let thr = params.edge_angle_deg.to_radians();
+    let index = KdIndex::new(positions)?;
+    let pts = index.points();
+    let ids = index.slot_ids();
+    let bound2 = search.radius.map(|r| r * r);
+    thread_local! { static NB: std::cell::RefCell<(Vec<SlotNeighbor>, Vec<[f64; 3]>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) }; }
+    index.par_map_slots(
+        positions.len(),
+        false,
+        progress,
+        "features: edges",
+        |s, p| {
+            let shape = &shapes[ids[s] as usize];
+            if shape.neighbors < 3 {
+                return false;
+            }
+            if shape.curvature() > params.curvature_threshold {
+                return true;
+            }
+            NB.with(|b| {
+                let (slots, nb) = &mut *b.borrow_mut();
+                index.knn_slots(p, search.max_nn, bound2, slots);
+                nb.clear();
+                nb.extend(slots.iter().map(|n| pts[n.slot as usize]));
+                max_angular_gap(p, &shape.normal, nb) > thr
+            })
+        },
+    )
+}
+
+/// Every pair (i, j), i < j, of finite points with d < radius, by original index, ascending: the
+/// radius-neighbour line set.
+pub fn radius_pairs(
+    positions: &[[f64; 3]],
+    radius: f64,
+    progress: &dyn Progress,
+) -> Result<Vec<[u32; 2]>, AlgoError> {
+    if !(radius.is_finite() && radius > 0.0) {
+        return Err(AlgoError::InvalidInput(format!(
+            "radius must be > 0, got {radius}"
+        )));
+    }
+    let index = KdIndex::new(positions)?;
+    let per_point: Vec<Vec<u32>> =
+        super::spatial::par_map_indexed(positions.len(), progress, "features: line set", |i| {
+            let p = &positions[i];
+            let mut js = Vec::new();
+            if is_finite3(p) {
+                index.radius_visit(p, radius, |j, _| {
+                    if j > i {
+                        js.push(j as u32);
+                    }
+                });
+                js.sort_unstable();
+            }
+            js
+        })?;
+    let mut out = Vec::with_capacity(per_point.iter().map(Vec::len).sum());
+    for (i, js) in per_point.into_iter().enumerate() {
+        out.extend(js.into_iter().map(|j| [i as u32, j]));
+    }
+    Ok(out)
 }

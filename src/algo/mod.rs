@@ -5,9 +5,11 @@ pub mod delaunay;
 pub mod downsample;
 pub mod features;
 pub mod filter;
+pub mod fpfh;
 pub mod ground;
 pub mod mesh;
 pub mod segment;
+pub mod smooth;
 pub mod spatial;
 
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -1,13 +1,15 @@
-//! `features` job: per-point normals (Open3D `estimate_normals`, hybrid search), curvature (λmin/Σλ)
-//! and eigenvalue features, from one neighbourhood search.
+//! `features` job: per-point normals (Open3D `estimate_normals`, hybrid search), curvature (λmin/Σλ),
+//! eigenvalue features and edge flags from one neighbourhood search; the radius-neighbour line set
+//! (`edges.ply`) and FPFH descriptors (`fpfh.npy`, Open3D `compute_fpfh_feature`) as artifacts.
 
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, positive};
+use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, positive};
 use crate::algo::Progress;
 use crate::algo::features::{self as fx, SearchParams};
+use crate::algo::fpfh::{FPFH_LEN, fpfh};
 use crate::cloud::{FieldData, ScalarType, names};
 
 /// A feature to compute.
@@ -20,6 +22,15 @@ pub enum Feature {
     Curvature,
     /// `linearity planarity sphericity omnivariance anisotropy eigenentropy verticality`.
     Eigen,
+    /// u8 `edge`: 1 where curvature > curvatureThreshold or the largest angular gap between the
+    /// neighbours in the tangent plane > edgeAngleDeg (PCL BoundaryEstimation). Needs `radius`;
+    /// artifact `edges.ply`: the cloud's points (`vertex`) and every pair i < j at d < radius
+    /// (`edge`, `vertex1 vertex2`).
+    Edges,
+    /// Artifact `fpfh.npy`: float32, shape (n, 33), Open3D `compute_fpfh_feature` with this search.
+    /// Uses the normals computed by this job when `normals` is asked for, else the cloud's `nx ny nz`,
+    /// else normals estimated with the same search (arbitrary sign).
+    Fpfh,
 }
 
 /// How to choose each normal's sign.
@@ -54,6 +65,13 @@ pub struct Params {
     pub viewpoint: [f64; 3],
     /// For `orient: direction` (default +z).
     pub direction: [f64; 3],
+    /// edges: largest tangent-plane gap between neighbours, in degrees, above which a point is a
+    /// boundary (default 90, PCL's π/2).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub edge_angle_deg: Option<f64>,
+    /// edges: curvature above which a point is on a sharp feature (default 0.05).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub curvature_threshold: Option<f64>,
 }
 
 impl Default for Params {
@@ -65,6 +83,8 @@ impl Default for Params {
             orient: Orient::None,
             viewpoint: [0.0; 3],
             direction: [0.0, 0.0, 1.0],
+            edge_angle_deg: None,
+            curvature_threshold: None,
         }
     }
 }
@@ -82,6 +102,32 @@ impl Params {
         }
         if self.max_nn == 0 {
             return Err(JobError::invalid("maxNn", "params.maxNn must be >= 1"));
+        }
+        let edges = self.features.contains(&Feature::Edges);
+        for (name, v) in [
+            ("edgeAngleDeg", self.edge_angle_deg),
+            ("curvatureThreshold", self.curvature_threshold),
+        ] {
+            if let Some(v) = v {
+                if !edges {
+                    return Err(JobError::invalid(
+                        name,
+                        format!("params.{name} applies to the `edges` feature only"),
+                    ));
+                }
+                if !v.is_finite() || v < 0.0 {
+                    return Err(JobError::invalid(
+                        name,
+                        format!("params.{name} must be a finite number >= 0, got {v}"),
+                    ));
+                }
+            }
+        }
+        if edges && self.radius.is_none() {
+            return Err(JobError::invalid(
+                "radius",
+                "params.radius is required for the `edges` feature (its line set joins the pairs at d < radius)",
+            ));
         }
         if self.orient == Orient::Direction && self.direction.iter().all(|&c| c == 0.0) {
             return Err(JobError::invalid(
@@ -107,6 +153,12 @@ pub fn run(
     let shapes = fx::local_shapes(&cloud.positions, search, progress)?;
     progress.check()?;
     let mut undefined = 0usize;
+    let mut oriented: Option<Vec<[f64; 3]>> = None;
+    let mut artifacts = Vec::new();
+    let mut summary = json!({
+        "inputPoints": cloud.len(),
+        "features": p.features,
+    });
     for feature in &p.features {
         match feature {
             Feature::Normals => {
@@ -121,6 +173,7 @@ pub fn run(
                 }
                 undefined = shapes.iter().filter(|s| s.neighbors < 3).count();
                 cloud.set_triple(names::NORMALS, &n, ScalarType::F32);
+                oriented = Some(n);
             }
             Feature::Curvature => {
                 let c: Vec<f32> = shapes.iter().map(|s| s.curvature() as f32).collect();
@@ -139,6 +192,41 @@ pub fn run(
                 cloud.set_field("eigenentropy", col(|x| x.eigenentropy));
                 cloud.set_field("verticality", col(|x| x.verticality));
             }
+            Feature::Edges => {
+                let ep = fx::EdgeParams {
+                    edge_angle_deg: p.edge_angle_deg.unwrap_or(90.0),
+                    curvature_threshold: p.curvature_threshold.unwrap_or(0.05),
+                };
+                let flags = fx::edges(&cloud.positions, &shapes, search, ep, progress)?;
+                let radius = p.radius.unwrap_or(0.0);
+                let pairs = fx::radius_pairs(&cloud.positions, radius, progress)?;
+                progress.check()?;
+                summary["edgePoints"] = flags.iter().filter(|&&e| e).count().into();
+                summary["lineSetEdges"] = pairs.len().into();
+                cloud.set_field(
+                    "edge",
+                    FieldData::U8(flags.iter().map(|&e| u8::from(e)).collect()),
+                );
+                artifacts.push(OutputArtifact {
+                    name: "edges.ply".into(),
+                    media_type: "application/x-ply".into(),
+                    bytes: line_set_ply(&cloud.positions, &pairs),
+                });
+            }
+            Feature::Fpfh => {
+                let normals = match (&oriented, cloud.normals()) {
+                    (Some(n), _) => n.clone(),
+                    (None, Some(n)) => n,
+                    (None, None) => shapes.iter().map(|s| s.normal).collect(),
+                };
+                let f = fpfh(&cloud.positions, &normals, search, progress)?;
+                progress.check()?;
+                artifacts.push(OutputArtifact {
+                    name: "fpfh.npy".into(),
+                    media_type: "application/octet-stream".into(),
+                    bytes: npy_f32(&f),
+                });
+            }
         }
     }
     let mean_neighbors = if shapes.is_empty() {
@@ -146,18 +234,64 @@ pub fn run(
     } else {
         shapes.iter().map(|s| s.neighbors as f64).sum::<f64>() / shapes.len() as f64
     };
+    summary["meanNeighbors"] = mean_neighbors.into();
+    summary["pointsWithFewerThan3Neighbors"] = undefined.into();
     progress.report(1.0, "done");
     Ok(JobOutput {
-        summary: json!({
-            "inputPoints": cloud.len(),
-            "features": p.features,
-            "meanNeighbors": mean_neighbors,
-            "pointsWithFewerThan3Neighbors": undefined,
-        }),
+        summary,
         clouds: vec![OutputCloud {
             suffix: "features".into(),
             cloud,
         }],
-        artifacts: vec![],
+        artifacts,
     })
+}
+
+/// Binary little-endian PLY line set: `vertex` (x y z double, every input point, so indices are the
+/// cloud's) and `edge` (uint vertex1, uint vertex2).
+pub fn line_set_ply(positions: &[[f64; 3]], pairs: &[[u32; 2]]) -> Vec<u8> {
+    let header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment radius-neighbour line set written by pointd\n\
+         element vertex {}\nproperty double x\nproperty double y\nproperty double z\n\
+         element edge {}\nproperty uint vertex1\nproperty uint vertex2\nend_header\n",
+        positions.len(),
+        pairs.len()
+    );
+    let mut b = Vec::with_capacity(header.len() + positions.len() * 24 + pairs.len() * 8);
+    b.extend_from_slice(header.as_bytes());
+    for p in positions {
+        for c in p {
+            b.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    for e in pairs {
+        b.extend_from_slice(&e[0].to_le_bytes());
+        b.extend_from_slice(&e[1].to_le_bytes());
+    }
+    b
+}
+
+/// NumPy `.npy` v1.0: little-endian float32, C order, shape (n, 33).
+pub fn npy_f32(rows: &[[f64; FPFH_LEN]]) -> Vec<u8> {
+    let dict = format!(
+        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, {FPFH_LEN}), }}",
+        rows.len()
+    );
+    // Magic (6) + version (2) + header length (2) + dict, padded with spaces to a multiple of 64
+    // and ended by a newline.
+    let unpadded = 10 + dict.len() + 1;
+    let pad = (64 - unpadded % 64) % 64;
+    let hlen = (dict.len() + pad + 1) as u16;
+    let mut b = Vec::with_capacity(unpadded + pad + rows.len() * FPFH_LEN * 4);
+    b.extend_from_slice(b"\x93NUMPY\x01\x00");
+    b.extend_from_slice(&hlen.to_le_bytes());
+    b.extend_from_slice(dict.as_bytes());
+    b.extend(std::iter::repeat_n(b' ', pad));
+    b.push(b'\n');
+    for r in rows {
+        for v in r {
+            b.extend_from_slice(&(*v as f32).to_le_bytes());
+        }
+    }
+    b
 }

@@ -1,4 +1,5 @@
-//! `filter` job: statistical and radius outlier removal (Open3D-exact), pass-through, crop box, non-finite.
+//! `filter` job: statistical and radius outlier removal (Open3D-exact), pass-through, crop box, non-finite,
+//! and `smooth` (MLS / RBF), which moves points instead of removing them.
 //! `mode: remove` keeps the inliers; `mode: label` keeps every point and adds a u8 `outlier` field.
 
 use serde::{Deserialize, Serialize};
@@ -8,7 +9,8 @@ use utoipa::ToSchema;
 use super::{JobError, JobOutput, LoadedInputs, OutputCloud, only_fields, positive, required};
 use crate::algo::Progress;
 use crate::algo::filter as f;
-use crate::cloud::FieldData;
+use crate::algo::smooth as sm;
+use crate::cloud::{FieldData, ScalarType, names};
 
 /// Which points count as outliers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
@@ -27,6 +29,23 @@ pub enum Method {
     CropBox,
     /// Drop points with a NaN or infinite coordinate.
     NonFinite,
+    /// Move every point onto a local surface fit (`smoothMethod` mls | rbf, `radius`,
+    /// `polynomialOrder`); removes nothing, so only `mode: remove` (the default) applies.
+    Smooth,
+}
+
+/// The smoother of `method: smooth`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[schema(as = SmoothMethod)]
+#[serde(rename_all = "camelCase")]
+pub enum SmoothMethod {
+    /// PCL MovingLeastSquares (SIMPLE projection): PCA plane of the radius neighbours, Gaussian-
+    /// weighted polynomial height field exp(−d²/radius²), the point projected onto it; writes the
+    /// surface normal to `nx ny nz`.
+    #[default]
+    Mls,
+    /// Gaussian average of the radius neighbours' positions, weights exp(−d²/radius²).
+    Rbf,
 }
 
 /// What to do with outliers.
@@ -60,9 +79,15 @@ pub struct Params {
     /// radiusOutlier: required neighbour count (required).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub nb_points: Option<usize>,
-    /// radiusOutlier: search radius (required).
+    /// radiusOutlier, smooth: search radius (required).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub radius: Option<f64>,
+    /// smooth: `mls` (default) or `rbf`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub smooth_method: Option<SmoothMethod>,
+    /// smooth with mls: 1 (project on the PCA plane) or 2 (quadratic fit; default).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub polynomial_order: Option<u32>,
     /// passThrough: `x`, `y`, `z` or the name of a scalar field (required).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub axis: Option<String>,
@@ -92,6 +117,8 @@ impl Params {
             ("dropZeroDistance", self.drop_zero_distance.is_some()),
             ("nbPoints", self.nb_points.is_some()),
             ("radius", self.radius.is_some()),
+            ("smoothMethod", self.smooth_method.is_some()),
+            ("polynomialOrder", self.polynomial_order.is_some()),
             ("axis", self.axis.is_some()),
             ("min", self.min.is_some()),
             ("max", self.max.is_some()),
@@ -159,6 +186,41 @@ impl Params {
                 self.invert.get_or_insert(false);
             }
             Method::NonFinite => only_fields("nonFinite", &[], &given)?,
+            Method::Smooth => {
+                only_fields(
+                    "smooth",
+                    &["radius", "smoothMethod", "polynomialOrder"],
+                    &given,
+                )?;
+                positive("radius", required("radius", self.radius)?)?;
+                if self.mode == Mode::Label {
+                    return Err(JobError::invalid(
+                        "mode",
+                        "params.mode: method smooth moves points and removes none, so mode label \
+                         does not apply; omit mode (or use remove)",
+                    ));
+                }
+                let m = *self.smooth_method.get_or_insert(SmoothMethod::Mls);
+                match m {
+                    SmoothMethod::Mls => {
+                        let o = *self.polynomial_order.get_or_insert(2);
+                        if !(1..=2).contains(&o) {
+                            return Err(JobError::invalid(
+                                "polynomialOrder",
+                                format!("params.polynomialOrder must be 1 or 2, got {o}"),
+                            ));
+                        }
+                    }
+                    SmoothMethod::Rbf => {
+                        if self.polynomial_order.is_some() {
+                            return Err(JobError::invalid(
+                                "polynomialOrder",
+                                "params.polynomialOrder applies to smoothMethod mls only",
+                            ));
+                        }
+                    }
+                }
+            }
         }
         Ok(())
     }
@@ -171,6 +233,9 @@ pub fn run(
 ) -> Result<JobOutput, JobError> {
     let cloud = inputs.take_cloud()?;
     progress.report(0.0, "filtering");
+    if p.method == Method::Smooth {
+        return run_smooth(p, cloud, progress);
+    }
     let outlier = match p.method {
         Method::StatisticalOutlier => f::statistical_outlier(
             &cloud.positions,
@@ -227,6 +292,7 @@ pub fn run(
             },
         )?,
         Method::NonFinite => f::non_finite(&cloud.positions),
+        Method::Smooth => vec![false; cloud.len()],
     };
     progress.check()?;
     let outliers = outlier.iter().filter(|&&o| o).count();
@@ -257,6 +323,74 @@ pub fn run(
         clouds: vec![OutputCloud {
             suffix: "filtered".into(),
             cloud: out,
+        }],
+        artifacts: vec![],
+    })
+}
+
+/// `method: smooth`: every point in input order, moved; other fields kept. MLS also writes the
+/// fitted surface normal (`nx ny nz`, turned to agree with the input normal when there was one).
+fn run_smooth(
+    p: &Params,
+    mut cloud: crate::cloud::PointCloud,
+    progress: &dyn Progress,
+) -> Result<JobOutput, JobError> {
+    let method = p.smooth_method.unwrap_or_default();
+    let params = sm::SmoothParams {
+        radius: p.radius.unwrap_or(1.0),
+        method: match method {
+            SmoothMethod::Mls => sm::SmoothMethod::Mls,
+            SmoothMethod::Rbf => sm::SmoothMethod::Rbf,
+        },
+        polynomial_order: p.polynomial_order.unwrap_or(2),
+    };
+    let out = sm::smooth(&cloud.positions, params, progress)?;
+    progress.check()?;
+    let mut moved = 0usize;
+    let mut max_shift = 0.0f64;
+    for (o, q) in out.iter().zip(&cloud.positions) {
+        let d = (0..3)
+            .map(|k| (o.position[k] - q[k]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        if d > 0.0 {
+            moved += 1;
+            max_shift = max_shift.max(d);
+        }
+    }
+    if method == SmoothMethod::Mls {
+        let old = cloud.normals();
+        let normals: Vec<[f64; 3]> = out
+            .iter()
+            .enumerate()
+            .map(|(i, o)| match old.as_ref().map(|n| n[i]) {
+                // No surface fit (isolated or non-finite point): the point did not move either.
+                Some(m) if o.normal[0].is_nan() => m,
+                Some(m) if m[0] * o.normal[0] + m[1] * o.normal[1] + m[2] * o.normal[2] < 0.0 => {
+                    o.normal.map(|c| -c)
+                }
+                _ => o.normal,
+            })
+            .collect();
+        cloud.set_triple(names::NORMALS, &normals, ScalarType::F32);
+    }
+    cloud.positions = out.iter().map(|o| o.position).collect();
+    let summary = json!({
+        "inputPoints": cloud.len(),
+        "outputPoints": cloud.len(),
+        "outliers": 0,
+        "movedPoints": moved,
+        "maxShift": max_shift,
+        "method": p.method,
+        "smoothMethod": method,
+        "mode": p.mode,
+    });
+    progress.report(1.0, "done");
+    Ok(JobOutput {
+        summary,
+        clouds: vec![OutputCloud {
+            suffix: "smoothed".into(),
+            cloud,
         }],
         artifacts: vec![],
     })

@@ -3,9 +3,11 @@
 mod algo_downsample;
 mod algo_features;
 mod algo_filter;
+mod algo_fpfh;
 mod algo_ground;
 mod algo_mesh;
 mod algo_segment;
+mod algo_smooth;
 mod api;
 mod architecture;
 mod common;
