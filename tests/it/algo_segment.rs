@@ -283,3 +283,177 @@ fn algo_region_growing_and_components() {
     assert!(l[50..80].iter().all(|&x| x == 1));
     assert_eq!(l[80], -1);
 }
+
+/// Brute-force kNN of point `i` among the finite points: (index, d²) ascending by distance.
+fn brute_knn(pts: &[[f64; 3]], i: usize, k: usize) -> Vec<(usize, f64)> {
+    let mut d: Vec<(usize, f64)> = (0..pts.len())
+        .filter(|&j| fin(&pts[j]))
+        .map(|j| (j, d2(&pts[i], &pts[j])))
+        .collect();
+    d.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    d.truncate(k);
+    d
+}
+
+/// True when some finite point's k-th and (k+1)-th nearest are at the same distance: then which
+/// one is "the" kNN depends on the search, and the brute force cannot be compared point for point.
+fn knn_tie(pts: &[[f64; 3]], k: usize) -> bool {
+    (0..pts.len()).filter(|&i| fin(&pts[i])).any(|i| {
+        let d = brute_knn(pts, i, k + 1);
+        d.len() > k && d[k - 1].1 == d[k].1
+    })
+}
+
+/// PCL's region growing, transcribed with brute-force kNN: seeds by ascending curvature (then
+/// index); a neighbour joins if |n·n'| ≥ cos θ and grows the region further if its curvature is at
+/// most the threshold; regions outside [min, max] are −1, the rest numbered in creation order.
+fn brute_region_growing(
+    pts: &[[f64; 3]],
+    nrm: &[[f64; 3]],
+    curv: &[f64],
+    p: &RegionGrowingParams,
+) -> Vec<i32> {
+    let n = pts.len();
+    let ok = |i: usize| fin(&pts[i]) && fin(&nrm[i]) && curv[i].is_finite();
+    let cos_t = p.angle_threshold_deg.to_radians().cos();
+    let mut order: Vec<usize> = (0..n).filter(|&i| ok(i)).collect();
+    order.sort_by(|&a, &b| curv[a].total_cmp(&curv[b]).then(a.cmp(&b)));
+    let mut region = vec![-1i64; n];
+    let mut sizes = Vec::new();
+    for &seed in &order {
+        if region[seed] >= 0 {
+            continue;
+        }
+        let r = sizes.len() as i64;
+        region[seed] = r;
+        let mut size = 1;
+        let mut queue = std::collections::VecDeque::from([seed]);
+        while let Some(cur) = queue.pop_front() {
+            for (j, _) in brute_knn(pts, cur, p.knn) {
+                if region[j] >= 0 || !ok(j) {
+                    continue;
+                }
+                let d: f64 = (0..3).map(|k| nrm[cur][k] * nrm[j][k]).sum();
+                if d.abs() < cos_t {
+                    continue;
+                }
+                region[j] = r;
+                size += 1;
+                if curv[j] <= p.curvature_threshold {
+                    queue.push_back(j);
+                }
+            }
+        }
+        sizes.push(size);
+    }
+    let mut label_of = vec![-1i32; sizes.len()];
+    let mut next = 0;
+    for (r, &s) in sizes.iter().enumerate() {
+        if s >= p.min_size && s <= p.max_size {
+            label_of[r] = next;
+            next += 1;
+        }
+    }
+    region
+        .iter()
+        .map(|&r| if r < 0 { -1 } else { label_of[r as usize] })
+        .collect()
+}
+
+/// Voxel connected components by brute force: two points are linked when their voxel keys (Open3D's
+/// grid) differ by at most 1 on every axis; components by repeated relabelling, ordered by size
+/// descending then lowest point index; components under `min_size` are −1.
+fn brute_components(pts: &[[f64; 3]], voxel: f64, min_size: usize) -> Vec<i32> {
+    let n = pts.len();
+    let Some(grid) = pointd::algo::spatial::VoxelGrid::open3d(pts, voxel).unwrap() else {
+        return vec![-1; n];
+    };
+    let keys: Vec<Option<[i64; 3]>> = pts.iter().map(|p| fin(p).then(|| grid.key(p))).collect();
+    let mut comp: Vec<usize> = (0..n).collect();
+    loop {
+        let mut changed = false;
+        for i in 0..n {
+            for j in 0..n {
+                if let (Some(a), Some(b)) = (keys[i], keys[j])
+                    && (0..3).all(|k| (a[k] - b[k]).abs() <= 1)
+                    && comp[j] < comp[i]
+                {
+                    comp[i] = comp[j];
+                    changed = true;
+                }
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    let mut size: HashMap<usize, usize> = HashMap::new();
+    for i in (0..n).filter(|&i| keys[i].is_some()) {
+        *size.entry(comp[i]).or_default() += 1;
+    }
+    let mut roots: Vec<usize> = size
+        .keys()
+        .copied()
+        .filter(|r| size[r] >= min_size)
+        .collect();
+    roots.sort_by(|a, b| size[b].cmp(&size[a]).then(a.cmp(b)));
+    let label: HashMap<usize, i32> = roots
+        .iter()
+        .enumerate()
+        .map(|(l, &r)| (r, l as i32))
+        .collect();
+    (0..n)
+        .map(|i| {
+            if keys[i].is_some() {
+                label.get(&comp[i]).copied().unwrap_or(-1)
+            } else {
+                -1
+            }
+        })
+        .collect()
+}
+
+/// Normals from a few directions (so regions form and split), sometimes NaN; curvature in [0, 0.1].
+fn normals_and_curvature(n: usize) -> impl Strategy<Value = (Vec<[f64; 3]>, Vec<f64>)> {
+    let dirs = [
+        [0.0, 0.0, 1.0],
+        [0.0, 0.0, -1.0],
+        [0.0, 0.8, 0.6],
+        [1.0, 0.0, 0.0],
+        [0.2, 0.0, 0.98],
+    ];
+    (
+        prop::collection::vec(
+            prop_oneof![
+                8 => (0usize..5).prop_map(move |k| dirs[k]),
+                1 => Just([f64::NAN; 3]),
+            ],
+            n,
+        ),
+        prop::collection::vec(prop_oneof![9 => 0.0f64..0.1, 1 => Just(f64::NAN)], n),
+    )
+}
+
+proptest! {
+    #[test]
+    fn algo_region_growing_matches_brute_force(
+        (pts, (nrm, curv)) in cloud(60).prop_flat_map(|p| { let n = p.len(); (Just(p), normals_and_curvature(n)) }),
+        knn in 1usize..12,
+        angle in prop_oneof![Just(30.0f64), 5.0f64..80.0],
+        curvature_threshold in 0.0f64..0.1,
+        min_size in 1usize..4,
+        max_size in 3usize..60,
+    ) {
+        // On a distance tie at the k-th neighbour, use every point as a neighbour instead.
+        let knn = if knn_tie(&pts, knn) { pts.len().max(1) } else { knn };
+        let p = RegionGrowingParams { knn, angle_threshold_deg: angle, curvature_threshold, min_size, max_size };
+        let got = region_growing(&pts, &nrm, &curv, p, &NoProgress).unwrap();
+        prop_assert_eq!(got, brute_region_growing(&pts, &nrm, &curv, &p));
+    }
+
+    #[test]
+    fn algo_connected_components_match_brute_force(pts in cloud(70), voxel in prop_oneof![Just(0.5), Just(1.0), 0.2f64..2.0], min_size in 1usize..5) {
+        let got = connected_components(&pts, ComponentsParams { voxel_size: voxel, min_size }, &NoProgress).unwrap();
+        prop_assert_eq!(got, brute_components(&pts, voxel, min_size));
+    }
+}

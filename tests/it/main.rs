@@ -8,6 +8,7 @@ mod algo_ground;
 mod algo_mesh;
 mod algo_segment;
 mod algo_smooth;
+mod algo_utm;
 mod api;
 mod architecture;
 mod common;
