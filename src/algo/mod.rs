@@ -1,12 +1,14 @@
 //! Pure point-cloud algorithms. Only math crates (nalgebra, kiddo, rayon): no io, tokio, sqlx or axum
 //! (enforced by `tests/it/architecture.rs`).
 
+pub mod change;
 pub mod delaunay;
 pub mod downsample;
 pub mod features;
 pub mod filter;
 pub mod ground;
 pub mod mesh;
+pub mod register;
 pub mod segment;
 pub mod spatial;
 

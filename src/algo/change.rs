@@ -1,0 +1,481 @@
+//! Change detection between two captures: cloud-to-cloud distances (Open3D), M3C2 (py4dgeo's
+//! conventions), distance statistics and change regions. Pure math: no io, tokio, sqlx or axum.
+
+use super::features::covariance_eigen;
+use super::segment::{DbscanParams, dbscan};
+use super::spatial::{KdIndex, SlotNeighbor, finite_bounds, is_finite3, par_map_indexed};
+use super::{AlgoError, Progress};
+
+/// Open3D's `compute_point_cloud_distance`: for each point of `cloud`, the distance to its nearest
+/// point of `reference`, on the raw coordinates (bit-compatible with Open3D's nanoflann search).
+///
+/// With `max_distance`, the search is bounded and a point with no reference point within it gets
+/// exactly `max_distance` (capped, as CloudCompare's "max dist" does), so capped points still count
+/// in the statistics. NaN for non-finite points and when the reference has no finite point.
+pub fn c2c(
+    cloud: &[[f64; 3]],
+    reference: &[[f64; 3]],
+    max_distance: Option<f64>,
+    progress: &dyn Progress,
+) -> Result<Vec<f64>, AlgoError> {
+    if let Some(m) = max_distance
+        && !(m.is_finite() && m > 0.0)
+    {
+        return Err(AlgoError::InvalidInput(format!(
+            "maxDistance must be > 0, got {m}"
+        )));
+    }
+    let index = KdIndex::new(reference)?;
+    if index.is_empty() {
+        return Ok(vec![f64::NAN; cloud.len()]);
+    }
+    c2c_with(&index, cloud, max_distance, progress)
+}
+
+/// [`c2c`] against a prebuilt index of the reference (series reuse one index per epoch).
+pub fn c2c_with(
+    index: &KdIndex,
+    cloud: &[[f64; 3]],
+    max_distance: Option<f64>,
+    progress: &dyn Progress,
+) -> Result<Vec<f64>, AlgoError> {
+    thread_local! { static BUF: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
+    let bound2 = max_distance.map(|m| m * m);
+    par_map_indexed(cloud.len(), progress, "c2c: nearest neighbours", |i| {
+        let p = &cloud[i];
+        if !is_finite3(p) || index.is_empty() {
+            return f64::NAN;
+        }
+        BUF.with(|b| {
+            let mut nb = b.borrow_mut();
+            index.knn_slots(p, 1, bound2, &mut nb);
+            match (nb.first(), max_distance) {
+                (Some(n), _) => n.dist2.sqrt(),
+                (None, Some(m)) => m,
+                (None, None) => f64::NAN,
+            }
+        })
+    })
+}
+
+/// Number of histogram bins in [`DistanceStats`].
+pub const HISTOGRAM_BINS: usize = 20;
+
+/// Summary statistics of the finite values of a distance field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DistanceStats {
+    /// Finite values counted.
+    pub count: usize,
+    /// Non-finite values skipped.
+    pub nan_count: usize,
+    pub mean: f64,
+    /// Median and 95th percentile with linear interpolation between order statistics (numpy's default).
+    pub median: f64,
+    pub p95: f64,
+    pub min: f64,
+    pub max: f64,
+    pub rms: f64,
+    /// `HISTOGRAM_BINS` equal bins over [min, max]; the last bin includes max.
+    pub histogram_edges: Vec<f64>,
+    pub histogram_counts: Vec<u64>,
+}
+
+/// Statistics of the finite values of `values`; `None` when there are none.
+pub fn distance_stats(values: &[f64]) -> Option<DistanceStats> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_unstable_by(f64::total_cmp);
+    let n = v.len();
+    let nf = n as f64;
+    let mean = v.iter().sum::<f64>() / nf;
+    let rms = (v.iter().map(|x| x * x).sum::<f64>() / nf).sqrt();
+    let (min, max) = (v[0], v[n - 1]);
+    let width = (max - min) / HISTOGRAM_BINS as f64;
+    let histogram_edges: Vec<f64> = (0..=HISTOGRAM_BINS)
+        .map(|k| min + width * k as f64)
+        .collect();
+    let mut histogram_counts = vec![0u64; HISTOGRAM_BINS];
+    for &x in &v {
+        let b = if width > 0.0 {
+            (((x - min) / width) as usize).min(HISTOGRAM_BINS - 1)
+        } else {
+            0
+        };
+        histogram_counts[b] += 1;
+    }
+    Some(DistanceStats {
+        count: n,
+        nan_count: values.len() - n,
+        mean,
+        median: percentile_sorted(&v, 50.0),
+        p95: percentile_sorted(&v, 95.0),
+        min,
+        max,
+        rms,
+        histogram_edges,
+        histogram_counts,
+    })
+}
+
+/// Percentile `q` (0..=100) of sorted, non-empty `v`, interpolating linearly (numpy's default).
+fn percentile_sorted(v: &[f64], q: f64) -> f64 {
+    let pos = q / 100.0 * (v.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = (lo + 1).min(v.len() - 1);
+    let t = pos - lo as f64;
+    v[lo] + (v[hi] - v[lo]) * t
+}
+
+/// How M3C2 chooses the sign of each core point's normal.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Orientation {
+    /// n · (0, 0, 1) ≥ 0: py4dgeo's default `orientation_vector`.
+    #[default]
+    Up,
+    /// n · (viewpoint − core point) ≥ 0.
+    Viewpoint([f64; 3]),
+    /// Whatever the eigen-solver returns (deterministic, but with no physical meaning).
+    None,
+}
+
+/// Parameters of [`m3c2`] (all lengths are radii / half-lengths, as in py4dgeo).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct M3c2Params {
+    /// Neighbourhood radius (strict d < r) in epoch 1 around each core point for its normal.
+    pub normal_radius: f64,
+    /// Cylinder radius (d_axis ≤ r).
+    pub cylinder_radius: f64,
+    /// Cylinder half-length along the normal; py4dgeo raises it to `cylinder_radius` when smaller.
+    pub max_distance: f64,
+    /// Added to the LoD95 before scaling by 1.96.
+    pub registration_error: f64,
+    pub orientation: Orientation,
+}
+
+impl Default for M3c2Params {
+    fn default() -> Self {
+        M3c2Params {
+            normal_radius: 1.0,
+            cylinder_radius: 0.5,
+            max_distance: 2.0,
+            registration_error: 0.0,
+            orientation: Orientation::Up,
+        }
+    }
+}
+
+impl M3c2Params {
+    pub fn validate(&self) -> Result<(), AlgoError> {
+        for (name, v) in [
+            ("normalRadius", self.normal_radius),
+            ("cylinderRadius", self.cylinder_radius),
+            ("maxDistance", self.max_distance),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(AlgoError::InvalidInput(format!(
+                    "{name} must be > 0, got {v}"
+                )));
+            }
+        }
+        let e = self.registration_error;
+        if !(e.is_finite() && e >= 0.0) {
+            return Err(AlgoError::InvalidInput(format!(
+                "registrationError must be >= 0, got {e}"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// M3C2 at every core point. Vectors are indexed like the core points; NaN where undefined.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct M3c2Result {
+    /// Mean of epoch 2 minus mean of epoch 1 along the normal; NaN when a cylinder is empty.
+    pub distance: Vec<f64>,
+    /// LoD95 = 1.96·(√(σ1²/n1 + σ2²/n2) + registrationError); NaN when n1 or n2 < 2.
+    pub lod: Vec<f64>,
+    /// Sample standard deviations of the cylinder points along the normal.
+    pub spread1: Vec<f64>,
+    pub spread2: Vec<f64>,
+    pub n1: Vec<u32>,
+    pub n2: Vec<u32>,
+    /// Unit normal per core point (NaN when the neighbourhood is not planar enough to define one).
+    pub normals: Vec<[f64; 3]>,
+}
+
+impl M3c2Result {
+    /// |distance| > lod, false where either is NaN.
+    pub fn significant(&self) -> Vec<bool> {
+        self.distance
+            .iter()
+            .zip(&self.lod)
+            .map(|(d, l)| d.abs() > *l)
+            .collect()
+    }
+}
+
+/// A shared origin for several clouds: the centre of the first cloud's finite bounds. Working in
+/// coordinates relative to it keeps covariances and projections exact at UTM scale.
+pub fn shared_origin(clouds: &[&[[f64; 3]]]) -> [f64; 3] {
+    for c in clouds {
+        if let Some((lo, hi)) = finite_bounds(c) {
+            return [
+                (lo[0] + hi[0]) / 2.0,
+                (lo[1] + hi[1]) / 2.0,
+                (lo[2] + hi[2]) / 2.0,
+            ];
+        }
+    }
+    [0.0; 3]
+}
+
+/// `points − origin`, non-finite points kept as they are (they stay non-finite).
+pub fn centred(points: &[[f64; 3]], origin: [f64; 3]) -> Vec<[f64; 3]> {
+    points
+        .iter()
+        .map(|p| [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]])
+        .collect()
+}
+
+/// M3C2 (Lague et al. 2013) with py4dgeo 1.2's conventions, on the ALREADY CENTRED epochs and core
+/// points (see [`shared_origin`]):
+/// - the normal of a core point is the smallest eigenvector of the sample covariance of the epoch-1
+///   points with d < normalRadius, kept only when its planarity (λ1−λ0)/λ2 is > 0, oriented by
+///   `orientation`;
+/// - a cylinder holds the points with distance to the axis ≤ cylinderRadius and |projection| ≤
+///   the half-length max(maxDistance, cylinderRadius);
+/// - distance = mean projection in epoch 2 − mean projection in epoch 1, spread = sample standard
+///   deviation of the projections, LoD95 as in [`M3c2Result::lod`].
+pub fn m3c2(
+    epoch1: &KdIndex,
+    epoch2: &KdIndex,
+    core: &[[f64; 3]],
+    params: &M3c2Params,
+    progress: &dyn Progress,
+) -> Result<M3c2Result, AlgoError> {
+    params.validate()?;
+    let normals = core_normals(epoch1, core, params, progress)?;
+    let per_core = par_map_indexed(core.len(), progress, "m3c2: cylinders", |i| {
+        let n = normals[i];
+        if !is_finite3(&core[i]) || !is_finite3(&n) {
+            return [Moments::default(); 2];
+        }
+        [
+            cylinder_moments(epoch1, &core[i], &n, params),
+            cylinder_moments(epoch2, &core[i], &n, params),
+        ]
+    })?;
+    let mut out = M3c2Result {
+        normals,
+        ..Default::default()
+    };
+    for [a, b] in per_core {
+        let (v1, v2) = (a.sample_variance(), b.sample_variance());
+        out.distance.push(b.mean() - a.mean());
+        out.lod.push(
+            1.96 * ((v1 / a.n as f64 + v2 / b.n as f64).sqrt() + params.registration_error),
+        );
+        out.spread1.push(v1.sqrt());
+        out.spread2.push(v2.sqrt());
+        out.n1.push(a.n);
+        out.n2.push(b.n);
+    }
+    Ok(out)
+}
+
+/// py4dgeo's `compute_multiscale_directions` with one radius.
+fn core_normals(
+    epoch1: &KdIndex,
+    core: &[[f64; 3]],
+    params: &M3c2Params,
+    progress: &dyn Progress,
+) -> Result<Vec<[f64; 3]>, AlgoError> {
+    const NAN3: [f64; 3] = [f64::NAN; 3];
+    let pts = epoch1.points();
+    par_map_indexed(core.len(), progress, "m3c2: normals", |i| {
+        let q = &core[i];
+        if !is_finite3(q) {
+            return NAN3;
+        }
+        let mut hood = Vec::new();
+        epoch1.radius_visit_slots(q, params.normal_radius * params.normal_radius, |s, _| {
+            hood.push(pts[s as usize])
+        });
+        // The population covariance has the sample covariance's eigenvectors and planarity.
+        let Some((vals, vecs)) = covariance_eigen(hood.iter().copied()) else {
+            return NAN3;
+        };
+        let planarity = (vals[1] - vals[0]) / vals[2];
+        if !(planarity > 0.0) {
+            return NAN3;
+        }
+        let n = vecs[0];
+        let towards = match params.orientation {
+            Orientation::Up => [0.0, 0.0, 1.0],
+            Orientation::Viewpoint(v) => [v[0] - q[0], v[1] - q[1], v[2] - q[2]],
+            Orientation::None => return n,
+        };
+        if dot(&n, &towards) < 0.0 {
+            [-n[0], -n[1], -n[2]]
+        } else {
+            n
+        }
+    })
+}
+
+#[inline]
+fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Count, mean and sum of squared deviations (Welford) of projections onto a normal.
+#[derive(Debug, Clone, Copy, Default)]
+struct Moments {
+    n: u32,
+    mean: f64,
+    m2: f64,
+}
+
+impl Moments {
+    fn push(&mut self, t: f64) {
+        self.n += 1;
+        let d = t - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (t - self.mean);
+    }
+    fn mean(&self) -> f64 {
+        if self.n == 0 { f64::NAN } else { self.mean }
+    }
+    /// Sample variance (n − 1); NaN below two values, as py4dgeo's 0/0.
+    fn sample_variance(&self) -> f64 {
+        if self.n < 2 {
+            f64::NAN
+        } else {
+            self.m2 / (self.n - 1) as f64
+        }
+    }
+}
+
+/// Projections of the cylinder points of `index` around core point `c` along unit normal `n`.
+/// The cylinder is cut into N = ⌈L/r⌉ slabs (py4dgeo's scheme), each covered by one ball query; a
+/// point is counted by the slab its projection falls in, so no point is counted twice.
+fn cylinder_moments(index: &KdIndex, c: &[f64; 3], n: &[f64; 3], params: &M3c2Params) -> Moments {
+    let r = params.cylinder_radius;
+    let half = params.max_distance.max(r);
+    let slabs = (half / r).ceil().max(1.0);
+    let slab_half = half / slabs;
+    // The ball must contain the whole slab; strict `d < ball` needs a hair of slack.
+    let ball2 = (r * r + slab_half * slab_half) * (1.0 + 1e-12);
+    let slab_count = slabs as usize;
+    let pts = index.points();
+    let mut m = Moments::default();
+    for k in 0..slab_count {
+        let offset = (2.0 * k as f64 + 1.0 - slabs) * slab_half;
+        let mid = [c[0] + offset * n[0], c[1] + offset * n[1], c[2] + offset * n[2]];
+        index.radius_visit_slots(&mid, ball2, |s, _| {
+            let p = &pts[s as usize];
+            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            let t = dot(&d, n);
+            if t.abs() > half {
+                return;
+            }
+            let own = (((t + half) / (2.0 * slab_half)) as usize).min(slab_count - 1);
+            if own != k {
+                return;
+            }
+            let axis2 = dot(&d, &d) - t * t;
+            if axis2 <= r * r {
+                m.push(t);
+            }
+        });
+    }
+    m
+}
+
+/// Parameters of [`change_regions`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RegionParams {
+    /// DBSCAN radius over the significant core points (strict d < eps).
+    pub eps: f64,
+    /// DBSCAN minimum neighbourhood, the point itself included.
+    pub min_points: usize,
+}
+
+/// One cluster of significant change.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChangeRegion {
+    /// Cluster number (0.. in order of the first core point by index).
+    pub id: usize,
+    pub count: usize,
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+    pub centroid: [f64; 3],
+    pub mean_change: f64,
+    /// The change of largest magnitude, with its sign.
+    pub max_change: f64,
+}
+
+/// Clusters of significant change: DBSCAN over the core points flagged `significant` (with a
+/// finite distance), each reported with its bounding box, count, mean and largest change.
+/// Regions come largest first; ties keep the DBSCAN numbering.
+pub fn change_regions(
+    core: &[[f64; 3]],
+    distance: &[f64],
+    significant: &[bool],
+    params: RegionParams,
+    progress: &dyn Progress,
+) -> Result<Vec<ChangeRegion>, AlgoError> {
+    let chosen: Vec<usize> = (0..core.len())
+        .filter(|&i| significant[i] && distance[i].is_finite() && is_finite3(&core[i]))
+        .collect();
+    if chosen.is_empty() {
+        return Ok(Vec::new());
+    }
+    let pts: Vec<[f64; 3]> = chosen.iter().map(|&i| core[i]).collect();
+    let labels = dbscan(
+        &pts,
+        DbscanParams {
+            eps: params.eps,
+            min_points: params.min_points,
+        },
+        progress,
+    )?;
+    let clusters = labels.iter().copied().max().unwrap_or(-1) + 1;
+    let mut regions: Vec<ChangeRegion> = (0..clusters as usize)
+        .map(|id| ChangeRegion {
+            id,
+            count: 0,
+            min: [f64::INFINITY; 3],
+            max: [f64::NEG_INFINITY; 3],
+            centroid: [0.0; 3],
+            mean_change: 0.0,
+            max_change: 0.0,
+        })
+        .collect();
+    for (k, &l) in labels.iter().enumerate() {
+        let Some(r) = usize::try_from(l).ok().and_then(|l| regions.get_mut(l)) else {
+            continue;
+        };
+        let p = pts[k];
+        let d = distance[chosen[k]];
+        r.count += 1;
+        for a in 0..3 {
+            r.min[a] = r.min[a].min(p[a]);
+            r.max[a] = r.max[a].max(p[a]);
+            r.centroid[a] += p[a];
+        }
+        r.mean_change += d;
+        if d.abs() > r.max_change.abs() {
+            r.max_change = d;
+        }
+    }
+    for r in &mut regions {
+        let n = r.count as f64;
+        r.centroid = r.centroid.map(|c| c / n);
+        r.mean_change /= n;
+    }
+    regions.sort_by(|a, b| b.count.cmp(&a.count).then(a.id.cmp(&b.id)));
+    Ok(regions)
+}
