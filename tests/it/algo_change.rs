@@ -96,3 +96,352 @@ fn m3c2_matches_py4dgeo_on_street_a() {
     assert_close("num_samples1", &n1, &floats(&r, "num_samples1"), 0.0);
     assert_close("num_samples2", &n2, &floats(&r, "num_samples2"), 0.0);
 }
+
+#[test]
+fn change_regions_find_the_moved_box() {
+    let (core, res) = street_m3c2();
+    let sig = res.significant();
+    let regions = change_regions(
+        &core,
+        &res.distance,
+        &sig,
+        RegionParams {
+            eps: 1.0,
+            min_points: 5,
+        },
+        &NoProgress,
+    )
+    .unwrap();
+    let big = &regions[0];
+    assert!(big.count >= 100, "{regions:?}");
+    // The box sits around x ∈ [6, 7], y ∈ [-2, 2] and was moved 1 m along x.
+    assert!(big.min[0] > 5.0 && big.max[0] < 8.0, "{big:?}");
+    assert!(big.min[1] > -2.5 && big.max[1] < 2.5, "{big:?}");
+    assert!(big.max_change.abs() > 0.5 && big.max_change.abs() <= 2.0, "{big:?}");
+    // Every other region is much smaller (noise): the box is THE change.
+    assert!(regions.iter().skip(1).all(|r| r.count * 5 < big.count), "{regions:?}");
+    let total: usize = regions.iter().map(|r| r.count).sum();
+    assert!(total <= sig.iter().filter(|&&s| s).count());
+}
+
+#[test]
+fn distance_stats_match_hand_computed_values() {
+    let v = [3.0, f64::NAN, 1.0, 2.0, 4.0, f64::INFINITY];
+    let s = distance_stats(&v).unwrap();
+    assert_eq!((s.count, s.nan_count), (4, 2));
+    assert_eq!(s.mean, 2.5);
+    assert_eq!(s.median, 2.5);
+    assert!((s.p95 - 3.85).abs() < 1e-12, "{}", s.p95);
+    assert_eq!((s.min, s.max), (1.0, 4.0));
+    assert!((s.rms - (30.0f64 / 4.0).sqrt()).abs() < 1e-12);
+    assert_eq!(s.histogram_counts.iter().sum::<u64>(), 4);
+    assert_eq!(s.histogram_counts[19], 1, "the maximum falls in the last bin");
+    assert_eq!(s.histogram_edges.len(), 21);
+    assert!(distance_stats(&[f64::NAN]).is_none());
+    let one = distance_stats(&[0.5]).unwrap();
+    assert_eq!((one.median, one.p95, one.histogram_counts[0]), (0.5, 0.5, 1));
+}
+
+#[test]
+fn c2c_edge_cases() {
+    let pts = vec![[0.0, 0.0, 0.0], [f64::NAN, 0.0, 0.0], [3.0, 4.0, 0.0]];
+    // Empty reference: no neighbour anywhere.
+    let d = c2c(&pts, &[], None, &NoProgress).unwrap();
+    assert!(d.iter().all(|x| x.is_nan()));
+    // NaN points are neither queried nor anyone's neighbour.
+    let d = c2c(&pts, &[[0.0, 0.0, 0.0], [f64::NAN; 3]], None, &NoProgress).unwrap();
+    assert_eq!(d[0], 0.0);
+    assert!(d[1].is_nan());
+    assert_eq!(d[2], 5.0);
+    // maxDistance caps.
+    let d = c2c(&pts, &[[0.0, 0.0, 0.0]], Some(2.0), &NoProgress).unwrap();
+    assert_eq!((d[0], d[2]), (0.0, 2.0));
+    assert!(c2c(&pts, &pts, Some(-1.0), &NoProgress).is_err());
+    // Identical clouds: zero everywhere.
+    let a = load_positions("scenes/street_a.ply");
+    let d = c2c(&a, &a, None, &NoProgress).unwrap();
+    assert!(d.iter().all(|&x| x == 0.0));
+    assert!(c2c(&[], &a, None, &NoProgress).unwrap().is_empty());
+}
+
+fn params(orientation: Orientation) -> M3c2Params {
+    M3c2Params {
+        normal_radius: 0.6,
+        cylinder_radius: 0.3,
+        max_distance: 0.8,
+        registration_error: 0.005,
+        orientation,
+    }
+}
+
+#[test]
+fn m3c2_of_identical_clouds_is_zero_change() {
+    let a = load_positions("scenes/street_a.ply");
+    let core: Vec<[f64; 3]> = a.iter().step_by(50).copied().collect();
+    let ia = KdIndex::new(&a).unwrap();
+    let r = m3c2(&ia, &ia, &core, &params(Orientation::Up), &NoProgress).unwrap();
+    assert!(r.distance.iter().all(|d| d.is_nan() || d.abs() < 1e-12));
+    assert!(r.significant().iter().all(|s| !s));
+    assert_eq!(r.n1, r.n2);
+    assert_eq!(r.spread1, r.spread2);
+}
+
+#[test]
+fn m3c2_is_invariant_under_a_utm_shift() {
+    let a = load_positions("scenes/street_a.ply");
+    let b = load_positions("scenes/street_b.ply");
+    let core: Vec<[f64; 3]> = a.iter().step_by(40).copied().collect();
+    let run = |shift: [f64; 3]| {
+        let mv = |v: &[[f64; 3]]| -> Vec<[f64; 3]> {
+            v.iter()
+                .map(|p| [p[0] + shift[0], p[1] + shift[1], p[2] + shift[2]])
+                .collect()
+        };
+        let (a, b, core) = (mv(&a), mv(&b), mv(&core));
+        let o = shared_origin(&[&a, &b]);
+        let ia = KdIndex::new(&centred(&a, o)).unwrap();
+        let ib = KdIndex::new(&centred(&b, o)).unwrap();
+        m3c2(&ia, &ib, &centred(&core, o), &params(Orientation::Up), &NoProgress).unwrap()
+    };
+    let here = run([0.0; 3]);
+    let utm = run([500_000.0, 5_400_000.0, 300.0]);
+    assert_eq!(here.n1, utm.n1);
+    assert_eq!(here.n2, utm.n2);
+    assert_close("utm distance", &utm.distance, &here.distance, 1e-6);
+    assert_close("utm lod", &utm.lod, &here.lod, 1e-6);
+}
+
+#[test]
+fn m3c2_edge_cases() {
+    let plane: Vec<[f64; 3]> = (0..400)
+        .map(|i| [(i % 20) as f64 * 0.1, (i / 20) as f64 * 0.1, 0.0])
+        .collect();
+    let lifted: Vec<[f64; 3]> = plane.iter().map(|p| [p[0], p[1], 0.25]).collect();
+    let (ia, ib) = (KdIndex::new(&plane).unwrap(), KdIndex::new(&lifted).unwrap());
+    let core = vec![[1.0, 1.0, 0.0], [f64::NAN, 0.0, 0.0], [50.0, 50.0, 0.0]];
+    let r = m3c2(&ia, &ib, &core, &params(Orientation::Up), &NoProgress).unwrap();
+    // A plane lifted by 0.25 along +z: the distance is +0.25 with the normal pointing up.
+    assert!((r.distance[0] - 0.25).abs() < 1e-12, "{:?}", r.distance);
+    assert_eq!(r.spread1[0], 0.0);
+    assert!((r.lod[0] - 1.96 * 0.005).abs() < 1e-12);
+    assert!(r.significant()[0]);
+    // A NaN core point and one far from every point: NaN, not significant, zero counts.
+    for i in [1, 2] {
+        assert!(r.distance[i].is_nan() && r.lod[i].is_nan());
+        assert_eq!((r.n1[i], r.n2[i]), (0, 0));
+        assert!(!r.significant()[i]);
+    }
+    // Viewpoint orientation from below flips the sign.
+    let down = m3c2(
+        &ia,
+        &ib,
+        &core[..1],
+        &params(Orientation::Viewpoint([1.0, 1.0, -10.0])),
+        &NoProgress,
+    )
+    .unwrap();
+    assert!((down.distance[0] + 0.25).abs() < 1e-12);
+    // An empty epoch 2: every cylinder there is empty.
+    let empty = KdIndex::new(&[]).unwrap();
+    let e = m3c2(&ia, &empty, &core[..1], &params(Orientation::Up), &NoProgress).unwrap();
+    assert!(e.distance[0].is_nan() && e.n2[0] == 0 && e.n1[0] > 0);
+    // One point: no normal can be defined.
+    let one = KdIndex::new(&[[1.0, 1.0, 0.0]]).unwrap();
+    let o = m3c2(&one, &one, &core[..1], &params(Orientation::Up), &NoProgress).unwrap();
+    assert!(o.distance[0].is_nan() && o.normals[0][0].is_nan());
+    let mut bad = params(Orientation::Up);
+    bad.cylinder_radius = 0.0;
+    assert!(m3c2(&ia, &ib, &core, &bad, &NoProgress).is_err());
+}
+
+/// A brute-force M3C2 at one core point with a given normal: (distance, lod, s1, s2, n1, n2).
+fn brute_cylinder(
+    e1: &[[f64; 3]],
+    e2: &[[f64; 3]],
+    c: [f64; 3],
+    n: [f64; 3],
+    p: &M3c2Params,
+) -> (f64, f64, f64, f64, usize, usize) {
+    let half = p.max_distance.max(p.cylinder_radius);
+    let proj = |e: &[[f64; 3]]| -> Vec<f64> {
+        e.iter()
+            .filter_map(|q| {
+                let d = [q[0] - c[0], q[1] - c[1], q[2] - c[2]];
+                let t = d[0] * n[0] + d[1] * n[1] + d[2] * n[2];
+                let axis2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - t * t;
+                (t.abs() <= half && axis2 <= p.cylinder_radius.powi(2)).then_some(t)
+            })
+            .collect()
+    };
+    let stats = |t: &[f64]| {
+        let m = t.iter().sum::<f64>() / t.len() as f64;
+        if t.len() < 2 {
+            return (m, f64::NAN);
+        }
+        let v = t.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (t.len() as f64 - 1.0);
+        (m, v)
+    };
+    let (t1, t2) = (proj(e1), proj(e2));
+    let ((m1, v1), (m2, v2)) = (stats(&t1), stats(&t2));
+    let lod = 1.96
+        * ((v1 / t1.len() as f64 + v2 / t2.len() as f64).sqrt() + p.registration_error);
+    (m2 - m1, lod, v1.sqrt(), v2.sqrt(), t1.len(), t2.len())
+}
+
+fn small_cloud(max: usize) -> impl Strategy<Value = Vec<[f64; 3]>> {
+    prop::collection::vec(
+        (0.0..4.0f64, 0.0..4.0f64, -0.3..0.3f64).prop_map(|(x, y, z)| [x, y, z]),
+        0..max,
+    )
+}
+
+/// Values equal, or both NaN, or (near a cylinder boundary) counts differing: then skip.
+fn same(a: f64, b: f64) -> bool {
+    (a.is_nan() && b.is_nan()) || (a - b).abs() <= 1e-9 * (1.0 + b.abs())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    #[test]
+    fn c2c_equals_brute_force(a in small_cloud(60), b in small_cloud(60), cap in prop::option::of(0.05..2.0f64)) {
+        let d = c2c(&a, &b, cap, &NoProgress).unwrap();
+        for (i, p) in a.iter().enumerate() {
+            let best = b.iter().map(|q| {
+                ((p[0]-q[0]).powi(2) + (p[1]-q[1]).powi(2) + (p[2]-q[2]).powi(2)).sqrt()
+            }).fold(f64::INFINITY, f64::min);
+            let want = match cap {
+                _ if b.is_empty() => f64::NAN,
+                Some(m) if best >= m => m,
+                _ => best,
+            };
+            prop_assert!(same(d[i], want), "point {i}: {} vs {want}", d[i]);
+        }
+    }
+
+    #[test]
+    fn m3c2_equals_brute_force_cylinders(
+        a in small_cloud(150),
+        b in small_cloud(150),
+        r in 0.2..1.0f64,
+        half in 0.1..1.5f64,
+    ) {
+        let p = M3c2Params {
+            normal_radius: 1.2,
+            cylinder_radius: r,
+            max_distance: half,
+            registration_error: 0.01,
+            orientation: Orientation::Up,
+        };
+        let core: Vec<[f64; 3]> = a.iter().step_by(7).copied().collect();
+        let (ia, ib) = (KdIndex::new(&a).unwrap(), KdIndex::new(&b).unwrap());
+        let res = m3c2(&ia, &ib, &core, &p, &NoProgress).unwrap();
+        for (i, &c) in core.iter().enumerate() {
+            let n = res.normals[i];
+            // Normal: the brute-force neighbourhood's smallest eigenvector, pointing up.
+            let hood: Vec<[f64; 3]> = a.iter().copied().filter(|q| {
+                (q[0]-c[0]).powi(2) + (q[1]-c[1]).powi(2) + (q[2]-c[2]).powi(2) < 1.44
+            }).collect();
+            let eig = pointd::algo::features::covariance_eigen(hood.iter().copied());
+            let defined = eig.is_some_and(|(v, _)| (v[1] - v[0]) / v[2] > 0.0);
+            prop_assert_eq!(defined, n[0].is_finite());
+            if !defined {
+                prop_assert!(res.distance[i].is_nan());
+                continue;
+            }
+            let (_, vecs) = eig.unwrap();
+            let dot = vecs[0][0]*n[0] + vecs[0][1]*n[1] + vecs[0][2]*n[2];
+            prop_assert!((dot.abs() - 1.0).abs() < 1e-9 && n[2] >= 0.0);
+            let (d, lod, s1, s2, n1, n2) = brute_cylinder(&a, &b, c, n, &p);
+            prop_assert_eq!((res.n1[i] as usize, res.n2[i] as usize), (n1, n2));
+            prop_assert!(same(res.distance[i], d), "{} vs {d}", res.distance[i]);
+            prop_assert!(same(res.lod[i], lod), "{} vs {lod}", res.lod[i]);
+            prop_assert!(same(res.spread1[i], s1) && same(res.spread2[i], s2), "spreads {} {} vs {s1} {s2}", res.spread1[i], res.spread2[i]);
+        }
+    }
+}
+
+/// Rz(deg) about `pivot`, then `shift`.
+fn motion(deg: f64, pivot: [f64; 3], shift: [f64; 3]) -> [[f64; 4]; 4] {
+    let (s, c) = deg.to_radians().sin_cos();
+    let r = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+    let mut t = [[0.0; 4]; 4];
+    for i in 0..3 {
+        t[i][..3].copy_from_slice(&r[i]);
+        let rp: f64 = (0..3).map(|k| r[i][k] * pivot[k]).sum();
+        t[i][3] = pivot[i] - rp + shift[i];
+    }
+    t[3][3] = 1.0;
+    t
+}
+
+fn inverse(t: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
+    let mut m = [[0.0; 4]; 4];
+    for i in 0..3 {
+        for j in 0..3 {
+            m[i][j] = t[j][i];
+        }
+        m[i][3] = -(0..3).map(|k| t[k][i] * t[k][3]).sum::<f64>();
+    }
+    m[3][3] = 1.0;
+    m
+}
+
+fn icp_recovers(shift_to_utm: [f64; 3]) {
+    let a: Vec<[f64; 3]> = load_positions("scenes/street_a.ply")
+        .iter()
+        .map(|p| [p[0] + shift_to_utm[0], p[1] + shift_to_utm[1], p[2] + shift_to_utm[2]])
+        .collect();
+    let pivot = shared_origin(&[&a]);
+    let truth = motion(5.0, pivot, [0.5, 0.0, 0.0]);
+    let moved = apply(&a, &truth);
+    let res = icp(
+        &moved,
+        &a,
+        &IcpParams {
+            max_correspondence: 3.0,
+            max_iterations: 100,
+            ..IcpParams::default()
+        },
+        &NoProgress,
+    )
+    .unwrap();
+    let (deg, metres) = transform_difference(&res.transform, &inverse(&truth));
+    assert!(deg < 0.01 && metres < 1e-3, "off by {deg}° and {metres} m: {res:?}");
+    // Translation error at the cloud itself (a rotation error far from the origin moves points).
+    let back = apply(&moved, &res.transform);
+    let worst = back
+        .iter()
+        .zip(&a)
+        .map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-3, "worst point {worst} m");
+    assert!(res.fitness > 0.99 && res.rmse < 1e-4, "{res:?}");
+}
+
+#[test]
+fn icp_recovers_a_known_motion() {
+    icp_recovers([0.0; 3]);
+}
+
+#[test]
+fn icp_recovers_a_known_motion_at_utm_scale() {
+    icp_recovers([500_000.0, 5_400_000.0, 250.0]);
+}
+
+#[test]
+fn icp_rejects_bad_input() {
+    let a = load_positions("scenes/street_a.ply");
+    let p = IcpParams::default();
+    assert!(icp(&a, &[], &p, &NoProgress).is_err());
+    assert!(icp(&[[f64::NAN; 3]], &a, &p, &NoProgress).is_err());
+    let bad = IcpParams {
+        max_correspondence: 0.0,
+        ..p
+    };
+    assert!(icp(&a, &a, &bad, &NoProgress).is_err());
+    // Identical clouds: the identity, at once.
+    let r = icp(&a, &a, &p, &NoProgress).unwrap();
+    let (deg, m) = transform_difference(&r.transform, &pointd::algo::register::IDENTITY);
+    assert!(deg < 1e-9 && m < 1e-9 && r.fitness == 1.0);
+}
