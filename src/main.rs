@@ -47,6 +47,13 @@ struct RunArgs {
     /// Reference cloud file (change detection).
     #[arg(long)]
     reference: Option<PathBuf>,
+    /// Epoch cloud file, repeated in time order (changeSeries).
+    #[arg(long = "epoch")]
+    epochs: Vec<PathBuf>,
+    /// A cloud that the params name by id (e.g. an M3C2 `corePoints` cloud id): the file to
+    /// use for it, as `ID=PATH`.
+    #[arg(long = "param-cloud", value_name = "ID=PATH")]
+    param_clouds: Vec<String>,
     /// Where to write the result cloud; the format follows the extension (.ply), or --output-format.
     #[arg(long)]
     output: Option<PathBuf>,
@@ -211,6 +218,39 @@ fn run_job(args: &RunArgs) -> Result<(), RunError> {
             ));
         }
         (None, false) => {}
+    }
+    if args.epochs.len() < need.min_epochs {
+        return Err((
+            2,
+            error(
+                "invalid_params",
+                format!(
+                    "job type {kind} needs at least {} --epoch files",
+                    need.min_epochs
+                ),
+            ),
+        ));
+    }
+    for p in &args.epochs {
+        inputs.epochs.push(read_cloud(p)?);
+    }
+    for (id, role) in spec.extra_inputs() {
+        let path = args
+            .param_clouds
+            .iter()
+            .find_map(|a| a.strip_prefix(&format!("{id}=")))
+            .ok_or_else(|| {
+                (
+                    2,
+                    error(
+                        "invalid_params",
+                        format!("the params name cloud {id}: pass --param-cloud {id}=PATH"),
+                    ),
+                )
+            })?;
+        inputs
+            .extra
+            .push((role, read_cloud(std::path::Path::new(path))?));
     }
     let mut pool = rayon::ThreadPoolBuilder::new();
     if args.threads > 0 {

@@ -274,9 +274,8 @@ pub fn m3c2(
     for [a, b] in per_core {
         let (v1, v2) = (a.sample_variance(), b.sample_variance());
         out.distance.push(b.mean() - a.mean());
-        out.lod.push(
-            1.96 * ((v1 / a.n as f64 + v2 / b.n as f64).sqrt() + params.registration_error),
-        );
+        out.lod
+            .push(1.96 * ((v1 / a.n as f64 + v2 / b.n as f64).sqrt() + params.registration_error));
         out.spread1.push(v1.sqrt());
         out.spread2.push(v2.sqrt());
         out.n1.push(a.n);
@@ -373,7 +372,11 @@ fn cylinder_moments(index: &KdIndex, c: &[f64; 3], n: &[f64; 3], params: &M3c2Pa
     let mut m = Moments::default();
     for k in 0..slab_count {
         let offset = (2.0 * k as f64 + 1.0 - slabs) * slab_half;
-        let mid = [c[0] + offset * n[0], c[1] + offset * n[1], c[2] + offset * n[2]];
+        let mid = [
+            c[0] + offset * n[0],
+            c[1] + offset * n[1],
+            c[2] + offset * n[2],
+        ];
         index.radius_visit_slots(&mid, ball2, |s, _| {
             let p = &pts[s as usize];
             let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];

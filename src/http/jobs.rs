@@ -91,6 +91,7 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
         name: req.name,
         params: spec.params_json(),
         inputs: req.inputs,
+        extra_inputs: spec.extra_inputs(),
     };
     let rec = jobstore::enqueue(&st.store.db, &job, st.cfg.max_queued_jobs).await?;
     st.scheduler.wake();

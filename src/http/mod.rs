@@ -78,6 +78,11 @@ async fn not_found() -> ApiError {
         crate::jobs::features::Params, crate::jobs::features::Feature, crate::jobs::features::Orient,
         crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
         crate::jobs::pipeline::PipelineRequest, crate::jobs::pipeline::StepRequest,
+        crate::jobs::change_detection::Params, crate::jobs::change_detection::Method,
+        crate::jobs::change_detection::Orientation, crate::jobs::change_detection::CorePoints,
+        crate::jobs::change_detection::AllPoints, crate::jobs::change_detection::Regions,
+        crate::jobs::change_detection::Align, crate::jobs::change_detection::AlignMethod,
+        crate::jobs::change_series::Params, crate::jobs::change_series::Mode,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),

@@ -2,6 +2,8 @@
 //! Each kind is one file here plus its algorithm in `algo/`. No SQL, no HTTP.
 
 pub mod alpha_shape;
+pub mod change_detection;
+pub mod change_series;
 pub mod downsample;
 pub mod features;
 pub mod filter;
@@ -68,6 +70,8 @@ impl JobError {
 
 /// Every job type, as written in `type`.
 pub const KINDS: &[&str] = &[
+    "changeDetection",
+    "changeSeries",
     "downsample",
     "features",
     "filter",
@@ -91,10 +95,24 @@ const ONE_CLOUD: InputSpec = InputSpec {
     min_epochs: 0,
 };
 
+const CLOUD_AND_REFERENCE: InputSpec = InputSpec {
+    cloud: true,
+    reference: true,
+    min_epochs: 0,
+};
+
+const EPOCHS: InputSpec = InputSpec {
+    cloud: false,
+    reference: false,
+    min_epochs: 2,
+};
+
 /// A job's parameters, parsed and validated. One variant per kind.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
     AlphaShape(alpha_shape::Params),
+    ChangeDetection(change_detection::Params),
+    ChangeSeries(change_series::Params),
     Downsample(downsample::Params),
     Features(features::Params),
     Filter(filter::Params),
@@ -109,6 +127,8 @@ pub struct LoadedInputs {
     pub cloud: Option<PointCloud>,
     pub reference: Option<PointCloud>,
     pub epochs: Vec<PointCloud>,
+    /// Clouds named in the params (`JobSpec::extra_inputs`), by role.
+    pub extra: Vec<(String, PointCloud)>,
 }
 
 impl LoadedInputs {
@@ -116,6 +136,12 @@ impl LoadedInputs {
         self.cloud
             .take()
             .ok_or_else(|| JobError::InvalidInput("this job needs inputs.cloud".into()))
+    }
+
+    /// Removes and returns the extra input loaded under `role`.
+    pub fn take_extra(&mut self, role: &str) -> Option<PointCloud> {
+        let at = self.extra.iter().position(|(r, _)| r == role)?;
+        Some(self.extra.swap_remove(at).1)
     }
 }
 
@@ -176,6 +202,12 @@ impl JobSpec {
                 p.validate()?;
                 JobSpec::AlphaShape(p)
             }
+            "changeDetection" => {
+                let mut p: change_detection::Params = parse_params(params)?;
+                p.normalise()?;
+                JobSpec::ChangeDetection(p)
+            }
+            "changeSeries" => JobSpec::ChangeSeries(change_series::Params::parse(params)?),
             "downsample" => {
                 let p: downsample::Params = parse_params(params)?;
                 p.validate()?;
@@ -209,6 +241,8 @@ impl JobSpec {
     pub fn kind(&self) -> &'static str {
         match self {
             JobSpec::AlphaShape(_) => "alphaShape",
+            JobSpec::ChangeDetection(_) => "changeDetection",
+            JobSpec::ChangeSeries(_) => "changeSeries",
             JobSpec::Downsample(_) => "downsample",
             JobSpec::Features(_) => "features",
             JobSpec::Filter(_) => "filter",
@@ -222,6 +256,8 @@ impl JobSpec {
     pub fn params_json(&self) -> Value {
         match self {
             JobSpec::AlphaShape(p) => to_json(p),
+            JobSpec::ChangeDetection(p) => to_json(p),
+            JobSpec::ChangeSeries(p) => to_json(p),
             JobSpec::Downsample(p) => to_json(p),
             JobSpec::Features(p) => to_json(p),
             JobSpec::Filter(p) => to_json(p),
@@ -232,7 +268,22 @@ impl JobSpec {
     }
 
     pub fn inputs(&self) -> InputSpec {
-        ONE_CLOUD
+        match self {
+            JobSpec::ChangeDetection(_) => CLOUD_AND_REFERENCE,
+            JobSpec::ChangeSeries(_) => EPOCHS,
+            _ => ONE_CLOUD,
+        }
+    }
+
+    /// Input clouds named inside the params (e.g. an M3C2 `corePoints` cloud id), as
+    /// (cloud id, role): checked at create time like the other inputs, loaded by the worker into
+    /// `LoadedInputs::extra` under their role.
+    pub fn extra_inputs(&self) -> Vec<(String, String)> {
+        match self {
+            JobSpec::ChangeDetection(p) => p.extra_inputs(),
+            JobSpec::ChangeSeries(p) => p.measure.extra_inputs(),
+            _ => vec![],
+        }
     }
 
     /// Whether the job's first output is a cloud (so it can be a pipeline step).
@@ -248,6 +299,8 @@ impl JobSpec {
     ) -> Result<JobOutput, JobError> {
         match self {
             JobSpec::AlphaShape(p) => alpha_shape::run(p, inputs, progress),
+            JobSpec::ChangeDetection(p) => change_detection::run(p, inputs, progress),
+            JobSpec::ChangeSeries(p) => change_series::run(p, inputs, progress),
             JobSpec::Downsample(p) => downsample::run(p, inputs, progress),
             JobSpec::Features(p) => features::run(p, inputs, progress),
             JobSpec::Filter(p) => filter::run(p, inputs, progress),

@@ -218,6 +218,16 @@ pub struct NewJob {
     pub name: Option<String>,
     pub params: Value,
     pub inputs: JobInputs,
+    /// Clouds named in the params (cloud id, role): checked and recorded like `inputs`.
+    pub extra_inputs: Vec<(String, String)>,
+}
+
+impl NewJob {
+    fn all_inputs(&self) -> Vec<(String, String)> {
+        let mut v = self.inputs.roles();
+        v.extend(self.extra_inputs.iter().cloned());
+        v
+    }
 }
 
 /// Inserts a queued job, unless `max_queued` jobs are already queued (then `QueueFull`).
@@ -234,7 +244,7 @@ pub async fn enqueue(
     if queued as u64 >= max_queued {
         return Err(StoreError::QueueFull { limit: max_queued });
     }
-    for (cloud, _) in job.inputs.roles() {
+    for (cloud, _) in job.all_inputs() {
         let exists: Option<i64> = sqlx::query_scalar("select 1 from cloud where id = ?")
             .bind(&cloud)
             .fetch_optional(&mut *tx)
@@ -256,7 +266,7 @@ pub async fn enqueue(
     .execute(&mut *tx)
     .await
     .map_err(StoreError::classify)?;
-    for (cloud, role) in job.inputs.roles() {
+    for (cloud, role) in job.all_inputs() {
         sqlx::query("insert or ignore into job_input (job_id, cloud_id, role) values (?, ?, ?)")
             .bind(&job.id)
             .bind(&cloud)

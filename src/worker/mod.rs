@@ -271,7 +271,7 @@ impl Scheduler {
     ) -> Result<(), JobError> {
         let spec = JobSpec::parse(&job.kind, &job.params)?;
         let mut sources = Vec::new();
-        for (cloud_id, role) in job.inputs.roles() {
+        for (cloud_id, role) in job.inputs.roles().into_iter().chain(spec.extra_inputs()) {
             let rec = clouds::get(&self.store.db, &cloud_id)
                 .await
                 .map_err(|e| store_failure("loading the inputs", e))?;
@@ -291,7 +291,8 @@ impl Scheduler {
                 match role.as_str() {
                     "cloud" => inputs.cloud = Some(cloud),
                     "reference" => inputs.reference = Some(cloud),
-                    _ => inputs.epochs.push(cloud),
+                    r if r.starts_with("epoch") => inputs.epochs.push(cloud),
+                    _ => inputs.extra.push((role.clone(), cloud)),
                 }
             }
             ctl.check()?;

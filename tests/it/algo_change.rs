@@ -25,7 +25,11 @@ fn assert_close(name: &str, ours: &[f64], theirs: &[f64], tol: f64) {
     assert_eq!(ours.len(), theirs.len(), "{name}: length");
     let mut worst = (0.0f64, 0usize);
     for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
-        assert_eq!(a.is_nan(), b.is_nan(), "{name}[{i}]: ours {a}, reference {b}");
+        assert_eq!(
+            a.is_nan(),
+            b.is_nan(),
+            "{name}[{i}]: ours {a}, reference {b}"
+        );
         if a.is_finite() {
             let e = (a - b).abs();
             if e > worst.0 {
@@ -117,9 +121,15 @@ fn change_regions_find_the_moved_box() {
     // The box sits around x ∈ [6, 7], y ∈ [-2, 2] and was moved 1 m along x.
     assert!(big.min[0] > 5.0 && big.max[0] < 8.0, "{big:?}");
     assert!(big.min[1] > -2.5 && big.max[1] < 2.5, "{big:?}");
-    assert!(big.max_change.abs() > 0.5 && big.max_change.abs() <= 2.0, "{big:?}");
+    assert!(
+        big.max_change.abs() > 0.5 && big.max_change.abs() <= 2.0,
+        "{big:?}"
+    );
     // Every other region is much smaller (noise): the box is THE change.
-    assert!(regions.iter().skip(1).all(|r| r.count * 5 < big.count), "{regions:?}");
+    assert!(
+        regions.iter().skip(1).all(|r| r.count * 5 < big.count),
+        "{regions:?}"
+    );
     let total: usize = regions.iter().map(|r| r.count).sum();
     assert!(total <= sig.iter().filter(|&&s| s).count());
 }
@@ -135,11 +145,17 @@ fn distance_stats_match_hand_computed_values() {
     assert_eq!((s.min, s.max), (1.0, 4.0));
     assert!((s.rms - (30.0f64 / 4.0).sqrt()).abs() < 1e-12);
     assert_eq!(s.histogram_counts.iter().sum::<u64>(), 4);
-    assert_eq!(s.histogram_counts[19], 1, "the maximum falls in the last bin");
+    assert_eq!(
+        s.histogram_counts[19], 1,
+        "the maximum falls in the last bin"
+    );
     assert_eq!(s.histogram_edges.len(), 21);
     assert!(distance_stats(&[f64::NAN]).is_none());
     let one = distance_stats(&[0.5]).unwrap();
-    assert_eq!((one.median, one.p95, one.histogram_counts[0]), (0.5, 0.5, 1));
+    assert_eq!(
+        (one.median, one.p95, one.histogram_counts[0]),
+        (0.5, 0.5, 1)
+    );
 }
 
 #[test]
@@ -201,7 +217,14 @@ fn m3c2_is_invariant_under_a_utm_shift() {
         let o = shared_origin(&[&a, &b]);
         let ia = KdIndex::new(&centred(&a, o)).unwrap();
         let ib = KdIndex::new(&centred(&b, o)).unwrap();
-        m3c2(&ia, &ib, &centred(&core, o), &params(Orientation::Up), &NoProgress).unwrap()
+        m3c2(
+            &ia,
+            &ib,
+            &centred(&core, o),
+            &params(Orientation::Up),
+            &NoProgress,
+        )
+        .unwrap()
     };
     let here = run([0.0; 3]);
     let utm = run([500_000.0, 5_400_000.0, 300.0]);
@@ -217,7 +240,10 @@ fn m3c2_edge_cases() {
         .map(|i| [(i % 20) as f64 * 0.1, (i / 20) as f64 * 0.1, 0.0])
         .collect();
     let lifted: Vec<[f64; 3]> = plane.iter().map(|p| [p[0], p[1], 0.25]).collect();
-    let (ia, ib) = (KdIndex::new(&plane).unwrap(), KdIndex::new(&lifted).unwrap());
+    let (ia, ib) = (
+        KdIndex::new(&plane).unwrap(),
+        KdIndex::new(&lifted).unwrap(),
+    );
     let core = vec![[1.0, 1.0, 0.0], [f64::NAN, 0.0, 0.0], [50.0, 50.0, 0.0]];
     let r = m3c2(&ia, &ib, &core, &params(Orientation::Up), &NoProgress).unwrap();
     // A plane lifted by 0.25 along +z: the distance is +0.25 with the normal pointing up.
@@ -243,11 +269,25 @@ fn m3c2_edge_cases() {
     assert!((down.distance[0] + 0.25).abs() < 1e-12);
     // An empty epoch 2: every cylinder there is empty.
     let empty = KdIndex::new(&[]).unwrap();
-    let e = m3c2(&ia, &empty, &core[..1], &params(Orientation::Up), &NoProgress).unwrap();
+    let e = m3c2(
+        &ia,
+        &empty,
+        &core[..1],
+        &params(Orientation::Up),
+        &NoProgress,
+    )
+    .unwrap();
     assert!(e.distance[0].is_nan() && e.n2[0] == 0 && e.n1[0] > 0);
     // One point: no normal can be defined.
     let one = KdIndex::new(&[[1.0, 1.0, 0.0]]).unwrap();
-    let o = m3c2(&one, &one, &core[..1], &params(Orientation::Up), &NoProgress).unwrap();
+    let o = m3c2(
+        &one,
+        &one,
+        &core[..1],
+        &params(Orientation::Up),
+        &NoProgress,
+    )
+    .unwrap();
     assert!(o.distance[0].is_nan() && o.normals[0][0].is_nan());
     let mut bad = params(Orientation::Up);
     bad.cylinder_radius = 0.0;
@@ -283,8 +323,7 @@ fn brute_cylinder(
     };
     let (t1, t2) = (proj(e1), proj(e2));
     let ((m1, v1), (m2, v2)) = (stats(&t1), stats(&t2));
-    let lod = 1.96
-        * ((v1 / t1.len() as f64 + v2 / t2.len() as f64).sqrt() + p.registration_error);
+    let lod = 1.96 * ((v1 / t1.len() as f64 + v2 / t2.len() as f64).sqrt() + p.registration_error);
     (m2 - m1, lod, v1.sqrt(), v2.sqrt(), t1.len(), t2.len())
 }
 
@@ -390,7 +429,13 @@ fn inverse(t: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
 fn icp_recovers(shift_to_utm: [f64; 3]) {
     let a: Vec<[f64; 3]> = load_positions("scenes/street_a.ply")
         .iter()
-        .map(|p| [p[0] + shift_to_utm[0], p[1] + shift_to_utm[1], p[2] + shift_to_utm[2]])
+        .map(|p| {
+            [
+                p[0] + shift_to_utm[0],
+                p[1] + shift_to_utm[1],
+                p[2] + shift_to_utm[2],
+            ]
+        })
         .collect();
     let pivot = shared_origin(&[&a]);
     let truth = motion(5.0, pivot, [0.5, 0.0, 0.0]);
@@ -407,13 +452,18 @@ fn icp_recovers(shift_to_utm: [f64; 3]) {
     )
     .unwrap();
     let (deg, metres) = transform_difference(&res.transform, &inverse(&truth));
-    assert!(deg < 0.01 && metres < 1e-3, "off by {deg}° and {metres} m: {res:?}");
+    assert!(
+        deg < 0.01 && metres < 1e-3,
+        "off by {deg}° and {metres} m: {res:?}"
+    );
     // Translation error at the cloud itself (a rotation error far from the origin moves points).
     let back = apply(&moved, &res.transform);
     let worst = back
         .iter()
         .zip(&a)
-        .map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt())
+        .map(|(p, q)| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
         .fold(0.0, f64::max);
     assert!(worst < 1e-3, "worst point {worst} m");
     assert!(res.fitness > 0.99 && res.rmse < 1e-4, "{res:?}");

@@ -9,6 +9,7 @@ mod algo_mesh;
 mod algo_segment;
 mod api;
 mod architecture;
+mod change;
 mod common;
 mod jobs;
 mod openapi;

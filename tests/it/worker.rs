@@ -51,6 +51,7 @@ async fn interrupted_jobs_requeue_then_fail_after_three_attempts() {
             name: None,
             params: serde_json::json!({"method": "voxel", "voxelSize": 1.0}),
             inputs: JobInputs::default(),
+            extra_inputs: vec![],
         },
         10,
     )
