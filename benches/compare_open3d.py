@@ -59,6 +59,46 @@ def main():
             o3d.geometry.KDTreeSearchParamHybrid(radius=params.get("normalsRadius", 0.3), max_nn=params.get("normalsMaxNn", 30))
         ),
     }
+    def second_epoch(p):
+        # The same second epoch as `second_epoch` in src/bench.rs.
+        import numpy as np
+        q = np.asarray(load(p).points).copy()
+        q[(q[:, 0] >= 0.0) & (q[:, 0] < 10.0), 0] += 0.5
+        q[:, 2] += 0.02
+        return q
+
+    later = {}
+
+    def later_cloud(p):
+        if p not in later:
+            later[p] = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(second_epoch(p)))
+        return later[p]
+
+    ops["c2c"] = lambda p: load(p).compute_point_cloud_distance(later_cloud(p))
+    try:
+        import numpy as np
+        import py4dgeo
+    except ImportError:
+        py4dgeo = None
+    if py4dgeo is not None:
+        # py4dgeo's M3C2, not Open3D: the "open3d s" column holds py4dgeo's time for this row.
+        inputs = {}
+
+        def m3c2(p):
+            if p not in inputs:
+                a = np.asarray(load(p).points)
+                inputs[p] = (a, second_epoch(p))
+            a, b = inputs[p]
+            # Fresh epochs each run: their kd-trees are built inside the timing, as pointd's are.
+            e1, e2, core = py4dgeo.Epoch(a), py4dgeo.Epoch(b), a[:: params.get("m3c2Every", 10)]
+            return py4dgeo.M3C2(
+                epochs=(e1, e2), corepoints=core,
+                normal_radii=(params.get("m3c2NormalRadius", 0.5),),
+                cyl_radius=params.get("m3c2CylinderRadius", 0.3),
+                max_distance=params.get("m3c2MaxDistance", 2.0),
+            ).run()
+
+        ops["m3c2"] = m3c2
     print(f"{'operation':<18} {'points':>10} {'pointd s':>10} {'open3d s':>10} {'ratio':>8}")
     for row in rows:
         op = row["operation"]

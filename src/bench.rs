@@ -249,7 +249,88 @@ pub const CASES: &[Case] = &[
             })
         },
     },
+    Case {
+        name: "c2c",
+        group: "change",
+        prepare: |f| {
+            let later = second_epoch(&f.cloud.positions);
+            Ok(Prepared {
+                input: "lidar scene vs its second epoch (see `second_epoch`)".into(),
+                bytes: None,
+                run: Box::new(move || {
+                    let d = crate::algo::change::c2c(
+                        &f.cloud.positions,
+                        &later,
+                        None,
+                        &crate::algo::NoProgress,
+                    )
+                    .map_err(|e| e.to_string())?;
+                    black_box(d);
+                    Ok(())
+                }),
+            })
+        },
+    },
+    Case {
+        name: "m3c2",
+        group: "change",
+        prepare: |f| {
+            let later = second_epoch(&f.cloud.positions);
+            Ok(Prepared {
+                input: format!(
+                    "lidar scene vs its second epoch, core every {M3C2_EVERY}th point, normal r {M3C2_NORMAL}, cylinder r {M3C2_CYLINDER}, half-length {M3C2_MAX}"
+                ),
+                bytes: None,
+                run: Box::new(move || {
+                    let p = crate::jobs::change_detection::Params {
+                        method: crate::jobs::change_detection::Method::M3c2,
+                        normal_radius: Some(M3C2_NORMAL),
+                        cylinder_radius: Some(M3C2_CYLINDER),
+                        max_distance: Some(M3C2_MAX),
+                        ..Default::default()
+                    };
+                    let core: Vec<[f64; 3]> = f
+                        .cloud
+                        .positions
+                        .iter()
+                        .step_by(M3C2_EVERY)
+                        .copied()
+                        .collect();
+                    let r = crate::jobs::change_detection::run_m3c2(
+                        &p,
+                        &f.cloud.positions,
+                        &later,
+                        &core,
+                        &crate::algo::NoProgress,
+                    )
+                    .map_err(|e| e.to_string())?;
+                    black_box(r);
+                    Ok(())
+                }),
+            })
+        },
+    },
 ];
+
+const M3C2_EVERY: usize = 10;
+const M3C2_NORMAL: f64 = 0.5;
+const M3C2_CYLINDER: f64 = 0.3;
+const M3C2_MAX: f64 = 2.0;
+
+/// The change-detection cases' second epoch: everything 2 cm higher, and the strip 0 ≤ x < 10
+/// moved 0.5 m along x. `compare_open3d.py` builds the same one.
+fn second_epoch(p: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    p.iter()
+        .map(|q| {
+            let dx = if (0.0..10.0).contains(&q[0]) {
+                0.5
+            } else {
+                0.0
+            };
+            [q[0] + dx, q[1], q[2] + 0.02]
+        })
+        .collect()
+}
 
 /// Parameters of the algorithm cases; `compare_open3d.py` reads them from `pointd.json`.
 pub const VOXEL_SIZE: f64 = 0.2;
@@ -267,6 +348,8 @@ fn params_json() -> serde_json::Value {
         "rorPoints": ROR_POINTS, "rorRadius": ROR_RADIUS, "planeDistance": PLANE_DISTANCE,
         "dbscanEps": DBSCAN_EPS, "dbscanMinPoints": DBSCAN_MIN_POINTS,
         "normalsRadius": NORMALS_RADIUS, "normalsMaxNn": NORMALS_MAX_NN,
+        "m3c2Every": M3C2_EVERY, "m3c2NormalRadius": M3C2_NORMAL,
+        "m3c2CylinderRadius": M3C2_CYLINDER, "m3c2MaxDistance": M3C2_MAX,
     })
 }
 

@@ -307,7 +307,8 @@ fn core_normals(
             return NAN3;
         };
         let planarity = (vals[1] - vals[0]) / vals[2];
-        if !(planarity > 0.0) {
+        // NaN planarity (a degenerate neighbourhood) defines no normal either.
+        if planarity.is_nan() || planarity <= 0.0 {
             return NAN3;
         }
         let n = vecs[0];
@@ -464,10 +465,10 @@ pub fn change_regions(
         let p = pts[k];
         let d = distance[chosen[k]];
         r.count += 1;
-        for a in 0..3 {
-            r.min[a] = r.min[a].min(p[a]);
-            r.max[a] = r.max[a].max(p[a]);
-            r.centroid[a] += p[a];
+        for (a, &c) in p.iter().enumerate() {
+            r.min[a] = r.min[a].min(c);
+            r.max[a] = r.max[a].max(c);
+            r.centroid[a] += c;
         }
         r.mean_change += d;
         if d.abs() > r.max_change.abs() {

@@ -325,15 +325,21 @@ impl PositionsOnly for PointCloud {
     }
 }
 
-/// ICP of `moving` onto `fixed` when asked for: the aligned positions and the report.
+/// What [`align`] did: the moved positions and the ICP report as JSON.
+pub(crate) struct Aligned {
+    pub positions: Vec<[f64; 3]>,
+    pub report: Value,
+}
+
+/// ICP of `moving` onto `fixed` when asked for.
 pub(crate) fn align(
     spec: Option<&Align>,
     moving: &[[f64; 3]],
     fixed: &[[f64; 3]],
     progress: &dyn Progress,
-) -> Result<(Option<Vec<[f64; 3]>>, Option<Value>), JobError> {
+) -> Result<Option<Aligned>, JobError> {
     let Some(a) = spec else {
-        return Ok((None, None));
+        return Ok(None);
     };
     progress.report(0.0, "aligning (ICP)");
     let r = icp(
@@ -346,7 +352,10 @@ pub(crate) fn align(
         },
         progress,
     )?;
-    Ok((Some(apply(moving, &r.transform)), Some(icp_json(&r))))
+    Ok(Some(Aligned {
+        positions: apply(moving, &r.transform),
+        report: icp_json(&r),
+    }))
 }
 
 fn icp_json(r: &IcpResult) -> Value {
@@ -458,22 +467,20 @@ pub fn run(
         .reference
         .take()
         .ok_or_else(|| JobError::InvalidInput("this job needs inputs.reference".into()))?;
-    let (aligned, icp_report) = align(
+    let aligned = align(
         p.align.as_ref(),
         &cloud.positions,
         &reference.positions,
         progress,
     )?;
-    if let Some(a) = aligned {
-        cloud.positions = a;
-    }
     let mut summary = json!({
         "method": p.method,
         "cloudPoints": cloud.len(),
         "referencePoints": reference.len(),
     });
-    if let Some(r) = icp_report {
-        summary["align"] = r;
+    if let Some(a) = aligned {
+        cloud.positions = a.positions;
+        summary["align"] = a.report;
     }
     match p.method {
         Method::C2c => {

@@ -10,6 +10,7 @@ use super::change_detection::{
     self as cd, Method, align, finite_object, put_m3c2_fields, run_m3c2, significance_json,
     stats_json,
 };
+use super::pipeline::StepProgress;
 use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, parse_params};
 use crate::algo::change::{c2c, change_regions, distance_stats};
 use crate::algo::spatial::KdIndex;
@@ -34,6 +35,7 @@ pub enum Mode {
 #[schema(as = ChangeSeriesParams)]
 #[serde(rename_all = "camelCase")]
 pub struct Params {
+    #[serde(default)]
     pub mode: Mode,
     #[serde(flatten)]
     pub measure: cd::Params,
@@ -60,24 +62,6 @@ impl Params {
         let mut measure: cd::Params = parse_params(&Value::Object(rest))?;
         measure.normalise()?;
         Ok(Params { mode, measure })
-    }
-}
-
-/// Forwards cancel checks and maps a pair's fractions into its share of the whole job.
-struct PairProgress<'a> {
-    inner: &'a dyn Progress,
-    pair: usize,
-    pairs: usize,
-    label: String,
-}
-
-impl Progress for PairProgress<'_> {
-    fn report(&self, fraction: f64, stage: &str) {
-        let f = (self.pair as f64 + fraction.clamp(0.0, 1.0)) / self.pairs as f64;
-        self.inner.report(f, &format!("{}: {stage}", self.label));
-    }
-    fn is_canceled(&self) -> bool {
-        self.inner.is_canceled()
     }
 }
 
@@ -115,27 +99,25 @@ pub fn run(
     let mut results = Vec::with_capacity(pairs.len());
     for (k, &(a, b)) in pairs.iter().enumerate() {
         progress.check()?;
-        let pp = PairProgress {
+        let pp = StepProgress {
             inner: progress,
-            pair: k,
-            pairs: pairs.len(),
-            label: format!("pair {}-{}", a + 1, b + 1),
+            index: k,
+            count: pairs.len(),
+            stage: format!("pair {}-{}", a + 1, b + 1),
         };
         pp.report(0.0, "starting");
         // Epoch b is aligned onto epoch a, which is already aligned (consecutive) or the first.
-        let (aligned, icp_report) = align(
+        let aligned = align(
             m.align.as_ref(),
             &epochs[b].positions,
             &epochs[a].positions,
             &pp,
         )?;
-        if let Some(pos) = aligned {
-            epochs[b].positions = pos;
-        }
         let suffix = format!("_{}_{}", a + 1, b + 1);
         let mut summary = json!({"from": a + 1, "to": b + 1});
-        if let Some(r) = icp_report {
-            summary["align"] = r;
+        if let Some(al) = aligned {
+            epochs[b].positions = al.positions;
+            summary["align"] = al.report;
         }
         let (distance, significant) = match m.method {
             Method::M3c2 => {

@@ -94,12 +94,12 @@ impl Pipeline {
     }
 }
 
-/// Reports a step's progress as a slice of the whole pipeline, and forwards cancel.
-struct StepProgress<'a> {
-    inner: &'a dyn Progress,
-    index: usize,
-    count: usize,
-    stage: String,
+/// Reports a step's progress as a slice of the whole pipeline (or series), and forwards cancel.
+pub(crate) struct StepProgress<'a> {
+    pub inner: &'a dyn Progress,
+    pub index: usize,
+    pub count: usize,
+    pub stage: String,
 }
 
 impl Progress for StepProgress<'_> {
