@@ -1,6 +1,7 @@
 //! Pure point-cloud algorithms. Only math crates (nalgebra, kiddo, rayon): no io, tokio, sqlx or axum
 //! (enforced by `tests/it/architecture.rs`).
 
+pub mod change;
 pub mod delaunay;
 pub mod downsample;
 pub mod features;
@@ -8,6 +9,7 @@ pub mod filter;
 pub mod fpfh;
 pub mod ground;
 pub mod mesh;
+pub mod register;
 pub mod segment;
 pub mod smooth;
 pub mod spatial;
