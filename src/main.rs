@@ -187,6 +187,18 @@ fn run_job(args: &RunArgs) -> Result<(), RunError> {
     let kind = job.get("type").and_then(Value::as_str).unwrap_or_default();
     let params = job.get("params").cloned().unwrap_or(Value::Null);
     let spec = JobSpec::parse(kind, &params).map_err(|e| (2, job_error(&e)))?;
+    if let Some(r) = spec.artifact_inputs().first() {
+        return Err((
+            2,
+            error(
+                "invalid_params",
+                format!(
+                    "job type {kind} reads artifact {} of job {}; artifact inputs need the service (pointd serve)",
+                    r.name, r.job
+                ),
+            ),
+        ));
+    }
     let need = spec.inputs();
     let mut inputs = LoadedInputs::default();
     match (&args.input, need.cloud) {

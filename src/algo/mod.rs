@@ -7,7 +7,9 @@ pub mod features;
 pub mod filter;
 pub mod ground;
 pub mod mesh;
+pub mod raycast;
 pub mod segment;
+pub mod simulate;
 pub mod spatial;
 
 use std::sync::atomic::{AtomicBool, Ordering};

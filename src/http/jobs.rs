@@ -40,7 +40,7 @@ pub struct CreateJob {
     responses(
         (status = 202, description = "Queued; Location names the job", body = JobRecord),
         (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
-        (status = 404, description = "An input cloud does not exist", body = ErrorBody),
+        (status = 404, description = "An input cloud or artifact does not exist", body = ErrorBody),
         (status = 429, description = "The queue is full (queue_full)", body = ErrorBody)))]
 pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
     let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
@@ -52,6 +52,10 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
         .with_details(json!({"line": e.line(), "column": e.column()}))
     })?;
     let spec = JobSpec::parse(&req.kind, &req.params)?;
+    spec.check_limits(st.cfg.max_points)?;
+    for r in spec.artifact_inputs() {
+        jobstore::artifact(&st.store.db, &r.job, &r.name).await?;
+    }
     let need = spec.inputs();
     if need.cloud && req.inputs.cloud.is_none() {
         return Err(ApiError::invalid_params(

@@ -78,6 +78,13 @@ async fn not_found() -> ApiError {
         crate::jobs::features::Params, crate::jobs::features::Feature, crate::jobs::features::Orient,
         crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
         crate::jobs::pipeline::PipelineRequest, crate::jobs::pipeline::StepRequest,
+        crate::jobs::simulate::Params, crate::jobs::simulate::SimulateMethod,
+        crate::jobs::simulate::SensorPreset, crate::jobs::simulate::SensorParams,
+        crate::jobs::simulate::SceneParams, crate::jobs::simulate::GroundParams,
+        crate::jobs::simulate::TerrainParams, crate::jobs::simulate::BoxParams,
+        crate::jobs::simulate::SphereParams, crate::jobs::simulate::CylinderParams,
+        crate::jobs::simulate::MeshParams, crate::jobs::simulate::PoseParams,
+        crate::jobs::simulate::TrajectoryParams,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),

@@ -8,6 +8,7 @@ pub mod filter;
 pub mod ground;
 pub mod pipeline;
 pub mod segment;
+pub mod simulate;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -74,6 +75,7 @@ pub const KINDS: &[&str] = &[
     "ground",
     "pipeline",
     "segment",
+    "simulate",
 ];
 
 /// Which inputs a kind needs.
@@ -91,6 +93,13 @@ const ONE_CLOUD: InputSpec = InputSpec {
     min_epochs: 0,
 };
 
+/// Kinds that make data from nothing (`simulate`).
+const NO_INPUTS: InputSpec = InputSpec {
+    cloud: false,
+    reference: false,
+    min_epochs: 0,
+};
+
 /// A job's parameters, parsed and validated. One variant per kind.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
@@ -101,6 +110,7 @@ pub enum JobSpec {
     Ground(ground::Params),
     Pipeline(pipeline::Pipeline),
     Segment(segment::Params),
+    Simulate(simulate::Params),
 }
 
 /// Inputs loaded in memory, by role.
@@ -109,6 +119,15 @@ pub struct LoadedInputs {
     pub cloud: Option<PointCloud>,
     pub reference: Option<PointCloud>,
     pub epochs: Vec<PointCloud>,
+    /// Artifact bytes of earlier jobs that the params refer to (see `JobSpec::artifact_inputs`).
+    pub artifacts: Vec<(ArtifactRef, Vec<u8>)>,
+}
+
+/// An artifact of an earlier job, by job id and artifact name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ArtifactRef {
+    pub job: String,
+    pub name: String,
 }
 
 impl LoadedInputs {
@@ -116,6 +135,14 @@ impl LoadedInputs {
         self.cloud
             .take()
             .ok_or_else(|| JobError::InvalidInput("this job needs inputs.cloud".into()))
+    }
+
+    /// The loaded bytes of an artifact reference.
+    pub fn artifact(&self, job: &str, name: &str) -> Option<&[u8]> {
+        self.artifacts
+            .iter()
+            .find(|(r, _)| r.job == job && r.name == name)
+            .map(|(_, b)| b.as_slice())
     }
 }
 
@@ -202,6 +229,11 @@ impl JobSpec {
                 p.normalise()?;
                 JobSpec::Segment(p)
             }
+            "simulate" => {
+                let mut p: simulate::Params = parse_params(params)?;
+                p.normalise()?;
+                JobSpec::Simulate(p)
+            }
             other => return Err(JobError::UnknownType(other.to_string())),
         })
     }
@@ -215,6 +247,7 @@ impl JobSpec {
             JobSpec::Ground(_) => "ground",
             JobSpec::Pipeline(_) => "pipeline",
             JobSpec::Segment(_) => "segment",
+            JobSpec::Simulate(_) => "simulate",
         }
     }
 
@@ -228,11 +261,44 @@ impl JobSpec {
             JobSpec::Ground(p) => to_json(p),
             JobSpec::Pipeline(p) => p.to_json(),
             JobSpec::Segment(p) => to_json(p),
+            JobSpec::Simulate(p) => to_json(p),
         }
     }
 
     pub fn inputs(&self) -> InputSpec {
-        ONE_CLOUD
+        match self {
+            JobSpec::Simulate(_) => NO_INPUTS,
+            _ => ONE_CLOUD,
+        }
+    }
+
+    /// Artifacts of earlier jobs the job reads (the worker loads them into `LoadedInputs`).
+    pub fn artifact_inputs(&self) -> Vec<ArtifactRef> {
+        match self {
+            JobSpec::Simulate(p) => p.artifact_inputs(),
+            _ => vec![],
+        }
+    }
+
+    /// Rejects, before anything runs, a job that would make more than `max_points` points.
+    pub fn check_limits(&self, max_points: u64) -> Result<(), JobError> {
+        let JobSpec::Simulate(p) = self else {
+            return Ok(());
+        };
+        let n = p.max_output_points();
+        if n > max_points {
+            let field = match p.method {
+                simulate::SimulateMethod::Random => "count",
+                simulate::SimulateMethod::Lidar => "sensor",
+            };
+            return Err(JobError::invalid(
+                field,
+                format!(
+                    "this simulation would produce up to {n} points (rays), over the limit of {max_points}; use fewer poses, beams or a coarser azimuthResolutionDeg"
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// Whether the job's first output is a cloud (so it can be a pipeline step).
@@ -254,6 +320,7 @@ impl JobSpec {
             JobSpec::Ground(p) => ground::run(p, inputs, progress),
             JobSpec::Pipeline(p) => pipeline::run(p, inputs, progress),
             JobSpec::Segment(p) => segment::run(p, inputs, progress),
+            JobSpec::Simulate(p) => simulate::run(p, inputs, progress),
         }
     }
 }

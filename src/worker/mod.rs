@@ -270,6 +270,12 @@ impl Scheduler {
         control: Arc<JobControl>,
     ) -> Result<(), JobError> {
         let spec = JobSpec::parse(&job.kind, &job.params)?;
+        spec.check_limits(self.cfg.max_points)?;
+        let mut artifacts = Vec::new();
+        for r in spec.artifact_inputs() {
+            let bytes = self.read_artifact(&r.job, &r.name).await?;
+            artifacts.push((r, bytes));
+        }
         let mut sources = Vec::new();
         for (cloud_id, role) in job.inputs.roles() {
             let rec = clouds::get(&self.store.db, &cloud_id)
@@ -284,7 +290,10 @@ impl Scheduler {
         let ctl = control.clone();
         let computed = tokio::task::spawn_blocking(move || {
             lower_thread_priority();
-            let mut inputs = LoadedInputs::default();
+            let mut inputs = LoadedInputs {
+                artifacts,
+                ..Default::default()
+            };
             for (role, rec) in &sources {
                 ctl.report(0.0, "loading inputs");
                 let cloud = load_cloud(&blobs, &handle, rec, max_points)?;
@@ -305,6 +314,26 @@ impl Scheduler {
         control.check()?;
         control.report(1.0, "storing results");
         self.store_output(job, computed).await
+    }
+
+    /// The whole bytes of an artifact of an earlier job.
+    async fn read_artifact(&self, job: &str, name: &str) -> Result<Vec<u8>, JobError> {
+        let a = jobstore::artifact(&self.store.db, job, name)
+            .await
+            .map_err(|e| store_failure("loading an artifact input", e))?;
+        let mut bytes = Vec::with_capacity(usize::try_from(a.size_bytes).unwrap_or(0));
+        let mut seq = 0;
+        while let Some(chunk) = self
+            .store
+            .blobs
+            .read_chunk(&a.blob_id, seq)
+            .await
+            .map_err(|e| store_failure("reading an artifact input", e))?
+        {
+            bytes.extend_from_slice(&chunk);
+            seq += 1;
+        }
+        Ok(bytes)
     }
 
     async fn store_output(&self, job: &JobRecord, mut out: JobOutput) -> Result<(), JobError> {

@@ -7,6 +7,7 @@
 mod header;
 mod input;
 mod read;
+mod read_mesh;
 mod scalar;
 mod write;
 
@@ -16,6 +17,7 @@ use crate::cloud::ScalarType;
 use crate::io::FormatError;
 
 pub use read::read;
+pub use read_mesh::read_mesh;
 pub use write::{write, write_mesh};
 
 /// PLY body encodings.
