@@ -61,11 +61,11 @@ async fn simulate_makes_a_downloadable_reproducible_scan_without_inputs() {
     }
     assert_eq!(
         cloud.field("ring").unwrap().data.scalar_type().name(),
-        "ushort"
+        "u16"
     );
     assert_eq!(
         cloud.field("frame").unwrap().data.scalar_type().name(),
-        "uint"
+        "u32"
     );
     // Defaults were filled in and are reported.
     assert_eq!(j["params"]["sensor"]["maxRange"], 100.0);
