@@ -142,6 +142,8 @@ pub struct Case {
 }
 
 /// Every benchmark, in the order they run.
+mod raycast;
+
 pub const CASES: &[Case] = &[
     Case {
         name: "ply-read-binary",
@@ -248,6 +250,16 @@ pub const CASES: &[Case] = &[
                 crate::algo::features::normals(p, params, &crate::algo::NoProgress).map(drop)
             })
         },
+    },
+    Case {
+        name: "raycast-primitives",
+        group: "raycast",
+        prepare: |f| raycast::case(f, false),
+    },
+    Case {
+        name: "raycast-mesh",
+        group: "raycast",
+        prepare: |f| raycast::case(f, true),
     },
 ];
 
