@@ -777,9 +777,9 @@ impl Scene {
 fn slab(n: &Node, o: &V3, ray: &RayInv, tmin: f64, tmax: f64) -> Option<f64> {
     let mut t0 = tmin;
     let mut t1 = tmax;
-    for k in 0..3 {
-        let a = (n.min[k] - o[k]) * ray.inv[k];
-        let b = (n.max[k] - o[k]) * ray.inv[k];
+    for (((lo, hi), o), inv) in n.min.iter().zip(&n.max).zip(o).zip(&ray.inv) {
+        let a = (lo - o) * inv;
+        let b = (hi - o) * inv;
         t0 = t0.max(a.min(b));
         t1 = t1.min(a.max(b));
     }
@@ -807,7 +807,7 @@ fn sah_split(
     let mut best: Option<(f64, usize, f64)> = None;
     for axis in 0..3 {
         let extent = chi[axis] - clo[axis];
-        if !(extent > 0.0) {
+        if extent.is_nan() || extent <= 0.0 {
             continue;
         }
         let scale = BINS as f64 / extent;

@@ -206,7 +206,7 @@ pub fn lidar(
                 }
             }
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            if n % 64 == 0 {
+            if n.is_multiple_of(64) {
                 progress.report(n as f64 / total_blocks as f64, "casting rays");
             }
             Ok(out)

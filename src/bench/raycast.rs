@@ -26,7 +26,7 @@ pub fn street_scene() -> Scene {
             yaw: (7.0 * i as f64).to_radians(),
         });
     }
-    let side = |j: usize| if j % 2 == 0 { -7.0 } else { 7.0 };
+    let side = |j: usize| if j.is_multiple_of(2) { -7.0 } else { 7.0 };
     for j in 0..6 {
         shapes.push(Shape::Cylinder {
             base: [-25.0 + 10.0 * j as f64, side(j), 0.0],

@@ -7,6 +7,7 @@ use pointd::algo::simulate::{
     Materials, Pose, Scan, Sensor, intensity, lidar, random_cube, sensor_model,
 };
 use proptest::prelude::*;
+use std::f64::consts::TAU;
 
 fn norm(v: V3) -> V3 {
     let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
@@ -57,7 +58,7 @@ proptest! {
     #[test]
     fn sphere_hits_match_closed_form(
         c in prop::array::uniform3(-50.0f64..50.0), r in 0.05f64..10.0,
-        th in 0.0f64..6.28, ph in -1.5f64..1.5, vt in 0.0f64..6.28, vp in -1.5f64..1.5, s in 0.1f64..80.0,
+        th in 0.0f64..TAU, ph in -1.5f64..1.5, vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0,
     ) {
         let n = dir(th, ph);
         let p = [c[0] + r * n[0], c[1] + r * n[1], c[2] + r * n[2]];
@@ -68,7 +69,7 @@ proptest! {
     fn yawed_box_hits_match_closed_form(
         c in prop::array::uniform3(-50.0f64..50.0), h in prop::array::uniform3(0.1f64..5.0),
         yaw in -3.2f64..3.2, face in 0usize..6, u in -0.99f64..0.99, w in -0.99f64..0.99,
-        vt in 0.0f64..6.28, vp in -1.5f64..1.5, s in 0.1f64..80.0,
+        vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0,
     ) {
         // A point on face `face` in the box frame, then rotated by yaw.
         let axis = face / 2;
@@ -89,8 +90,8 @@ proptest! {
     #[test]
     fn cylinder_hits_match_closed_form(
         b in prop::array::uniform3(-50.0f64..50.0), r in 0.05f64..3.0, height in 0.1f64..10.0,
-        side in 0usize..3, ang in 0.0f64..6.28, f in 0.01f64..0.99,
-        vt in 0.0f64..6.28, vp in -1.5f64..1.5, s in 0.1f64..80.0,
+        side in 0usize..3, ang in 0.0f64..TAU, f in 0.01f64..0.99,
+        vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0,
     ) {
         let (p, n) = match side {
             0 => ([b[0] + r * ang.cos(), b[1] + r * ang.sin(), b[2] + f * height], [ang.cos(), ang.sin(), 0.0]),
@@ -104,7 +105,7 @@ proptest! {
     fn triangle_hits_match_closed_form(
         a in prop::array::uniform3(-20.0f64..20.0), bb in prop::array::uniform3(-20.0f64..20.0),
         cc in prop::array::uniform3(-20.0f64..20.0), u in 0.01f64..0.98, w in 0.01f64..0.98,
-        vt in 0.0f64..6.28, vp in -1.5f64..1.5, s in 0.1f64..80.0, flip in any::<bool>(),
+        vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0, flip in any::<bool>(),
     ) {
         prop_assume!(u + w < 0.99);
         let e1 = [bb[0] - a[0], bb[1] - a[1], bb[2] - a[2]];
@@ -137,7 +138,7 @@ proptest! {
         let scene = Scene::new(shapes, Some(ground));
         for _ in 0..200 {
             let o = [u(-35.0, 35.0), u(-35.0, 35.0), u(1.0, 6.0)];
-            let d = dir(u(0.0, 6.28), u(-1.5, 1.5));
+            let d = dir(u(0.0, TAU), u(-1.5, 1.5));
             let a = scene.closest_hit(&o, &d, 0.0, 200.0);
             let b = scene.closest_hit_brute(&o, &d, 0.0, 200.0);
             match (a, b) {
