@@ -663,7 +663,8 @@ impl Scene {
             let ray = RayInv {
                 inv: [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]],
             };
-            let mut stack = [0u32; STACK];
+            // Far children with their entry distance, so a pop can be culled without a slab test.
+            let mut stack = [(0u32, 0.0f64); STACK];
             let mut sp = 0usize;
             let mut node = 0usize;
             if slab(&self.nodes[0], o, &ray, tmin, best_t).is_some() {
@@ -683,8 +684,8 @@ impl Scene {
                         let tr = slab(&self.nodes[r], o, &ray, tmin, best_t);
                         match (tl, tr) {
                             (Some(a), Some(b)) => {
-                                let (near, far) = if a <= b { (l, r) } else { (r, l) };
-                                stack[sp] = far as u32;
+                                let (near, far, t_far) = if a <= b { (l, r, b) } else { (r, l, a) };
+                                stack[sp] = (far as u32, t_far);
                                 sp += 1;
                                 node = near;
                                 continue;
@@ -704,9 +705,9 @@ impl Scene {
                     let mut next = None;
                     while sp > 0 {
                         sp -= 1;
-                        let c = stack[sp] as usize;
-                        if slab(&self.nodes[c], o, &ray, tmin, best_t).is_some() {
-                            next = Some(c);
+                        let (c, t_entry) = stack[sp];
+                        if t_entry <= best_t {
+                            next = Some(c as usize);
                             break;
                         }
                     }
