@@ -142,6 +142,8 @@ pub struct Case {
 }
 
 /// Every benchmark, in the order they run.
+mod raycast;
+
 pub const CASES: &[Case] = &[
     Case {
         name: "ply-read-binary",
@@ -309,6 +311,16 @@ pub const CASES: &[Case] = &[
                 }),
             })
         },
+    },
+    Case {
+        name: "raycast-primitives",
+        group: "raycast",
+        prepare: |f| raycast::case(f, false),
+    },
+    Case {
+        name: "raycast-mesh",
+        group: "raycast",
+        prepare: |f| raycast::case(f, true),
     },
 ];
 

@@ -9,8 +9,10 @@ pub mod filter;
 pub mod fpfh;
 pub mod ground;
 pub mod mesh;
+pub mod raycast;
 pub mod register;
 pub mod segment;
+pub mod simulate;
 pub mod smooth;
 pub mod spatial;
 

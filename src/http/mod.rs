@@ -83,6 +83,13 @@ async fn not_found() -> ApiError {
         crate::jobs::change_detection::AllPoints, crate::jobs::change_detection::Regions,
         crate::jobs::change_detection::Align, crate::jobs::change_detection::AlignMethod,
         crate::jobs::change_series::Params, crate::jobs::change_series::Mode,
+        crate::jobs::simulate::Params, crate::jobs::simulate::SimulateMethod,
+        crate::jobs::simulate::SensorPreset, crate::jobs::simulate::SensorParams,
+        crate::jobs::simulate::SceneParams, crate::jobs::simulate::GroundParams,
+        crate::jobs::simulate::TerrainParams, crate::jobs::simulate::BoxParams,
+        crate::jobs::simulate::SphereParams, crate::jobs::simulate::CylinderParams,
+        crate::jobs::simulate::MeshParams, crate::jobs::simulate::PoseParams,
+        crate::jobs::simulate::TrajectoryParams,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),

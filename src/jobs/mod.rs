@@ -10,6 +10,7 @@ pub mod filter;
 pub mod ground;
 pub mod pipeline;
 pub mod segment;
+pub mod simulate;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -78,6 +79,7 @@ pub const KINDS: &[&str] = &[
     "ground",
     "pipeline",
     "segment",
+    "simulate",
 ];
 
 /// Which inputs a kind needs.
@@ -107,6 +109,13 @@ const EPOCHS: InputSpec = InputSpec {
     min_epochs: 2,
 };
 
+/// Kinds that make data from nothing (`simulate`).
+const NO_INPUTS: InputSpec = InputSpec {
+    cloud: false,
+    reference: false,
+    min_epochs: 0,
+};
+
 /// A job's parameters, parsed and validated. One variant per kind.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
@@ -119,6 +128,7 @@ pub enum JobSpec {
     Ground(ground::Params),
     Pipeline(pipeline::Pipeline),
     Segment(segment::Params),
+    Simulate(simulate::Params),
 }
 
 /// Inputs loaded in memory, by role.
@@ -129,6 +139,15 @@ pub struct LoadedInputs {
     pub epochs: Vec<PointCloud>,
     /// Clouds named in the params (`JobSpec::extra_inputs`), by role.
     pub extra: Vec<(String, PointCloud)>,
+    /// Artifact bytes of earlier jobs that the params refer to (see `JobSpec::artifact_inputs`).
+    pub artifacts: Vec<(ArtifactRef, Vec<u8>)>,
+}
+
+/// An artifact of an earlier job, by job id and artifact name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ArtifactRef {
+    pub job: String,
+    pub name: String,
 }
 
 impl LoadedInputs {
@@ -142,6 +161,14 @@ impl LoadedInputs {
     pub fn take_extra(&mut self, role: &str) -> Option<PointCloud> {
         let at = self.extra.iter().position(|(r, _)| r == role)?;
         Some(self.extra.swap_remove(at).1)
+    }
+
+    /// The loaded bytes of an artifact reference.
+    pub fn artifact(&self, job: &str, name: &str) -> Option<&[u8]> {
+        self.artifacts
+            .iter()
+            .find(|(r, _)| r.job == job && r.name == name)
+            .map(|(_, b)| b.as_slice())
     }
 }
 
@@ -234,6 +261,11 @@ impl JobSpec {
                 p.normalise()?;
                 JobSpec::Segment(p)
             }
+            "simulate" => {
+                let mut p: simulate::Params = parse_params(params)?;
+                p.normalise()?;
+                JobSpec::Simulate(p)
+            }
             other => return Err(JobError::UnknownType(other.to_string())),
         })
     }
@@ -249,6 +281,7 @@ impl JobSpec {
             JobSpec::Ground(_) => "ground",
             JobSpec::Pipeline(_) => "pipeline",
             JobSpec::Segment(_) => "segment",
+            JobSpec::Simulate(_) => "simulate",
         }
     }
 
@@ -264,6 +297,7 @@ impl JobSpec {
             JobSpec::Ground(p) => to_json(p),
             JobSpec::Pipeline(p) => p.to_json(),
             JobSpec::Segment(p) => to_json(p),
+            JobSpec::Simulate(p) => to_json(p),
         }
     }
 
@@ -271,6 +305,7 @@ impl JobSpec {
         match self {
             JobSpec::ChangeDetection(_) => CLOUD_AND_REFERENCE,
             JobSpec::ChangeSeries(_) => EPOCHS,
+            JobSpec::Simulate(_) => NO_INPUTS,
             _ => ONE_CLOUD,
         }
     }
@@ -284,6 +319,35 @@ impl JobSpec {
             JobSpec::ChangeSeries(p) => p.measure.extra_inputs(),
             _ => vec![],
         }
+    }
+
+    /// Artifacts of earlier jobs the job reads (the worker loads them into `LoadedInputs`).
+    pub fn artifact_inputs(&self) -> Vec<ArtifactRef> {
+        match self {
+            JobSpec::Simulate(p) => p.artifact_inputs(),
+            _ => vec![],
+        }
+    }
+
+    /// Rejects, before anything runs, a job that would make more than `max_points` points.
+    pub fn check_limits(&self, max_points: u64) -> Result<(), JobError> {
+        let JobSpec::Simulate(p) = self else {
+            return Ok(());
+        };
+        let n = p.max_output_points();
+        if n > max_points {
+            let field = match p.method {
+                simulate::SimulateMethod::Random => "count",
+                simulate::SimulateMethod::Lidar => "sensor",
+            };
+            return Err(JobError::invalid(
+                field,
+                format!(
+                    "this simulation would produce up to {n} points (rays), over the limit of {max_points}; use fewer poses, beams or a coarser azimuthResolutionDeg"
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// Whether the job's first output is a cloud (so it can be a pipeline step).
@@ -307,6 +371,7 @@ impl JobSpec {
             JobSpec::Ground(p) => ground::run(p, inputs, progress),
             JobSpec::Pipeline(p) => pipeline::run(p, inputs, progress),
             JobSpec::Segment(p) => segment::run(p, inputs, progress),
+            JobSpec::Simulate(p) => simulate::run(p, inputs, progress),
         }
     }
 }
