@@ -2,15 +2,16 @@
 
 use crate::common::*;
 
-fn walkthrough_script() -> String {
+/// The bash block of README.md between `<!-- {marker}:begin -->` and `<!-- {marker}:end -->`.
+fn walkthrough_script(marker: &str) -> String {
     let readme =
         std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md"))
             .expect("README");
     let start = readme
-        .find("<!-- walkthrough:begin -->")
+        .find(&format!("<!-- {marker}:begin -->"))
         .expect("walkthrough begin marker");
     let end = readme
-        .find("<!-- walkthrough:end -->")
+        .find(&format!("<!-- {marker}:end -->"))
         .expect("walkthrough end marker");
     let block = &readme[start..end];
     let code_start = block.find("```bash\n").expect("bash block") + "```bash\n".len();
@@ -34,7 +35,7 @@ async fn readme_walkthrough_runs_verbatim() {
     }
     let srv = TestServer::start().await;
     let host = srv.base.trim_start_matches("http://").to_string();
-    let script = walkthrough_script()
+    let script = walkthrough_script("walkthrough")
         .replace("localhost:8080", &host)
         .replace(
             "tests/data/",
@@ -74,5 +75,52 @@ async fn readme_walkthrough_runs_verbatim() {
         stdout.contains("\"code\":\"unsupported_format\""),
         "error example missing from output:\n{stdout}"
     );
+    srv.stop().await;
+}
+
+/// Issue #5's "simulate a street, clean it, find what moved": exactly one change region, at the car
+/// that moved from x = 6 to x = 7 (4.2 m long, 1.8 m wide, centred at y = 4).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn readme_street_walkthrough_finds_the_moved_car() {
+    let srv = TestServer::start().await;
+    let host = srv.base.trim_start_matches("http://").to_string();
+    let script = walkthrough_script("walkthrough-street").replace("localhost:8080", &host);
+    let work = tempfile::tempdir().expect("tempdir");
+    let out = tokio::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!("set -euo pipefail\n{script}"))
+        .current_dir(work.path())
+        .output()
+        .await
+        .expect("run bash");
+    assert!(
+        out.status.success(),
+        "street walkthrough failed\n--- stdout\n{}\n--- stderr\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let change: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(work.path().join("change.json")).expect("change.json"),
+    )
+    .expect("json");
+    let regions = change["regions"].as_array().expect("regions");
+    assert_eq!(regions.len(), 1, "{change:#}");
+    let r = &regions[0];
+    let lo = |i: usize| r["bbox"]["min"][i].as_f64().expect("bbox");
+    let hi = |i: usize| r["bbox"]["max"][i].as_f64().expect("bbox");
+    // The car's old and new extents along x are [3.9, 8.1] and [4.9, 9.1]; the region lies
+    // within their union (plus the 0.3 m core spacing) and covers both ends.
+    assert!(lo(0) > 3.3 && lo(0) < 4.5, "{r}");
+    assert!(hi(0) > 8.5 && hi(0) < 9.7, "{r}");
+    assert!(lo(1) > 2.5 && hi(1) < 5.5, "{r}");
+    assert!(hi(2) < 2.0, "{r}");
+    // Every significant core point is in that region: nothing else changed.
+    assert_eq!(r["count"], change["significant"]["count"], "{change:#}");
+    assert!(r["count"].as_u64().expect("count") >= 50, "{r}");
+    // The change cloud downloaded is the M3C2 result on the core points.
+    let cloud = decode_ply(&std::fs::read(work.path().join("change.ply")).expect("change.ply"));
+    for f in ["distance", "lod", "significant"] {
+        assert!(cloud.field(f).is_some(), "field {f} missing");
+    }
     srv.stop().await;
 }
