@@ -19,6 +19,33 @@ fn walkthrough_script(marker: &str) -> String {
     block[code_start..code_end].to_string()
 }
 
+/// Runs a README block against `srv` in a fresh directory (fixture paths made absolute); asserts
+/// it succeeds and returns the directory and stdout.
+async fn run_block(srv: &TestServer, marker: &str) -> (tempfile::TempDir, String) {
+    let host = srv.base.trim_start_matches("http://").to_string();
+    let script = walkthrough_script(marker)
+        .replace("localhost:8080", &host)
+        .replace(
+            "tests/data/",
+            &format!("{}/tests/data/", env!("CARGO_MANIFEST_DIR")),
+        );
+    let work = tempfile::tempdir().expect("tempdir");
+    let out = tokio::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!("set -euo pipefail\n{script}"))
+        .current_dir(work.path())
+        .output()
+        .await
+        .expect("run bash");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "README block {marker} failed\n--- stdout\n{stdout}\n--- stderr\n{stderr}"
+    );
+    (work, stdout)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn readme_walkthrough_runs_verbatim() {
     for tool in ["bash", "curl", "jq"] {
@@ -34,27 +61,7 @@ async fn readme_walkthrough_runs_verbatim() {
         );
     }
     let srv = TestServer::start().await;
-    let host = srv.base.trim_start_matches("http://").to_string();
-    let script = walkthrough_script("walkthrough")
-        .replace("localhost:8080", &host)
-        .replace(
-            "tests/data/",
-            &format!("{}/tests/data/", env!("CARGO_MANIFEST_DIR")),
-        );
-    let work = tempfile::tempdir().expect("tempdir");
-    let out = tokio::process::Command::new("bash")
-        .arg("-c")
-        .arg(format!("set -euo pipefail\n{script}"))
-        .current_dir(work.path())
-        .output()
-        .await
-        .expect("run bash");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "walkthrough failed\n--- stdout\n{stdout}\n--- stderr\n{stderr}"
-    );
+    let (work, stdout) = run_block(&srv, "walkthrough").await;
     // It downloaded the voxel result; its point count is Open3D's for airplane at voxel 20.
     let result = std::fs::read(work.path().join("airplane-voxel.ply")).expect("walkthrough output");
     let cloud = pointd::io::decode(
@@ -83,22 +90,7 @@ async fn readme_walkthrough_runs_verbatim() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn readme_street_walkthrough_finds_the_moved_car() {
     let srv = TestServer::start().await;
-    let host = srv.base.trim_start_matches("http://").to_string();
-    let script = walkthrough_script("walkthrough-street").replace("localhost:8080", &host);
-    let work = tempfile::tempdir().expect("tempdir");
-    let out = tokio::process::Command::new("bash")
-        .arg("-c")
-        .arg(format!("set -euo pipefail\n{script}"))
-        .current_dir(work.path())
-        .output()
-        .await
-        .expect("run bash");
-    assert!(
-        out.status.success(),
-        "street walkthrough failed\n--- stdout\n{}\n--- stderr\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (work, _) = run_block(&srv, "walkthrough-street").await;
     let change: serde_json::Value = serde_json::from_slice(
         &std::fs::read(work.path().join("change.json")).expect("change.json"),
     )
