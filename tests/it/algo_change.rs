@@ -278,6 +278,12 @@ fn m3c2_edge_cases() {
     )
     .unwrap();
     assert!(e.distance[0].is_nan() && e.n2[0] == 0 && e.n1[0] > 0);
+    // NaN points in an epoch are ignored: the same result as without them.
+    let mut noisy = lifted.clone();
+    noisy.extend([[f64::NAN, 1.0, 0.0], [1.0, f64::INFINITY, 0.0]]);
+    let inb = KdIndex::new(&noisy).unwrap();
+    let rn = m3c2(&ia, &inb, &core[..1], &params(Orientation::Up), &NoProgress).unwrap();
+    assert_eq!((rn.distance[0], rn.n2[0]), (r.distance[0], r.n2[0]));
     // One point: no normal can be defined.
     let one = KdIndex::new(&[[1.0, 1.0, 0.0]]).unwrap();
     let o = m3c2(

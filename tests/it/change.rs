@@ -375,3 +375,48 @@ async fn change_series_cancel_stops_a_running_series() {
     assert_eq!(done["status"], "canceled", "{done}");
     srv.stop().await;
 }
+
+#[test]
+fn change_series_through_pointd_run_with_epochs_and_a_param_cloud() {
+    let dir = tempfile::tempdir().unwrap();
+    let job = dir.path().join("job.json");
+    std::fs::write(
+        &job,
+        r#"{"type":"changeSeries","params":{"mode":"reference","method":"m3c2","normalRadius":0.5,
+            "cylinderRadius":0.3,"maxDistance":2.0,"registrationError":0.01,"corePoints":"cld_core"}}"#,
+    )
+    .unwrap();
+    let street = crate::common::load_ply("scenes/street_a.ply");
+    let every10: Vec<usize> = (0..street.len()).step_by(10).collect();
+    let core = dir.path().join("core.ply");
+    std::fs::write(&core, encode_ply(&street.select(&every10))).unwrap();
+    let out = dir.path().join("series.ply");
+    let (a, b) = (data("scenes/street_a.ply"), data("scenes/street_b.ply"));
+    let run = |extra: &[&str]| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_pointd"));
+        c.arg("run").arg("--job").arg(&job);
+        c.arg("--epoch").arg(&a).arg("--epoch").arg(&b);
+        c.arg("--output").arg(&out).args(extra);
+        c.output().unwrap()
+    };
+    // The params name a cloud: without a file for it, exit 2.
+    let r = run(&[]);
+    assert_eq!(
+        r.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    let arg = format!("cld_core={}", core.display());
+    let r = run(&["--param-cloud", &arg]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let cloud = decode_ply(&std::fs::read(&out).unwrap());
+    let mut renamed = cloud.clone();
+    for f in ["distance", "lod", "spread1", "spread2"] {
+        let d = renamed.remove_field(&format!("{f}_1_2")).unwrap();
+        renamed.set_field(f, d.data);
+    }
+    check_against_py4dgeo(&renamed);
+    let csv = std::fs::read_to_string(dir.path().join("pairs.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 2, "{csv}");
+}
