@@ -13,7 +13,7 @@ use super::change_detection::{
 use super::pipeline::StepProgress;
 use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, parse_params};
 use crate::algo::change::{c2c, change_regions, distance_stats};
-use crate::algo::spatial::KdIndex;
+use crate::algo::spatial::{KdIndex, is_finite3, par_map_indexed};
 use crate::algo::{AlgoError, Progress};
 use crate::cloud::{FieldData, PointCloud};
 
@@ -204,13 +204,15 @@ fn c2c_at_core(
         return c2c(core, to, max_distance, progress);
     }
     let index = KdIndex::new(from)?;
-    let stand_in: Vec<[f64; 3]> = core
-        .iter()
-        .map(|q| match index.nearest(q) {
-            Some(n) => from[n.index],
-            None => [f64::NAN; 3],
-        })
-        .collect();
+    let stand_in = par_map_indexed(
+        core.len(),
+        progress,
+        "c2c: stand-in points",
+        |i| match index.nearest(&core[i]) {
+            Some(n) if is_finite3(&core[i]) => from[n.index],
+            _ => [f64::NAN; 3],
+        },
+    )?;
     c2c(&stand_in, to, max_distance, progress)
 }
 

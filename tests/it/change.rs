@@ -330,6 +330,30 @@ async fn change_series_reference_c2c() {
             "{f}"
         );
     }
+    // Consecutive c2c: pair 2-3 starts from each core point's nearest point of epoch 2 (here the
+    // point itself), so it is plain c2c again; pair 1-2 of identical epochs is zero.
+    let job = run_job(
+        &srv,
+        json!({"type": "changeSeries", "inputs": {"epochs": [a, a, b]}, "params": {"method": "c2c"}}),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let cloud =
+        decode_ply(&download(&srv, job["result"]["clouds"][0].as_str().unwrap(), None).await);
+    assert!(field(&cloud, "distance_1_2").iter().all(|&d| d == 0.0));
+    for f in ["distance_2_3", "cumulative"] {
+        let d = field(&cloud, f);
+        assert!(
+            d.iter().zip(&want).all(|(x, y)| (x - y).abs() <= 1e-6),
+            "{f}"
+        );
+    }
+    let ts = job["result"]["summary"]["timeSeries"]
+        .as_array()
+        .unwrap()
+        .clone();
+    assert_eq!(ts.len(), 3);
+    assert_eq!(ts[1]["meanChange"], 0.0);
     srv.stop().await;
 }
 
