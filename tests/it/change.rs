@@ -141,6 +141,9 @@ async fn change_core_points_from_a_cloud_id() {
     assert_eq!(job["status"], "succeeded", "{job}");
     let id = job["result"]["clouds"][0].as_str().unwrap();
     check_against_py4dgeo(&decode_ply(&download(&srv, id, None).await));
+    // The core-point cloud is recorded as an input of the job (so it is protected like the others).
+    let listed = get_json(&srv, &format!("/v1/jobs?cloud={core}")).await;
+    assert_eq!(listed["items"][0]["id"], job["id"], "{listed}");
     // An unknown core-point cloud is refused at create time.
     params["corePoints"] = json!("cld_doesnotexist");
     let r = client()
