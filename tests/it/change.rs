@@ -141,6 +141,9 @@ async fn change_core_points_from_a_cloud_id() {
     assert_eq!(job["status"], "succeeded", "{job}");
     let id = job["result"]["clouds"][0].as_str().unwrap();
     check_against_py4dgeo(&decode_ply(&download(&srv, id, None).await));
+    // The core-point cloud is recorded as an input of the job (so it is protected like the others).
+    let listed = get_json(&srv, &format!("/v1/jobs?cloud={core}")).await;
+    assert_eq!(listed["items"][0]["id"], job["id"], "{listed}");
     // An unknown core-point cloud is refused at create time.
     params["corePoints"] = json!("cld_doesnotexist");
     let r = client()
@@ -330,6 +333,30 @@ async fn change_series_reference_c2c() {
             "{f}"
         );
     }
+    // Consecutive c2c: pair 2-3 starts from each core point's nearest point of epoch 2 (here the
+    // point itself), so it is plain c2c again; pair 1-2 of identical epochs is zero.
+    let job = run_job(
+        &srv,
+        json!({"type": "changeSeries", "inputs": {"epochs": [a, a, b]}, "params": {"method": "c2c"}}),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let cloud =
+        decode_ply(&download(&srv, job["result"]["clouds"][0].as_str().unwrap(), None).await);
+    assert!(field(&cloud, "distance_1_2").iter().all(|&d| d == 0.0));
+    for f in ["distance_2_3", "cumulative"] {
+        let d = field(&cloud, f);
+        assert!(
+            d.iter().zip(&want).all(|(x, y)| (x - y).abs() <= 1e-6),
+            "{f}"
+        );
+    }
+    let ts = job["result"]["summary"]["timeSeries"]
+        .as_array()
+        .unwrap()
+        .clone();
+    assert_eq!(ts.len(), 3);
+    assert_eq!(ts[1]["meanChange"], 0.0);
     srv.stop().await;
 }
 
@@ -374,4 +401,49 @@ async fn change_series_cancel_stops_a_running_series() {
     let done = get_json(&srv, &format!("/v1/jobs/{id}?wait=60")).await;
     assert_eq!(done["status"], "canceled", "{done}");
     srv.stop().await;
+}
+
+#[test]
+fn change_series_through_pointd_run_with_epochs_and_a_param_cloud() {
+    let dir = tempfile::tempdir().unwrap();
+    let job = dir.path().join("job.json");
+    std::fs::write(
+        &job,
+        r#"{"type":"changeSeries","params":{"mode":"reference","method":"m3c2","normalRadius":0.5,
+            "cylinderRadius":0.3,"maxDistance":2.0,"registrationError":0.01,"corePoints":"cld_core"}}"#,
+    )
+    .unwrap();
+    let street = crate::common::load_ply("scenes/street_a.ply");
+    let every10: Vec<usize> = (0..street.len()).step_by(10).collect();
+    let core = dir.path().join("core.ply");
+    std::fs::write(&core, encode_ply(&street.select(&every10))).unwrap();
+    let out = dir.path().join("series.ply");
+    let (a, b) = (data("scenes/street_a.ply"), data("scenes/street_b.ply"));
+    let run = |extra: &[&str]| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_pointd"));
+        c.arg("run").arg("--job").arg(&job);
+        c.arg("--epoch").arg(&a).arg("--epoch").arg(&b);
+        c.arg("--output").arg(&out).args(extra);
+        c.output().unwrap()
+    };
+    // The params name a cloud: without a file for it, exit 2.
+    let r = run(&[]);
+    assert_eq!(
+        r.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    let arg = format!("cld_core={}", core.display());
+    let r = run(&["--param-cloud", &arg]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let cloud = decode_ply(&std::fs::read(&out).unwrap());
+    let mut renamed = cloud.clone();
+    for f in ["distance", "lod", "spread1", "spread2"] {
+        let d = renamed.remove_field(&format!("{f}_1_2")).unwrap();
+        renamed.set_field(f, d.data);
+    }
+    check_against_py4dgeo(&renamed);
+    let csv = std::fs::read_to_string(dir.path().join("pairs.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 2, "{csv}");
 }
