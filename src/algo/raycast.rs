@@ -1,8 +1,8 @@
 //! Closest-hit ray casting against analytic primitives (boxes, spheres, capped vertical cylinders,
 //! triangles) through a binned-SAH BVH, plus an unbounded ground plane with optional smooth terrain.
 //!
-//! The BVH is a flat array in depth-first order (the left child follows its parent, the right child
-//! index is stored), built without recursion so deep trees cannot overflow the stack. Traversal keeps
+//! The BVH is a flat node array with siblings side by side, built without recursion so deep trees
+//! cannot overflow the stack. Traversal keeps
 //! a fixed-size stack on the thread's stack and visits the nearer child first; a query allocates
 //! nothing. Everything is f64, so UTM-scale scenes keep millimetre precision.
 
@@ -536,8 +536,8 @@ impl Ground {
     }
 }
 
-/// A flattened BVH node. Inner nodes have `count == 0`, their left child at the next index and their
-/// right child at `start`; leaves hold primitives `start..start + count`.
+/// A flattened BVH node. Inner nodes have `count == 0` and their two children at `start` and
+/// `start + 1`; leaves hold primitives `start..start + count`.
 #[derive(Debug, Clone, Copy)]
 struct Node {
     min: V3,
@@ -581,16 +581,20 @@ impl Scene {
             ]
         };
         let mut nodes: Vec<Node> = Vec::with_capacity(2 * order.len() / MAX_LEAF + 1);
-        // Tasks: (begin, end, depth, parent whose right child this is).
-        let mut tasks: Vec<(usize, usize, usize, Option<usize>)> = Vec::new();
+        // Tasks: (begin, end, depth, the node slot to fill). Siblings get adjacent slots, so a
+        // traversal step reads both children's boxes from neighbouring memory.
+        let mut tasks: Vec<(usize, usize, usize, usize)> = Vec::new();
+        let empty = Node {
+            min: [0.0; 3],
+            max: [0.0; 3],
+            start: 0,
+            count: 0,
+        };
         if !order.is_empty() {
-            tasks.push((0, order.len(), 0, None));
+            nodes.push(empty);
+            tasks.push((0, order.len(), 0, 0));
         }
-        while let Some((begin, end, depth, parent)) = tasks.pop() {
-            let me = nodes.len();
-            if let Some(p) = parent {
-                nodes[p].start = me as u32;
-            }
+        while let Some((begin, end, depth, me)) = tasks.pop() {
             let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
             let (mut clo, mut chi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
             for &i in &order[begin..end] {
@@ -603,12 +607,12 @@ impl Scene {
                     chi[k] = chi[k].max(c[k]);
                 }
             }
-            nodes.push(Node {
+            nodes[me] = Node {
                 min: lo,
                 max: hi,
                 start: begin as u32,
                 count: (end - begin) as u32,
-            });
+            };
             let n = end - begin;
             if n <= 1 || depth >= MAX_DEPTH {
                 continue;
@@ -621,9 +625,13 @@ impl Scene {
             if mid == begin || mid == end {
                 continue;
             }
+            let first = nodes.len();
+            nodes.push(empty);
+            nodes.push(empty);
             nodes[me].count = 0;
-            tasks.push((mid, end, depth + 1, Some(me)));
-            tasks.push((begin, mid, depth + 1, None));
+            nodes[me].start = first as u32;
+            tasks.push((mid, end, depth + 1, first + 1));
+            tasks.push((begin, mid, depth + 1, first));
         }
         let prims = order.iter().map(|&i| shapes[i as usize].prim()).collect();
         Scene {
@@ -679,7 +687,7 @@ impl Scene {
                             }
                         }
                     } else {
-                        let (l, r) = (node + 1, n.start as usize);
+                        let (l, r) = (n.start as usize, n.start as usize + 1);
                         let tl = slab(&self.nodes[l], o, &ray, tmin, best_t);
                         let tr = slab(&self.nodes[r], o, &ray, tmin, best_t);
                         match (tl, tr) {
