@@ -200,6 +200,15 @@ fn run_job(args: &RunArgs) -> Result<(), RunError> {
         ));
     }
     let need = spec.inputs();
+    if !need.cloud && args.input.is_some() {
+        return Err((
+            2,
+            error(
+                "invalid_params",
+                format!("job type {kind} takes no --input"),
+            ),
+        ));
+    }
     let mut inputs = LoadedInputs::default();
     match (&args.input, need.cloud) {
         (Some(p), _) => inputs.cloud = Some(read_cloud(p)?),

@@ -110,33 +110,45 @@ pub fn case(f: &Fixture, mesh: bool) -> Result<Prepared<'_>, String> {
     let azimuths: Vec<(f64, f64)> = (0..steps)
         .map(|a| (std::f64::consts::TAU * a as f64 / steps as f64).sin_cos())
         .collect();
+    let (warm_hits, _) = cast_all(&scene, &origin, &beams, &azimuths, rays);
     Ok(Prepared {
-        input: format!("{what}, {BEAMS} beams, closest hit"),
+        input: format!("{what}, {BEAMS} beams, closest hit, {warm_hits} hits"),
         bytes: None,
         run: Box::new(move || {
-            let (hits, sum) = azimuths
-                .par_iter()
-                .enumerate()
-                .with_min_len(64)
-                .map(|(a, &(sa, ca))| {
-                    let mut hits = 0usize;
-                    let mut sum = 0.0;
-                    let n = BEAMS.min(rays - a * BEAMS);
-                    for &(ce, se) in &beams[..n] {
-                        let d = [ce * ca, ce * sa, se];
-                        if let Some(h) = scene.closest_hit(&origin, &d, 0.0, 1e3) {
-                            hits += 1;
-                            sum += h.t;
-                        }
-                    }
-                    (hits, sum)
-                })
-                .reduce(|| (0, 0.0), |x, y| (x.0 + y.0, x.1 + y.1));
-            black_box((hits, sum));
-            if hits == 0 {
-                return Err("no ray hit the scene".into());
+            let (hits, sum) = cast_all(&scene, &origin, &beams, &azimuths, rays);
+            black_box(sum);
+            if hits != warm_hits {
+                return Err(format!("{hits} hits, then {warm_hits}"));
             }
             Ok(())
         }),
     })
+}
+
+/// Casts `rays` rays (beam-major per azimuth column); returns the hit count and the sum of distances.
+fn cast_all(
+    scene: &Scene,
+    origin: &V3,
+    beams: &[(f64, f64)],
+    azimuths: &[(f64, f64)],
+    rays: usize,
+) -> (usize, f64) {
+    azimuths
+        .par_iter()
+        .enumerate()
+        .with_min_len(64)
+        .map(|(a, &(sa, ca))| {
+            let mut hits = 0usize;
+            let mut sum = 0.0;
+            let n = BEAMS.min(rays - a * BEAMS);
+            for &(ce, se) in &beams[..n] {
+                let d = [ce * ca, ce * sa, se];
+                if let Some(h) = scene.closest_hit(origin, &d, 0.0, 1e3) {
+                    hits += 1;
+                    sum += h.t;
+                }
+            }
+            (hits, sum)
+        })
+        .reduce(|| (0, 0.0), |x, y| (x.0 + y.0, x.1 + y.1))
 }

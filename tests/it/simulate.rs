@@ -212,35 +212,34 @@ async fn simulate_scans_a_mesh_made_by_an_alpha_shape_job() {
     srv.stop().await;
 }
 
+fn pointd_run(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
+        .arg("run")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn pointd_run_simulates_without_an_input() {
     let dir = tempfile::tempdir().unwrap();
     let job = dir.path().join("job.json");
     let out = dir.path().join("scan.ply");
     std::fs::write(&job, street(1, 10.0).to_string()).unwrap();
-    let r = std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
-        .args(["run", "--job"])
-        .arg(&job)
-        .arg("--output")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let (j, o) = (job.as_os_str(), out.as_os_str());
+    let r = pointd_run(&["--job".as_ref(), j, "--output".as_ref(), o]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let s: Value = serde_json::from_slice(&r.stdout).unwrap();
     let cloud = decode_ply(&std::fs::read(&out).unwrap());
     assert_eq!(s["returns"].as_u64(), Some(cloud.len() as u64));
-    // Meshes from job artifacts need the service.
-    std::fs::write(
-        &job,
-        json!({"type": "simulate", "params": {"method": "lidar",
-        "scene": {"meshes": [{"job": "job_x"}]}}})
-        .to_string(),
-    )
-    .unwrap();
-    let r = std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
-        .args(["run", "--job"])
-        .arg(&job)
-        .output()
-        .unwrap();
+    // A simulation reads no input file.
+    let r = pointd_run(&["--job".as_ref(), j, "--input".as_ref(), o]);
     assert_eq!(r.status.code(), Some(2));
+    // Meshes from job artifacts need the service.
+    let mesh_job = json!({"type": "simulate", "params": {"method": "lidar",
+        "scene": {"meshes": [{"job": "job_x"}]}}});
+    std::fs::write(&job, mesh_job.to_string()).unwrap();
+    let r = pointd_run(&["--job".as_ref(), j]);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("artifact"));
 }
