@@ -538,3 +538,50 @@ fn mesh_ply_round_trips_through_the_reader() {
     assert!(read_mesh(bad.as_bytes(), u64::MAX).is_err());
     assert!(read_mesh(b"not a ply", u64::MAX).is_err());
 }
+
+#[test]
+fn moving_one_box_changes_only_the_returns_in_its_sector() {
+    // Per-ray random streams: with the same seed every beam that touches neither box position
+    // returns the very same point, so change detection sees only the moved object (and its shadow).
+    let scene_with = |x: f64| {
+        Scene::new(
+            vec![
+                Shape::Box {
+                    center: [x, 5.0, 0.8],
+                    half: [2.25, 0.9, 0.8],
+                    yaw: 0.0,
+                },
+                Shape::Cylinder {
+                    base: [-6.0, -4.0, 0.0],
+                    radius: 0.2,
+                    height: 6.0,
+                },
+            ],
+            Some(Ground {
+                z: 0.0,
+                terrain: Some(Terrain::new(0.2, 20.0, 4)),
+            }),
+        )
+    };
+    let sensor = vlp16(0.4, 0.02, 0.05);
+    let a = scan(&scene_with(8.0), &sensor, &[POSE], 77);
+    let b = scan(&scene_with(11.0), &sensor, &[POSE], 77);
+    let key = |p: &V3| p.map(f64::to_bits);
+    let in_b: std::collections::HashSet<_> = b.positions.iter().map(key).collect();
+    let changed: Vec<&V3> = a
+        .positions
+        .iter()
+        .filter(|p| !in_b.contains(&key(p)))
+        .collect();
+    assert!(changed.len() > 50, "{}", changed.len());
+    assert!(changed.len() * 10 < a.positions.len());
+    // Both box positions lie within azimuths atan2(5 ± 0.9, 5.75 .. 13.25).
+    let (lo, hi) = ((4.1f64).atan2(13.25), (5.9f64).atan2(5.75));
+    for p in changed {
+        let az = p[1].atan2(p[0]);
+        assert!(
+            az >= lo - 1e-3 && az <= hi + 1e-3,
+            "{p:?} at {az} outside [{lo}, {hi}]"
+        );
+    }
+}
