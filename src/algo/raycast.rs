@@ -2,9 +2,9 @@
 //! triangles) through a binned-SAH BVH, plus an unbounded ground plane with optional smooth terrain.
 //!
 //! The BVH is a flat node array with siblings side by side, built without recursion so deep trees
-//! cannot overflow the stack. Traversal keeps
-//! a fixed-size stack on the thread's stack and visits the nearer child first; a query allocates
-//! nothing. Everything is f64, so UTM-scale scenes keep millimetre precision.
+//! cannot overflow the stack. Traversal keeps a fixed-size stack on the thread's stack and visits the
+//! nearer child first; a query allocates nothing. Primitives and rays are f64 (UTM-scale scenes keep sub-millimetre precision); node boxes are
+//! f32 offsets from the scene centre rounded outward, which halves their memory and never loses a hit.
 
 use super::spatial::SplitMix64;
 
@@ -538,12 +538,25 @@ impl Ground {
 
 /// A flattened BVH node. Inner nodes have `count == 0` and their two children at `start` and
 /// `start + 1`; leaves hold primitives `start..start + count`.
+/// Boxes are f32 offsets from the scene centre, rounded outward, so they only ever grow (by at most
+/// one f32 step); the slab test still runs in f64. 32 bytes, so two siblings share a cache line.
 #[derive(Debug, Clone, Copy)]
+#[repr(C, align(32))]
 struct Node {
-    min: V3,
-    max: V3,
+    min: [f32; 3],
+    max: [f32; 3],
     start: u32,
     count: u32,
+}
+
+fn down(x: f64) -> f32 {
+    let y = x as f32;
+    if y as f64 > x { y.next_down() } else { y }
+}
+
+fn up(x: f64) -> f32 {
+    let y = x as f32;
+    if (y as f64) < x { y.next_up() } else { y }
 }
 
 /// A scene ready for ray queries.
@@ -554,6 +567,8 @@ pub struct Scene {
     prims: Vec<Prim>,
     /// The caller's index of each primitive in leaf order.
     ids: Vec<u32>,
+    /// Node boxes are relative to this point.
+    center: V3,
     /// The caller's shapes, in the caller's order (for brute force and bounds).
     shapes: Vec<Shape>,
     pub ground: Option<Ground>,
@@ -561,6 +576,8 @@ pub struct Scene {
 
 /// Per-ray constants of the slab test.
 struct RayInv {
+    /// The origin relative to the scene centre.
+    o: V3,
     inv: V3,
 }
 
@@ -590,7 +607,22 @@ impl Scene {
             start: 0,
             count: 0,
         };
+        let (mut slo, mut shi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for &i in &order {
+            let (a, b) = &bounds[i as usize];
+            for k in 0..3 {
+                slo[k] = slo[k].min(a[k]);
+                shi[k] = shi[k].max(b[k]);
+            }
+        }
+        let center: V3 = if order.is_empty() {
+            [0.0; 3]
+        } else {
+            std::array::from_fn(|k| 0.5 * (slo[k] + shi[k]))
+        };
         if !order.is_empty() {
+            // The root, then a spacer so that every sibling pair starts on an even slot.
+            nodes.push(empty);
             nodes.push(empty);
             tasks.push((0, order.len(), 0, 0));
         }
@@ -608,8 +640,8 @@ impl Scene {
                 }
             }
             nodes[me] = Node {
-                min: lo,
-                max: hi,
+                min: std::array::from_fn(|k| down(lo[k] - center[k])),
+                max: std::array::from_fn(|k| up(hi[k] - center[k])),
                 start: begin as u32,
                 count: (end - begin) as u32,
             };
@@ -638,6 +670,7 @@ impl Scene {
             nodes,
             prims,
             ids: order,
+            center,
             shapes,
             ground,
         }
@@ -670,12 +703,13 @@ impl Scene {
         if !self.nodes.is_empty() {
             let ray = RayInv {
                 inv: [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]],
+                o: sub(o, &self.center),
             };
             // Far children with their entry distance, so a pop can be culled without a slab test.
             let mut stack = [(0u32, 0.0f64); STACK];
             let mut sp = 0usize;
             let mut node = 0usize;
-            if slab(&self.nodes[0], o, &ray, tmin, best_t).is_some() {
+            if slab(&self.nodes[0], &ray, tmin, best_t).is_some() {
                 loop {
                     let n = &self.nodes[node];
                     if n.count > 0 {
@@ -688,8 +722,8 @@ impl Scene {
                         }
                     } else {
                         let (l, r) = (n.start as usize, n.start as usize + 1);
-                        let tl = slab(&self.nodes[l], o, &ray, tmin, best_t);
-                        let tr = slab(&self.nodes[r], o, &ray, tmin, best_t);
+                        let tl = slab(&self.nodes[l], &ray, tmin, best_t);
+                        let tr = slab(&self.nodes[r], &ray, tmin, best_t);
                         match (tl, tr) {
                             (Some(a), Some(b)) => {
                                 let (near, far, t_far) = if a <= b { (l, r, b) } else { (r, l, a) };
@@ -783,12 +817,12 @@ impl Scene {
 /// Entry distance of the ray into the node's box if it overlaps (tmin, tmax). A zero direction
 /// component gives ±inf or NaN terms; `max`/`min` drop NaN, which only makes the test conservative.
 #[inline(always)]
-fn slab(n: &Node, o: &V3, ray: &RayInv, tmin: f64, tmax: f64) -> Option<f64> {
+fn slab(n: &Node, ray: &RayInv, tmin: f64, tmax: f64) -> Option<f64> {
     let mut t0 = tmin;
     let mut t1 = tmax;
-    for (((lo, hi), o), inv) in n.min.iter().zip(&n.max).zip(o).zip(&ray.inv) {
-        let a = (lo - o) * inv;
-        let b = (hi - o) * inv;
+    for (((lo, hi), o), inv) in n.min.iter().zip(&n.max).zip(&ray.o).zip(&ray.inv) {
+        let a = (*lo as f64 - o) * inv;
+        let b = (*hi as f64 - o) * inv;
         t0 = t0.max(a.min(b));
         t1 = t1.min(a.max(b));
     }
