@@ -71,6 +71,7 @@ impl JobError {
 
 /// Every job type, as written in `type`.
 pub const KINDS: &[&str] = &[
+    "alphaShape",
     "changeDetection",
     "changeSeries",
     "downsample",
