@@ -249,6 +249,35 @@ pub const CASES: &[Case] = &[
             })
         },
     },
+    Case {
+        name: "smooth-mls",
+        group: "filter",
+        prepare: |f| {
+            algo_case(f, "smooth mls order 2, radius 0.3", |p| {
+                let params = crate::algo::smooth::SmoothParams {
+                    radius: NORMALS_RADIUS,
+                    ..Default::default()
+                };
+                crate::algo::smooth::smooth(p, params, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
+    Case {
+        name: "fpfh",
+        group: "features",
+        prepare: |f| {
+            algo_case(f, "fpfh radius 0.3, maxNn 30 (+ normals)", |p| {
+                let search = crate::algo::features::SearchParams {
+                    radius: Some(NORMALS_RADIUS),
+                    max_nn: NORMALS_MAX_NN,
+                };
+                let shapes =
+                    crate::algo::features::local_shapes(p, search, &crate::algo::NoProgress)?;
+                let n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
+                crate::algo::fpfh::fpfh(p, &n, search, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
 ];
 
 /// Parameters of the algorithm cases; `compare_open3d.py` reads them from `pointd.json`.

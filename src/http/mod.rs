@@ -74,6 +74,7 @@ async fn not_found() -> ApiError {
         crate::jobs::alpha_shape::Params,
         crate::jobs::downsample::Params, crate::jobs::downsample::Method,
         crate::jobs::filter::Params, crate::jobs::filter::Method, crate::jobs::filter::Mode,
+        crate::jobs::filter::SmoothMethod,
         crate::jobs::segment::Params, crate::jobs::segment::Method,
         crate::jobs::features::Params, crate::jobs::features::Feature, crate::jobs::features::Orient,
         crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
