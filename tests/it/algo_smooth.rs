@@ -323,3 +323,30 @@ fn algo_smooth_job_params_and_fields() {
         .unwrap();
     assert!(out.clouds[0].cloud.field("nx").is_none());
 }
+
+#[test]
+fn algo_smooth_and_fpfh_honour_cancel() {
+    use pointd::algo::{AlgoError, FlagProgress};
+    let pts: Vec<[f64; 3]> = (0..5000)
+        .map(|i| [(i % 70) as f64 * 0.1, (i / 70) as f64 * 0.1, 0.0])
+        .collect();
+    let canceled = FlagProgress::default();
+    canceled.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(
+        smooth(&pts, mls(0.3, 2), &canceled).unwrap_err(),
+        AlgoError::Canceled
+    );
+    let nrm = vec![[0.0, 0.0, 1.0]; pts.len()];
+    let s = pointd::algo::features::SearchParams {
+        radius: Some(0.3),
+        max_nn: 30,
+    };
+    assert_eq!(
+        pointd::algo::fpfh::fpfh(&pts, &nrm, s, &canceled).unwrap_err(),
+        AlgoError::Canceled
+    );
+    assert_eq!(
+        pointd::algo::features::radius_pairs(&pts, 0.3, &canceled).unwrap_err(),
+        AlgoError::Canceled
+    );
+}
