@@ -246,6 +246,10 @@ fn algo_edges_and_fpfh_job_artifacts() {
         })
         .collect();
     assert_eq!(got, want);
+    // Our PLY reader takes it too: the vertices, exactly (the edge element is not a cloud).
+    let back = crate::common::decode_ply(&ply.bytes);
+    assert_eq!(back.len(), pts.len());
+    assert_eq!(back.positions[1], pts[1]);
     // fpfh.npy: float32 (n, 33).
     let npy = out.artifacts.iter().find(|a| a.name == "fpfh.npy").unwrap();
     assert_eq!(&npy.bytes[..8], b"\x93NUMPY\x01\x00");

@@ -11,6 +11,7 @@ mod algo_smooth;
 mod algo_utm;
 mod api;
 mod architecture;
+mod catalogue_api;
 mod common;
 mod jobs;
 mod openapi;

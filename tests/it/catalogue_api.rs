@@ -1,0 +1,94 @@
+//! tests: catalogue_api — filter smooth and features edges/fpfh through `POST /v1/jobs`, artifacts served.
+
+use serde_json::json;
+
+use crate::common::*;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn smooth_edges_and_fpfh_run_through_the_api() {
+    let srv = TestServer::start().await;
+    let cloud = synthetic_cloud(2500, [512_000.0, 5_403_000.0, 300.0]);
+    let rec = upload(&srv, encode_ply(&cloud), "c").await;
+    let id = rec["id"].as_str().expect("id").to_string();
+    // Smooth: every point kept, intensity kept, normals added.
+    let job = run_job(
+        &srv,
+        json!({"type": "filter", "inputs": {"cloud": id},
+               "params": {"method": "smooth", "radius": 0.2}}),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["params"]["smoothMethod"], "mls", "{job}");
+    let out = decode_ply(
+        &download(
+            &srv,
+            job["result"]["clouds"][0].as_str().expect("cloud"),
+            None,
+        )
+        .await,
+    );
+    assert_eq!(out.len(), cloud.len());
+    assert!(out.field("intensity").is_some() && out.field("nx").is_some());
+    // mode label is rejected, naming the field.
+    let r = client()
+        .post(srv.url("/v1/jobs"))
+        .json(&json!({"type": "filter", "inputs": {"cloud": id},
+                      "params": {"method": "smooth", "radius": 0.2, "mode": "label"}}))
+        .send()
+        .await
+        .expect("post");
+    assert_eq!(r.status(), 400);
+    let b: serde_json::Value = r.json().await.expect("json");
+    assert_eq!(b["error"]["details"]["field"], "mode", "{b}");
+    // Features with edges and fpfh: the edge field and both artifacts.
+    let job = run_job(
+        &srv,
+        json!({"type": "features", "inputs": {"cloud": id},
+               "params": {"features": ["normals", "edges", "fpfh"], "radius": 0.15, "orient": "direction"}}),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let s = &job["result"]["summary"];
+    assert!(s["edgePoints"].as_u64().expect("edgePoints") > 0, "{s}");
+    let arts = job["result"]["artifacts"].as_array().expect("artifacts");
+    let names: Vec<&str> = arts
+        .iter()
+        .map(|a| a["name"].as_str().unwrap_or(""))
+        .collect();
+    assert_eq!(names, ["edges.ply", "fpfh.npy"]);
+    for a in arts {
+        let r = client()
+            .get(srv.url(a["href"].as_str().expect("href")))
+            .send()
+            .await
+            .expect("artifact");
+        assert_eq!(r.status(), 200);
+        let body = r.bytes().await.expect("bytes");
+        assert_eq!(body.len() as u64, a["sizeBytes"].as_u64().expect("size"));
+        if a["name"] == "edges.ply" {
+            let head = String::from_utf8_lossy(&body[..400]).to_string();
+            assert!(
+                head.contains(&format!("element vertex {}", cloud.len())),
+                "{head}"
+            );
+            assert!(
+                head.contains(&format!("element edge {}", s["lineSetEdges"])),
+                "{head}"
+            );
+        } else {
+            assert_eq!(&body[..6], b"\x93NUMPY");
+            let hlen = u16::from_le_bytes([body[8], body[9]]) as usize;
+            assert_eq!(body.len(), 10 + hlen + cloud.len() * 33 * 4);
+        }
+    }
+    let out = decode_ply(
+        &download(
+            &srv,
+            job["result"]["clouds"][0].as_str().expect("cloud"),
+            None,
+        )
+        .await,
+    );
+    assert!(out.field("edge").is_some());
+    srv.stop().await;
+}
