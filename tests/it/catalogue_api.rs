@@ -4,6 +4,28 @@ use serde_json::json;
 
 use crate::common::*;
 
+async fn first_cloud(srv: &TestServer, job: &serde_json::Value) -> pointd::cloud::PointCloud {
+    let id = job["result"]["clouds"][0].as_str().expect("cloud");
+    decode_ply(&download(srv, id, None).await)
+}
+
+/// Downloads an artifact, checking its status, media type and size against the job's listing.
+async fn fetch(srv: &TestServer, a: &serde_json::Value) -> Vec<u8> {
+    let r = client()
+        .get(srv.url(a["href"].as_str().expect("href")))
+        .send()
+        .await
+        .expect("artifact");
+    assert_eq!(r.status(), 200);
+    assert_eq!(
+        r.headers()["content-type"],
+        a["mediaType"].as_str().expect("media")
+    );
+    let body = r.bytes().await.expect("bytes").to_vec();
+    assert_eq!(body.len() as u64, a["sizeBytes"].as_u64().expect("size"));
+    body
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn smooth_edges_and_fpfh_run_through_the_api() {
     let srv = TestServer::start().await;
@@ -19,14 +41,7 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
     .await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["params"]["smoothMethod"], "mls", "{job}");
-    let out = decode_ply(
-        &download(
-            &srv,
-            job["result"]["clouds"][0].as_str().expect("cloud"),
-            None,
-        )
-        .await,
-    );
+    let out = first_cloud(&srv, &job).await;
     assert_eq!(out.len(), cloud.len());
     assert!(out.field("intensity").is_some() && out.field("nx").is_some());
     // mode label is rejected, naming the field.
@@ -57,14 +72,7 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
         .collect();
     assert_eq!(names, ["edges.ply", "fpfh.npy"]);
     for a in arts {
-        let r = client()
-            .get(srv.url(a["href"].as_str().expect("href")))
-            .send()
-            .await
-            .expect("artifact");
-        assert_eq!(r.status(), 200);
-        let body = r.bytes().await.expect("bytes");
-        assert_eq!(body.len() as u64, a["sizeBytes"].as_u64().expect("size"));
+        let body = fetch(&srv, a).await;
         if a["name"] == "edges.ply" {
             let head = String::from_utf8_lossy(&body[..400]).to_string();
             assert!(
@@ -81,14 +89,7 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
             assert_eq!(body.len(), 10 + hlen + cloud.len() * 33 * 4);
         }
     }
-    let out = decode_ply(
-        &download(
-            &srv,
-            job["result"]["clouds"][0].as_str().expect("cloud"),
-            None,
-        )
-        .await,
-    );
+    let out = first_cloud(&srv, &job).await;
     assert!(out.field("edge").is_some());
     srv.stop().await;
 }
