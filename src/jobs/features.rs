@@ -159,7 +159,13 @@ pub fn run(
         "inputPoints": cloud.len(),
         "features": p.features,
     });
-    for feature in &p.features {
+    // FPFH last, so it sees this job's normals whatever the order of `features`.
+    let fpfh_last = p
+        .features
+        .iter()
+        .filter(|f| **f != Feature::Fpfh)
+        .chain(p.features.iter().filter(|f| **f == Feature::Fpfh));
+    for feature in fpfh_last {
         match feature {
             Feature::Normals => {
                 let mut n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();

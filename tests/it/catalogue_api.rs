@@ -59,7 +59,7 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
     let job = run_job(
         &srv,
         json!({"type": "features", "inputs": {"cloud": id},
-               "params": {"features": ["normals", "edges", "fpfh"], "radius": 0.15, "orient": "direction"}}),
+               "params": {"features": ["fpfh", "normals", "edges"], "radius": 0.15, "orient": "direction"}}),
     )
     .await;
     assert_eq!(job["status"], "succeeded", "{job}");
@@ -71,6 +71,28 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
         .map(|a| a["name"].as_str().unwrap_or(""))
         .collect();
     assert_eq!(names, ["edges.ply", "fpfh.npy"]);
+    // The descriptor uses this job's oriented normals although `fpfh` is listed first.
+    let shapes = pointd::algo::features::local_shapes(
+        &cloud.positions,
+        pointd::algo::features::SearchParams {
+            radius: Some(0.15),
+            max_nn: 30,
+        },
+        &pointd::algo::NoProgress,
+    )
+    .expect("shapes");
+    let mut n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
+    pointd::algo::features::orient_along(&mut n, [0.0, 0.0, 1.0]);
+    let want = pointd::algo::fpfh::fpfh(
+        &cloud.positions,
+        &n,
+        pointd::algo::features::SearchParams {
+            radius: Some(0.15),
+            max_nn: 30,
+        },
+        &pointd::algo::NoProgress,
+    )
+    .expect("fpfh");
     for a in arts {
         let body = fetch(&srv, a).await;
         if a["name"] == "edges.ply" {
@@ -87,6 +109,10 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
             assert_eq!(&body[..6], b"\x93NUMPY");
             let hlen = u16::from_le_bytes([body[8], body[9]]) as usize;
             assert_eq!(body.len(), 10 + hlen + cloud.len() * 33 * 4);
+            for (i, c) in body[10 + hlen..].chunks(4).enumerate() {
+                let v = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                assert_eq!(v, want[i / 33][i % 33] as f32, "value {i}");
+            }
         }
     }
     let out = first_cloud(&srv, &job).await;
