@@ -13,6 +13,7 @@ mod algo_smooth;
 mod algo_utm;
 mod api;
 mod architecture;
+mod catalogue_api;
 mod change;
 mod common;
 mod jobs;
