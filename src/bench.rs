@@ -354,6 +354,7 @@ pub fn lidar_cloud(points: usize, seed: u64) -> PointCloud {
             name: "intensity".into(),
             data: FieldData::F32(intensity),
         }],
+        meta: Default::default(),
     }
 }
 

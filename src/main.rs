@@ -126,7 +126,7 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
     })?;
     let len = file.metadata().map(|m| m.len()).ok();
     let mut reader = BufReader::with_capacity(1 << 20, file);
-    let mut head = [0u8; 64];
+    let mut head = [0u8; 4096];
     let n = {
         let buf = std::io::BufRead::fill_buf(&mut reader).map_err(|e| {
             (
@@ -134,7 +134,7 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
                 error("not_found", format!("cannot read {}: {e}", path.display())),
             )
         })?;
-        let n = buf.len().min(64);
+        let n = buf.len().min(head.len());
         head[..n].copy_from_slice(&buf[..n]);
         n
     };
@@ -143,7 +143,11 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
             3,
             error(
                 "unsupported_format",
-                format!("{} is not a supported cloud format (ply)", path.display()),
+                format!(
+                    "{} is not a supported cloud format (ply, pcd, las, laz, xyz, csv): {}",
+                    path.display(),
+                    io::describe_head(&head[..n])
+                ),
             ),
         )
     })?;
@@ -230,7 +234,10 @@ fn run_job(args: &RunArgs) -> Result<(), RunError> {
                     error("unsupported_format", format!("unknown output format {f}")),
                 )
             })?,
-            None => Format::Ply,
+            None => path
+                .extension()
+                .and_then(|e| Format::from_extension(&e.to_string_lossy()))
+                .unwrap_or(Format::Ply),
         };
         for (i, oc) in out.clouds.iter().enumerate() {
             let target = if i == 0 {

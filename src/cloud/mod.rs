@@ -174,6 +174,35 @@ pub struct PointCloud {
     /// The type the positions were read as (F32 or F64); writers use it so conversions keep the type.
     pub position_type: ScalarType,
     pub fields: Vec<Field>,
+    /// Format-level facts that must survive a round trip (organized grid, LAS quantisation).
+    pub meta: CloudMeta,
+}
+
+/// Format metadata carried alongside the points; empty for clouds built in memory.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CloudMeta {
+    /// An organized (image-like) cloud of `width × height` points in row order, as PCD and depth
+    /// cameras produce; invalid pixels are NaN points. Dropped as soon as points are selected.
+    pub organized: Option<Organized>,
+    /// The LAS quantisation the positions came from, so a LAS download re-encodes the same integers.
+    pub las: Option<LasMeta>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Organized {
+    pub width: u32,
+    pub height: u32,
+}
+
+/// The parts of a LAS header needed to write the points back bit-identically.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LasMeta {
+    pub scale: [f64; 3],
+    pub offset: [f64; 3],
+    /// LAS point data record format, 0..=10.
+    pub point_format: u8,
+    /// (major, minor), e.g. (1, 4).
+    pub version: (u8, u8),
 }
 
 impl Default for PointCloud {
@@ -182,6 +211,7 @@ impl Default for PointCloud {
             positions: Vec::new(),
             position_type: ScalarType::F32,
             fields: Vec::new(),
+            meta: CloudMeta::default(),
         }
     }
 }
@@ -192,6 +222,7 @@ impl PointCloud {
             positions,
             position_type: ScalarType::F64,
             fields: Vec::new(),
+            meta: CloudMeta::default(),
         }
     }
 
@@ -282,6 +313,11 @@ impl PointCloud {
                     data: f.data.select(indices),
                 })
                 .collect(),
+            // A selection is no longer a full grid; the quantisation still describes its points.
+            meta: CloudMeta {
+                organized: None,
+                las: self.meta.las,
+            },
         }
     }
 

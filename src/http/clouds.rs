@@ -23,7 +23,8 @@ use crate::worker::{cloud_row, load_cloud};
 pub struct UploadQuery {
     /// Name of the cloud (default: the multipart file name, or `cloud`).
     pub name: Option<String>,
-    /// Overrides format sniffing: ply, ply-ascii, ply-be.
+    /// Overrides format sniffing: ply, ply-ascii, ply-be, pcd, pcd-ascii, pcd-compressed, las, laz,
+    /// xyz, csv (any variant of a family reads every encoding of it).
     pub format: Option<String>,
 }
 
@@ -58,7 +59,7 @@ pub async fn upload(
             ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported_format",
-                format!("unknown format `{f}`; supported: ply, ply-ascii, ply-be"),
+                format!("unknown format `{f}`; supported: {}", io::FORMAT_NAMES),
             )
             .with_details(serde_json::json!({"field": "format"}))
         })?),
@@ -144,6 +145,9 @@ fn body_error(e: &axum::Error) -> ApiError {
     )
 }
 
+/// Bytes of the upload kept for sniffing.
+const SNIFF_BYTES: usize = 4096;
+
 /// A blocking `Read` fed by the upload stream, so the decoder runs on a blocking thread while bytes arrive.
 struct ChannelReader {
     rx: tokio::sync::mpsc::Receiver<Bytes>,
@@ -175,13 +179,13 @@ async fn ingest(
     body_len: Option<u64>,
 ) -> Result<CloudRecord, ApiError> {
     let limit = st.cfg.max_upload_bytes;
-    // Sniff from the first bytes (one chunk is enough for every magic we know).
+    // Sniff from the first bytes; a PCD header's DATA line (the exact encoding) fits in SNIFF_BYTES.
     let mut head = Vec::new();
     let mut first: Vec<Bytes> = Vec::new();
-    while head.len() < 64 {
+    while head.len() < SNIFF_BYTES {
         match chunks.next().await {
             Some(Ok(c)) => {
-                head.extend_from_slice(&c[..c.len().min(64)]);
+                head.extend_from_slice(&c[..c.len().min(SNIFF_BYTES - head.len())]);
                 first.push(c);
             }
             Some(Err(e)) => return Err(e),
@@ -192,7 +196,7 @@ async fn ingest(
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "malformed_cloud",
-            "the body is empty; expected a cloud file (ply)",
+            "the body is empty; expected a cloud file (ply, pcd, las, laz, xyz)",
         )
         .with_details(serde_json::json!({"byte": 0, "expected": "a file header"})));
     }
@@ -202,11 +206,19 @@ async fn ingest(
             return Err(ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported_format",
-                "the body is not a recognised cloud format; supported: ply (use ?format= to override sniffing)",
-            ));
+                format!(
+                    "the body is not a recognised cloud format ({}); supported: PLY, PCD, LAS/LAZ, XYZ/CSV text (use ?format= to override sniffing)",
+                    io::describe_head(&head)
+                ),
+            )
+            .with_details(serde_json::json!({"seen": String::from_utf8_lossy(&head[..head.len().min(24)])})));
         }
     };
-    let stored_format = io::sniff_encoding(&head).unwrap_or(format);
+    // The stored name says which encoding the bytes are in (a same-format download returns them);
+    // an override of another family wins, and its decoder judges the bytes.
+    let stored_format = io::sniff_encoding(&head)
+        .filter(|s| s.family() == format.family())
+        .unwrap_or(format);
     let (tx, rx) = tokio::sync::mpsc::channel::<Bytes>(16);
     let limits = DecodeLimits {
         max_points: st.cfg.max_points,
@@ -342,13 +354,17 @@ pub async fn get(
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct DownloadQuery {
-    /// ply (binary little-endian), ply-ascii, ply-be. Default: the stored format, byte for byte.
+    /// ply (binary little-endian), ply-ascii, ply-be, pcd (binary), pcd-ascii, pcd-compressed
+    /// (binary_compressed, LZF), las, laz, xyz (space-separated with a header row), csv.
+    /// Default: the stored format, byte for byte. Fields the format cannot carry are named in
+    /// `X-Pointd-Dropped-Fields`.
     pub format: Option<String>,
 }
 
 #[utoipa::path(get, path = "/v1/clouds/{id}/data", tag = "clouds", params(("id" = String, Path), DownloadQuery),
     responses(
-        (status = 200, description = "The cloud file, streamed", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 200, description = "The cloud file, streamed", content_type = "application/octet-stream", body = Vec<u8>,
+            headers(("X-Pointd-Dropped-Fields" = String, description = "Comma-separated fields the requested format cannot carry (absent when none)"))),
         (status = 404, body = ErrorBody), (status = 415, body = ErrorBody)))]
 pub async fn download(
     State(st): State<AppState>,
@@ -362,12 +378,18 @@ pub async fn download(
             ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported_format",
-                format!("unknown format `{f}`; supported: ply, ply-ascii, ply-be"),
+                format!("unknown format `{f}`; supported: {}", io::FORMAT_NAMES),
             )
+            .with_details(serde_json::json!({"field": "format"}))
         })?,
         None => stored.unwrap_or(Format::Ply),
     };
     let filename = format!("{}.{}", rec.name, wanted.extension());
+    let dropped = if Some(wanted) == stored {
+        Vec::new()
+    } else {
+        wanted.dropped_fields(rec.fields.iter().map(|f| f.name.as_str()))
+    };
     let headers = [
         (header::CONTENT_TYPE, wanted.media_type().to_string()),
         (
@@ -385,6 +407,12 @@ pub async fn download(
             resp.headers_mut().insert(header::ETAG, v);
         }
         return Ok(resp);
+    }
+    let mut headers = (headers, axum::http::HeaderMap::new());
+    if !dropped.is_empty()
+        && let Ok(v) = dropped.join(",").parse()
+    {
+        headers.1.insert(DROPPED_FIELDS, v);
     }
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
     let blobs = st.store.blobs.clone();
@@ -410,6 +438,9 @@ pub async fn download(
         futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|x| (x, rx)) });
     Ok((headers, Body::from_stream(stream)).into_response())
 }
+
+/// Response header naming the fields a download format could not carry (comma-separated).
+const DROPPED_FIELDS: &str = "x-pointd-dropped-fields";
 
 /// A blocking `Write` that forwards chunks to a streaming response.
 struct ChannelWriter {

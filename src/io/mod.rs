@@ -1,7 +1,10 @@
 //! Cloud file formats: sniffing, streaming decode and encode. May use `cloud`, never store/http/jobs.
 
+pub mod las;
 pub mod mesh;
+pub mod pcd;
 pub mod ply;
+pub mod xyz;
 
 use std::io::{Read, Write};
 
@@ -19,7 +22,25 @@ pub enum Format {
     PlyAscii,
     /// PLY, binary big-endian on output.
     PlyBe,
+    /// PCD with `DATA binary` on output.
+    Pcd,
+    /// PCD with `DATA ascii` on output.
+    PcdAscii,
+    /// PCD with `DATA binary_compressed` (LZF) on output.
+    PcdCompressed,
+    /// LAS (uncompressed).
+    Las,
+    /// LAZ (LASzip-compressed LAS).
+    Laz,
+    /// Space-separated text with a header row.
+    Xyz,
+    /// Comma-separated text with a header row.
+    Csv,
 }
+
+/// Every `?format=` name, for error messages and docs.
+pub const FORMAT_NAMES: &str =
+    "ply, ply-ascii, ply-be, pcd, pcd-ascii, pcd-compressed, las, laz, xyz, csv";
 
 impl Format {
     /// The canonical name used in metadata and `?format=`.
@@ -28,6 +49,13 @@ impl Format {
             Format::Ply => "ply",
             Format::PlyAscii => "ply-ascii",
             Format::PlyBe => "ply-be",
+            Format::Pcd => "pcd",
+            Format::PcdAscii => "pcd-ascii",
+            Format::PcdCompressed => "pcd-compressed",
+            Format::Las => "las",
+            Format::Laz => "laz",
+            Format::Xyz => "xyz",
+            Format::Csv => "csv",
         }
     }
 
@@ -36,6 +64,26 @@ impl Format {
             "ply" | "ply-binary" | "ply-le" => Some(Format::Ply),
             "ply-ascii" => Some(Format::PlyAscii),
             "ply-be" => Some(Format::PlyBe),
+            "pcd" | "pcd-binary" => Some(Format::Pcd),
+            "pcd-ascii" => Some(Format::PcdAscii),
+            "pcd-compressed" | "pcd-binary-compressed" => Some(Format::PcdCompressed),
+            "las" => Some(Format::Las),
+            "laz" => Some(Format::Laz),
+            "xyz" | "txt" | "pts" => Some(Format::Xyz),
+            "csv" => Some(Format::Csv),
+            _ => None,
+        }
+    }
+
+    /// The format a file extension names (`cloud.laz` → LAZ), for `pointd run --output`.
+    pub fn from_extension(ext: &str) -> Option<Format> {
+        match ext.to_ascii_lowercase().as_str() {
+            "ply" => Some(Format::Ply),
+            "pcd" => Some(Format::Pcd),
+            "las" => Some(Format::Las),
+            "laz" => Some(Format::Laz),
+            "xyz" | "txt" | "pts" => Some(Format::Xyz),
+            "csv" => Some(Format::Csv),
             _ => None,
         }
     }
@@ -43,12 +91,44 @@ impl Format {
     pub fn media_type(self) -> &'static str {
         match self {
             Format::Ply | Format::PlyAscii | Format::PlyBe => "application/x-ply",
+            Format::Pcd | Format::PcdAscii | Format::PcdCompressed => "application/x-pcd",
+            Format::Las => "application/vnd.las",
+            Format::Laz => "application/vnd.laszip",
+            Format::Xyz => "text/plain",
+            Format::Csv => "text/csv",
         }
     }
 
     pub fn extension(self) -> &'static str {
         match self {
             Format::Ply | Format::PlyAscii | Format::PlyBe => "ply",
+            Format::Pcd | Format::PcdAscii | Format::PcdCompressed => "pcd",
+            Format::Las => "las",
+            Format::Laz => "laz",
+            Format::Xyz => "xyz",
+            Format::Csv => "csv",
+        }
+    }
+
+    /// Formats read by the same decoder (every PLY encoding, every PCD mode, LAS and LAZ, text).
+    pub fn family(self) -> &'static str {
+        match self {
+            Format::Ply | Format::PlyAscii | Format::PlyBe => "ply",
+            Format::Pcd | Format::PcdAscii | Format::PcdCompressed => "pcd",
+            Format::Las | Format::Laz => "las",
+            Format::Xyz | Format::Csv => "xyz",
+        }
+    }
+
+    /// Fields of `names` this format cannot write (LAS has a fixed record; the others carry any field).
+    pub fn dropped_fields<'a>(self, names: impl IntoIterator<Item = &'a str>) -> Vec<String> {
+        match self {
+            Format::Las | Format::Laz => names
+                .into_iter()
+                .filter(|n| !las::CARRIED.contains(n))
+                .map(str::to_string)
+                .collect(),
+            _ => Vec::new(),
         }
     }
 }
@@ -96,20 +176,65 @@ pub enum FormatError {
     Io(String),
 }
 
-/// Guesses the format from the first bytes of a file.
+/// Guesses the format from the first bytes of a file: the PLY magic, `LASF` (LAZ when the point
+/// format has the LASzip compression bit), a PCD header (`# .PCD` or a first line VERSION/FIELDS),
+/// then numeric text (or a header row naming x y z) as XYZ/CSV. A few KiB of head is enough.
 pub fn sniff(head: &[u8]) -> Option<Format> {
     if head.starts_with(b"ply") {
         Some(Format::Ply)
+    } else if let Some(laz) = las::sniff(head) {
+        Some(if laz { Format::Laz } else { Format::Las })
+    } else if pcd::sniff(head) {
+        Some(Format::Pcd)
+    } else if xyz::sniff(head) {
+        Some(Format::Xyz)
     } else {
         None
     }
 }
 
-/// The precise PLY encoding from the header's `format` line, when it is within `head`.
+/// The precise encoding (PLY `format` line, PCD `DATA` line, CSV commas), when `head` shows it.
 pub fn sniff_encoding(head: &[u8]) -> Option<Format> {
-    if !head.starts_with(b"ply") {
-        return None;
+    match sniff(head)? {
+        Format::Ply => sniff_ply_encoding(head),
+        Format::Pcd => pcd::sniff_mode(head).map(|m| match m {
+            pcd::DataMode::Ascii => Format::PcdAscii,
+            pcd::DataMode::Binary => Format::Pcd,
+            pcd::DataMode::BinaryCompressed => Format::PcdCompressed,
+        }),
+        Format::Xyz => {
+            let text = String::from_utf8_lossy(head);
+            let first = text
+                .lines()
+                .map(str::trim)
+                .find(|l| !l.is_empty() && !l.starts_with('#') && !l.starts_with("//"))?;
+            Some(if first.contains(',') {
+                Format::Csv
+            } else {
+                Format::Xyz
+            })
+        }
+        other => Some(other),
     }
+}
+
+/// A short printable rendering of what a body starts with, for `unsupported_format` messages.
+pub fn describe_head(head: &[u8]) -> String {
+    let shown: String = head
+        .iter()
+        .take(24)
+        .map(|&b| {
+            if b.is_ascii_graphic() || b == b' ' {
+                (b as char).to_string()
+            } else {
+                format!("\\x{b:02x}")
+            }
+        })
+        .collect();
+    format!("the body starts with `{shown}`")
+}
+
+fn sniff_ply_encoding(head: &[u8]) -> Option<Format> {
     let text = String::from_utf8_lossy(head);
     let line = text
         .lines()
@@ -122,8 +247,8 @@ pub fn sniff_encoding(head: &[u8]) -> Option<Format> {
     }
 }
 
-/// Decodes a whole cloud from a reader, streaming. `format` comes from `sniff` or a `?format=` override;
-/// any PLY variant reads every PLY encoding.
+/// Decodes a whole cloud from a reader, streaming. `format` comes from `sniff` or a `?format=`
+/// override; every variant of a family reads every encoding of it.
 pub fn decode(
     format: Format,
     reader: impl Read,
@@ -131,6 +256,9 @@ pub fn decode(
 ) -> Result<PointCloud, FormatError> {
     match format {
         Format::Ply | Format::PlyAscii | Format::PlyBe => ply::read(reader, limits),
+        Format::Pcd | Format::PcdAscii | Format::PcdCompressed => pcd::read(reader, limits),
+        Format::Las | Format::Laz => las::read(reader, limits),
+        Format::Xyz | Format::Csv => xyz::read(reader, limits),
     }
 }
 
@@ -140,5 +268,12 @@ pub fn encode(format: Format, cloud: &PointCloud, writer: impl Write) -> std::io
         Format::Ply => ply::write(cloud, ply::Encoding::BinaryLittleEndian, writer),
         Format::PlyAscii => ply::write(cloud, ply::Encoding::Ascii, writer),
         Format::PlyBe => ply::write(cloud, ply::Encoding::BinaryBigEndian, writer),
+        Format::Pcd => pcd::write(cloud, pcd::DataMode::Binary, writer),
+        Format::PcdAscii => pcd::write(cloud, pcd::DataMode::Ascii, writer),
+        Format::PcdCompressed => pcd::write(cloud, pcd::DataMode::BinaryCompressed, writer),
+        Format::Las => las::write(cloud, false, writer),
+        Format::Laz => las::write(cloud, true, writer),
+        Format::Xyz => xyz::write(cloud, xyz::Delimiter::Whitespace, writer),
+        Format::Csv => xyz::write(cloud, xyz::Delimiter::Comma, writer),
     }
 }

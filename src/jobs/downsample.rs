@@ -173,6 +173,10 @@ fn average_groups(cloud: &PointCloud, groups: &ds::Groups) -> PointCloud {
         positions: ds::group_mean3(&cloud.positions, groups),
         position_type: cloud.position_type,
         fields: Vec::with_capacity(cloud.fields.len()),
+        meta: crate::cloud::CloudMeta {
+            organized: None,
+            las: cloud.meta.las,
+        },
     };
     for f in &cloud.fields {
         let means = ds::group_mean(&f.data.to_f64_vec(), groups);

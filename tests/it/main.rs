@@ -9,6 +9,7 @@ mod algo_segment;
 mod api;
 mod architecture;
 mod common;
+mod formats;
 mod jobs;
 mod openapi;
 mod ply;

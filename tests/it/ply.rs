@@ -263,6 +263,7 @@ fn synthetic() -> PointCloud {
                 data: d,
             })
             .collect(),
+        meta: Default::default(),
     }
 }
 
@@ -304,6 +305,7 @@ fn f32_positions_written_as_float() {
         positions: vec![[1.5, -2.25, f64::NAN], [0.1f32 as f64, 3.0, 4.0]],
         position_type: ScalarType::F32,
         fields: vec![],
+        meta: Default::default(),
     };
     for enc in ENCODINGS {
         let out = write(&c, enc);
@@ -321,6 +323,7 @@ fn empty_cloud_round_trips() {
             name: "intensity".into(),
             data: FieldData::U16(vec![]),
         }],
+        meta: Default::default(),
     };
     for enc in ENCODINGS {
         let out = write(&c, enc);
@@ -538,7 +541,7 @@ fn mesh_writer_output_reads_back() {
 fn io_module_sniffs_decodes_and_encodes() {
     let bytes = bytes_of("scenes/street_a.ply");
     assert_eq!(pio::sniff(&bytes), Some(Format::Ply));
-    assert_eq!(pio::sniff(b"VERSION .7"), None);
+    assert_eq!(pio::sniff(b"VERSION .7"), Some(Format::Pcd));
     let c = pio::decode(Format::Ply, &bytes[..], limits_for(&bytes)).unwrap();
     let mut out = Vec::new();
     pio::encode(Format::PlyAscii, &c, &mut out).unwrap();

@@ -7,7 +7,7 @@ use std::io::{self, Read};
 
 const CAPACITY: usize = 256 * 1024;
 
-pub(super) struct Input<R> {
+pub(crate) struct Input<R> {
     inner: R,
     buf: Vec<u8>,
     start: usize,
@@ -18,7 +18,7 @@ pub(super) struct Input<R> {
 }
 
 /// Where the next line lies in `Input::avail()`.
-pub(super) enum Line {
+pub(crate) enum Line {
     /// `content` bytes of text (terminator excluded), `total` bytes to consume.
     Found {
         content: usize,

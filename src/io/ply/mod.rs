@@ -5,14 +5,14 @@
 //! counts are checked against the limits and the known body length before the body is touched.
 
 mod header;
-mod input;
+pub(crate) mod input;
 mod read;
 mod scalar;
 mod write;
 
 use std::io::Read;
 
-use crate::cloud::ScalarType;
+use crate::cloud::{CloudMeta, LasMeta, Organized, ScalarType};
 use crate::io::FormatError;
 
 pub use read::read;
@@ -148,6 +148,102 @@ pub fn type_name(ty: ScalarType) -> &'static str {
         ScalarType::F32 => "float",
         ScalarType::F64 => "double",
     }
+}
+
+/// `comment` lines recording what PLY has no keyword for, so a cloud stored as PLY (job results)
+/// keeps its organized grid and LAS quantisation: `pointd organized W H`,
+/// `pointd las scale SX SY SZ offset OX OY OZ format F version MAJOR.MINOR`.
+pub fn meta_comments(meta: &CloudMeta) -> Vec<String> {
+    let mut out = Vec::new();
+    if let Some(o) = meta.organized {
+        out.push(format!("pointd organized {} {}", o.width, o.height));
+    }
+    if let Some(l) = meta.las {
+        out.push(format!(
+            "pointd las scale {:?} {:?} {:?} offset {:?} {:?} {:?} format {} version {}.{}",
+            l.scale[0],
+            l.scale[1],
+            l.scale[2],
+            l.offset[0],
+            l.offset[1],
+            l.offset[2],
+            l.point_format,
+            l.version.0,
+            l.version.1
+        ));
+    }
+    out
+}
+
+/// The metadata recorded by `meta_comments`; malformed or foreign comments are ignored.
+pub fn parse_meta(comments: &[String], points: usize) -> CloudMeta {
+    let mut meta = CloudMeta::default();
+    for c in comments {
+        let t: Vec<&str> = c.split_whitespace().collect();
+        match t.as_slice() {
+            ["pointd", "organized", w, h] => {
+                if let (Ok(width), Ok(height)) = (w.parse::<u32>(), h.parse::<u32>()) {
+                    // A grid that no longer matches the points would mislead PCD writers.
+                    if width as usize * height as usize == points {
+                        meta.organized = Some(Organized { width, height });
+                    }
+                }
+            }
+            [
+                "pointd",
+                "las",
+                "scale",
+                sx,
+                sy,
+                sz,
+                "offset",
+                ox,
+                oy,
+                oz,
+                "format",
+                f,
+                "version",
+                v,
+            ] => {
+                let num = |s: &str| s.parse::<f64>().ok().filter(|x| x.is_finite());
+                let version = v
+                    .split_once('.')
+                    .and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)));
+                if let (
+                    Some(sx),
+                    Some(sy),
+                    Some(sz),
+                    Some(ox),
+                    Some(oy),
+                    Some(oz),
+                    Ok(f),
+                    Some(version),
+                ) = (
+                    num(sx),
+                    num(sy),
+                    num(sz),
+                    num(ox),
+                    num(oy),
+                    num(oz),
+                    f.parse::<u8>(),
+                    version,
+                ) && sx > 0.0
+                    && sy > 0.0
+                    && sz > 0.0
+                    && f <= 10
+                {
+                    meta.las = Some(LasMeta {
+                        scale: [sx, sy, sz],
+                        offset: [ox, oy, oz],
+                        point_format: f,
+                        version,
+                    });
+                }
+            }
+            _ => {}
+        }
+    }
+    meta
 }
 
 /// Builds a `FormatError::Malformed`.

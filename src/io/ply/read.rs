@@ -37,7 +37,9 @@ pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, Forma
             Encoding::BinaryBigEndian => binary_element::<_, true>(&mut input, el, &mut sink)?,
         }
         if is_vertex {
-            cloud = Some(sink.into_cloud());
+            let mut c = sink.into_cloud();
+            c.meta = super::parse_meta(&header.comments, c.len());
+            cloud = Some(c);
         }
     }
     // The header parser guarantees a vertex element, so this only guards against future changes.
@@ -179,6 +181,7 @@ impl VertexSink {
                 .zip(self.fields)
                 .map(|(name, data)| Field { name, data })
                 .collect(),
+            meta: Default::default(),
         }
     }
 }

@@ -32,6 +32,7 @@ pub fn write(cloud: &PointCloud, encoding: Encoding, writer: impl Write) -> io::
         pos_ty,
         fields: &cloud.fields,
         faces: None,
+        comments: super::meta_comments(&cloud.meta),
     }
     .write(encoding, writer)
 }
@@ -71,6 +72,7 @@ pub fn write_mesh(mesh: &TriMesh, encoding: Encoding, writer: impl Write) -> io:
         pos_ty: position_type(ScalarType::F32, &mesh.vertices),
         fields: &fields,
         faces: Some(&mesh.triangles),
+        comments: Vec::new(),
     }
     .write(encoding, writer)
 }
@@ -90,6 +92,8 @@ struct Body<'a> {
     pos_ty: ScalarType,
     fields: &'a [Field],
     faces: Option<&'a [[u32; 3]]>,
+    /// Extra `comment` lines (format metadata that PLY has no keyword for).
+    comments: Vec<String>,
 }
 
 impl Body<'_> {
@@ -111,6 +115,15 @@ impl Body<'_> {
             encoding.keyword(),
             self.positions.len()
         );
+        // Comments go before `element` so the vertex count stays where readers look for it.
+        if let Some(at) = h.find("element vertex") {
+            let extra: String = self
+                .comments
+                .iter()
+                .map(|c| format!("comment {c}\n"))
+                .collect();
+            h.insert_str(at, &extra);
+        }
         let pos = type_name(self.pos_ty);
         for axis in ["x", "y", "z"] {
             h.push_str(&format!("property {pos} {axis}\n"));

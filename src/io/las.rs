@@ -1,0 +1,405 @@
+//! LAS / LAZ 1.2–1.4 through the `las` crate (LAZ via its pure-Rust `laz` feature).
+//!
+//! The crate needs `Read + Seek`, so the decoder reads the public header from the stream first
+//! (rejecting a point count over the limit, or one the body cannot hold, before anything else),
+//! then buffers the rest of the file in memory — at most the upload limit — and decodes from that.
+//! Scale, offset, point format and version go into `CloudMeta::las` so a LAS download re-encodes
+//! the same integers. Kept as fields: `intensity`, `return_number`, `number_of_returns`,
+//! `classification`, `scan_angle`, `user_data`, `point_source_id`, `gps_time`, `red green blue`
+//! (u16, as LAS stores them) and `nir`.
+
+use std::io::{self, Cursor, Read, Write};
+
+use las::point::Classification;
+use las::{Point, Transform, Vector};
+
+use crate::cloud::{Field, FieldData, LasMeta, PointCloud, ScalarType};
+use crate::io::{DecodeLimits, FormatError};
+
+/// The 1.4 public header is the longest (375 bytes).
+const MAX_PUBLIC_HEADER: u64 = 375;
+/// Points decoded per call into the crate.
+const CHUNK: u64 = 1 << 20;
+
+/// Fields a LAS file can carry, in the order they are read. Anything else is dropped on write.
+pub const CARRIED: [&str; 12] = [
+    "intensity",
+    "return_number",
+    "number_of_returns",
+    "classification",
+    "scan_angle",
+    "user_data",
+    "point_source_id",
+    "gps_time",
+    "red",
+    "green",
+    "blue",
+    "nir",
+];
+
+fn malformed(message: String, byte: Option<u64>, expected: &str) -> FormatError {
+    FormatError::Malformed {
+        message,
+        line: None,
+        byte,
+        expected: Some(expected.into()),
+    }
+}
+
+fn crate_err(e: las::Error) -> FormatError {
+    malformed(
+        format!("invalid LAS data: {e}"),
+        None,
+        "a valid LAS/LAZ file",
+    )
+}
+
+/// Reads a LAS or LAZ file.
+pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+    let mut buf = Vec::new();
+    (&mut reader)
+        .take(MAX_PUBLIC_HEADER)
+        .read_to_end(&mut buf)
+        .map_err(|e| FormatError::Io(e.to_string()))?;
+    if !buf.starts_with(b"LASF") {
+        return Err(malformed(
+            "not a LAS file: it does not start with `LASF`".into(),
+            Some(0),
+            "the LASF signature",
+        ));
+    }
+    let raw = las::raw::Header::read_from(Cursor::new(&buf)).map_err(|e| {
+        malformed(
+            format!(
+                "the LAS public header is truncated or invalid ({} bytes): {e}",
+                buf.len()
+            ),
+            Some(buf.len() as u64),
+            "a complete LAS public header",
+        )
+    })?;
+    let points = match raw.large_file {
+        Some(l) if l.number_of_point_records > 0 => l.number_of_point_records,
+        _ => raw.number_of_point_records as u64,
+    };
+    if points > limits.max_points {
+        return Err(FormatError::TooLarge(format!(
+            "the LAS header claims {points} points, over the limit of {}",
+            limits.max_points
+        )));
+    }
+    let compressed = raw.point_data_record_format & 0x80 != 0;
+    let need =
+        raw.offset_to_point_data as u128 + points as u128 * raw.point_data_record_length as u128;
+    if let Some(body) = limits.body_len
+        && !compressed
+        && need > body as u128
+    {
+        return Err(malformed(
+            format!(
+                "the LAS header claims {points} points of {} bytes from byte {}, needing {need} bytes, but the file has {body}",
+                raw.point_data_record_length, raw.offset_to_point_data
+            ),
+            Some(body),
+            &format!("{need} bytes"),
+        ));
+    }
+    reader
+        .read_to_end(&mut buf)
+        .map_err(|e| FormatError::Io(e.to_string()))?;
+    let file_len = buf.len() as u64;
+    if !compressed && need > file_len as u128 {
+        return Err(malformed(
+            format!(
+                "the LAS point data ends at byte {file_len}, before the {points} points the header claims"
+            ),
+            Some(file_len),
+            &format!("{need} bytes"),
+        ));
+    }
+    let mut r = las::Reader::new(Cursor::new(buf)).map_err(crate_err)?;
+    let header = r.header().clone();
+    let format = *header.point_format();
+    let t = header.transforms();
+    let version = header.version();
+    let n = usize::try_from(points).unwrap_or(0);
+    let mut positions = Vec::with_capacity(n);
+    let mut intensity = Vec::with_capacity(n);
+    let mut ret = Vec::with_capacity(n);
+    let mut nret = Vec::with_capacity(n);
+    let mut class = Vec::with_capacity(n);
+    let mut angle = Vec::with_capacity(n);
+    let mut user = Vec::with_capacity(n);
+    let mut source = Vec::with_capacity(n);
+    let mut gps = Vec::new();
+    let mut rgb: [Vec<u16>; 3] = Default::default();
+    let mut nir = Vec::new();
+    let mut done = 0u64;
+    while done < points {
+        let data = r.read_points(CHUNK.min(points - done)).map_err(crate_err)?;
+        if data.is_empty() {
+            return Err(malformed(
+                format!("the LAS data ends after {done} of {points} points"),
+                None,
+                &format!("{points} points"),
+            ));
+        }
+        for p in data.points() {
+            let p = p.map_err(crate_err)?;
+            positions.push([p.x, p.y, p.z]);
+            intensity.push(p.intensity);
+            ret.push(p.return_number);
+            nret.push(p.number_of_returns);
+            // Legacy formats spell "overlap" as class 12, which the crate turns into a flag.
+            class.push(if p.is_overlap && !format.is_extended {
+                12
+            } else {
+                u8::from(p.classification)
+            });
+            angle.push(p.scan_angle);
+            user.push(p.user_data);
+            source.push(p.point_source_id);
+            if format.has_gps_time {
+                gps.push(p.gps_time.unwrap_or(0.0));
+            }
+            if format.has_color {
+                let c = p.color.unwrap_or_default();
+                rgb[0].push(c.red);
+                rgb[1].push(c.green);
+                rgb[2].push(c.blue);
+            }
+            if format.has_nir {
+                nir.push(p.nir.unwrap_or(0));
+            }
+        }
+        done += data.len() as u64;
+    }
+    let mut fields = vec![
+        ("intensity", FieldData::U16(intensity)),
+        ("return_number", FieldData::U8(ret)),
+        ("number_of_returns", FieldData::U8(nret)),
+        ("classification", FieldData::U8(class)),
+        ("scan_angle", FieldData::F32(angle)),
+        ("user_data", FieldData::U8(user)),
+        ("point_source_id", FieldData::U16(source)),
+    ];
+    if format.has_gps_time {
+        fields.push(("gps_time", FieldData::F64(gps)));
+    }
+    if format.has_color {
+        let [r, g, b] = rgb;
+        fields.push(("red", FieldData::U16(r)));
+        fields.push(("green", FieldData::U16(g)));
+        fields.push(("blue", FieldData::U16(b)));
+    }
+    if format.has_nir {
+        fields.push(("nir", FieldData::U16(nir)));
+    }
+    let mut cloud = PointCloud {
+        positions,
+        position_type: ScalarType::F64,
+        fields: fields
+            .into_iter()
+            .map(|(name, data)| Field {
+                name: name.into(),
+                data,
+            })
+            .collect(),
+        meta: Default::default(),
+    };
+    let mut plain_format = format;
+    plain_format.is_compressed = false;
+    cloud.meta.las = Some(LasMeta {
+        scale: [t.x.scale, t.y.scale, t.z.scale],
+        offset: [t.x.offset, t.y.offset, t.z.offset],
+        point_format: plain_format.to_u8().map_err(crate_err)?,
+        version: (version.major, version.minor),
+    });
+    Ok(cloud)
+}
+
+/// The point format to write: the one read when it still fits the fields, else the smallest that
+/// carries GPS time and colour when the cloud has them.
+fn point_format(cloud: &PointCloud) -> u8 {
+    let has = |n: &str| cloud.field(n).is_some();
+    let gps = has("gps_time");
+    let colour = has("red") && has("green") && has("blue");
+    let nir = has("nir");
+    let extended = cloud.meta.las.is_some_and(|l| l.point_format >= 6);
+    if extended {
+        match (colour, nir) {
+            (true, true) => 8,
+            (true, false) => 7,
+            _ => 6,
+        }
+    } else {
+        match (gps, colour) {
+            (false, false) => 0,
+            (true, false) => 1,
+            (false, true) => 2,
+            (true, true) => 3,
+        }
+    }
+}
+
+/// Scale and offset: the stored ones when every finite point still fits in i32 with them, else
+/// millimetres (coarser if the extent needs it) from the floor of the minimum.
+fn transforms(cloud: &PointCloud) -> Vector<Transform> {
+    let fits = |scale: [f64; 3], offset: [f64; 3]| {
+        cloud
+            .positions
+            .iter()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .all(|p| {
+                (0..3).all(|k| {
+                    let q = ((p[k] - offset[k]) / scale[k]).round();
+                    q >= i32::MIN as f64 && q <= i32::MAX as f64
+                })
+            })
+    };
+    let (scale, offset) = match cloud.meta.las {
+        Some(l) if fits(l.scale, l.offset) => (l.scale, l.offset),
+        _ => {
+            let (lo, hi) = cloud.bounds().unwrap_or(([0.0; 3], [0.0; 3]));
+            let offset = [lo[0].floor(), lo[1].floor(), lo[2].floor()];
+            let mut scale = [0.001; 3];
+            for k in 0..3 {
+                while (hi[k] - offset[k]) / scale[k] > i32::MAX as f64 / 2.0 {
+                    scale[k] *= 10.0;
+                }
+            }
+            (scale, offset)
+        }
+    };
+    let t = |k: usize| Transform {
+        scale: scale[k],
+        offset: offset[k],
+    };
+    Vector {
+        x: t(0),
+        y: t(1),
+        z: t(2),
+    }
+}
+
+/// LAS colours are u16: u8 colours widen by 257 (255 → 65535), floats in 0..1 scale to 0..65535.
+fn colour16(cloud: &PointCloud, name: &str) -> Option<Vec<u16>> {
+    let d = &cloud.field(name)?.data;
+    let n = cloud.len();
+    Some(match d {
+        FieldData::U8(v) => v.iter().map(|&c| c as u16 * 257).collect(),
+        FieldData::U16(v) => v.clone(),
+        FieldData::F32(_) | FieldData::F64(_) => {
+            let unit = (0..n).all(|i| d.get_f64(i) <= 1.0);
+            (0..n)
+                .map(|i| {
+                    let v = d.get_f64(i);
+                    let v = if unit { v * 65535.0 } else { v };
+                    v.round().clamp(0.0, 65535.0) as u16
+                })
+                .collect()
+        }
+        _ => (0..n)
+            .map(|i| d.get_f64(i).clamp(0.0, 65535.0) as u16)
+            .collect(),
+    })
+}
+
+/// Writes LAS (or LAZ when `compressed`). Points with a non-finite coordinate cannot be quantised
+/// and are left out.
+pub fn write(cloud: &PointCloud, compressed: bool, mut w: impl Write) -> io::Result<()> {
+    let other = |e: las::Error| io::Error::other(format!("LAS encoding failed: {e}"));
+    let pf = point_format(cloud);
+    let version = match cloud.meta.las {
+        Some(l) if (pf < 6 || l.version >= (1, 4)) && l.version >= (1, 2) => l.version,
+        _ if pf >= 6 => (1, 4),
+        _ => (1, 2),
+    };
+    let mut builder = las::Builder::from(version);
+    let mut format = las::point::Format::new(pf).map_err(other)?;
+    format.is_compressed = compressed;
+    builder.point_format = format;
+    builder.transforms = transforms(cloud);
+    builder.generating_software = "pointd".into();
+    builder.system_identifier = "pointd".into();
+    let header = builder.into_header().map_err(other)?;
+    let mut writer = las::Writer::new(Cursor::new(Vec::new()), header).map_err(other)?;
+    let num = |name: &str| cloud.field(name).map(|f| &f.data);
+    let (intensity, ret, nret, class) = (
+        num("intensity"),
+        num("return_number"),
+        num("number_of_returns"),
+        num("classification"),
+    );
+    let (angle, user, source, gps) = (
+        num("scan_angle"),
+        num("user_data"),
+        num("point_source_id"),
+        num("gps_time"),
+    );
+    let nir = num("nir");
+    let rgb = match (
+        colour16(cloud, "red"),
+        colour16(cloud, "green"),
+        colour16(cloud, "blue"),
+    ) {
+        (Some(r), Some(g), Some(b)) => Some([r, g, b]),
+        _ => None,
+    };
+    let max_return = if pf >= 6 { 15.0 } else { 7.0 };
+    let get = |d: Option<&FieldData>, i: usize, lo: f64, hi: f64| {
+        d.map_or(0.0, |d| {
+            let v = d.get_f64(i);
+            if v.is_nan() {
+                0.0
+            } else {
+                v.round().clamp(lo, hi)
+            }
+        })
+    };
+    for (i, p) in cloud.positions.iter().enumerate() {
+        if !p.iter().all(|c| c.is_finite()) {
+            continue;
+        }
+        let c = get(class, i, 0.0, if pf >= 6 { 255.0 } else { 31.0 }) as u8;
+        let (classification, is_overlap) = match Classification::new(c) {
+            Ok(cl) => (cl, false),
+            Err(_) => (Classification::Unclassified, true),
+        };
+        let point = Point {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            intensity: get(intensity, i, 0.0, 65535.0) as u16,
+            return_number: get(ret, i, 0.0, max_return) as u8,
+            number_of_returns: get(nret, i, 0.0, max_return) as u8,
+            classification,
+            is_overlap,
+            scan_angle: angle.map_or(0.0, |d| d.get_f64(i) as f32),
+            user_data: get(user, i, 0.0, 255.0) as u8,
+            point_source_id: get(source, i, 0.0, 65535.0) as u16,
+            gps_time: format
+                .has_gps_time
+                .then(|| gps.map_or(0.0, |d| d.get_f64(i))),
+            color: rgb
+                .as_ref()
+                .filter(|_| format.has_color)
+                .map(|c| las::Color::new(c[0][i], c[1][i], c[2][i])),
+            nir: format.has_nir.then(|| get(nir, i, 0.0, 65535.0) as u16),
+            ..Default::default()
+        };
+        writer.write_point(point).map_err(other)?;
+    }
+    writer.close().map_err(other)?;
+    let bytes = writer.into_inner().map_err(other)?.into_inner();
+    w.write_all(&bytes)?;
+    w.flush()
+}
+
+/// True for the LAS signature; `laz` when the point format has the compression bit LASzip sets.
+pub fn sniff(head: &[u8]) -> Option<bool> {
+    if !head.starts_with(b"LASF") {
+        return None;
+    }
+    Some(head.get(104).is_some_and(|f| f & 0x80 != 0))
+}

@@ -1,0 +1,1265 @@
+//! PCD (PCL's Point Cloud Data, v0.6/v0.7) reader and writer: `ascii`, `binary`, `binary_compressed`.
+//!
+//! Every `TYPE`/`SIZE` pair PCL defines is read (8-byte integers widen to f64, exact below 2^53),
+//! `COUNT > 1` becomes `name_0 .. name_{n-1}`, `_` padding is skipped, `rgb`/`rgba` unpack to
+//! `red green blue [alpha]` u8 and PCL's `normal_x..z` map to `nx ny nz`. NaN points and the
+//! `WIDTH × HEIGHT` grid of organized clouds are kept. Counts are checked against the limits and
+//! the body length before anything is allocated.
+
+use std::io::{self, Read, Write};
+
+use super::ply::input::{Input, Line};
+use crate::cloud::{Field, FieldData, Organized, PointCloud, ScalarType};
+use crate::io::{DecodeLimits, FormatError};
+
+const MAX_LINE: usize = 64 * 1024;
+const MAX_HEADER: u64 = 1024 * 1024;
+/// Longest ascii body line (PCL writes a few hundred bytes per point at most).
+const MAX_DATA_LINE: usize = 1024 * 1024;
+/// LZF expands at most 264 bytes out of a 3-byte back-reference, so a block claiming more than
+/// this ratio is lying.
+const LZF_MAX_RATIO: u64 = 90;
+/// Points decoded per binary read, bounding the staging buffer.
+const CHUNK_POINTS: usize = 16 * 1024;
+/// Records reserved up front when the body length is unknown.
+const UNKNOWN_BODY_RESERVE: u64 = 1 << 16;
+
+/// PCD body encodings (the `DATA` line).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DataMode {
+    Ascii,
+    Binary,
+    BinaryCompressed,
+}
+
+impl DataMode {
+    pub fn keyword(self) -> &'static str {
+        match self {
+            DataMode::Ascii => "ascii",
+            DataMode::Binary => "binary",
+            DataMode::BinaryCompressed => "binary_compressed",
+        }
+    }
+
+    fn from_keyword(s: &str) -> Option<DataMode> {
+        match s.to_ascii_lowercase().as_str() {
+            "ascii" => Some(DataMode::Ascii),
+            "binary" => Some(DataMode::Binary),
+            "binary_compressed" => Some(DataMode::BinaryCompressed),
+            _ => None,
+        }
+    }
+}
+
+/// One declared field: `TYPE` letter, `SIZE` in bytes, `COUNT`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PcdField {
+    pub name: String,
+    pub kind: u8,
+    pub size: usize,
+    pub count: usize,
+}
+
+/// A parsed PCD header.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Header {
+    pub version: String,
+    pub fields: Vec<PcdField>,
+    pub width: u64,
+    pub height: u64,
+    pub viewpoint: [f64; 7],
+    pub points: u64,
+    pub data: DataMode,
+    /// Header length in bytes (where the body starts).
+    pub len: u64,
+    /// Header lines, so ascii body lines are numbered as in the file.
+    pub lines: u64,
+}
+
+impl Header {
+    fn point_size(&self) -> usize {
+        self.fields.iter().map(|f| f.size * f.count).sum()
+    }
+}
+
+fn malformed(
+    message: impl Into<String>,
+    line: Option<u64>,
+    byte: Option<u64>,
+    expected: impl Into<String>,
+) -> FormatError {
+    FormatError::Malformed {
+        message: message.into(),
+        line,
+        byte,
+        expected: Some(expected.into()),
+    }
+}
+
+fn io_err(e: io::Error) -> FormatError {
+    FormatError::Io(e.to_string())
+}
+
+/// The storage type for a PCD `TYPE`/`SIZE` pair, or `None` when PCL does not define the pair.
+fn scalar_for(kind: u8, size: usize) -> Option<ScalarType> {
+    Some(match (kind, size) {
+        (b'I', 1) => ScalarType::I8,
+        (b'I', 2) => ScalarType::I16,
+        (b'I', 4) => ScalarType::I32,
+        (b'U', 1) => ScalarType::U8,
+        (b'U', 2) => ScalarType::U16,
+        (b'U', 4) => ScalarType::U32,
+        (b'F', 4) => ScalarType::F32,
+        // The data model has no 64-bit integers; f64 holds them exactly up to 2^53.
+        (b'I' | b'U', 8) | (b'F', 8) => ScalarType::F64,
+        _ => return None,
+    })
+}
+
+/// PCL's field name for one of ours (`nx` is `normal_x` in PCL).
+fn pcl_name(name: &str) -> &str {
+    match name {
+        "nx" => "normal_x",
+        "ny" => "normal_y",
+        "nz" => "normal_z",
+        other => other,
+    }
+}
+
+fn our_name(name: &str) -> &str {
+    match name {
+        "normal_x" => "nx",
+        "normal_y" => "ny",
+        "normal_z" => "nz",
+        other => other,
+    }
+}
+
+/// Reads and validates the header, leaving `input` at the first body byte.
+pub(crate) fn parse_header<R: Read>(
+    input: &mut Input<R>,
+    limits: DecodeLimits,
+) -> Result<Header, FormatError> {
+    let mut version = String::from("0.7");
+    let mut names: Option<(Vec<String>, u64)> = None;
+    let mut sizes: Option<(Vec<usize>, u64)> = None;
+    let mut types: Option<(Vec<u8>, u64)> = None;
+    let mut counts: Option<(Vec<usize>, u64)> = None;
+    let mut width: Option<u64> = None;
+    let mut height: Option<u64> = None;
+    let mut points: Option<(u64, u64, u64)> = None;
+    let mut viewpoint = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
+    let mut line_no = 0u64;
+    let data = loop {
+        let start = input.offset();
+        line_no += 1;
+        let err =
+            |msg: String, expected: &str| malformed(msg, Some(line_no), Some(start), expected);
+        if start > MAX_HEADER {
+            return Err(err(
+                format!(
+                    "PCD header line {line_no}: header is over {MAX_HEADER} bytes without a DATA line"
+                ),
+                "a DATA line",
+            ));
+        }
+        let (content, total) = match input.line(MAX_LINE).map_err(io_err)? {
+            Line::Found { content, total } => (content, total),
+            Line::Eof => {
+                return Err(err(
+                    format!("PCD header line {line_no}: the file ends before the DATA line"),
+                    "a DATA line",
+                ));
+            }
+            Line::TooLong => {
+                return Err(err(
+                    format!("PCD header line {line_no} is longer than {MAX_LINE} bytes"),
+                    "a header line",
+                ));
+            }
+        };
+        let text = String::from_utf8_lossy(&input.avail()[..content]).into_owned();
+        input.consume(total);
+        let text = text.trim();
+        if text.is_empty() || text.starts_with('#') {
+            continue;
+        }
+        let mut toks = text.split_whitespace();
+        let key = toks.next().unwrap_or("").to_ascii_uppercase();
+        let rest: Vec<&str> = toks.collect();
+        let uint = |s: &str, what: &str| {
+            s.parse::<u64>().map_err(|_| {
+                err(
+                    format!(
+                        "PCD header line {line_no}: {what} `{s}` is not a non-negative integer"
+                    ),
+                    "a non-negative integer",
+                )
+            })
+        };
+        let one = |what: &str| -> Result<u64, FormatError> {
+            match rest.as_slice() {
+                [v] => uint(v, what),
+                _ => Err(err(
+                    format!(
+                        "PCD header line {line_no}: {what} takes one value, found {}",
+                        rest.len()
+                    ),
+                    "one integer",
+                )),
+            }
+        };
+        match key.as_str() {
+            "VERSION" => version = rest.join(" "),
+            "FIELDS" | "COLUMNS" => {
+                names = Some((rest.iter().map(|s| s.to_string()).collect(), line_no))
+            }
+            "SIZE" => {
+                let v = rest
+                    .iter()
+                    .map(|s| uint(s, "SIZE").map(|n| n as usize))
+                    .collect::<Result<Vec<_>, _>>()?;
+                sizes = Some((v, line_no));
+            }
+            "COUNT" => {
+                let v = rest
+                    .iter()
+                    .map(|s| uint(s, "COUNT").map(|n| n as usize))
+                    .collect::<Result<Vec<_>, _>>()?;
+                if let Some(i) = v.iter().position(|&c| c == 0 || c > 1 << 20) {
+                    return Err(err(
+                        format!(
+                            "PCD header line {line_no}: COUNT {} of field {} is out of range",
+                            v[i],
+                            i + 1
+                        ),
+                        "a COUNT between 1 and 1048576",
+                    ));
+                }
+                counts = Some((v, line_no));
+            }
+            "TYPE" => {
+                let mut v = Vec::new();
+                for s in &rest {
+                    match s.as_bytes() {
+                        [c @ (b'I' | b'U' | b'F' | b'i' | b'u' | b'f')] => {
+                            v.push(c.to_ascii_uppercase())
+                        }
+                        _ => {
+                            return Err(err(
+                                format!("PCD header line {line_no}: TYPE `{s}` is not I, U or F"),
+                                "I, U or F",
+                            ));
+                        }
+                    }
+                }
+                types = Some((v, line_no));
+            }
+            "WIDTH" => width = Some(one("WIDTH")?),
+            "HEIGHT" => height = Some(one("HEIGHT")?),
+            "POINTS" => points = Some((one("POINTS")?, line_no, start)),
+            "VIEWPOINT" => {
+                let v: Vec<f64> = rest.iter().filter_map(|s| s.parse().ok()).collect();
+                if v.len() != 7 || rest.len() != 7 {
+                    return Err(err(
+                        format!(
+                            "PCD header line {line_no}: VIEWPOINT needs 7 numbers (tx ty tz qw qx qy qz)"
+                        ),
+                        "7 numbers",
+                    ));
+                }
+                viewpoint.copy_from_slice(&v);
+            }
+            "DATA" => match rest.first().and_then(|s| DataMode::from_keyword(s)) {
+                Some(m) if rest.len() == 1 => break m,
+                _ => {
+                    return Err(err(
+                        format!(
+                            "PCD header line {line_no}: DATA `{}` is not ascii, binary or binary_compressed",
+                            rest.join(" ")
+                        ),
+                        "ascii, binary or binary_compressed",
+                    ));
+                }
+            },
+            other => {
+                return Err(err(
+                    format!("PCD header line {line_no}: unknown header keyword `{other}`"),
+                    "one of VERSION FIELDS SIZE TYPE COUNT WIDTH HEIGHT VIEWPOINT POINTS DATA",
+                ));
+            }
+        }
+    };
+    let len = input.offset();
+    let lines = line_no;
+    let at = |line: u64| malformed_at(line, len);
+    let Some((names, names_line)) = names else {
+        return Err(at(lines)(
+            "the PCD header has no FIELDS line".into(),
+            "a FIELDS line",
+        ));
+    };
+    let n = names.len();
+    let Some((sizes, sizes_line)) = sizes else {
+        return Err(at(lines)(
+            "the PCD header has no SIZE line".into(),
+            "a SIZE line",
+        ));
+    };
+    // PCD 0.6 headers may leave out TYPE (floats) and COUNT (1 each).
+    let (types, types_line) = types.unwrap_or_else(|| (vec![b'F'; n], sizes_line));
+    let (counts, counts_line) = counts.unwrap_or_else(|| (vec![1; n], sizes_line));
+    for (what, got, line) in [
+        ("SIZE", sizes.len(), sizes_line),
+        ("TYPE", types.len(), types_line),
+        ("COUNT", counts.len(), counts_line),
+    ] {
+        if got != n {
+            return Err(at(line)(
+                format!(
+                    "PCD header line {line}: {what} has {got} entries but FIELDS (line {names_line}) has {n}"
+                ),
+                &format!("{n} {what} entries"),
+            ));
+        }
+    }
+    let mut fields = Vec::with_capacity(n);
+    for i in 0..n {
+        if scalar_for(types[i], sizes[i]).is_none() {
+            return Err(at(types_line)(
+                format!(
+                    "PCD header line {types_line}: field `{}` has TYPE {} with SIZE {}, which PCD does not define",
+                    names[i], types[i] as char, sizes[i]
+                ),
+                "I or U with SIZE 1, 2, 4 or 8, or F with SIZE 4 or 8",
+            ));
+        }
+        fields.push(PcdField {
+            name: names[i].clone(),
+            kind: types[i],
+            size: sizes[i],
+            count: counts[i],
+        });
+    }
+    for axis in ["x", "y", "z"] {
+        match fields.iter().find(|f| f.name == axis) {
+            Some(f) if f.count == 1 => {}
+            Some(_) => {
+                return Err(at(counts_line)(
+                    format!("PCD header line {counts_line}: field `{axis}` must have COUNT 1"),
+                    "COUNT 1",
+                ));
+            }
+            None => {
+                return Err(at(names_line)(
+                    format!(
+                        "PCD header line {names_line}: FIELDS has no `{axis}`; positions are required"
+                    ),
+                    "fields x y z",
+                ));
+            }
+        }
+    }
+    let (points, points_line) = match (points, width, height) {
+        (Some((p, l, _)), _, _) => (p, l),
+        (None, Some(w), h) => (w.saturating_mul(h.unwrap_or(1)), lines),
+        (None, None, _) => {
+            return Err(at(lines)(
+                "the PCD header has neither POINTS nor WIDTH".into(),
+                "a POINTS line",
+            ));
+        }
+    };
+    let width = width.unwrap_or(points);
+    let height = height.unwrap_or(1);
+    if points > limits.max_points {
+        return Err(FormatError::TooLarge(format!(
+            "PCD header line {points_line} claims {points} points, over the limit of {}",
+            limits.max_points
+        )));
+    }
+    if width as u128 * height as u128 != points as u128 {
+        return Err(at(points_line)(
+            format!("PCD header: WIDTH {width} × HEIGHT {height} is not POINTS {points}"),
+            &format!("POINTS {}", width as u128 * height as u128),
+        ));
+    }
+    Ok(Header {
+        version,
+        fields,
+        width,
+        height,
+        viewpoint,
+        points,
+        data,
+        len,
+        lines,
+    })
+}
+
+fn malformed_at(line: u64, byte: u64) -> impl Fn(String, &str) -> FormatError {
+    move |msg, expected| malformed(msg, Some(line), Some(byte), expected)
+}
+
+/// Where one value of a record goes.
+#[derive(Debug, Clone, Copy)]
+enum Target {
+    Pos(usize),
+    /// Packed colour; `alpha` for `rgba` (PCL stores ARGB, high byte alpha).
+    Rgb {
+        alpha: bool,
+    },
+    Field(usize),
+    Skip,
+}
+
+/// One value per point: which bytes, what type, where it goes.
+#[derive(Debug, Clone)]
+struct Col {
+    kind: u8,
+    size: usize,
+    /// Offset in a binary record.
+    offset: usize,
+    /// Start of this field's block in the compressed (structure-of-arrays) layout, and the stride
+    /// between consecutive points there.
+    soa_base: usize,
+    soa_stride: usize,
+    target: Target,
+    /// Header field name (with `_k` for COUNT > 1), for errors.
+    name: String,
+}
+
+/// Decoded points, column by column.
+struct Sink {
+    cols: Vec<Col>,
+    positions: Vec<[f64; 3]>,
+    names: Vec<String>,
+    fields: Vec<FieldData>,
+    has_rgb: Option<usize>,
+}
+
+impl Sink {
+    fn new(header: &Header, reserve: usize) -> Sink {
+        let mut cols = Vec::new();
+        let mut names = Vec::new();
+        let mut fields = Vec::new();
+        let mut has_rgb = None;
+        let mut offset = 0;
+        let mut soa_base = 0;
+        let n = header.points as usize;
+        for f in &header.fields {
+            for k in 0..f.count {
+                let name = if f.count > 1 {
+                    format!("{}_{k}", f.name)
+                } else {
+                    f.name.clone()
+                };
+                let target = match f.name.as_str() {
+                    "x" => Target::Pos(0),
+                    "y" => Target::Pos(1),
+                    "z" => Target::Pos(2),
+                    "_" => Target::Skip,
+                    "rgb" | "rgba" if f.count == 1 && f.size == 4 && has_rgb.is_none() => {
+                        let alpha = f.name == "rgba";
+                        has_rgb = Some(fields.len());
+                        for c in ["red", "green", "blue"] {
+                            names.push(c.to_string());
+                            fields.push(FieldData::with_capacity(ScalarType::U8, reserve));
+                        }
+                        if alpha {
+                            names.push("alpha".to_string());
+                            fields.push(FieldData::with_capacity(ScalarType::U8, reserve));
+                        }
+                        Target::Rgb { alpha }
+                    }
+                    _ => {
+                        let ty = scalar_for(f.kind, f.size).unwrap_or(ScalarType::F64);
+                        names.push(our_name(&name).to_string());
+                        fields.push(FieldData::with_capacity(ty, reserve));
+                        Target::Field(fields.len() - 1)
+                    }
+                };
+                cols.push(Col {
+                    kind: f.kind,
+                    size: f.size,
+                    offset: offset + k * f.size,
+                    soa_base: soa_base + k * f.size,
+                    soa_stride: f.size * f.count,
+                    target,
+                    name,
+                });
+            }
+            offset += f.size * f.count;
+            soa_base += f.size * f.count * n;
+        }
+        Sink {
+            cols,
+            positions: Vec::with_capacity(reserve),
+            names,
+            fields,
+            has_rgb,
+        }
+    }
+
+    fn push_rgb(&mut self, bits: u32, alpha: bool) {
+        let Some(first) = self.has_rgb else { return };
+        let bytes = [
+            (bits >> 16) as u8,
+            (bits >> 8) as u8,
+            bits as u8,
+            (bits >> 24) as u8,
+        ];
+        let n = if alpha { 4 } else { 3 };
+        for (k, b) in bytes.iter().take(n).enumerate() {
+            if let FieldData::U8(v) = &mut self.fields[first + k] {
+                v.push(*b);
+            }
+        }
+    }
+
+    /// Decodes one point whose value for column `j` starts at `at(j)` in `bytes`.
+    fn push_binary(&mut self, bytes: &[u8], at: impl Fn(&Col) -> usize) {
+        let mut p = [0.0; 3];
+        for j in 0..self.cols.len() {
+            let c = &self.cols[j];
+            let o = at(c);
+            let b = &bytes[o..o + c.size];
+            match c.target {
+                Target::Skip => {}
+                Target::Pos(k) => p[k] = le_value(c.kind, c.size, b),
+                Target::Rgb { alpha } => {
+                    let bits = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                    self.push_rgb(bits, alpha);
+                }
+                Target::Field(i) => push_le(&mut self.fields[i], c.kind, c.size, b),
+            }
+        }
+        self.positions.push(p);
+    }
+
+    fn into_cloud(self, header: &Header) -> PointCloud {
+        let pos_ty = match header.fields.iter().find(|f| f.name == "x") {
+            Some(f) if f.kind == b'F' && f.size == 4 => ScalarType::F32,
+            _ => ScalarType::F64,
+        };
+        let mut cloud = PointCloud {
+            positions: self.positions,
+            position_type: pos_ty,
+            fields: self
+                .names
+                .into_iter()
+                .zip(self.fields)
+                .map(|(name, data)| Field { name, data })
+                .collect(),
+            meta: Default::default(),
+        };
+        if header.height > 1
+            && let (Ok(width), Ok(height)) =
+                (u32::try_from(header.width), u32::try_from(header.height))
+        {
+            cloud.meta.organized = Some(Organized { width, height });
+        }
+        cloud
+    }
+}
+
+fn le_value(kind: u8, size: usize, b: &[u8]) -> f64 {
+    match (kind, size) {
+        (b'I', 1) => b[0] as i8 as f64,
+        (b'U', 1) => b[0] as f64,
+        (b'I', 2) => i16::from_le_bytes([b[0], b[1]]) as f64,
+        (b'U', 2) => u16::from_le_bytes([b[0], b[1]]) as f64,
+        (b'I', 4) => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+        (b'U', 4) => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+        (b'F', 4) => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+        (b'I', 8) => i64::from_le_bytes(b8(b)) as f64,
+        (b'U', 8) => u64::from_le_bytes(b8(b)) as f64,
+        _ => f64::from_le_bytes(b8(b)),
+    }
+}
+
+fn b8(b: &[u8]) -> [u8; 8] {
+    let mut a = [0; 8];
+    a.copy_from_slice(&b[..8]);
+    a
+}
+
+/// Appends one little-endian value to a column of the type `scalar_for` chose for it.
+fn push_le(col: &mut FieldData, kind: u8, size: usize, b: &[u8]) {
+    match col {
+        FieldData::I8(v) => v.push(b[0] as i8),
+        FieldData::U8(v) => v.push(b[0]),
+        FieldData::I16(v) => v.push(i16::from_le_bytes([b[0], b[1]])),
+        FieldData::U16(v) => v.push(u16::from_le_bytes([b[0], b[1]])),
+        FieldData::I32(v) => v.push(i32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        FieldData::U32(v) => v.push(u32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        FieldData::F32(v) => v.push(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        FieldData::F64(v) => v.push(le_value(kind, size, b)),
+    }
+}
+
+/// Reads a PCD file into a cloud.
+pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+    let mut input = Input::new(reader);
+    let header = parse_header(&mut input, limits)?;
+    read_body(&mut input, &header, limits)
+}
+
+fn read_body<R: Read>(
+    input: &mut Input<R>,
+    header: &Header,
+    limits: DecodeLimits,
+) -> Result<PointCloud, FormatError> {
+    let body = limits.body_len.map(|n| n.saturating_sub(header.len));
+    let point_size = header.point_size() as u64;
+    let values: u64 = header.fields.iter().map(|f| f.count as u64).sum();
+    let (need, fits) = match header.data {
+        DataMode::Binary => (
+            header.points as u128 * point_size as u128,
+            body.map(|b| b / point_size.max(1)),
+        ),
+        DataMode::BinaryCompressed => {
+            // 8 bytes of sizes, then at least 1/LZF_MAX_RATIO of the data.
+            let raw = header.points as u128 * point_size as u128;
+            let min = if raw == 0 {
+                0
+            } else {
+                8 + raw / LZF_MAX_RATIO as u128
+            };
+            (
+                min,
+                body.map(|b| b.saturating_mul(LZF_MAX_RATIO) / point_size.max(1)),
+            )
+        }
+        DataMode::Ascii => (
+            (header.points as u128 * 2 * values as u128).saturating_sub(1),
+            body.map(|b| b / (2 * values).max(1)),
+        ),
+    };
+    if let Some(b) = body
+        && need > b as u128
+    {
+        return Err(malformed(
+            format!(
+                "the PCD header (ending at byte {}) claims {} points of {} ({}), needing at least {need} bytes, but only {b} bytes follow it",
+                header.len,
+                header.points,
+                if header.data == DataMode::Ascii {
+                    format!("{values} values")
+                } else {
+                    format!("{point_size} bytes")
+                },
+                header.data.keyword()
+            ),
+            None,
+            Some(header.len),
+            format!("at least {need} bytes of body"),
+        ));
+    }
+    let reserve = header
+        .points
+        .min(fits.unwrap_or(UNKNOWN_BODY_RESERVE))
+        .min(limits.max_points);
+    let mut sink = Sink::new(header, usize::try_from(reserve).unwrap_or(0));
+    match header.data {
+        DataMode::Ascii => ascii_body(input, header, &mut sink)?,
+        DataMode::Binary => binary_body(input, header, &mut sink)?,
+        DataMode::BinaryCompressed => compressed_body(input, header, &mut sink)?,
+    }
+    Ok(sink.into_cloud(header))
+}
+
+fn binary_body<R: Read>(
+    input: &mut Input<R>,
+    header: &Header,
+    sink: &mut Sink,
+) -> Result<(), FormatError> {
+    let size = header.point_size();
+    let mut done = 0u64;
+    while done < header.points {
+        let want = ((header.points - done) as usize).min(CHUNK_POINTS);
+        let have = input.fill(want * size.max(1)).map_err(io_err)?;
+        // x y z are required, so a record is never empty.
+        let whole = (have / size.max(1)).min(want);
+        if whole == 0 {
+            return Err(malformed(
+                format!(
+                    "the PCD binary data ends at byte {} after {done} of {} points of {size} bytes",
+                    input.offset() + have as u64,
+                    header.points
+                ),
+                None,
+                Some(input.offset() + have as u64),
+                format!(
+                    "{} more bytes",
+                    (header.points - done) * size as u64 - have as u64
+                ),
+            ));
+        }
+        let bytes = &input.avail()[..whole * size];
+        for r in 0..whole {
+            let rec = &bytes[r * size..(r + 1) * size];
+            sink.push_binary(rec, |c| c.offset);
+        }
+        input.consume(whole * size);
+        done += whole as u64;
+    }
+    Ok(())
+}
+
+fn compressed_body<R: Read>(
+    input: &mut Input<R>,
+    header: &Header,
+    sink: &mut Sink,
+) -> Result<(), FormatError> {
+    let start = input.offset();
+    let have = input.fill(8).map_err(io_err)?;
+    if have < 8 {
+        if header.points == 0 {
+            return Ok(());
+        }
+        return Err(malformed(
+            format!(
+                "the PCD binary_compressed data ends at byte {} before its 8-byte size prefix",
+                start + have as u64
+            ),
+            None,
+            Some(start + have as u64),
+            "compressed and uncompressed sizes (2 × u32)",
+        ));
+    }
+    let a = input.avail();
+    let compressed = u32::from_le_bytes([a[0], a[1], a[2], a[3]]) as u64;
+    let raw = u32::from_le_bytes([a[4], a[5], a[6], a[7]]) as u64;
+    input.consume(8);
+    let expected_raw = header.points * header.point_size() as u64;
+    if raw != expected_raw {
+        return Err(malformed(
+            format!(
+                "the PCD binary_compressed block at byte {start} says {raw} uncompressed bytes, but {} points of {} bytes need {expected_raw}",
+                header.points,
+                header.point_size()
+            ),
+            None,
+            Some(start + 4),
+            format!("uncompressed size {expected_raw}"),
+        ));
+    }
+    if raw > compressed.saturating_mul(LZF_MAX_RATIO) {
+        return Err(malformed(
+            format!(
+                "the PCD binary_compressed block at byte {start} claims {raw} bytes out of {compressed}, more than LZF can expand"
+            ),
+            None,
+            Some(start),
+            format!("a compressed size of at least {}", raw / LZF_MAX_RATIO),
+        ));
+    }
+    // Read through `take` so the buffer grows with what arrives, never with what the prefix claims.
+    let mut data = Vec::new();
+    let mut taken = InputRead(input).take(compressed);
+    taken.read_to_end(&mut data).map_err(io_err)?;
+    if (data.len() as u64) < compressed {
+        return Err(malformed(
+            format!(
+                "the PCD binary_compressed data ends at byte {} of a {compressed}-byte block starting at byte {}",
+                start + 8 + data.len() as u64,
+                start + 8
+            ),
+            None,
+            Some(start + 8 + data.len() as u64),
+            format!("{} more bytes", compressed - data.len() as u64),
+        ));
+    }
+    if raw == 0 {
+        return Ok(());
+    }
+    let plain = lzf::decompress(&data, raw as usize).map_err(|e| {
+        malformed(
+            format!("the PCD binary_compressed block at byte {start} does not decompress: {e:?}"),
+            None,
+            Some(start + 8),
+            "LZF-compressed data",
+        )
+    })?;
+    if plain.len() as u64 != raw {
+        return Err(malformed(
+            format!(
+                "the PCD binary_compressed block at byte {start} decompresses to {} bytes, not {raw}",
+                plain.len()
+            ),
+            None,
+            Some(start + 8),
+            format!("{raw} bytes after decompression"),
+        ));
+    }
+    for i in 0..header.points as usize {
+        sink.push_binary(&plain, |c| c.soa_base + i * c.soa_stride);
+    }
+    Ok(())
+}
+
+/// `Read` over the buffered input, so `take` can bound a read.
+struct InputRead<'a, R>(&'a mut Input<R>);
+
+impl<R: Read> Read for InputRead<'_, R> {
+    fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
+        let have = self.0.fill(1)?;
+        let n = have.min(out.len());
+        out[..n].copy_from_slice(&self.0.avail()[..n]);
+        self.0.consume(n);
+        Ok(n)
+    }
+}
+
+fn ascii_body<R: Read>(
+    input: &mut Input<R>,
+    header: &Header,
+    sink: &mut Sink,
+) -> Result<(), FormatError> {
+    let mut line_no = header.lines;
+    let mut done = 0u64;
+    let ncols = sink.cols.len();
+    while done < header.points {
+        let start = input.offset();
+        line_no += 1;
+        let (content, total) = match input.line(MAX_DATA_LINE).map_err(io_err)? {
+            Line::Found { content, total } => (content, total),
+            Line::Eof => {
+                return Err(malformed(
+                    format!(
+                        "the PCD ascii data ends at line {line_no} after {done} of {} points",
+                        header.points
+                    ),
+                    Some(line_no),
+                    Some(start),
+                    format!("{} more points", header.points - done),
+                ));
+            }
+            Line::TooLong => {
+                return Err(malformed(
+                    format!("PCD line {line_no} is longer than {MAX_DATA_LINE} bytes"),
+                    Some(line_no),
+                    Some(start),
+                    "a point per line",
+                ));
+            }
+        };
+        let text = std::str::from_utf8(&input.avail()[..content])
+            .map_err(|_| {
+                malformed(
+                    format!("PCD line {line_no} is not text"),
+                    Some(line_no),
+                    Some(start),
+                    "ascii numbers",
+                )
+            })?
+            .to_owned();
+        input.consume(total);
+        let toks: Vec<&str> = text.split_ascii_whitespace().collect();
+        if toks.is_empty() {
+            continue;
+        }
+        if toks.len() != ncols {
+            return Err(malformed(
+                format!(
+                    "PCD line {line_no} has {} values; the header declares {ncols} per point",
+                    toks.len()
+                ),
+                Some(line_no),
+                Some(start),
+                format!("{ncols} values"),
+            ));
+        }
+        let mut p = [0.0; 3];
+        for (j, tok) in toks.iter().enumerate() {
+            let c = &sink.cols[j];
+            let bad = || {
+                malformed(
+                    format!(
+                        "PCD line {line_no}, column {} (`{}`): `{tok}` is not a {}",
+                        j + 1,
+                        c.name,
+                        type_words(c.kind, c.size)
+                    ),
+                    Some(line_no),
+                    Some(start),
+                    type_words(c.kind, c.size),
+                )
+            };
+            let v = parse_value(c.kind, c.size, tok).ok_or_else(bad)?;
+            match c.target {
+                Target::Skip => {}
+                Target::Pos(k) => p[k] = v,
+                Target::Rgb { alpha } => {
+                    let bits = if c.kind == b'F' {
+                        (v as f32).to_bits()
+                    } else {
+                        v as u32
+                    };
+                    sink.push_rgb(bits, alpha);
+                }
+                Target::Field(i) => sink.fields[i].push_f64(v),
+            }
+        }
+        sink.positions.push(p);
+        done += 1;
+    }
+    Ok(())
+}
+
+fn type_words(kind: u8, size: usize) -> String {
+    match kind {
+        b'F' => format!("{}-bit float", size * 8),
+        b'I' => format!("{}-bit signed integer", size * 8),
+        _ => format!("{}-bit unsigned integer", size * 8),
+    }
+}
+
+/// Parses an ascii value; integers must be integral and in range so the typed column holds them exactly.
+fn parse_value(kind: u8, size: usize, tok: &str) -> Option<f64> {
+    if kind == b'F' {
+        let t = tok.trim_start_matches(['-', '+']);
+        if t.eq_ignore_ascii_case("nan") {
+            return Some(f64::NAN);
+        }
+        let v: f64 = tok.parse().ok()?;
+        return Some(if size == 4 { v as f32 as f64 } else { v });
+    }
+    if kind == b'I' {
+        let v: i64 = tok.parse().ok()?;
+        let bits = size as u32 * 8;
+        let ok = bits == 64 || (v >= -(1i64 << (bits - 1)) && v < (1i64 << (bits - 1)));
+        return ok.then_some(v as f64);
+    }
+    let v: u64 = tok.parse().ok()?;
+    let ok = size == 8 || v < (1u64 << (size * 8));
+    ok.then_some(v as f64)
+}
+
+/// What the writer emits for each cloud column.
+enum OutCol<'a> {
+    Pos(usize, ScalarType),
+    Field(&'a FieldData),
+    /// red, green, blue and maybe alpha u8 columns packed into one value.
+    Rgb([&'a [u8]; 3], Option<&'a [u8]>),
+}
+
+fn pcd_type(ty: ScalarType) -> (char, usize) {
+    match ty {
+        ScalarType::I8 => ('I', 1),
+        ScalarType::U8 => ('U', 1),
+        ScalarType::I16 => ('I', 2),
+        ScalarType::U16 => ('U', 2),
+        ScalarType::I32 => ('I', 4),
+        ScalarType::U32 => ('U', 4),
+        ScalarType::F32 => ('F', 4),
+        ScalarType::F64 => ('F', 8),
+    }
+}
+
+/// Writes a cloud as PCD v0.7 in the given mode. `red green blue` u8 columns (plus `alpha`) are
+/// packed into `rgb` (F 4, as PCL and Open3D expect) or `rgba` (U 4); every other field keeps its type.
+pub fn write(cloud: &PointCloud, mode: DataMode, mut w: impl Write) -> io::Result<()> {
+    let n = cloud.len();
+    for f in &cloud.fields {
+        if f.data.len() != n {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidInput,
+                format!(
+                    "field '{}' has {} values for {n} points",
+                    f.name,
+                    f.data.len()
+                ),
+            ));
+        }
+    }
+    let pos_ty = if cloud.position_type == ScalarType::F32
+        && cloud
+            .positions
+            .iter()
+            .flatten()
+            .all(|c| c.is_nan() || (*c as f32) as f64 == *c)
+    {
+        ScalarType::F32
+    } else {
+        ScalarType::F64
+    };
+    let u8col = |name: &str| match cloud.field(name).map(|f| &f.data) {
+        Some(FieldData::U8(v)) => Some(v.as_slice()),
+        _ => None,
+    };
+    let rgb = match (u8col("red"), u8col("green"), u8col("blue")) {
+        (Some(r), Some(g), Some(b)) => Some(([r, g, b], u8col("alpha"))),
+        _ => None,
+    };
+    let mut cols: Vec<(String, OutCol)> = vec![
+        ("x".into(), OutCol::Pos(0, pos_ty)),
+        ("y".into(), OutCol::Pos(1, pos_ty)),
+        ("z".into(), OutCol::Pos(2, pos_ty)),
+    ];
+    let mut rgb_done = false;
+    for f in &cloud.fields {
+        if let Some((c, a)) = rgb {
+            let packs = ["red", "green", "blue"].contains(&f.name.as_str())
+                || (f.name == "alpha" && a.is_some());
+            if packs {
+                if !rgb_done {
+                    let name = if a.is_some() { "rgba" } else { "rgb" };
+                    cols.push((name.into(), OutCol::Rgb(c, a)));
+                    rgb_done = true;
+                }
+                continue;
+            }
+        }
+        let name: String = pcl_name(&f.name)
+            .chars()
+            .map(|ch| if ch.is_ascii_whitespace() { '_' } else { ch })
+            .collect();
+        cols.push((name, OutCol::Field(&f.data)));
+    }
+    let kinds: Vec<(char, usize)> = cols
+        .iter()
+        .map(|(_, c)| match c {
+            OutCol::Pos(_, t) => pcd_type(*t),
+            OutCol::Field(d) => pcd_type(d.scalar_type()),
+            OutCol::Rgb(_, None) => ('F', 4),
+            OutCol::Rgb(_, Some(_)) => ('U', 4),
+        })
+        .collect();
+    let (width, height) = match cloud.meta.organized {
+        Some(o) if o.width as usize * o.height as usize == n => {
+            (o.width as usize, o.height as usize)
+        }
+        _ => (n, 1),
+    };
+    let join = |f: &dyn Fn(usize) -> String| (0..cols.len()).map(f).collect::<Vec<_>>().join(" ");
+    let header = format!(
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {}\nSIZE {}\nTYPE {}\nCOUNT {}\nWIDTH {width}\nHEIGHT {height}\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {}\n",
+        join(&|i| cols[i].0.clone()),
+        join(&|i| kinds[i].1.to_string()),
+        join(&|i| kinds[i].0.to_string()),
+        join(&|_| "1".to_string()),
+        mode.keyword()
+    );
+    w.write_all(header.as_bytes())?;
+    let put = |c: &OutCol, i: usize, out: &mut Vec<u8>| match c {
+        OutCol::Pos(k, ScalarType::F32) => {
+            out.extend_from_slice(&(cloud.positions[i][*k] as f32).to_le_bytes())
+        }
+        OutCol::Pos(k, _) => out.extend_from_slice(&cloud.positions[i][*k].to_le_bytes()),
+        OutCol::Field(d) => put_le(d, i, out),
+        OutCol::Rgb(c, a) => out.extend_from_slice(&packed(c, *a, i).to_le_bytes()),
+    };
+    match mode {
+        DataMode::Binary => {
+            let mut buf = Vec::with_capacity(1 << 20);
+            for i in 0..n {
+                for (_, c) in &cols {
+                    put(c, i, &mut buf);
+                }
+                if buf.len() >= 1 << 20 {
+                    w.write_all(&buf)?;
+                    buf.clear();
+                }
+            }
+            w.write_all(&buf)?;
+        }
+        DataMode::BinaryCompressed => {
+            let mut plain = Vec::new();
+            for (_, c) in &cols {
+                for i in 0..n {
+                    put(c, i, &mut plain);
+                }
+            }
+            let packed_data = lzf_compress(&plain);
+            let too_big = || {
+                io::Error::new(
+                    io::ErrorKind::InvalidInput,
+                    "cloud too large for one PCD binary_compressed block (4 GiB)",
+                )
+            };
+            let clen = u32::try_from(packed_data.len()).map_err(|_| too_big())?;
+            let rlen = u32::try_from(plain.len()).map_err(|_| too_big())?;
+            w.write_all(&clen.to_le_bytes())?;
+            w.write_all(&rlen.to_le_bytes())?;
+            w.write_all(&packed_data)?;
+        }
+        DataMode::Ascii => {
+            let mut buf = String::with_capacity(1 << 20);
+            for i in 0..n {
+                for (j, (_, c)) in cols.iter().enumerate() {
+                    if j > 0 {
+                        buf.push(' ');
+                    }
+                    match c {
+                        OutCol::Pos(k, ScalarType::F32) => {
+                            push_float(&mut buf, cloud.positions[i][*k] as f32 as f64, true)
+                        }
+                        OutCol::Pos(k, _) => push_float(&mut buf, cloud.positions[i][*k], false),
+                        OutCol::Field(d) => push_text(&mut buf, d, i),
+                        OutCol::Rgb(c, None) => {
+                            use std::fmt::Write as _;
+                            let _ = write!(buf, "{:e}", f32::from_bits(packed(c, None, i)));
+                        }
+                        OutCol::Rgb(c, a) => buf.push_str(&packed(c, *a, i).to_string()),
+                    }
+                }
+                buf.push('\n');
+                if buf.len() >= 1 << 20 {
+                    w.write_all(buf.as_bytes())?;
+                    buf.clear();
+                }
+            }
+            w.write_all(buf.as_bytes())?;
+        }
+    }
+    w.flush()
+}
+
+fn packed(c: &[&[u8]; 3], a: Option<&[u8]>, i: usize) -> u32 {
+    let alpha = a.map_or(0, |a| a[i]) as u32;
+    (alpha << 24) | ((c[0][i] as u32) << 16) | ((c[1][i] as u32) << 8) | c[2][i] as u32
+}
+
+fn put_le(d: &FieldData, i: usize, out: &mut Vec<u8>) {
+    match d {
+        FieldData::I8(v) => out.extend_from_slice(&v[i].to_le_bytes()),
+        FieldData::U8(v) => out.push(v[i]),
+        FieldData::I16(v) => out.extend_from_slice(&v[i].to_le_bytes()),
+        FieldData::U16(v) => out.extend_from_slice(&v[i].to_le_bytes()),
+        FieldData::I32(v) => out.extend_from_slice(&v[i].to_le_bytes()),
+        FieldData::U32(v) => out.extend_from_slice(&v[i].to_le_bytes()),
+        FieldData::F32(v) => out.extend_from_slice(&v[i].to_le_bytes()),
+        FieldData::F64(v) => out.extend_from_slice(&v[i].to_le_bytes()),
+    }
+}
+
+/// Shortest text that parses back to the same value (NaN as `nan`, as PCL writes it).
+pub(crate) fn push_float(buf: &mut String, v: f64, single: bool) {
+    use std::fmt::Write as _;
+    if v.is_nan() {
+        buf.push_str("nan");
+    } else if single {
+        let _ = write!(buf, "{}", v as f32);
+    } else {
+        let _ = write!(buf, "{v}");
+    }
+}
+
+pub(crate) fn push_text(buf: &mut String, d: &FieldData, i: usize) {
+    use std::fmt::Write as _;
+    let _ = match d {
+        FieldData::I8(v) => write!(buf, "{}", v[i]),
+        FieldData::U8(v) => write!(buf, "{}", v[i]),
+        FieldData::I16(v) => write!(buf, "{}", v[i]),
+        FieldData::U16(v) => write!(buf, "{}", v[i]),
+        FieldData::I32(v) => write!(buf, "{}", v[i]),
+        FieldData::U32(v) => write!(buf, "{}", v[i]),
+        FieldData::F32(v) => {
+            push_float(buf, v[i] as f64, true);
+            Ok(())
+        }
+        FieldData::F64(v) => {
+            push_float(buf, v[i], false);
+            Ok(())
+        }
+    };
+}
+
+/// LZF-compresses `plain`; data LZF cannot shrink is stored as literal runs, which is still a valid
+/// LZF stream (PCL's reader accepts it), so the writer never fails on incompressible input.
+fn lzf_compress(plain: &[u8]) -> Vec<u8> {
+    if plain.is_empty() {
+        return Vec::new();
+    }
+    match lzf::compress(plain) {
+        Ok(c) => c,
+        Err(_) => {
+            let mut out = Vec::with_capacity(plain.len() + plain.len() / 32 + 1);
+            for run in plain.chunks(32) {
+                out.push((run.len() - 1) as u8);
+                out.extend_from_slice(run);
+            }
+            out
+        }
+    }
+}
+
+/// The encoding named on the `DATA` line, when the header is within `head`.
+pub fn sniff_mode(head: &[u8]) -> Option<DataMode> {
+    let text = String::from_utf8_lossy(head);
+    text.lines()
+        .map(str::trim)
+        .find(|l| l.len() > 5 && l[..5].eq_ignore_ascii_case("DATA "))
+        .and_then(|l| DataMode::from_keyword(l[5..].trim()))
+}
+
+/// True when `head` starts like a PCD header (the `# .PCD` comment or a VERSION/FIELDS line).
+pub fn sniff(head: &[u8]) -> bool {
+    let text = String::from_utf8_lossy(&head[..head.len().min(512)]);
+    for line in text.lines().map(str::trim) {
+        if line.is_empty() {
+            continue;
+        }
+        if line.starts_with("# .PCD") {
+            return true;
+        }
+        if line.starts_with('#') {
+            continue;
+        }
+        let key = line
+            .split_whitespace()
+            .next()
+            .unwrap_or("")
+            .to_ascii_uppercase();
+        return key == "VERSION" || key == "FIELDS";
+    }
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read_bytes(b: &[u8]) -> Result<PointCloud, FormatError> {
+        read(
+            b,
+            DecodeLimits {
+                max_points: 1_000_000,
+                body_len: Some(b.len() as u64),
+            },
+        )
+    }
+
+    #[test]
+    fn lzf_literal_fallback_decodes() {
+        let data: Vec<u8> = (0..1000u32)
+            .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
+            .collect();
+        let c = lzf_compress(&data);
+        assert_eq!(lzf::decompress(&c, data.len()).unwrap(), data);
+    }
+
+    #[test]
+    fn parse_value_checks_integer_range() {
+        assert_eq!(parse_value(b'U', 1, "255"), Some(255.0));
+        assert_eq!(parse_value(b'U', 1, "256"), None);
+        assert_eq!(parse_value(b'I', 2, "-32768"), Some(-32768.0));
+        assert_eq!(parse_value(b'I', 2, "32768"), None);
+        assert!(parse_value(b'F', 4, "-nan").is_some_and(f64::is_nan));
+        assert_eq!(parse_value(b'I', 4, "1.5"), None);
+    }
+
+    #[test]
+    fn header_errors_name_the_line() {
+        let e = read_bytes(b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n1 2 3\n")
+            .unwrap_err();
+        match e {
+            FormatError::Malformed { line, message, .. } => {
+                assert_eq!(line, Some(3), "{message}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}
