@@ -13,8 +13,8 @@ use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
-use crate::io::DecodeLimits;
 use crate::io::ply::{self, Encoding};
+use crate::io::{DecodeLimits, Format};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
@@ -162,6 +162,31 @@ pub const CASES: &[Case] = &[
         name: "ply-write-ascii",
         group: "ply",
         prepare: |f| ply_write(f, Encoding::Ascii),
+    },
+    Case {
+        name: "pcd-read-compressed",
+        group: "formats",
+        prepare: |f| format_read(f, Format::PcdCompressed),
+    },
+    Case {
+        name: "pcd-write-compressed",
+        group: "formats",
+        prepare: |f| format_write(f, Format::PcdCompressed),
+    },
+    Case {
+        name: "las-read",
+        group: "formats",
+        prepare: |f| format_read(f, Format::Las),
+    },
+    Case {
+        name: "laz-read",
+        group: "formats",
+        prepare: |f| format_read(f, Format::Laz),
+    },
+    Case {
+        name: "laz-write",
+        group: "formats",
+        prepare: |f| format_write(f, Format::Laz),
     },
     Case {
         name: "voxel",
@@ -324,6 +349,41 @@ fn ply_write(f: &Fixture, encoding: Encoding) -> Result<Prepared<'_>, String> {
         run: Box::new(move || {
             out.clear();
             ply::write(&f.cloud, encoding, &mut out).map_err(|e| e.to_string())?;
+            black_box(&out);
+            Ok(())
+        }),
+    })
+}
+
+/// Decoding `f.cloud` as encoded in `format` (PCD, LAS, LAZ...).
+fn format_read(f: &Fixture, format: Format) -> Result<Prepared<'_>, String> {
+    let mut bytes = Vec::new();
+    crate::io::encode(format, &f.cloud, &mut bytes).map_err(|e| e.to_string())?;
+    let limits = DecodeLimits {
+        max_points: u64::MAX,
+        body_len: Some(bytes.len() as u64),
+    };
+    Ok(Prepared {
+        input: describe(format.as_str(), bytes.len()),
+        bytes: Some(bytes.len() as u64),
+        run: Box::new(move || {
+            let cloud = crate::io::decode(format, &bytes[..], limits).map_err(|e| e.to_string())?;
+            black_box(cloud);
+            Ok(())
+        }),
+    })
+}
+
+fn format_write(f: &Fixture, format: Format) -> Result<Prepared<'_>, String> {
+    let mut out = Vec::new();
+    crate::io::encode(format, &f.cloud, &mut out).map_err(|e| e.to_string())?;
+    let size = out.len();
+    Ok(Prepared {
+        input: describe(format.as_str(), size),
+        bytes: Some(size as u64),
+        run: Box::new(move || {
+            out.clear();
+            crate::io::encode(format, &f.cloud, &mut out).map_err(|e| e.to_string())?;
             black_box(&out);
             Ok(())
         }),

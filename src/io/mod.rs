@@ -133,6 +133,34 @@ impl Format {
     }
 }
 
+/// Refuses to write a cloud whose columns do not all have one value per point.
+pub(crate) fn check_field_lengths(cloud: &PointCloud) -> std::io::Result<()> {
+    match cloud.fields.iter().find(|f| f.data.len() != cloud.len()) {
+        Some(f) => Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!(
+                "field '{}' has {} values for {} points",
+                f.name,
+                f.data.len(),
+                cloud.len()
+            ),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// Pairs column names with their data, in order.
+pub(crate) fn named_fields(
+    names: Vec<String>,
+    data: Vec<crate::cloud::FieldData>,
+) -> Vec<crate::cloud::Field> {
+    names
+        .into_iter()
+        .zip(data)
+        .map(|(name, data)| crate::cloud::Field { name, data })
+        .collect()
+}
+
 /// Limits applied while decoding, checked before anything is allocated.
 #[derive(Debug, Clone, Copy)]
 pub struct DecodeLimits {

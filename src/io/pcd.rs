@@ -9,7 +9,8 @@
 use std::io::{self, Read, Write};
 
 use super::ply::input::{Input, Line};
-use crate::cloud::{Field, FieldData, Organized, PointCloud, ScalarType};
+use super::ply::{io_err, malformed};
+use crate::cloud::{FieldData, Organized, PointCloud, ScalarType};
 use crate::io::{DecodeLimits, FormatError};
 
 const MAX_LINE: usize = 64 * 1024;
@@ -80,24 +81,6 @@ impl Header {
     fn point_size(&self) -> usize {
         self.fields.iter().map(|f| f.size * f.count).sum()
     }
-}
-
-fn malformed(
-    message: impl Into<String>,
-    line: Option<u64>,
-    byte: Option<u64>,
-    expected: impl Into<String>,
-) -> FormatError {
-    FormatError::Malformed {
-        message: message.into(),
-        line,
-        byte,
-        expected: Some(expected.into()),
-    }
-}
-
-fn io_err(e: io::Error) -> FormatError {
-    FormatError::Io(e.to_string())
 }
 
 /// The storage type for a PCD `TYPE`/`SIZE` pair, or `None` when PCL does not define the pair.
@@ -545,12 +528,7 @@ impl Sink {
         let mut cloud = PointCloud {
             positions: self.positions,
             position_type: pos_ty,
-            fields: self
-                .names
-                .into_iter()
-                .zip(self.fields)
-                .map(|(name, data)| Field { name, data })
-                .collect(),
+            fields: crate::io::named_fields(self.names, self.fields),
             meta: Default::default(),
         };
         if header.height > 1
@@ -962,18 +940,7 @@ fn pcd_type(ty: ScalarType) -> (char, usize) {
 /// packed into `rgb` (F 4, as PCL and Open3D expect) or `rgba` (U 4); every other field keeps its type.
 pub fn write(cloud: &PointCloud, mode: DataMode, mut w: impl Write) -> io::Result<()> {
     let n = cloud.len();
-    for f in &cloud.fields {
-        if f.data.len() != n {
-            return Err(io::Error::new(
-                io::ErrorKind::InvalidInput,
-                format!(
-                    "field '{}' has {} values for {n} points",
-                    f.name,
-                    f.data.len()
-                ),
-            ));
-        }
-    }
+    crate::io::check_field_lengths(cloud)?;
     let pos_ty = if cloud.position_type == ScalarType::F32
         && cloud
             .positions

@@ -284,18 +284,8 @@ fn typed(name: &str, values: Vec<f64>) -> FieldData {
 pub fn write(cloud: &PointCloud, delimiter: Delimiter, mut w: impl Write) -> io::Result<()> {
     let sep = delimiter.as_char();
     let mut header = String::from("x y z");
+    crate::io::check_field_lengths(cloud)?;
     for f in &cloud.fields {
-        if f.data.len() != cloud.len() {
-            return Err(io::Error::new(
-                io::ErrorKind::InvalidInput,
-                format!(
-                    "field '{}' has {} values for {} points",
-                    f.name,
-                    f.data.len(),
-                    cloud.len()
-                ),
-            ));
-        }
         header.push(' ');
         header.extend(f.name.chars().map(|c| {
             if c.is_whitespace() || c == ',' || c == ';' {

@@ -390,22 +390,18 @@ fn pcd_reads_every_type_count_and_padding() {
         assert_eq!(v("h", 0), 9007199254740992.0);
         assert_eq!((v("k_0", 0), v("k_1", 0), v("k_2", 1)), (0.5, 1.0, -3.0));
         // rgba 0xFF0080FF: alpha FF, red 00, green 80, blue FF; 16909060 = 0x01020304.
-        assert_eq!(
-            c.field("red").unwrap().data,
-            FieldData::U8(vec![0x00, 0x02])
-        );
-        assert_eq!(
-            c.field("green").unwrap().data,
-            FieldData::U8(vec![0x80, 0x03])
-        );
-        assert_eq!(
-            c.field("blue").unwrap().data,
-            FieldData::U8(vec![0xFF, 0x04])
-        );
-        assert_eq!(
-            c.field("alpha").unwrap().data,
-            FieldData::U8(vec![0xFF, 0x01])
-        );
+        for (name, want) in [
+            ("red", [0x00, 0x02]),
+            ("green", [0x80, 0x03]),
+            ("blue", [0xFF, 0x04]),
+            ("alpha", [0xFF, 0x01]),
+        ] {
+            assert_eq!(
+                c.field(name).unwrap().data,
+                FieldData::U8(want.to_vec()),
+                "{what} {name}"
+            );
+        }
         assert!(v("nx", 0).is_nan());
         // Writing it back (rgba as U 4) and reading again keeps everything.
         for f in [Format::Pcd, Format::PcdAscii, Format::PcdCompressed] {

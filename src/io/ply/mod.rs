@@ -247,7 +247,7 @@ pub fn parse_meta(comments: &[String], points: usize) -> CloudMeta {
 }
 
 /// Builds a `FormatError::Malformed`.
-fn malformed(
+pub(crate) fn malformed(
     message: impl Into<String>,
     line: Option<u64>,
     byte: Option<u64>,
@@ -261,6 +261,6 @@ fn malformed(
     }
 }
 
-fn io_err(e: std::io::Error) -> FormatError {
+pub(crate) fn io_err(e: std::io::Error) -> FormatError {
     FormatError::Io(e.to_string())
 }

@@ -7,7 +7,7 @@ use std::io::Read;
 use super::input::{Input, Line};
 use super::scalar::{Scalar, parse_f64, push_bytes, push_token, read_f64, with_column, with_type};
 use super::{ElementDef, Encoding, Header, PropertyKind, header, io_err, malformed, type_name};
-use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
+use crate::cloud::{FieldData, PointCloud, ScalarType};
 use crate::io::{DecodeLimits, FormatError};
 
 /// Records reserved up front when the body length is unknown; vectors grow past it as data arrives.
@@ -175,12 +175,7 @@ impl VertexSink {
         PointCloud {
             positions: self.positions,
             position_type: self.position_type,
-            fields: self
-                .names
-                .into_iter()
-                .zip(self.fields)
-                .map(|(name, data)| Field { name, data })
-                .collect(),
+            fields: crate::io::named_fields(self.names, self.fields),
             meta: Default::default(),
         }
     }

@@ -13,19 +13,7 @@ const CHUNK: usize = 256 * 1024;
 /// Writes a cloud as PLY with every field. Positions are `float` when the cloud was read as f32 and
 /// every coordinate is f32-exact, otherwise `double`, so no precision is ever lost.
 pub fn write(cloud: &PointCloud, encoding: Encoding, writer: impl Write) -> io::Result<()> {
-    for f in &cloud.fields {
-        if f.data.len() != cloud.len() {
-            return Err(io::Error::new(
-                io::ErrorKind::InvalidInput,
-                format!(
-                    "field '{}' has {} values for {} points",
-                    f.name,
-                    f.data.len(),
-                    cloud.len()
-                ),
-            ));
-        }
-    }
+    crate::io::check_field_lengths(cloud)?;
     let pos_ty = position_type(cloud.position_type, &cloud.positions);
     Body {
         positions: &cloud.positions,
