@@ -122,7 +122,8 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
     let format = *header.point_format();
     let t = header.transforms();
     let version = header.version();
-    let n = usize::try_from(points).unwrap_or(0);
+    // LAZ has no minimum size per point, so reserve by what arrived; vectors grow past it if needed.
+    let n = usize::try_from(points.min(file_len)).unwrap_or(0);
     let mut positions = Vec::with_capacity(n);
     let mut intensity = Vec::with_capacity(n);
     let mut ret = Vec::with_capacity(n);

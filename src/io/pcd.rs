@@ -22,6 +22,12 @@ const MAX_DATA_LINE: usize = 1024 * 1024;
 const LZF_MAX_RATIO: u64 = 90;
 /// Points decoded per binary read, bounding the staging buffer.
 const CHUNK_POINTS: usize = 16 * 1024;
+/// Largest point record accepted (PCL's widest descriptors, e.g. VFH's 308 floats, are far below).
+const MAX_POINT_SIZE: usize = 256 * 1024;
+/// Most values per point accepted; each becomes a column.
+const MAX_VALUES: usize = 16 * 1024;
+/// Bytes of column capacity reserved up front, whatever the header claims.
+const MAX_RESERVE_BYTES: usize = 64 << 20;
 /// Records reserved up front when the body length is unknown.
 const UNKNOWN_BODY_RESERVE: u64 = 1 << 16;
 
@@ -324,6 +330,16 @@ pub(crate) fn parse_header<R: Read>(
             count: counts[i],
         });
     }
+    let point_size: usize = fields.iter().map(|f| f.size * f.count).sum();
+    let values: usize = fields.iter().map(|f| f.count).sum();
+    if point_size > MAX_POINT_SIZE || values > MAX_VALUES {
+        return Err(at(counts_line)(
+            format!(
+                "PCD header line {counts_line}: a point of {values} values and {point_size} bytes is over the limit of {MAX_VALUES} values / {MAX_POINT_SIZE} bytes"
+            ),
+            "a smaller point record",
+        ));
+    }
     for axis in ["x", "y", "z"] {
         match fields.iter().find(|f| f.name == axis) {
             Some(f) if f.count == 1 => {}
@@ -473,7 +489,7 @@ impl Sink {
                 });
             }
             offset += f.size * f.count;
-            soa_base += f.size * f.count * n;
+            soa_base = soa_base.saturating_add((f.size * f.count).saturating_mul(n));
         }
         Sink {
             cols,
@@ -637,7 +653,8 @@ fn read_body<R: Read>(
     let reserve = header
         .points
         .min(fits.unwrap_or(UNKNOWN_BODY_RESERVE))
-        .min(limits.max_points);
+        .min(limits.max_points)
+        .min((MAX_RESERVE_BYTES / header.point_size().max(1)) as u64);
     let mut sink = Sink::new(header, usize::try_from(reserve).unwrap_or(0));
     match header.data {
         DataMode::Ascii => ascii_body(input, header, &mut sink)?,
@@ -655,7 +672,9 @@ fn binary_body<R: Read>(
     let size = header.point_size();
     let mut done = 0u64;
     while done < header.points {
-        let want = ((header.points - done) as usize).min(CHUNK_POINTS);
+        let want = ((header.points - done) as usize)
+            .min(CHUNK_POINTS)
+            .min((MAX_RESERVE_BYTES / size.max(1)).max(1));
         let have = input.fill(want * size.max(1)).map_err(io_err)?;
         // x y z are required, so a record is never empty.
         let whole = (have / size.max(1)).min(want);
@@ -710,7 +729,7 @@ fn compressed_body<R: Read>(
     let compressed = u32::from_le_bytes([a[0], a[1], a[2], a[3]]) as u64;
     let raw = u32::from_le_bytes([a[4], a[5], a[6], a[7]]) as u64;
     input.consume(8);
-    let expected_raw = header.points * header.point_size() as u64;
+    let expected_raw = header.points.saturating_mul(header.point_size() as u64);
     if raw != expected_raw {
         return Err(malformed(
             format!(
@@ -1158,8 +1177,11 @@ pub fn sniff_mode(head: &[u8]) -> Option<DataMode> {
     let text = String::from_utf8_lossy(head);
     text.lines()
         .map(str::trim)
-        .find(|l| l.len() > 5 && l[..5].eq_ignore_ascii_case("DATA "))
-        .and_then(|l| DataMode::from_keyword(l[5..].trim()))
+        .find_map(|l| {
+            let (key, rest) = l.split_once(char::is_whitespace)?;
+            key.eq_ignore_ascii_case("DATA").then_some(rest)
+        })
+        .and_then(|rest| DataMode::from_keyword(rest.trim()))
 }
 
 /// True when `head` starts like a PCD header (the `# .PCD` comment or a VERSION/FIELDS line).

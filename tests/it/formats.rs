@@ -923,3 +923,52 @@ proptest! {
         }
     }
 }
+
+fn small_files() -> Vec<Vec<u8>> {
+    let c = cloud_of_every_type(12);
+    let mut files: Vec<Vec<u8>> = [
+        Format::Pcd,
+        Format::PcdAscii,
+        Format::PcdCompressed,
+        Format::Las,
+        Format::Laz,
+        Format::Csv,
+    ]
+    .iter()
+    .map(|f| encode(*f, &c))
+    .collect();
+    files.push(std::fs::read(data("pcd/lamppost.pcd")).unwrap()[..3000].to_vec());
+    files
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    /// Flipped, inserted or cut bytes give an error or a cloud, never a panic or a huge allocation.
+    #[test]
+    fn prop_mutated_files_never_panic(
+        which in 0usize..7,
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>(), 0u8..3), 1..6),
+        cut in any::<usize>(),
+        known_len in any::<bool>(),
+    ) {
+        let mut bytes = small_files().swap_remove(which);
+        for (at, b, kind) in edits {
+            let i = at % bytes.len().max(1);
+            match kind {
+                0 if !bytes.is_empty() => bytes[i] = b,
+                1 => bytes.insert(i, b),
+                _ => {}
+            }
+        }
+        bytes.truncate(cut % (bytes.len() + 1));
+        for f in [Format::PcdCompressed, Format::Las, Format::Xyz] {
+            let limits = DecodeLimits {
+                max_points: 1_000_000,
+                body_len: known_len.then_some(bytes.len() as u64),
+            };
+            let _ = io::decode(f, &bytes[..], limits);
+        }
+        let _ = io::sniff_encoding(&bytes);
+    }
+}
