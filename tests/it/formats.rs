@@ -972,3 +972,33 @@ proptest! {
         let _ = io::sniff_encoding(&bytes);
     }
 }
+
+/// `pointd run` reads PCD input and writes the output format its extension names.
+#[test]
+fn pointd_run_reads_pcd_and_writes_laz_by_extension() {
+    let dir = tempfile::tempdir().unwrap();
+    let job = dir.path().join("job.json");
+    std::fs::write(
+        &job,
+        r#"{"type":"downsample","params":{"method":"voxel","voxelSize":0.5}}"#,
+    )
+    .unwrap();
+    let out = dir.path().join("out.laz");
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
+        .arg("run")
+        .args(["--job".as_ref(), job.as_os_str()])
+        .args([
+            "--input".as_ref(),
+            data("pcd/terrain/samp21-utm.pcd").as_os_str(),
+        ])
+        .args(["--output".as_ref(), out.as_os_str()])
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let bytes = std::fs::read(&out).unwrap();
+    assert_eq!(io::sniff(&bytes[..400]), Some(Format::Laz));
+    let summary: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    let (ints, _) = raw_ints(bytes);
+    assert_eq!(Some(ints.len() as u64), summary["outputPoints"].as_u64());
+    assert!(ints.len() > 1000 && ints.len() < 12960);
+}
