@@ -186,6 +186,8 @@ pub struct CloudMeta {
     pub organized: Option<Organized>,
     /// The LAS quantisation the positions came from, so a LAS download re-encodes the same integers.
     pub las: Option<LasMeta>,
+    /// The sensor pose of a PCD file (`VIEWPOINT tx ty tz qw qx qy qz`) when it is not the identity.
+    pub viewpoint: Option<[f64; 7]>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -316,7 +318,7 @@ impl PointCloud {
             // A selection is no longer a full grid; the quantisation still describes its points.
             meta: CloudMeta {
                 organized: None,
-                las: self.meta.las,
+                ..self.meta
             },
         }
     }

@@ -31,6 +31,9 @@ const MAX_RESERVE_BYTES: usize = 64 << 20;
 /// Records reserved up front when the body length is unknown.
 const UNKNOWN_BODY_RESERVE: u64 = 1 << 16;
 
+/// `VIEWPOINT 0 0 0 1 0 0 0`: at the origin, no rotation.
+const IDENTITY_VIEWPOINT: [f64; 7] = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
+
 /// PCD body encodings (the `DATA` line).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DataMode {
@@ -137,7 +140,7 @@ pub(crate) fn parse_header<R: Read>(
     let mut width: Option<u64> = None;
     let mut height: Option<u64> = None;
     let mut points: Option<(u64, u64, u64)> = None;
-    let mut viewpoint = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
+    let mut viewpoint = IDENTITY_VIEWPOINT;
     let mut line_no = 0u64;
     let data = loop {
         let start = input.offset();
@@ -547,6 +550,9 @@ impl Sink {
             fields: crate::io::named_fields(self.names, self.fields),
             meta: Default::default(),
         };
+        if header.viewpoint != IDENTITY_VIEWPOINT {
+            cloud.meta.viewpoint = Some(header.viewpoint);
+        }
         if header.height > 1
             && let (Ok(width), Ok(height)) =
                 (u32::try_from(header.width), u32::try_from(header.height))
@@ -1020,8 +1026,14 @@ pub fn write(cloud: &PointCloud, mode: DataMode, mut w: impl Write) -> io::Resul
         _ => (n, 1),
     };
     let join = |f: &dyn Fn(usize) -> String| (0..cols.len()).map(f).collect::<Vec<_>>().join(" ");
+    let viewpoint = cloud
+        .meta
+        .viewpoint
+        .unwrap_or(IDENTITY_VIEWPOINT)
+        .map(|v| v.to_string())
+        .join(" ");
     let header = format!(
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {}\nSIZE {}\nTYPE {}\nCOUNT {}\nWIDTH {width}\nHEIGHT {height}\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {}\n",
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {}\nSIZE {}\nTYPE {}\nCOUNT {}\nWIDTH {width}\nHEIGHT {height}\nVIEWPOINT {viewpoint}\nPOINTS {n}\nDATA {}\n",
         join(&|i| cols[i].0.clone()),
         join(&|i| kinds[i].1.to_string()),
         join(&|i| kinds[i].0.to_string()),

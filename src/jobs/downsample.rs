@@ -175,7 +175,7 @@ fn average_groups(cloud: &PointCloud, groups: &ds::Groups) -> PointCloud {
         fields: Vec::with_capacity(cloud.fields.len()),
         meta: crate::cloud::CloudMeta {
             organized: None,
-            las: cloud.meta.las,
+            ..cloud.meta
         },
     };
     for f in &cloud.fields {

@@ -284,9 +284,17 @@ fn pcd_organized_cloud_keeps_grid_and_nans_through_a_round_trip() {
         assert_eq!(back.meta.organized, mug.meta.organized);
         assert_same_cloud(&mug, &back, f.as_str());
     }
-    // Through PLY (how job results are stored) the grid survives as a comment.
+    assert_eq!(
+        mug.meta.viewpoint,
+        Some([0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    );
+    assert!(
+        String::from_utf8_lossy(&encode(Format::Pcd, &mug)[..300])
+            .contains("VIEWPOINT 0 0 0 0 1 0 0\n")
+    );
+    // Through PLY (how job results are stored) the grid and pose survive as comments.
     let back = decode_bytes(&encode(Format::Ply, &mug)).unwrap();
-    assert_eq!(back.meta.organized, mug.meta.organized);
+    assert_eq!(back.meta, mug.meta);
 }
 
 /// A hand-written header with every TYPE/SIZE pair, COUNT > 1, `_` padding, rgba and 0.6-style order.

@@ -158,6 +158,10 @@ pub fn meta_comments(meta: &CloudMeta) -> Vec<String> {
     if let Some(o) = meta.organized {
         out.push(format!("pointd organized {} {}", o.width, o.height));
     }
+    if let Some(v) = meta.viewpoint {
+        let v: Vec<String> = v.iter().map(|x| format!("{x:?}")).collect();
+        out.push(format!("pointd viewpoint {}", v.join(" ")));
+    }
     if let Some(l) = meta.las {
         out.push(format!(
             "pointd las scale {:?} {:?} {:?} offset {:?} {:?} {:?} format {} version {}.{}",
@@ -181,6 +185,12 @@ pub fn parse_meta(comments: &[String], points: usize) -> CloudMeta {
     for c in comments {
         let t: Vec<&str> = c.split_whitespace().collect();
         match t.as_slice() {
+            ["pointd", "viewpoint", rest @ ..] if rest.len() == 7 => {
+                let v: Vec<f64> = rest.iter().filter_map(|s| s.parse().ok()).collect();
+                if let Ok(v) = <[f64; 7]>::try_from(v) {
+                    meta.viewpoint = Some(v);
+                }
+            }
             ["pointd", "organized", w, h] => {
                 if let (Ok(width), Ok(height)) = (w.parse::<u32>(), h.parse::<u32>()) {
                     // A grid that no longer matches the points would mislead PCD writers.
