@@ -6,7 +6,8 @@
 //! Scale, offset, point format and version go into `CloudMeta::las` so a LAS download re-encodes
 //! the same integers. Kept as fields: `intensity`, `return_number`, `number_of_returns`,
 //! `classification`, `scan_angle`, `user_data`, `point_source_id`, `gps_time`, `red green blue`
-//! (u16, as LAS stores them) and `nir`.
+//! (u16, as LAS stores them) and `nir`, plus the flags `scan_direction`, `edge_of_flight_line`,
+//! `synthetic`, `key_point`, `withheld`, `overlap`, `scanner_channel` (u8) when any point sets one.
 
 use std::io::{self, Cursor, Read, Write};
 
@@ -21,8 +22,26 @@ const MAX_PUBLIC_HEADER: u64 = 375;
 /// Points decoded per call into the crate.
 const CHUNK: u64 = 1 << 20;
 
+/// Per-point LAS flags, kept as u8 0/1 fields (scanner_channel 0..3) only when some point sets them.
+const FLAGS: [&str; 7] = [
+    "scan_direction",
+    "edge_of_flight_line",
+    "synthetic",
+    "key_point",
+    "withheld",
+    "overlap",
+    "scanner_channel",
+];
+
 /// Fields a LAS file can carry, in the order they are read. Anything else is dropped on write.
-pub const CARRIED: [&str; 12] = [
+pub const CARRIED: [&str; 19] = [
+    "scan_direction",
+    "edge_of_flight_line",
+    "synthetic",
+    "key_point",
+    "withheld",
+    "overlap",
+    "scanner_channel",
     "intensity",
     "return_number",
     "number_of_returns",
@@ -135,6 +154,7 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
     let mut gps = Vec::new();
     let mut rgb: [Vec<u16>; 3] = Default::default();
     let mut nir = Vec::new();
+    let mut flags: [Vec<u8>; 7] = Default::default();
     let mut done = 0u64;
     while done < points {
         let data = r.read_points(CHUNK.min(points - done)).map_err(crate_err)?;
@@ -148,6 +168,21 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
         for p in data.points() {
             let p = p.map_err(crate_err)?;
             positions.push([p.x, p.y, p.z]);
+            let legacy_overlap = p.is_overlap && !format.is_extended;
+            for (k, v) in [
+                (p.scan_direction == las::point::ScanDirection::LeftToRight) as u8,
+                p.is_edge_of_flight_line as u8,
+                p.is_synthetic as u8,
+                p.is_key_point as u8,
+                p.is_withheld as u8,
+                (p.is_overlap && !legacy_overlap) as u8,
+                p.scanner_channel,
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                flags[k].push(v);
+            }
             intensity.push(p.intensity);
             ret.push(p.return_number);
             nret.push(p.number_of_returns);
@@ -195,6 +230,11 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
     }
     if format.has_nir {
         fields.push(("nir", FieldData::U16(nir)));
+    }
+    for (name, values) in FLAGS.iter().zip(flags) {
+        if values.iter().any(|&v| v != 0) {
+            fields.push((name, FieldData::U8(values)));
+        }
     }
     let mut cloud = PointCloud {
         positions,
@@ -339,6 +379,7 @@ pub fn write(cloud: &PointCloud, compressed: bool, mut w: impl Write) -> io::Res
         num("gps_time"),
     );
     let nir = num("nir");
+    let flag = |name: &str, i: usize| num(name).is_some_and(|d| d.get_f64(i) != 0.0);
     let rgb = match (
         colour16(cloud, "red"),
         colour16(cloud, "green"),
@@ -363,9 +404,9 @@ pub fn write(cloud: &PointCloud, compressed: bool, mut w: impl Write) -> io::Res
             continue;
         }
         let c = get(class, i, 0.0, if pf >= 6 { 255.0 } else { 31.0 }) as u8;
-        let (classification, is_overlap) = match Classification::new(c) {
+        let (classification, class_overlap) = match Classification::new(c) {
             Ok(cl) => (cl, false),
-            Err(_) => (Classification::Unclassified, true),
+            Err(_) => (Classification::CreatedNeverClassified, true),
         };
         let point = Point {
             x: p[0],
@@ -375,7 +416,21 @@ pub fn write(cloud: &PointCloud, compressed: bool, mut w: impl Write) -> io::Res
             return_number: get(ret, i, 0.0, max_return) as u8,
             number_of_returns: get(nret, i, 0.0, max_return) as u8,
             classification,
-            is_overlap,
+            is_overlap: class_overlap || flag("overlap", i),
+            scan_direction: if flag("scan_direction", i) {
+                las::point::ScanDirection::LeftToRight
+            } else {
+                las::point::ScanDirection::RightToLeft
+            },
+            is_edge_of_flight_line: flag("edge_of_flight_line", i),
+            is_synthetic: flag("synthetic", i),
+            is_key_point: flag("key_point", i),
+            is_withheld: flag("withheld", i),
+            scanner_channel: if pf >= 6 {
+                get(num("scanner_channel"), i, 0.0, 3.0) as u8
+            } else {
+                0
+            },
             scan_angle: angle.map_or(0.0, |d| d.get_f64(i) as f32),
             user_data: get(user, i, 0.0, 255.0) as u8,
             point_source_id: get(source, i, 0.0, 65535.0) as u16,

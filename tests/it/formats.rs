@@ -570,6 +570,9 @@ fn las_bytes_with_crate(
             return_number: 1 + (i % 3) as u8,
             number_of_returns: 3,
             gps_time: Some(1e5 + i as f64 * 0.001),
+            is_withheld: i % 5 == 0,
+            is_synthetic: i % 7 == 0,
+            is_edge_of_flight_line: i % 11 == 0,
             ..Default::default()
         })
         .unwrap();
@@ -626,6 +629,14 @@ fn las_and_laz_round_trip_utm_integers_exactly() {
         );
         assert_eq!(c.field("classification").unwrap().data.get_f64(2), 6.0);
         assert_eq!(c.field("return_number").unwrap().data.get_f64(2), 3.0);
+        let flags = |name: &str| c.field(name).unwrap().data.to_f64_vec();
+        assert_eq!(flags("withheld")[..6], [1.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        assert_eq!(flags("synthetic")[7], 1.0);
+        assert_eq!(flags("edge_of_flight_line")[11], 1.0);
+        assert!(
+            c.field("key_point").is_none(),
+            "all-zero flags are not kept"
+        );
         for out in [Format::Las, Format::Laz] {
             let bytes = encode(out, &c);
             assert_eq!(io::sniff(&bytes[..400]), Some(out));
