@@ -33,15 +33,13 @@ const FLAGS: [&str; 7] = [
     "scanner_channel",
 ];
 
-/// Fields a LAS file can carry, in the order they are read. Anything else is dropped on write.
-pub const CARRIED: [&str; 19] = [
-    "scan_direction",
-    "edge_of_flight_line",
-    "synthetic",
-    "key_point",
-    "withheld",
-    "overlap",
-    "scanner_channel",
+/// True for the fields a LAS record can carry; anything else is dropped on write.
+pub fn carries(name: &str) -> bool {
+    ATTRIBUTES.contains(&name) || FLAGS.contains(&name)
+}
+
+/// The attribute fields, in the order they are read.
+const ATTRIBUTES: [&str; 12] = [
     "intensity",
     "return_number",
     "number_of_returns",

@@ -125,7 +125,7 @@ impl Format {
         match self {
             Format::Las | Format::Laz => names
                 .into_iter()
-                .filter(|n| !las::CARRIED.contains(n))
+                .filter(|n| !las::carries(n))
                 .map(str::to_string)
                 .collect(),
             _ => Vec::new(),

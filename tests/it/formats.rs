@@ -14,14 +14,7 @@ fn read_file(rel: &str) -> PointCloud {
 
 fn decode_bytes(bytes: &[u8]) -> Result<PointCloud, FormatError> {
     let format = io::sniff(&bytes[..bytes.len().min(4096)]).expect("sniffed");
-    io::decode(
-        format,
-        bytes,
-        DecodeLimits {
-            max_points: 10_000_000,
-            body_len: Some(bytes.len() as u64),
-        },
-    )
+    decode_as(format, bytes)
 }
 
 fn encode(format: Format, c: &PointCloud) -> Vec<u8> {
