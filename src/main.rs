@@ -133,7 +133,7 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
     })?;
     let len = file.metadata().map(|m| m.len()).ok();
     let mut reader = BufReader::with_capacity(1 << 20, file);
-    let mut head = [0u8; 64];
+    let mut head = [0u8; 4096];
     let n = {
         let buf = std::io::BufRead::fill_buf(&mut reader).map_err(|e| {
             (
@@ -141,7 +141,7 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
                 error("not_found", format!("cannot read {}: {e}", path.display())),
             )
         })?;
-        let n = buf.len().min(64);
+        let n = buf.len().min(head.len());
         head[..n].copy_from_slice(&buf[..n]);
         n
     };
@@ -150,7 +150,11 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
             3,
             error(
                 "unsupported_format",
-                format!("{} is not a supported cloud format (ply)", path.display()),
+                format!(
+                    "{} is not a supported cloud format (ply, pcd, las, laz, xyz, csv): {}",
+                    path.display(),
+                    io::describe_head(&head[..n])
+                ),
             ),
         )
     })?;
@@ -291,7 +295,10 @@ fn run_job(args: &RunArgs) -> Result<(), RunError> {
                     error("unsupported_format", format!("unknown output format {f}")),
                 )
             })?,
-            None => Format::Ply,
+            None => path
+                .extension()
+                .and_then(|e| Format::from_extension(&e.to_string_lossy()))
+                .unwrap_or(Format::Ply),
         };
         for (i, oc) in out.clouds.iter().enumerate() {
             let target = if i == 0 {

@@ -16,6 +16,7 @@ mod architecture;
 mod catalogue_api;
 mod change;
 mod common;
+mod formats;
 mod jobs;
 mod openapi;
 mod ply;

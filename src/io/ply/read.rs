@@ -7,7 +7,7 @@ use std::io::Read;
 use super::input::{Input, Line};
 use super::scalar::{Scalar, parse_f64, push_bytes, push_token, read_f64, with_column, with_type};
 use super::{ElementDef, Encoding, Header, PropertyKind, header, io_err, malformed, type_name};
-use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
+use crate::cloud::{FieldData, PointCloud, ScalarType};
 use crate::io::{DecodeLimits, FormatError};
 
 /// Records reserved up front when the body length is unknown; vectors grow past it as data arrives.
@@ -37,7 +37,9 @@ pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, Forma
             Encoding::BinaryBigEndian => binary_element::<_, true>(&mut input, el, &mut sink)?,
         }
         if is_vertex {
-            cloud = Some(sink.into_cloud());
+            let mut c = sink.into_cloud();
+            c.meta = super::parse_meta(&header.comments, c.len());
+            cloud = Some(c);
         }
     }
     // The header parser guarantees a vertex element, so this only guards against future changes.
@@ -173,12 +175,8 @@ impl VertexSink {
         PointCloud {
             positions: self.positions,
             position_type: self.position_type,
-            fields: self
-                .names
-                .into_iter()
-                .zip(self.fields)
-                .map(|(name, data)| Field { name, data })
-                .collect(),
+            fields: crate::io::named_fields(self.names, self.fields),
+            meta: Default::default(),
         }
     }
 }
