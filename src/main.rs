@@ -47,6 +47,18 @@ struct RunArgs {
     /// Reference cloud file (change detection).
     #[arg(long)]
     reference: Option<PathBuf>,
+    /// Depth image (depthToCloud): 16-bit PNG, float TIFF or PFM.
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// Colour image aligned with --depth (depthToCloud).
+    #[arg(long)]
+    color: Option<PathBuf>,
+    /// Left view of a rectified stereo pair (stereo).
+    #[arg(long)]
+    left: Option<PathBuf>,
+    /// Right view of a rectified stereo pair (stereo).
+    #[arg(long)]
+    right: Option<PathBuf>,
     /// Where to write the result cloud; the format follows the extension (.ply), or --output-format.
     #[arg(long)]
     output: Option<PathBuf>,
@@ -165,6 +177,25 @@ fn read_cloud(path: &Path) -> Result<pointd::cloud::PointCloud, RunError> {
     })
 }
 
+fn read_image(path: &Path) -> Result<pointd::cloud::image::Image, RunError> {
+    let bytes = std::fs::read(path).map_err(|e| {
+        (
+            3,
+            error("not_found", format!("cannot read {}: {e}", path.display())),
+        )
+    })?;
+    io::image::decode(&bytes, u64::MAX)
+        .map(|(_, img)| img)
+        .map_err(|e| {
+            let code = match e {
+                io::image::ImageError::Unsupported(_) => "unsupported_format",
+                io::image::ImageError::TooLarge(_) => "payload_too_large",
+                io::image::ImageError::Malformed(_) => "malformed_image",
+            };
+            (3, error(code, format!("{}: {e}", path.display())))
+        })
+}
+
 fn run_job(args: &RunArgs) -> Result<(), RunError> {
     let mut text = String::new();
     std::fs::File::open(&args.job)
@@ -211,6 +242,36 @@ fn run_job(args: &RunArgs) -> Result<(), RunError> {
             ));
         }
         (None, false) => {}
+    }
+    let given = [
+        ("depth", &args.depth),
+        ("color", &args.color),
+        ("left", &args.left),
+        ("right", &args.right),
+    ];
+    for (role, path) in given {
+        let wanted = need.images.iter().find(|(r, _)| *r == role);
+        match (path, wanted) {
+            (Some(p), Some(_)) => {
+                inputs.images.insert(role.to_string(), read_image(p)?);
+            }
+            (Some(_), None) => {
+                return Err((
+                    2,
+                    error(
+                        "invalid_params",
+                        format!("job type {kind} takes no --{role}"),
+                    ),
+                ));
+            }
+            (None, Some((_, true))) => {
+                return Err((
+                    2,
+                    error("invalid_params", format!("job type {kind} needs --{role}")),
+                ));
+            }
+            (None, _) => {}
+        }
     }
     let mut pool = rayon::ThreadPoolBuilder::new();
     if args.threads > 0 {

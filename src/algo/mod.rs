@@ -2,13 +2,16 @@
 //! (enforced by `tests/it/architecture.rs`).
 
 pub mod delaunay;
+pub mod depth;
 pub mod downsample;
 pub mod features;
 pub mod filter;
 pub mod ground;
 pub mod mesh;
+pub mod render;
 pub mod segment;
 pub mod spatial;
+pub mod stereo;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 

@@ -1,5 +1,7 @@
 //! The data model: `PointCloud` (f64 positions plus typed named columns) and `TriMesh`. No I/O here.
 
+pub mod image;
+
 use serde::Serialize;
 
 /// The scalar types a column can hold; they are PLY's eight types, and every other format maps onto them.

@@ -40,7 +40,7 @@ pub struct CreateJob {
     responses(
         (status = 202, description = "Queued; Location names the job", body = JobRecord),
         (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
-        (status = 404, description = "An input cloud does not exist", body = ErrorBody),
+        (status = 404, description = "An input cloud or image does not exist", body = ErrorBody),
         (status = 429, description = "The queue is full (queue_full)", body = ErrorBody)))]
 pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
     let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
@@ -84,6 +84,23 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
             ),
             "inputs.epochs",
         ));
+    }
+    let given = req.inputs.image_roles();
+    for (role, required) in need.images {
+        if *required && !given.iter().any(|(r, _)| r == role) {
+            return Err(ApiError::invalid_params(
+                format!("job type {} needs inputs.{role} (an image id)", req.kind),
+                &format!("inputs.{role}"),
+            ));
+        }
+    }
+    for (role, _) in &given {
+        if !need.images.iter().any(|(r, _)| r == role) {
+            return Err(ApiError::invalid_params(
+                format!("job type {} takes no inputs.{role}", req.kind),
+                &format!("inputs.{role}"),
+            ));
+        }
     }
     let job = NewJob {
         id: new_id("job"),

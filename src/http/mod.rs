@@ -3,6 +3,7 @@
 
 pub mod clouds;
 pub mod error;
+pub mod images;
 pub mod jobs;
 
 use std::sync::Arc;
@@ -64,6 +65,7 @@ async fn not_found() -> ApiError {
         health,
         clouds::upload, clouds::list, clouds::get, clouds::download, clouds::delete,
         jobs::create, jobs::list, jobs::get, jobs::cancel, jobs::artifact,
+        images::upload, images::list, images::get, images::download, images::delete,
     ),
     components(schemas(
         error::ErrorBody, error::ErrorDetail, Health,
@@ -78,10 +80,13 @@ async fn not_found() -> ApiError {
         crate::jobs::features::Params, crate::jobs::features::Feature, crate::jobs::features::Orient,
         crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
         crate::jobs::pipeline::PipelineRequest, crate::jobs::pipeline::StepRequest,
+        crate::store::images::ImageRecord, images::ImagePage,
+        crate::jobs::depth_to_cloud::Params, crate::jobs::stereo::Params, crate::jobs::stereo::StereoMethod,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),
         (name = "jobs", description = "Queue processing jobs and collect their results"),
+        (name = "images", description = "Upload depth maps, colour images and stereo views as job inputs"),
         (name = "service", description = "Health"),
     )
 )]
@@ -107,6 +112,15 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/v1/clouds/{id}", get(clouds::get).delete(clouds::delete))
         .route("/v1/clouds/{id}/data", get(clouds::download))
+        .route(
+            "/v1/images",
+            post(images::upload)
+                // The upload handler enforces POINTD_MAX_UPLOAD_BYTES itself while streaming (413).
+                .layer(DefaultBodyLimit::disable())
+                .get(images::list),
+        )
+        .route("/v1/images/{id}", get(images::get).delete(images::delete))
+        .route("/v1/images/{id}/data", get(images::download))
         .route("/v1/jobs", post(jobs::create).get(jobs::list))
         .route("/v1/jobs/{id}", get(jobs::get))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))

@@ -1,5 +1,6 @@
 //! Cloud file formats: sniffing, streaming decode and encode. May use `cloud`, never store/http/jobs.
 
+pub mod image;
 pub mod mesh;
 pub mod ply;
 

@@ -2,12 +2,14 @@
 //! Each kind is one file here plus its algorithm in `algo/`. No SQL, no HTTP.
 
 pub mod alpha_shape;
+pub mod depth_to_cloud;
 pub mod downsample;
 pub mod features;
 pub mod filter;
 pub mod ground;
 pub mod pipeline;
 pub mod segment;
+pub mod stereo;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -15,6 +17,7 @@ use serde_json::Value;
 
 use crate::algo::{AlgoError, Progress};
 use crate::cloud::PointCloud;
+use crate::cloud::image::Image;
 
 /// Why a job could not be created or did not succeed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -68,12 +71,14 @@ impl JobError {
 
 /// Every job type, as written in `type`.
 pub const KINDS: &[&str] = &[
+    "depthToCloud",
     "downsample",
     "features",
     "filter",
     "ground",
     "pipeline",
     "segment",
+    "stereo",
 ];
 
 /// Which inputs a kind needs.
@@ -83,24 +88,43 @@ pub struct InputSpec {
     pub reference: bool,
     /// Minimum number of epochs (0 = no epochs).
     pub min_epochs: usize,
+    /// Image inputs by role (`depth`, `color`, `left`, `right`), each with whether it is required.
+    pub images: &'static [(&'static str, bool)],
 }
 
 const ONE_CLOUD: InputSpec = InputSpec {
     cloud: true,
     reference: false,
     min_epochs: 0,
+    images: &[],
+};
+
+const DEPTH_IMAGE: InputSpec = InputSpec {
+    cloud: false,
+    reference: false,
+    min_epochs: 0,
+    images: &[("depth", true), ("color", false)],
+};
+
+const STEREO_PAIR: InputSpec = InputSpec {
+    cloud: false,
+    reference: false,
+    min_epochs: 0,
+    images: &[("left", true), ("right", true)],
 };
 
 /// A job's parameters, parsed and validated. One variant per kind.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
     AlphaShape(alpha_shape::Params),
+    DepthToCloud(depth_to_cloud::Params),
     Downsample(downsample::Params),
     Features(features::Params),
     Filter(filter::Params),
     Ground(ground::Params),
     Pipeline(pipeline::Pipeline),
     Segment(segment::Params),
+    Stereo(stereo::Params),
 }
 
 /// Inputs loaded in memory, by role.
@@ -109,9 +133,22 @@ pub struct LoadedInputs {
     pub cloud: Option<PointCloud>,
     pub reference: Option<PointCloud>,
     pub epochs: Vec<PointCloud>,
+    /// Decoded image inputs by role.
+    pub images: std::collections::BTreeMap<String, Image>,
 }
 
 impl LoadedInputs {
+    /// The image input of `role`, or `None` when it was not given.
+    pub fn take_image(&mut self, role: &str) -> Option<Image> {
+        self.images.remove(role)
+    }
+
+    /// The image input of `role`, which the job requires.
+    pub fn require_image(&mut self, role: &str) -> Result<Image, JobError> {
+        self.take_image(role)
+            .ok_or_else(|| JobError::InvalidInput(format!("this job needs inputs.{role}")))
+    }
+
     pub fn take_cloud(&mut self) -> Result<PointCloud, JobError> {
         self.cloud
             .take()
@@ -176,6 +213,11 @@ impl JobSpec {
                 p.validate()?;
                 JobSpec::AlphaShape(p)
             }
+            "depthToCloud" => {
+                let p: depth_to_cloud::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::DepthToCloud(p)
+            }
             "downsample" => {
                 let p: downsample::Params = parse_params(params)?;
                 p.validate()?;
@@ -202,6 +244,11 @@ impl JobSpec {
                 p.normalise()?;
                 JobSpec::Segment(p)
             }
+            "stereo" => {
+                let p: stereo::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::Stereo(p)
+            }
             other => return Err(JobError::UnknownType(other.to_string())),
         })
     }
@@ -209,12 +256,14 @@ impl JobSpec {
     pub fn kind(&self) -> &'static str {
         match self {
             JobSpec::AlphaShape(_) => "alphaShape",
+            JobSpec::DepthToCloud(_) => "depthToCloud",
             JobSpec::Downsample(_) => "downsample",
             JobSpec::Features(_) => "features",
             JobSpec::Filter(_) => "filter",
             JobSpec::Ground(_) => "ground",
             JobSpec::Pipeline(_) => "pipeline",
             JobSpec::Segment(_) => "segment",
+            JobSpec::Stereo(_) => "stereo",
         }
     }
 
@@ -222,17 +271,23 @@ impl JobSpec {
     pub fn params_json(&self) -> Value {
         match self {
             JobSpec::AlphaShape(p) => to_json(p),
+            JobSpec::DepthToCloud(p) => to_json(p),
             JobSpec::Downsample(p) => to_json(p),
             JobSpec::Features(p) => to_json(p),
             JobSpec::Filter(p) => to_json(p),
             JobSpec::Ground(p) => to_json(p),
             JobSpec::Pipeline(p) => p.to_json(),
             JobSpec::Segment(p) => to_json(p),
+            JobSpec::Stereo(p) => to_json(p),
         }
     }
 
     pub fn inputs(&self) -> InputSpec {
-        ONE_CLOUD
+        match self {
+            JobSpec::DepthToCloud(_) => DEPTH_IMAGE,
+            JobSpec::Stereo(_) => STEREO_PAIR,
+            _ => ONE_CLOUD,
+        }
     }
 
     /// Whether the job's first output is a cloud (so it can be a pipeline step).
@@ -248,12 +303,14 @@ impl JobSpec {
     ) -> Result<JobOutput, JobError> {
         match self {
             JobSpec::AlphaShape(p) => alpha_shape::run(p, inputs, progress),
+            JobSpec::DepthToCloud(p) => depth_to_cloud::run(p, inputs, progress),
             JobSpec::Downsample(p) => downsample::run(p, inputs, progress),
             JobSpec::Features(p) => features::run(p, inputs, progress),
             JobSpec::Filter(p) => filter::run(p, inputs, progress),
             JobSpec::Ground(p) => ground::run(p, inputs, progress),
             JobSpec::Pipeline(p) => pipeline::run(p, inputs, progress),
             JobSpec::Segment(p) => segment::run(p, inputs, progress),
+            JobSpec::Stereo(p) => stereo::run(p, inputs, progress),
         }
     }
 }

@@ -49,7 +49,7 @@ impl JobStatus {
     }
 }
 
-/// The clouds a job reads.
+/// The clouds and images a job reads.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "camelCase")]
 pub struct JobInputs {
@@ -62,6 +62,18 @@ pub struct JobInputs {
     /// Survey epochs in time order (change series).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub epochs: Vec<String>,
+    /// A depth image (depthToCloud).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth: Option<String>,
+    /// A colour image aligned with the depth image (depthToCloud, optional).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub color: Option<String>,
+    /// The left view of a rectified stereo pair (stereo).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub left: Option<String>,
+    /// The right view of a rectified stereo pair (stereo).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub right: Option<String>,
 }
 
 impl JobInputs {
@@ -78,6 +90,19 @@ impl JobInputs {
             v.push((c.clone(), format!("epoch{i}")));
         }
         v
+    }
+
+    /// (role, image id) pairs of the image inputs, in the order of `images::IMAGE_ROLES`.
+    pub fn image_roles(&self) -> Vec<(&'static str, String)> {
+        [
+            ("depth", &self.depth),
+            ("color", &self.color),
+            ("left", &self.left),
+            ("right", &self.right),
+        ]
+        .into_iter()
+        .filter_map(|(role, id)| id.clone().map(|id| (role, id)))
+        .collect()
     }
 }
 
@@ -221,7 +246,7 @@ pub struct NewJob {
 }
 
 /// Inserts a queued job, unless `max_queued` jobs are already queued (then `QueueFull`).
-/// Every input cloud must exist (else `NotFound`). The count and insert share one transaction.
+/// Every input cloud and image must exist (else `NotFound`). The count and insert share one transaction.
 pub async fn enqueue(
     db: &SqlitePool,
     job: &NewJob,
@@ -243,6 +268,15 @@ pub async fn enqueue(
             return Err(StoreError::not_found("cloud", &cloud));
         }
     }
+    for (_, image) in job.inputs.image_roles() {
+        let exists: Option<i64> = sqlx::query_scalar("select 1 from image where id = ?")
+            .bind(&image)
+            .fetch_optional(&mut *tx)
+            .await?;
+        if exists.is_none() {
+            return Err(StoreError::not_found("image", &image));
+        }
+    }
     let now = now_rfc3339();
     sqlx::query(
         "insert into job (id, type, name, status, params, inputs, created_at) values (?, ?, ?, 'queued', ?, ?, ?)",
@@ -256,7 +290,11 @@ pub async fn enqueue(
     .execute(&mut *tx)
     .await
     .map_err(StoreError::classify)?;
-    for (cloud, role) in job.inputs.roles() {
+    let image_roles = job.inputs.image_roles();
+    let image_roles = image_roles
+        .iter()
+        .map(|(r, id)| (id.clone(), r.to_string()));
+    for (cloud, role) in job.inputs.roles().into_iter().chain(image_roles) {
         sqlx::query("insert or ignore into job_input (job_id, cloud_id, role) values (?, ?, ?)")
             .bind(&job.id)
             .bind(&cloud)

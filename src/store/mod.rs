@@ -2,6 +2,7 @@
 
 pub mod blobs;
 pub mod clouds;
+pub mod images;
 pub mod jobs;
 
 use std::path::Path;
@@ -112,7 +113,7 @@ impl Store {
     pub async fn sweep_orphans(&self) -> Result<u64, StoreError> {
         let mut removed = self.blobs.sweep_partial().await?;
         let referenced: Vec<String> =
-            sqlx::query_scalar("select blob_id from cloud union select blob_id from artifact")
+            sqlx::query_scalar("select blob_id from cloud union select blob_id from artifact union select blob_id from image")
                 .fetch_all(&self.db)
                 .await?;
         let referenced: std::collections::HashSet<String> = referenced.into_iter().collect();

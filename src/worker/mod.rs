@@ -17,6 +17,7 @@ use crate::cloud::PointCloud;
 use crate::io::{self, DecodeLimits, Format};
 use crate::jobs::{JobError, JobOutput, JobSpec, LoadedInputs};
 use crate::store::blobs::{BlobReader, BlobSink};
+use crate::store::images::{self, ImageRecord};
 use crate::store::jobs::{self as jobstore, ErrorInfo, JobRecord, JobStatus, NewArtifact};
 use crate::store::{CloudRecord, NewCloud, Store, StoreError, clouds, new_id};
 
@@ -277,6 +278,13 @@ impl Scheduler {
                 .map_err(|e| store_failure("loading the inputs", e))?;
             sources.push((role, rec));
         }
+        let mut image_sources = Vec::new();
+        for (role, image_id) in job.inputs.image_roles() {
+            let rec = images::get(&self.store.db, &image_id)
+                .await
+                .map_err(|e| store_failure("loading the inputs", e))?;
+            image_sources.push((role, rec));
+        }
         let blobs = self.store.blobs.clone();
         let handle = tokio::runtime::Handle::current();
         let pool = self.pool.clone();
@@ -293,6 +301,11 @@ impl Scheduler {
                     "reference" => inputs.reference = Some(cloud),
                     _ => inputs.epochs.push(cloud),
                 }
+            }
+            for (role, rec) in &image_sources {
+                ctl.report(0.0, "loading inputs");
+                let image = load_image(&blobs, &handle, rec, max_points)?;
+                inputs.images.insert(role.to_string(), image);
             }
             ctl.check()?;
             run_guarded(&pool, || spec.run(inputs, &*ctl))
@@ -437,6 +450,28 @@ pub fn load_cloud(
         },
     )
     .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
+}
+
+/// Decodes a stored image from its blob (read whole: images are decoded from memory). Runs on a
+/// blocking thread.
+pub fn load_image(
+    blobs: &Arc<dyn crate::store::BlobStore>,
+    handle: &tokio::runtime::Handle,
+    rec: &ImageRecord,
+    max_pixels: u64,
+) -> Result<crate::cloud::image::Image, JobError> {
+    let mut bytes = Vec::with_capacity(usize::try_from(rec.size_bytes).unwrap_or(0));
+    std::io::Read::read_to_end(
+        &mut BlobReader::new(blobs.clone(), handle.clone(), &rec.blob_id),
+        &mut bytes,
+    )
+    .map_err(|e| JobError::Failed {
+        code: "internal",
+        message: format!("reading image {} failed: {e}", rec.id),
+    })?;
+    io::image::decode(&bytes, max_pixels)
+        .map(|(_, img)| img)
+        .map_err(|e| JobError::InvalidInput(format!("image {} could not be decoded: {e}", rec.id)))
 }
 
 /// Encodes a cloud into a new blob. Runs on a blocking thread.

@@ -6,6 +6,7 @@ mod algo_filter;
 mod algo_ground;
 mod algo_mesh;
 mod algo_segment;
+mod algo_stereo;
 mod api;
 mod architecture;
 mod common;

@@ -1,0 +1,214 @@
+//! Image routes: upload (raw body, size limit enforced while streaming), list, get, download, delete.
+//! Images are job inputs (depth maps, colour, stereo views), kept apart from clouds.
+
+use axum::body::Bytes;
+use axum::extract::{Path, Query, Request, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use futures_util::StreamExt;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use super::AppState;
+use super::error::{ApiError, ErrorBody};
+use crate::io::image::{self as imageio, ImageError};
+use crate::store::images::{self, ImageRecord};
+use crate::store::new_id;
+
+/// Upload options.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ImageUploadQuery {
+    /// Name of the image (default `image`).
+    pub name: Option<String>,
+}
+
+fn image_error(e: ImageError) -> ApiError {
+    match e {
+        ImageError::Unsupported(m) => {
+            ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_format", m)
+        }
+        ImageError::Malformed(m) => {
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "malformed_image", m)
+        }
+        ImageError::TooLarge(m) => {
+            ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", m)
+        }
+    }
+}
+
+#[utoipa::path(
+    post, path = "/v1/images", tag = "images",
+    params(ImageUploadQuery),
+    request_body(content = Vec<u8>, description = "The image file as a raw body: PNG (8/16-bit grey, grey+alpha, RGB, RGBA), TIFF (8/16-bit or 32-bit float greyscale) or PFM", content_type = "application/octet-stream"),
+    responses(
+        (status = 201, description = "Stored", body = ImageRecord),
+        (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES, or more pixels than POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody),
+        (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody),
+        (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody),
+        (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody),
+    )
+)]
+pub async fn upload(
+    State(st): State<AppState>,
+    Query(q): Query<ImageUploadQuery>,
+    headers: HeaderMap,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let limit = st.cfg.max_upload_bytes;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return Err(ApiError::too_large(limit));
+    }
+    // Images are decoded from memory, so the body is gathered first, counting bytes as they arrive.
+    let mut body = Vec::new();
+    let mut chunks = req.into_body().into_data_stream();
+    while let Some(chunk) = chunks.next().await {
+        let chunk = chunk.map_err(|e| {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_params",
+                format!("reading the body failed: {e}"),
+            )
+        })?;
+        if (body.len() + chunk.len()) as u64 > limit {
+            return Err(ApiError::too_large(limit));
+        }
+        body.extend_from_slice(&chunk);
+    }
+    if body.is_empty() {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "malformed_image",
+            format!(
+                "the body is empty; expected an image file: {}",
+                imageio::SUPPORTED
+            ),
+        ));
+    }
+    let max_pixels = st.cfg.max_points;
+    let body = Bytes::from(body);
+    let decoded = body.clone();
+    let (format, img) = tokio::task::spawn_blocking(move || {
+        crate::worker::lower_thread_priority();
+        imageio::decode(&decoded, max_pixels)
+    })
+    .await
+    .map_err(|e| ApiError::internal("image decoder task", &e))?
+    .map_err(image_error)?;
+    let mut writer = st.store.blobs.create().await?;
+    if let Err(e) = writer.write(&body).await {
+        writer.abort().await;
+        return Err(e.into());
+    }
+    let info = writer.finish().await?;
+    let row = ImageRecord {
+        id: new_id("img"),
+        name: q.name.unwrap_or_else(|| "image".into()),
+        format: format.as_str().into(),
+        width: img.width as i64,
+        height: img.height as i64,
+        channels: img.channels as i64,
+        bit_depth: img.bit_depth() as i64,
+        size_bytes: info.size_bytes as i64,
+        sha256: info.sha256,
+        blob_id: info.id,
+        created_at: String::new(),
+    };
+    let rec = match images::insert(&st.store.db, &row).await {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = st.store.blobs.delete(&row.blob_id).await;
+            return Err(e.into());
+        }
+    };
+    let location = format!("/v1/images/{}", rec.id);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        axum::Json(rec),
+    )
+        .into_response())
+}
+
+/// Listing options.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ListImagesQuery {
+    /// Page size, 1..1000 (default 100).
+    pub limit: Option<u32>,
+    /// The `nextCursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+/// A page of images.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct ImagePage {
+    pub items: Vec<ImageRecord>,
+    /// Pass as `cursor` to get the next page; null on the last page.
+    pub next_cursor: Option<String>,
+}
+
+#[utoipa::path(get, path = "/v1/images", tag = "images", params(ListImagesQuery),
+    responses((status = 200, body = ImagePage)))]
+pub async fn list(
+    State(st): State<AppState>,
+    Query(q): Query<ListImagesQuery>,
+) -> Result<axum::Json<ImagePage>, ApiError> {
+    let (items, next_cursor) =
+        images::list(&st.store.db, q.limit.unwrap_or(100), q.cursor.as_deref()).await?;
+    Ok(axum::Json(ImagePage { items, next_cursor }))
+}
+
+#[utoipa::path(get, path = "/v1/images/{id}", tag = "images", params(("id" = String, Path)),
+    responses((status = 200, body = ImageRecord), (status = 404, body = ErrorBody)))]
+pub async fn get(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<axum::Json<ImageRecord>, ApiError> {
+    Ok(axum::Json(images::get(&st.store.db, &id).await?))
+}
+
+#[utoipa::path(get, path = "/v1/images/{id}/data", tag = "images", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "The uploaded file, byte for byte", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 404, body = ErrorBody)))]
+pub async fn download(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let rec = images::get(&st.store.db, &id).await?;
+    let media = match rec.format.as_str() {
+        "png" => imageio::ImageFormat::Png.media_type(),
+        "tiff" => imageio::ImageFormat::Tiff.media_type(),
+        _ => imageio::ImageFormat::Pfm.media_type(),
+    };
+    let body = super::clouds::blob_body(st.store.blobs.clone(), rec.blob_id.clone());
+    let mut resp = ([(header::CONTENT_TYPE, media)], body).into_response();
+    if let Ok(v) = rec.size_bytes.to_string().parse() {
+        resp.headers_mut().insert(header::CONTENT_LENGTH, v);
+    }
+    if let Ok(v) = format!("\"{}\"", rec.sha256).parse() {
+        resp.headers_mut().insert(header::ETAG, v);
+    }
+    Ok(resp)
+}
+
+#[utoipa::path(delete, path = "/v1/images/{id}", tag = "images", params(("id" = String, Path)),
+    responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody),
+        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody)))]
+pub async fn delete(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    let blob = images::delete(&st.store.db, &id).await?;
+    if let Err(e) = st.store.blobs.delete(&blob).await {
+        // The row is gone; the orphaned blob is swept at the next start.
+        tracing::warn!(error = %e, blob, "deleting a blob failed");
+    }
+    Ok(StatusCode::NO_CONTENT)
+}
