@@ -35,6 +35,9 @@ pub struct SgmParams {
     /// Largest |d_left − d_right| kept by the consistency check; `None` disables it.
     pub lr_max_diff: Option<f32>,
     pub median: bool,
+    /// Pixels whose 9×7 census window in the left image spans fewer intensity levels than this are
+    /// left invalid: without texture every disparity matches equally well.
+    pub texture_threshold: f32,
 }
 
 impl Default for SgmParams {
@@ -49,6 +52,7 @@ impl Default for SgmParams {
             uniqueness: 5,
             lr_max_diff: Some(1.0),
             median: true,
+            texture_threshold: 2.0,
         }
     }
 }
@@ -91,6 +95,27 @@ pub fn census(img: &[f32], width: usize, height: usize) -> Vec<u64> {
                 }
             }
             bits
+        })
+        .collect()
+}
+
+/// True for each pixel whose census window spans at least `threshold` intensity levels.
+fn textured(img: &[f32], width: usize, height: usize, threshold: f32) -> Vec<bool> {
+    let (rx, ry) = (CENSUS_W / 2, CENSUS_H / 2);
+    (0..width * height)
+        .into_par_iter()
+        .with_min_len(256)
+        .map(|i| {
+            let (x, y) = (i % width, i / width);
+            let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+            for yy in y.saturating_sub(ry)..=(y + ry).min(height - 1) {
+                for xx in x.saturating_sub(rx)..=(x + rx).min(width - 1) {
+                    let v = img[yy * width + xx];
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                }
+            }
+            hi - lo >= threshold
         })
         .collect()
 }
@@ -373,7 +398,7 @@ pub fn sgm(
                 .map(|(_, &v)| v)
                 .min();
             if let Some(s2) = second
-                && (best as u32) * (100 + uniq) > (s2 as u32) * 100
+                && (best as u32) * (100 + uniq) >= (s2 as u32) * 100
             {
                 return f32::NAN;
             }
@@ -388,6 +413,14 @@ pub fn sgm(
             d + min_d
         })
         .collect();
+    if p.texture_threshold > 0.0 {
+        let ok = textured(left, w, h, p.texture_threshold);
+        disp.par_iter_mut().zip(ok).for_each(|(d, ok)| {
+            if !ok {
+                *d = f32::NAN;
+            }
+        });
+    }
     if let Some(max_diff) = p.lr_max_diff {
         progress.check()?;
         // Right-view disparity: for right pixel xr, the best k over S(y, xr + d(k), k).

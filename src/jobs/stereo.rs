@@ -45,6 +45,9 @@ fn d_true() -> bool {
 fn d_uniqueness() -> u32 {
     SgmParams::default().uniqueness
 }
+fn d_texture() -> f32 {
+    SgmParams::default().texture_threshold
+}
 fn d_disp12() -> f64 {
     1.0
 }
@@ -96,6 +99,10 @@ pub struct Params {
     /// 3×3 median filter over the valid disparities.
     #[serde(default = "d_true")]
     pub median_filter: bool,
+    /// Pixels whose 9×7 window in the left image spans fewer grey levels than this stay invalid
+    /// (0 disables the test).
+    #[serde(default = "d_texture")]
+    pub texture_threshold: f32,
 }
 
 impl Params {
@@ -149,6 +156,12 @@ impl Params {
                 "params.uniquenessRatio must be in 0..=100",
             ));
         }
+        if !(self.texture_threshold.is_finite() && self.texture_threshold >= 0.0) {
+            return Err(JobError::invalid(
+                "textureThreshold",
+                "params.textureThreshold must be a finite number >= 0",
+            ));
+        }
         if !(self.disp12_max_diff.is_finite() && self.disp12_max_diff >= 0.0) {
             return Err(JobError::invalid(
                 "disp12MaxDiff",
@@ -169,6 +182,7 @@ impl Params {
             uniqueness: self.uniqueness_ratio,
             lr_max_diff: self.lr_check.then_some(self.disp12_max_diff as f32),
             median: self.median_filter,
+            texture_threshold: self.texture_threshold,
         }
     }
 }

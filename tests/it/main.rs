@@ -1,5 +1,6 @@
 //! Integration tests: one binary, one module per area.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
+mod algo_depth;
 mod algo_downsample;
 mod algo_features;
 mod algo_filter;
