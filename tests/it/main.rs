@@ -11,6 +11,7 @@ mod algo_stereo;
 mod api;
 mod architecture;
 mod common;
+mod images;
 mod jobs;
 mod openapi;
 mod ply;
