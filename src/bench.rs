@@ -249,7 +249,176 @@ pub const CASES: &[Case] = &[
             })
         },
     },
+    Case {
+        name: "stereo-sgm",
+        group: "stereo",
+        prepare: |_| {
+            let pair = stereo_fixture();
+            let cells = STEREO_W * STEREO_H * STEREO_D;
+            Ok(Prepared {
+                input: format!(
+                    "rendered {STEREO_W}x{STEREO_H} pair, {STEREO_D} disp = {:.1} M px*disp",
+                    cells as f64 / 1e6
+                ),
+                bytes: None,
+                run: Box::new(move || {
+                    let d = crate::algo::stereo::sgm(
+                        &pair.left,
+                        &pair.right,
+                        STEREO_W,
+                        STEREO_H,
+                        &stereo_params(),
+                        &crate::algo::NoProgress,
+                    )
+                    .map_err(|e| e.to_string())?;
+                    black_box(d);
+                    Ok(())
+                }),
+            })
+        },
+    },
+    Case {
+        name: "depth-to-cloud",
+        group: "stereo",
+        prepare: |_| {
+            let cam = stereo_camera();
+            let depth: Vec<f32> = crate::algo::render::scenes::boxes(STEREO_SEED)
+                .render_depth(&cam)
+                .iter()
+                .map(|&z| {
+                    if z.is_finite() {
+                        (z * 1000.0).round() as f32
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let params = crate::algo::depth::DepthParams {
+                intrinsics: crate::algo::depth::Intrinsics {
+                    fx: cam.f,
+                    fy: cam.f,
+                    cx: cam.cx,
+                    cy: cam.cy,
+                },
+                depth_scale: 1000.0,
+                depth_trunc: 10.0,
+                stride: 1,
+                extrinsic: None,
+            };
+            Ok(Prepared {
+                input: format!("rendered {STEREO_W}x{STEREO_H} 16-bit depth"),
+                bytes: None,
+                run: Box::new(move || {
+                    let pts = crate::algo::depth::depth_to_points(
+                        &depth,
+                        STEREO_W,
+                        STEREO_H,
+                        &params,
+                        &crate::algo::NoProgress,
+                    )
+                    .map_err(|e| e.to_string())?;
+                    black_box(pts);
+                    Ok(())
+                }),
+            })
+        },
+    },
 ];
+
+/// The stereo cases' rendered pair (`algo::render::scenes::boxes`); `compare_opencv.py` reads the
+/// same pair and settings from `--out-dir`.
+pub const STEREO_W: usize = 640;
+pub const STEREO_H: usize = 480;
+pub const STEREO_D: usize = 128;
+const STEREO_SEED: u64 = 7;
+const STEREO_BASELINE: f64 = 0.12;
+
+fn stereo_camera() -> crate::algo::render::Camera {
+    crate::algo::render::Camera {
+        width: STEREO_W,
+        height: STEREO_H,
+        f: 600.0,
+        cx: (STEREO_W as f64 - 1.0) / 2.0,
+        cy: (STEREO_H as f64 - 1.0) / 2.0,
+    }
+}
+
+fn stereo_params() -> crate::algo::stereo::SgmParams {
+    crate::algo::stereo::SgmParams {
+        num_disparities: STEREO_D,
+        ..Default::default()
+    }
+}
+
+fn stereo_fixture() -> crate::algo::render::StereoRender {
+    let mut r = crate::algo::render::scenes::boxes(STEREO_SEED).render_stereo(
+        &stereo_camera(),
+        STEREO_BASELINE,
+        3,
+    );
+    // What an 8-bit PNG holds, so pointd here and OpenCV in the script see the same pixels.
+    for v in r.left.iter_mut().chain(r.right.iter_mut()) {
+        *v = v.round().clamp(0.0, 255.0);
+    }
+    r
+}
+
+/// Writes the stereo pair, its ground truth and pointd's disparity for `benches/compare_opencv.py`.
+fn write_stereo_fixture(dir: &std::path::Path) -> Result<serde_json::Value, String> {
+    use crate::cloud::image::{Image, Pixels};
+    let r = stereo_fixture();
+    let grey = |v: &[f32]| {
+        Image::grey(
+            STEREO_W,
+            STEREO_H,
+            Pixels::U8(v.iter().map(|&x| x as u8).collect()),
+        )
+    };
+    let mask: Vec<f32> = r
+        .occluded
+        .iter()
+        .map(|&o| if o { 255.0 } else { 0.0 })
+        .collect();
+    let d = crate::algo::stereo::sgm(
+        &r.left,
+        &r.right,
+        STEREO_W,
+        STEREO_H,
+        &stereo_params(),
+        &crate::algo::NoProgress,
+    )
+    .map_err(|e| e.to_string())?;
+    let write = |name: &str, img: Option<Image>, pfm: bool| -> Result<(), String> {
+        let img = img.ok_or("image size")?;
+        let mut out = Vec::new();
+        if pfm {
+            crate::io::image::encode_pfm(&img, &mut out)
+        } else {
+            crate::io::image::encode_png(&img, &mut out)
+        }
+        .map_err(|e| e.to_string())?;
+        std::fs::write(dir.join(name), out).map_err(|e| e.to_string())
+    };
+    write("stereo_left.png", grey(&r.left), false)?;
+    write("stereo_right.png", grey(&r.right), false)?;
+    write("stereo_occluded.png", grey(&mask), false)?;
+    write(
+        "stereo_truth.pfm",
+        Image::grey(STEREO_W, STEREO_H, Pixels::F32(r.disparity.clone())),
+        true,
+    )?;
+    write(
+        "stereo_pointd.pfm",
+        Image::grey(STEREO_W, STEREO_H, Pixels::F32(d.values)),
+        true,
+    )?;
+    let p = stereo_params();
+    Ok(serde_json::json!({
+        "width": STEREO_W, "height": STEREO_H, "numDisparities": STEREO_D,
+        "minDisparity": p.min_disparity, "blockSize": p.block_size, "uniqueness": p.uniqueness,
+        "disp12MaxDiff": p.lr_max_diff,
+    }))
+}
 
 /// Parameters of the algorithm cases; `compare_open3d.py` reads them from `pointd.json`.
 pub const VOXEL_SIZE: f64 = 0.2;
@@ -433,6 +602,16 @@ pub fn run_to(args: &BenchArgs, out: &mut impl Write) -> Result<Vec<Row>, BenchE
             rows.push(row);
         }
     }
+    let mut stereo = serde_json::Value::Null;
+    if let Some(dir) = &args.out_dir
+        && cases.iter().any(|c| c.name == "stereo-sgm")
+    {
+        std::fs::create_dir_all(dir)?;
+        stereo = write_stereo_fixture(dir).map_err(|message| BenchError::Case {
+            case: "stereo-sgm",
+            message,
+        })?;
+    }
     if let Some(dir) = &args.out_dir {
         let json_rows: Vec<serde_json::Value> = rows
             .iter()
@@ -443,8 +622,7 @@ pub fn run_to(args: &BenchArgs, out: &mut impl Write) -> Result<Vec<Row>, BenchE
             })
             .collect();
         let threads = rayon::current_num_threads();
-        let report =
-            serde_json::json!({"threads": threads, "params": params_json(), "rows": json_rows});
+        let report = serde_json::json!({"threads": threads, "params": params_json(), "stereo": stereo, "rows": json_rows});
         std::fs::write(
             dir.join("pointd.json"),
             serde_json::to_string_pretty(&report).unwrap_or_default(),

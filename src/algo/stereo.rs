@@ -127,42 +127,54 @@ fn textured(img: &[f32], width: usize, height: usize, threshold: f32) -> Vec<boo
 fn cost_volume(cl: &[u64], cr: &[u64], w: usize, h: usize, p: &SgmParams) -> Vec<u8> {
     let dn = p.num_disparities;
     let r = p.block_size / 2;
+    // Per-pixel Hamming distances, once; the box then only adds (there is no hardware popcount in
+    // the baseline x86-64 target, so recomputing them per block row would dominate).
+    let mut raw = vec![0u8; w * h * dn];
+    raw.par_chunks_mut(w * dn).enumerate().for_each(|(y, out)| {
+        let (lrow, rrow) = (&cl[y * w..][..w], &cr[y * w..][..w]);
+        for (x, col) in out.chunks_exact_mut(dn).enumerate() {
+            let l = lrow[x];
+            let valid = (x + 1).saturating_sub(p.min_disparity).min(dn);
+            for (k, c) in col[..valid].iter_mut().enumerate() {
+                *c = (l ^ rrow[x - p.min_disparity - k]).count_ones() as u8;
+            }
+            col[valid..].fill(62);
+        }
+    });
     let mut cost = vec![0u8; w * h * dn];
     cost.par_chunks_mut(w * dn)
         .enumerate()
         .for_each(|(y, out)| {
             let (ya, yb) = (y.saturating_sub(r), (y + r).min(h - 1));
-            let mut raw = vec![0u16; w * dn];
-            let mut acc = vec![0u32; w * dn];
+            // Column sums over the block's rows, then a sliding window along the row.
+            let mut vsum = vec![0u16; w * dn];
             for yy in ya..=yb {
-                for x in 0..w {
-                    let l = cl[yy * w + x];
-                    for k in 0..dn {
-                        let d = p.min_disparity + k;
-                        raw[x * dn + k] = if x >= d {
-                            (l ^ cr[yy * w + x - d]).count_ones() as u16
-                        } else {
-                            62
-                        };
-                    }
-                }
-                for x in 0..w {
-                    let (xa, xb) = (x.saturating_sub(r), (x + r).min(w - 1));
-                    let a = &mut acc[x * dn..][..dn];
-                    for xx in xa..=xb {
-                        for (s, v) in a.iter_mut().zip(&raw[xx * dn..][..dn]) {
-                            *s += *v as u32;
-                        }
-                    }
+                for (c, v) in vsum.iter_mut().zip(&raw[yy * w * dn..][..w * dn]) {
+                    *c += *v as u16;
                 }
             }
             let rows = (yb - ya + 1) as u32;
+            let mut win = vec![0u32; dn];
+            for x in 0..=r.min(w - 1) {
+                for (s, v) in win.iter_mut().zip(&vsum[x * dn..][..dn]) {
+                    *s += *v as u32;
+                }
+            }
             for x in 0..w {
                 let (xa, xb) = (x.saturating_sub(r), (x + r).min(w - 1));
                 let n = rows * (xb - xa + 1) as u32;
-                for k in 0..dn {
-                    let i = x * dn + k;
-                    out[i] = ((acc[i] * 4 + n / 2) / n).min(MAX_COST as u32) as u8;
+                for (o, s) in out[x * dn..][..dn].iter_mut().zip(&win) {
+                    *o = ((s * 4 + n / 2) / n).min(MAX_COST as u32) as u8;
+                }
+                if x + r + 1 < w {
+                    for (s, v) in win.iter_mut().zip(&vsum[(x + r + 1) * dn..][..dn]) {
+                        *s += *v as u32;
+                    }
+                }
+                if x >= r {
+                    for (s, v) in win.iter_mut().zip(&vsum[(x - r) * dn..][..dn]) {
+                        *s -= *v as u32;
+                    }
                 }
             }
         });
@@ -170,37 +182,35 @@ fn cost_volume(cl: &[u64], cr: &[u64], w: usize, h: usize, p: &SgmParams) -> Vec
 }
 
 /// One path step: L(p, ·) from the cost at p and L(p − r, ·) (with its minimum). Returns min L(p, ·).
+/// The interior disparities run branch-free so the loop vectorises.
 #[inline]
 fn path_step(c: &[u8], prev: Option<(&[u16], u16)>, p1: u16, p2: u16, out: &mut [u16]) -> u16 {
     let dn = c.len();
     match prev {
         None => {
-            let mut m = u16::MAX;
-            for k in 0..dn {
-                out[k] = c[k] as u16;
-                m = m.min(out[k]);
+            for (o, &cv) in out.iter_mut().zip(c) {
+                *o = cv as u16;
             }
-            m
         }
         Some((pl, pmin)) => {
             let jump = pmin + p2;
-            let mut m = u16::MAX;
-            for k in 0..dn {
-                let mut v = pl[k];
-                if k > 0 {
-                    v = v.min(pl[k - 1] + p1);
+            if dn == 1 {
+                out[0] = c[0] as u16 + pl[0].min(jump) - pmin;
+            } else {
+                out[0] = c[0] as u16 + pl[0].min(pl[1] + p1).min(jump) - pmin;
+                for ((o, &cv), w) in out[1..dn - 1]
+                    .iter_mut()
+                    .zip(&c[1..dn - 1])
+                    .zip(pl.windows(3))
+                {
+                    let v = w[1].min(w[0] + p1).min(w[2] + p1).min(jump);
+                    *o = cv as u16 + v - pmin;
                 }
-                if k + 1 < dn {
-                    v = v.min(pl[k + 1] + p1);
-                }
-                v = v.min(jump);
-                let l = c[k] as u16 + v - pmin;
-                out[k] = l;
-                m = m.min(l);
+                out[dn - 1] = c[dn - 1] as u16 + pl[dn - 1].min(pl[dn - 2] + p1).min(jump) - pmin;
             }
-            m
         }
     }
+    out.iter().copied().min().unwrap_or(0)
 }
 
 fn p2_at(p: &SgmParams, img: &[f32], a: usize, b: usize) -> u16 {
@@ -357,7 +367,7 @@ pub fn sgm(
             "the left and right images must both be {w}×{h}"
         )));
     }
-    if w == 0 || h == 0 || dn == 0 || p.block_size % 2 == 0 {
+    if w == 0 || h == 0 || dn == 0 || p.block_size.is_multiple_of(2) {
         return Err(AlgoError::InvalidInput(
             "empty image, no disparities or an even block size".into(),
         ));

@@ -154,7 +154,7 @@ pub struct ImagePage {
 }
 
 #[utoipa::path(get, path = "/v1/images", tag = "images", params(ListImagesQuery),
-    responses((status = 200, body = ImagePage)))]
+    responses((status = 200, body = ImagePage), (status = 400, description = "A malformed query parameter", body = ErrorBody)))]
 pub async fn list(
     State(st): State<AppState>,
     Query(q): Query<ListImagesQuery>,

@@ -72,13 +72,13 @@ impl Params {
         if self.stride == 0 {
             return Err(JobError::invalid("stride", "params.stride must be >= 1"));
         }
-        if let Some(m) = self.extrinsic_matrix() {
-            if m.iter().any(|v| !v.is_finite()) || m.try_inverse().is_none() {
-                return Err(JobError::invalid(
-                    "extrinsic",
-                    "params.extrinsic must be a finite, invertible 4×4 matrix",
-                ));
-            }
+        if let Some(m) = self.extrinsic_matrix()
+            && (m.iter().any(|v| !v.is_finite()) || m.try_inverse().is_none())
+        {
+            return Err(JobError::invalid(
+                "extrinsic",
+                "params.extrinsic must be a finite, invertible 4×4 matrix",
+            ));
         }
         Ok(())
     }

@@ -132,7 +132,7 @@ impl Params {
                 "params.minDisparity must be in 0..=4096",
             ));
         }
-        if self.block_size % 2 == 0 || !(1..=11).contains(&self.block_size) {
+        if self.block_size.is_multiple_of(2) || !(1..=11).contains(&self.block_size) {
             return Err(JobError::invalid(
                 "blockSize",
                 format!(
