@@ -46,13 +46,7 @@ pub async fn upload(
     req: Request,
 ) -> Result<Response, ApiError> {
     let limit = st.cfg.max_upload_bytes;
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit) {
-        return Err(ApiError::too_large(limit));
-    }
+    let declared = declared_length(&headers, limit)?;
     let format = match q.format.as_deref() {
         Some(f) => Some(Format::parse(f).ok_or_else(|| {
             ApiError::new(
@@ -112,6 +106,18 @@ pub async fn upload(
         axum::Json(rec),
     )
         .into_response())
+}
+
+/// The body's Content-Length, when given; 413 up front when it is over `limit`.
+pub(super) fn declared_length(headers: &HeaderMap, limit: u64) -> Result<Option<u64>, ApiError> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return Err(ApiError::too_large(limit));
+    }
+    Ok(declared)
 }
 
 fn strip_extension(file: &str) -> String {

@@ -56,15 +56,9 @@ pub async fn upload(
     req: Request,
 ) -> Result<Response, ApiError> {
     let limit = st.cfg.max_upload_bytes;
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit) {
-        return Err(ApiError::too_large(limit));
-    }
+    let declared = super::clouds::declared_length(&headers, limit)?;
     // Images are decoded from memory, so the body is gathered first, counting bytes as they arrive.
-    let mut body = Vec::new();
+    let mut body = Vec::with_capacity(declared.unwrap_or(0) as usize);
     let mut chunks = req.into_body().into_data_stream();
     while let Some(chunk) = chunks.next().await {
         let chunk = chunk.map_err(|e| {
