@@ -124,13 +124,24 @@ fn textured(img: &[f32], width: usize, height: usize, threshold: f32) -> Vec<boo
 /// signatures, averaged over the block (clipped at the image border), in quarter bits. Pairs whose
 /// right pixel falls outside the image get the largest cost. Rows are computed independently, so
 /// no intermediate volume is kept.
-fn cost_volume(cl: &[u64], cr: &[u64], w: usize, h: usize, p: &SgmParams) -> Vec<u8> {
+fn cost_volume(
+    cl: &[u64],
+    cr: &[u64],
+    w: usize,
+    h: usize,
+    p: &SgmParams,
+    progress: &dyn Progress,
+) -> Vec<u8> {
     let dn = p.num_disparities;
     let r = p.block_size / 2;
     // Per-pixel Hamming distances, once; the box then only adds (there is no hardware popcount in
     // the baseline x86-64 target, so recomputing them per block row would dominate).
     let mut raw = vec![0u8; w * h * dn];
     raw.par_chunks_mut(w * dn).enumerate().for_each(|(y, out)| {
+        // After a cancel the rest is skipped; the caller's check then returns Canceled.
+        if progress.is_canceled() {
+            return;
+        }
         let (lrow, rrow) = (&cl[y * w..][..w], &cr[y * w..][..w]);
         for (x, col) in out.chunks_exact_mut(dn).enumerate() {
             let l = lrow[x];
@@ -145,6 +156,9 @@ fn cost_volume(cl: &[u64], cr: &[u64], w: usize, h: usize, p: &SgmParams) -> Vec
     cost.par_chunks_mut(w * dn)
         .enumerate()
         .for_each(|(y, out)| {
+            if progress.is_canceled() {
+                return;
+            }
             let (ya, yb) = (y.saturating_sub(r), (y + r).min(h - 1));
             // Column sums over the block's rows, then a sliding window along the row.
             let mut vsum = vec![0u16; w * dn];
@@ -223,11 +237,22 @@ fn p2_at(p: &SgmParams, img: &[f32], a: usize, b: usize) -> u16 {
 }
 
 /// Adds the two horizontal paths of every row into `sum`.
-fn horizontal_paths(cost: &[u8], img: &[f32], w: usize, dn: usize, p: &SgmParams, sum: &mut [u16]) {
+fn horizontal_paths(
+    cost: &[u8],
+    img: &[f32],
+    w: usize,
+    dn: usize,
+    p: &SgmParams,
+    sum: &mut [u16],
+    progress: &dyn Progress,
+) {
     sum.par_chunks_mut(w * dn)
         .zip(cost.par_chunks(w * dn))
         .enumerate()
         .for_each(|(y, (srow, crow))| {
+            if progress.is_canceled() {
+                return;
+            }
             let mut prev = vec![0u16; dn];
             let mut cur = vec![0u16; dn];
             for forward in [true, false] {
@@ -377,11 +402,11 @@ pub fn sgm(
     let cr = census(right, w, h);
     progress.check()?;
     progress.report(0.05, "matching cost");
-    let cost = cost_volume(&cl, &cr, w, h, p);
+    let cost = cost_volume(&cl, &cr, w, h, p, progress);
     progress.check()?;
     let mut sum = vec![0u16; w * h * dn];
     progress.report(0.15, "aggregating paths");
-    horizontal_paths(&cost, left, w, dn, p, &mut sum);
+    horizontal_paths(&cost, left, w, dn, p, &mut sum, progress);
     progress.check()?;
     vertical_paths(&cost, left, w, h, dn, p, true, &mut sum, progress, 0.3)?;
     vertical_paths(&cost, left, w, h, dn, p, false, &mut sum, progress, 0.55)?;

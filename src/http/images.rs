@@ -58,7 +58,8 @@ pub async fn upload(
     let limit = st.cfg.max_upload_bytes;
     let declared = super::clouds::declared_length(&headers, limit)?;
     // Images are decoded from memory, so the body is gathered first, counting bytes as they arrive.
-    let mut body = Vec::with_capacity(declared.unwrap_or(0) as usize);
+    // A declared length only sizes the first allocation, capped: the header is the client's word.
+    let mut body = Vec::with_capacity(declared.unwrap_or(0).min(64 << 20) as usize);
     let mut chunks = req.into_body().into_data_stream();
     while let Some(chunk) = chunks.next().await {
         let chunk = chunk.map_err(|e| {

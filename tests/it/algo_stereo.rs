@@ -215,3 +215,12 @@ proptest! {
         prop_assert!(checked > 300, "only {checked} valid");
     }
 }
+
+#[test]
+fn canceled_matching_stops_with_canceled() {
+    let p = pointd::algo::FlagProgress::default();
+    p.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    let img: Vec<f32> = (0..64 * 48).map(|i| (i * 7 % 13) as f32).collect();
+    let r = sgm(&img, &img, 64, 48, &params(), &p);
+    assert_eq!(r, Err(pointd::algo::AlgoError::Canceled));
+}
