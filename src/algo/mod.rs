@@ -3,6 +3,7 @@
 
 pub mod change;
 pub mod delaunay;
+pub mod depth;
 pub mod downsample;
 pub mod features;
 pub mod filter;
@@ -11,10 +12,12 @@ pub mod ground;
 pub mod mesh;
 pub mod raycast;
 pub mod register;
+pub mod render;
 pub mod segment;
 pub mod simulate;
 pub mod smooth;
 pub mod spatial;
+pub mod stereo;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 

@@ -4,6 +4,7 @@
 pub mod alpha_shape;
 pub mod change_detection;
 pub mod change_series;
+pub mod depth_to_cloud;
 pub mod downsample;
 pub mod features;
 pub mod filter;
@@ -11,6 +12,7 @@ pub mod ground;
 pub mod pipeline;
 pub mod segment;
 pub mod simulate;
+pub mod stereo;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -18,6 +20,7 @@ use serde_json::Value;
 
 use crate::algo::{AlgoError, Progress};
 use crate::cloud::PointCloud;
+use crate::cloud::image::Image;
 
 /// Why a job could not be created or did not succeed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -74,6 +77,7 @@ pub const KINDS: &[&str] = &[
     "alphaShape",
     "changeDetection",
     "changeSeries",
+    "depthToCloud",
     "downsample",
     "features",
     "filter",
@@ -81,6 +85,7 @@ pub const KINDS: &[&str] = &[
     "pipeline",
     "segment",
     "simulate",
+    "stereo",
 ];
 
 /// Which inputs a kind needs.
@@ -90,24 +95,29 @@ pub struct InputSpec {
     pub reference: bool,
     /// Minimum number of epochs (0 = no epochs).
     pub min_epochs: usize,
+    /// Image inputs by role (`depth`, `color`, `left`, `right`), each with whether it is required.
+    pub images: &'static [(&'static str, bool)],
 }
 
 const ONE_CLOUD: InputSpec = InputSpec {
     cloud: true,
     reference: false,
     min_epochs: 0,
+    images: &[],
 };
 
 const CLOUD_AND_REFERENCE: InputSpec = InputSpec {
     cloud: true,
     reference: true,
     min_epochs: 0,
+    images: &[],
 };
 
 const EPOCHS: InputSpec = InputSpec {
     cloud: false,
     reference: false,
     min_epochs: 2,
+    images: &[],
 };
 
 /// Kinds that make data from nothing (`simulate`).
@@ -115,6 +125,21 @@ const NO_INPUTS: InputSpec = InputSpec {
     cloud: false,
     reference: false,
     min_epochs: 0,
+    images: &[],
+};
+
+const DEPTH_IMAGE: InputSpec = InputSpec {
+    cloud: false,
+    reference: false,
+    min_epochs: 0,
+    images: &[("depth", true), ("color", false)],
+};
+
+const STEREO_PAIR: InputSpec = InputSpec {
+    cloud: false,
+    reference: false,
+    min_epochs: 0,
+    images: &[("left", true), ("right", true)],
 };
 
 /// A job's parameters, parsed and validated. One variant per kind.
@@ -123,6 +148,7 @@ pub enum JobSpec {
     AlphaShape(alpha_shape::Params),
     ChangeDetection(change_detection::Params),
     ChangeSeries(change_series::Params),
+    DepthToCloud(depth_to_cloud::Params),
     Downsample(downsample::Params),
     Features(features::Params),
     Filter(filter::Params),
@@ -130,6 +156,7 @@ pub enum JobSpec {
     Pipeline(pipeline::Pipeline),
     Segment(segment::Params),
     Simulate(simulate::Params),
+    Stereo(stereo::Params),
 }
 
 /// Inputs loaded in memory, by role.
@@ -142,6 +169,8 @@ pub struct LoadedInputs {
     pub extra: Vec<(String, PointCloud)>,
     /// Artifact bytes of earlier jobs that the params refer to (see `JobSpec::artifact_inputs`).
     pub artifacts: Vec<(ArtifactRef, Vec<u8>)>,
+    /// Decoded image inputs by role.
+    pub images: std::collections::BTreeMap<String, Image>,
 }
 
 /// An artifact of an earlier job, by job id and artifact name.
@@ -152,6 +181,17 @@ pub struct ArtifactRef {
 }
 
 impl LoadedInputs {
+    /// The image input of `role`, or `None` when it was not given.
+    pub fn take_image(&mut self, role: &str) -> Option<Image> {
+        self.images.remove(role)
+    }
+
+    /// The image input of `role`, which the job requires.
+    pub fn require_image(&mut self, role: &str) -> Result<Image, JobError> {
+        self.take_image(role)
+            .ok_or_else(|| JobError::InvalidInput(format!("this job needs inputs.{role}")))
+    }
+
     pub fn take_cloud(&mut self) -> Result<PointCloud, JobError> {
         self.cloud
             .take()
@@ -236,6 +276,11 @@ impl JobSpec {
                 JobSpec::ChangeDetection(p)
             }
             "changeSeries" => JobSpec::ChangeSeries(change_series::Params::parse(params)?),
+            "depthToCloud" => {
+                let p: depth_to_cloud::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::DepthToCloud(p)
+            }
             "downsample" => {
                 let p: downsample::Params = parse_params(params)?;
                 p.validate()?;
@@ -267,6 +312,11 @@ impl JobSpec {
                 p.normalise()?;
                 JobSpec::Simulate(p)
             }
+            "stereo" => {
+                let p: stereo::Params = parse_params(params)?;
+                p.validate()?;
+                JobSpec::Stereo(p)
+            }
             other => return Err(JobError::UnknownType(other.to_string())),
         })
     }
@@ -276,6 +326,7 @@ impl JobSpec {
             JobSpec::AlphaShape(_) => "alphaShape",
             JobSpec::ChangeDetection(_) => "changeDetection",
             JobSpec::ChangeSeries(_) => "changeSeries",
+            JobSpec::DepthToCloud(_) => "depthToCloud",
             JobSpec::Downsample(_) => "downsample",
             JobSpec::Features(_) => "features",
             JobSpec::Filter(_) => "filter",
@@ -283,6 +334,7 @@ impl JobSpec {
             JobSpec::Pipeline(_) => "pipeline",
             JobSpec::Segment(_) => "segment",
             JobSpec::Simulate(_) => "simulate",
+            JobSpec::Stereo(_) => "stereo",
         }
     }
 
@@ -292,6 +344,7 @@ impl JobSpec {
             JobSpec::AlphaShape(p) => to_json(p),
             JobSpec::ChangeDetection(p) => to_json(p),
             JobSpec::ChangeSeries(p) => to_json(p),
+            JobSpec::DepthToCloud(p) => to_json(p),
             JobSpec::Downsample(p) => to_json(p),
             JobSpec::Features(p) => to_json(p),
             JobSpec::Filter(p) => to_json(p),
@@ -299,6 +352,7 @@ impl JobSpec {
             JobSpec::Pipeline(p) => p.to_json(),
             JobSpec::Segment(p) => to_json(p),
             JobSpec::Simulate(p) => to_json(p),
+            JobSpec::Stereo(p) => to_json(p),
         }
     }
 
@@ -307,6 +361,8 @@ impl JobSpec {
             JobSpec::ChangeDetection(_) => CLOUD_AND_REFERENCE,
             JobSpec::ChangeSeries(_) => EPOCHS,
             JobSpec::Simulate(_) => NO_INPUTS,
+            JobSpec::DepthToCloud(_) => DEPTH_IMAGE,
+            JobSpec::Stereo(_) => STEREO_PAIR,
             _ => ONE_CLOUD,
         }
     }
@@ -366,6 +422,7 @@ impl JobSpec {
             JobSpec::AlphaShape(p) => alpha_shape::run(p, inputs, progress),
             JobSpec::ChangeDetection(p) => change_detection::run(p, inputs, progress),
             JobSpec::ChangeSeries(p) => change_series::run(p, inputs, progress),
+            JobSpec::DepthToCloud(p) => depth_to_cloud::run(p, inputs, progress),
             JobSpec::Downsample(p) => downsample::run(p, inputs, progress),
             JobSpec::Features(p) => features::run(p, inputs, progress),
             JobSpec::Filter(p) => filter::run(p, inputs, progress),
@@ -373,6 +430,7 @@ impl JobSpec {
             JobSpec::Pipeline(p) => pipeline::run(p, inputs, progress),
             JobSpec::Segment(p) => segment::run(p, inputs, progress),
             JobSpec::Simulate(p) => simulate::run(p, inputs, progress),
+            JobSpec::Stereo(p) => stereo::run(p, inputs, progress),
         }
     }
 }

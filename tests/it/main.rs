@@ -1,6 +1,7 @@
 //! Integration tests: one binary, one module per area.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 mod algo_change;
+mod algo_depth;
 mod algo_downsample;
 mod algo_features;
 mod algo_filter;
@@ -10,6 +11,7 @@ mod algo_mesh;
 mod algo_segment;
 mod algo_simulate;
 mod algo_smooth;
+mod algo_stereo;
 mod algo_utm;
 mod api;
 mod architecture;
@@ -17,6 +19,7 @@ mod catalogue_api;
 mod change;
 mod common;
 mod formats;
+mod images;
 mod jobs;
 mod openapi;
 mod ply;
