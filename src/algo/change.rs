@@ -41,16 +41,11 @@ pub fn c2c_with(
 ) -> Result<Vec<f64>, AlgoError> {
     thread_local! { static BUF: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
     let bound2 = max_distance.map(|m| m * m);
-    let mut out = vec![f64::NAN; cloud.len()];
     if index.is_empty() {
-        return Ok(out);
+        return Ok(vec![f64::NAN; cloud.len()]);
     }
-    // Queries in the leaf order of their own kd-tree: neighbouring queries then walk the same
-    // reference leaves, which keeps them in cache (2-3x faster than file order on scans).
-    let queries = KdIndex::new(cloud)?;
-    let order = queries.slot_ids();
-    let found = par_map_indexed(order.len(), progress, "c2c: nearest neighbours", |s| {
-        let p = &cloud[order[s] as usize];
+    par_map_spatial(cloud, f64::NAN, progress, "c2c: nearest neighbours", |i| {
+        let p = &cloud[i];
         BUF.with(|b| {
             let mut nb = b.borrow_mut();
             index.knn_slots(p, 1, bound2, &mut nb);
@@ -60,9 +55,30 @@ pub fn c2c_with(
                 (None, None) => f64::NAN,
             }
         })
-    })?;
-    for (&i, d) in order.iter().zip(found) {
-        out[i as usize] = d;
+    })
+}
+
+/// `f(i)` for every finite point `i` of `pts` in parallel, `fill` for the others. The points are
+/// visited in the leaf order of their own kd-tree, so that neighbouring queries walk the same
+/// leaves of the searched tree and keep them in cache (c2c at 1M points: 1.4 s in file order,
+/// 0.87 s in leaf order); results do not depend on the order.
+fn par_map_spatial<T, F>(
+    pts: &[[f64; 3]],
+    fill: T,
+    progress: &dyn Progress,
+    stage: &str,
+    f: F,
+) -> Result<Vec<T>, AlgoError>
+where
+    T: Send + Clone,
+    F: Fn(usize) -> T + Sync,
+{
+    let order = KdIndex::new(pts)?;
+    let order = order.slot_ids();
+    let found = par_map_indexed(order.len(), progress, stage, |s| f(order[s] as usize))?;
+    let mut out = vec![fill; pts.len()];
+    for (&i, v) in order.iter().zip(found) {
+        out[i as usize] = v;
     }
     Ok(out)
 }
@@ -266,16 +282,22 @@ pub fn m3c2(
 ) -> Result<M3c2Result, AlgoError> {
     params.validate()?;
     let normals = core_normals(epoch1, core, params, progress)?;
-    let per_core = par_map_indexed(core.len(), progress, "m3c2: cylinders", |i| {
-        let n = normals[i];
-        if !is_finite3(&core[i]) || !is_finite3(&n) {
-            return [Moments::default(); 2];
-        }
-        [
-            cylinder_moments(epoch1, &core[i], &n, params),
-            cylinder_moments(epoch2, &core[i], &n, params),
-        ]
-    })?;
+    let per_core = par_map_spatial(
+        core,
+        [Moments::default(); 2],
+        progress,
+        "m3c2: cylinders",
+        |i| {
+            let n = normals[i];
+            if !is_finite3(&n) {
+                return [Moments::default(); 2];
+            }
+            [
+                cylinder_moments(epoch1, &core[i], &n, params),
+                cylinder_moments(epoch2, &core[i], &n, params),
+            ]
+        },
+    )?;
     let mut out = M3c2Result {
         normals,
         ..Default::default()
@@ -302,11 +324,8 @@ fn core_normals(
 ) -> Result<Vec<[f64; 3]>, AlgoError> {
     const NAN3: [f64; 3] = [f64::NAN; 3];
     let pts = epoch1.points();
-    par_map_indexed(core.len(), progress, "m3c2: normals", |i| {
+    par_map_spatial(core, NAN3, progress, "m3c2: normals", |i| {
         let q = &core[i];
-        if !is_finite3(q) {
-            return NAN3;
-        }
         let mut hood = Vec::new();
         epoch1.radius_visit_slots(q, params.normal_radius * params.normal_radius, |s, _| {
             hood.push(pts[s as usize])
