@@ -149,7 +149,6 @@ pub fn local_shapes(
 ) -> Result<Vec<LocalShape>, AlgoError> {
     search.validate()?;
     let index = KdIndex::new(positions)?;
-    thread_local! { static BUF: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
     let missing = LocalShape {
         normal: NAN3,
         eigenvalues: NAN3,
@@ -159,35 +158,32 @@ pub fn local_shapes(
     // Hybrid search = the maxNn nearest among the points with d < radius: the radius bounds the
     // kNN search from the start.
     let bound2 = search.radius.map(|r| r * r);
-    index.par_map_slots(
-        positions.len(),
-        missing,
+    let by_slot = index.par_knn_slots(
+        search.max_nn,
+        bound2,
         progress,
         "features: covariances",
-        |_, p| {
-            BUF.with(|b| {
-                let mut nb = b.borrow_mut();
-                index.knn_slots(p, search.max_nn, bound2, &mut nb);
-                let k = nb.len() as u32;
-                let identity = LocalShape {
-                    normal: [0.0, 0.0, 1.0],
-                    eigenvalues: [1.0; 3],
+        |_, nb| {
+            let k = nb.len() as u32;
+            let identity = LocalShape {
+                normal: [0.0, 0.0, 1.0],
+                eigenvalues: [1.0; 3],
+                neighbors: k,
+            };
+            if nb.len() < 3 {
+                return identity;
+            }
+            match covariance_eigen(nb.iter().map(|n| pts[n.slot as usize])) {
+                Some((vals, vecs)) => LocalShape {
+                    normal: vecs[0],
+                    eigenvalues: vals,
                     neighbors: k,
-                };
-                if nb.len() < 3 {
-                    return identity;
-                }
-                match covariance_eigen(nb.iter().map(|n| pts[n.slot as usize])) {
-                    Some((vals, vecs)) => LocalShape {
-                        normal: vecs[0],
-                        eigenvalues: vals,
-                        neighbors: k,
-                    },
-                    None => identity,
-                }
-            })
+                },
+                None => identity,
+            }
         },
-    )
+    )?;
+    Ok(index.slots_to_original(by_slot, positions.len(), missing))
 }
 
 /// How to choose the sign of each normal.

@@ -7,7 +7,7 @@
 
 use serde::Deserialize;
 
-use super::spatial::{KdIndex, SlotNeighbor, is_finite3};
+use super::spatial::{KdIndex, is_finite3};
 use super::{AlgoError, Progress};
 
 /// Parameters of [`statistical_outlier`].
@@ -63,22 +63,18 @@ pub fn statistical_outlier(
     }
     let index = KdIndex::new(positions)?;
     // avg < 0 marks "no value" (non-finite point), like Open3D's -1.
-    thread_local! { static BUF: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) }; }
-    let avg: Vec<f64> = index.par_map_slots(
-        positions.len(),
-        -1.0,
+    let by_slot = index.par_knn_slots(
+        nb_neighbors,
+        None,
         progress,
         "statistical outlier: kNN",
-        |_, p| {
-            BUF.with(|b| {
-                let mut nb = b.borrow_mut();
-                index.knn_slots(p, nb_neighbors, None, &mut nb);
-                // Ascending order, summed like std::accumulate over nanoflann's sorted result.
-                let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
-                s / nb.len() as f64
-            })
+        |_, nb| {
+            // Ascending order, summed like std::accumulate over nanoflann's sorted result.
+            let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
+            s / nb.len() as f64
         },
     )?;
+    let avg = index.slots_to_original(by_slot, positions.len(), -1.0);
     progress.check()?;
     let valid = avg.iter().filter(|&&a| a >= 0.0).count();
     if valid == 0 {
@@ -160,9 +156,16 @@ pub fn radius_outlier(
     let r2 = radius * radius;
     // Counting stops as soon as the point is known to stay.
     let cap = nb_points.saturating_add(1);
-    index.par_map_slots(positions.len(), true, progress, "radius outlier", |_, p| {
-        index.radius_count_capped(p, r2, cap) < cap
-    })
+    let pts = index.points();
+    let by_slot = index.par_map_leaves(
+        progress,
+        "radius outlier",
+        |_| r2,
+        |leaf, near, out| {
+            out.extend((leaf.lo..leaf.hi).map(|s| index.count_among(&pts[s], r2, cap, near) < cap));
+        },
+    )?;
+    Ok(index.slots_to_original(by_slot, positions.len(), true))
 }
 
 /// Pass-through on one scalar per point (a coordinate or any field): flags values outside

@@ -114,25 +114,35 @@ pub fn dbscan(
     // Everything runs in slot (tree) order, where neighbours are adjacent in memory; only the
     // numbering goes back to input order. Counting stops at minPoints: that decides "core".
     let m = index.len();
-    let core: Vec<bool> = par_map_indexed(m, progress, "dbscan: core points", |s| {
-        index.radius_count_capped(&index.points()[s], r2, min_points) >= min_points
-    })?;
+    // Queries run a leaf at a time against the leaves within eps of it (see `par_map_leaves`).
+    let pts = index.points();
+    let reach = |_: &[[f64; 3]; 2]| r2;
+    let core: Vec<bool> =
+        index.par_map_leaves(progress, "dbscan: core points", reach, |leaf, near, out| {
+            out.extend(
+                (leaf.lo..leaf.hi)
+                    .map(|s| index.count_among(&pts[s], r2, min_points, near) >= min_points),
+            );
+        })?;
     let uf = MinUnionFind::new(m);
     // Each core–core pair is united from its larger slot only: half the unions.
-    par_map_indexed(m, progress, "dbscan: clusters", |s| {
-        if core[s] {
-            // The root of s is cached: in slot order most neighbours already share it, so a
-            // neighbour usually costs one `find` and no write.
-            let mut rs = uf.find(s as u32);
-            index.slots_within(&index.points()[s], r2, s, |t| {
-                if core[t as usize] {
-                    let rt = uf.find(t);
-                    if rt != rs {
-                        uf.union(rs, rt);
-                        rs = uf.find(rs);
+    index.par_map_leaves(progress, "dbscan: clusters", reach, |leaf, near, out| {
+        for s in leaf.lo..leaf.hi {
+            if core[s] {
+                // The root of s is cached: in slot order most neighbours already share it, so a
+                // neighbour usually costs one `find` and no write.
+                let mut rs = uf.find(s as u32);
+                index.slots_within_among(&pts[s], r2, s, near, |t| {
+                    if core[t as usize] {
+                        let rt = uf.find(t);
+                        if rt != rs {
+                            uf.union(rs, rt);
+                            rs = uf.find(rs);
+                        }
                     }
-                }
-            });
+                });
+            }
+            out.push(());
         }
     })?;
     progress.check()?;
@@ -158,21 +168,27 @@ pub fn dbscan(
     }
     drop(root_label);
     // A border point joins the lowest-numbered cluster among its core neighbours.
-    let border: Vec<i32> =
-        index.par_map_slots(n, -1, progress, "dbscan: border points", |s, p| {
-            if core[s] {
-                return label[s];
-            }
-            let mut best = i32::MAX;
-            index.slots_within(p, r2, m, |t| {
-                if core[t as usize] {
-                    best = best.min(label[t as usize]);
+    let border: Vec<i32> = index.par_map_leaves(
+        progress,
+        "dbscan: border points",
+        reach,
+        |leaf, near, out| {
+            out.extend((leaf.lo..leaf.hi).map(|s| {
+                if core[s] {
+                    return label[s];
                 }
-            });
-            if best == i32::MAX { -1 } else { best }
-        })?;
+                let mut best = i32::MAX;
+                index.slots_within_among(&pts[s], r2, m, near, |t| {
+                    if core[t as usize] {
+                        best = best.min(label[t as usize]);
+                    }
+                });
+                if best == i32::MAX { -1 } else { best }
+            }));
+        },
+    )?;
     progress.report(1.0, "dbscan");
-    Ok(border)
+    Ok(index.slots_to_original(border, n, -1))
 }
 
 /// Parameters of [`segment_plane`] / [`segment_planes`].

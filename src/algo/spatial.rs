@@ -544,6 +544,297 @@ impl KdIndex {
     }
 }
 
+/// A leaf within reach of a batch of queries: its slot range and tight bounding box.
+#[derive(Debug, Clone, Copy)]
+pub struct LeafNear {
+    pub lo: usize,
+    pub hi: usize,
+    pub bbox: [[f64; 3]; 2],
+}
+
+impl LeafNear {
+    /// Lower bound of `dist2(q, p)` over this leaf's points (exact for pruning, see [`box_min2`]).
+    #[inline]
+    pub fn min2(&self, q: &[f64; 3]) -> f64 {
+        box_min2(q, &self.bbox)
+    }
+
+    /// Upper bound of `dist2(q, p)` over this leaf's points.
+    #[inline]
+    pub fn max2(&self, q: &[f64; 3]) -> f64 {
+        box_max2(q, &self.bbox)
+    }
+}
+
+/// Lower bound of `dist2(p, q)` for any `p` in box `a` and `q` in box `b`. Per axis the gap
+/// `lo_b − hi_a` is at most `q − p` and rounding is monotone, so the computed bound is never above
+/// a computed point distance: a leaf beyond reach of a leaf's box is beyond reach of its points.
+#[inline]
+fn box_box_min2(a: &[[f64; 3]; 2], b: &[[f64; 3]; 2]) -> f64 {
+    let mut s = 0.0;
+    for k in 0..3 {
+        let d = if b[0][k] > a[1][k] {
+            b[0][k] - a[1][k]
+        } else if a[0][k] > b[1][k] {
+            a[0][k] - b[1][k]
+        } else {
+            0.0
+        };
+        s += d * d;
+    }
+    s
+}
+
+/// Leaves per parallel work unit of [`KdIndex::par_map_leaves`] (about [`CHUNK`] points).
+const LEAF_BATCH: usize = CHUNK / LEAF * 2;
+
+impl KdIndex {
+    /// Leaves whose box is closer than `reach2` to box `b`, nearest first, into `out`.
+    fn leaves_near(&self, b: &[[f64; 3]; 2], reach2: f64, out: &mut Vec<(f64, LeafNear)>) {
+        out.clear();
+        self.leaves_near_node(At::root(self.pts.len()), b, reach2, out);
+        out.sort_unstable_by(|x, y| x.0.total_cmp(&y.0));
+    }
+
+    fn leaves_near_node(
+        &self,
+        at: At,
+        b: &[[f64; 3]; 2],
+        reach2: f64,
+        out: &mut Vec<(f64, LeafNear)>,
+    ) {
+        if at.lo >= at.hi {
+            return;
+        }
+        let bb = &self.boxes[at.node];
+        let d = box_box_min2(bb, b);
+        if !(d < reach2) {
+            return;
+        }
+        if at.level == self.depth {
+            out.push((
+                d,
+                LeafNear {
+                    lo: at.lo,
+                    hi: at.hi,
+                    bbox: *bb,
+                },
+            ));
+            return;
+        }
+        for c in at.children() {
+            self.leaves_near_node(c, b, reach2, out);
+        }
+    }
+
+    /// Runs every indexed point's query one leaf at a time: for each leaf the leaves within
+    /// `reach2(leaf box)` of its box are found once, nearest first, and `f(leaf, near, out)` must
+    /// push exactly one result per slot of `leaf`, in slot order.
+    /// Any point closer than the reach to one of the leaf's points is in `near`, so a query of
+    /// radius² ≤ reach2 that scans `near` sees exactly what a whole-tree query sees, without
+    /// descending the tree per point. Results come back by slot; parallel over batches of leaves,
+    /// checking `progress` once per batch.
+    pub fn par_map_leaves<T, R, F>(
+        &self,
+        progress: &dyn Progress,
+        stage: &str,
+        reach2: R,
+        f: F,
+    ) -> Result<Vec<T>, AlgoError>
+    where
+        T: Send,
+        R: Fn(&[[f64; 3]; 2]) -> f64 + Sync,
+        F: Fn(&LeafNear, &[LeafNear], &mut Vec<T>) + Sync,
+    {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let m = self.pts.len();
+        if m == 0 {
+            return Ok(Vec::new());
+        }
+        let leaves = 1usize << self.depth;
+        let first_leaf = leaves - 1;
+        let done = AtomicUsize::new(0);
+        let batches: Vec<Vec<T>> = (0..leaves.div_ceil(LEAF_BATCH))
+            .into_par_iter()
+            .map(|c| {
+                progress.check()?;
+                let mut out = Vec::new();
+                let mut near = Vec::new();
+                let mut cands: Vec<LeafNear> = Vec::new();
+                let mut count = 0;
+                for l in c * LEAF_BATCH..((c + 1) * LEAF_BATCH).min(leaves) {
+                    let (lo, hi) = leaf_range(m, self.depth, l);
+                    if lo >= hi {
+                        continue;
+                    }
+                    let bbox = self.boxes[first_leaf + l];
+                    self.leaves_near(&bbox, reach2(&bbox), &mut near);
+                    cands.clear();
+                    cands.extend(near.iter().map(|x| x.1));
+                    f(&LeafNear { lo, hi, bbox }, &cands, &mut out);
+                    count += hi - lo;
+                }
+                let d = done.fetch_add(count, Ordering::Relaxed) + count;
+                progress.report(d as f64 / m as f64, stage);
+                Ok(out)
+            })
+            .collect::<Result<_, AlgoError>>()?;
+        let mut out = Vec::with_capacity(m);
+        for b in batches {
+            out.extend(b);
+        }
+        if out.len() != m {
+            return Err(AlgoError::InvalidInput(format!(
+                "internal: {} leaf results for {m} points",
+                out.len()
+            )));
+        }
+        Ok(out)
+    }
+
+    /// Reorders per-slot results into ORIGINAL index order, with `missing` for non-finite points.
+    pub fn slots_to_original<T: Clone>(&self, by_slot: Vec<T>, n: usize, missing: T) -> Vec<T> {
+        let mut out = vec![missing; n];
+        for (s, v) in by_slot.into_iter().enumerate() {
+            if let Some(o) = out.get_mut(self.ids[s] as usize) {
+                *o = v;
+            }
+        }
+        out
+    }
+
+    /// kNN of `q` among the points of `near` with `d² < bound2`, ascending, into `out`: the same
+    /// distances as [`KdIndex::knn_slots`] with that bound whenever `near` holds every leaf that
+    /// can have a point closer than `bound2` (ties at the k-th distance may pick other points).
+    #[inline]
+    pub fn knn_among(
+        &self,
+        q: &[f64; 3],
+        k: usize,
+        bound2: f64,
+        near: &[LeafNear],
+        out: &mut Vec<SlotNeighbor>,
+    ) {
+        out.clear();
+        if k == 0 || bound2.is_nan() || bound2 <= 0.0 {
+            return;
+        }
+        let mut st = Knn {
+            out,
+            k,
+            worst: bound2,
+            fill: false,
+        };
+        for leaf in near {
+            if !st.admits(leaf.min2(q)) {
+                continue;
+            }
+            for s in leaf.lo..leaf.hi {
+                let d = dist2(q, &self.pts[s]);
+                if st.admits(d) {
+                    st.push(s as u32, d);
+                }
+            }
+        }
+    }
+
+    /// Every indexed point's kNN (bounded by `d² < bound2` when given, as [`KdIndex::knn_slots`]),
+    /// passed to `f(slot, neighbours)`; results by slot. Runs a leaf at a time: with a bound the
+    /// leaves within it are scanned; without one, the leaves within the leaf's own diagonal, and
+    /// the result stands only if k points were found closer than that reach (so no point outside
+    /// the scanned leaves can be closer); otherwise the query is redone over the whole tree.
+    /// The distances are always exactly the whole-tree ones.
+    pub fn par_knn_slots<T, F>(
+        &self,
+        k: usize,
+        bound2: Option<f64>,
+        progress: &dyn Progress,
+        stage: &str,
+        f: F,
+    ) -> Result<Vec<T>, AlgoError>
+    where
+        T: Send,
+        F: Fn(usize, &[SlotNeighbor]) -> T + Sync,
+    {
+        let reach = |b: &[[f64; 3]; 2]| match bound2 {
+            Some(r2) => r2,
+            None => box_max2(&b[0], b),
+        };
+        self.par_map_leaves(progress, stage, reach, |leaf, near, out| {
+            let mut nb = Vec::with_capacity(k.min(1 << 12));
+            let reach2 = reach(&leaf.bbox);
+            for s in leaf.lo..leaf.hi {
+                let q = &self.pts[s];
+                match bound2 {
+                    Some(b2) => self.knn_among(q, k, b2, near, &mut nb),
+                    None => {
+                        self.knn_among(q, k, reach2, near, &mut nb);
+                        if nb.len() < k {
+                            self.knn_slots(q, k, None, &mut nb);
+                        }
+                    }
+                }
+                out.push(f(s, &nb));
+            }
+        })
+    }
+
+    /// Number of points of `near` with `d² < r2`, stopping once it reaches `cap`; the same as
+    /// [`KdIndex::radius_count_capped`] when `near` holds every leaf within `r2` of `q`.
+    #[inline]
+    pub fn count_among(&self, q: &[f64; 3], r2: f64, cap: usize, near: &[LeafNear]) -> usize {
+        let mut n = 0;
+        for leaf in near {
+            if n >= cap {
+                break;
+            }
+            if leaf.min2(q) >= r2 {
+                continue;
+            }
+            if leaf.max2(q) < r2 {
+                n += leaf.hi - leaf.lo;
+                continue;
+            }
+            for s in leaf.lo..leaf.hi {
+                if dist2(q, &self.pts[s]) < r2 {
+                    n += 1;
+                }
+            }
+        }
+        n.min(cap)
+    }
+
+    /// Calls `f(slot)` for every point of `near` with `d² < r2` and `slot < below` (each leaf
+    /// wholly inside the ball without per-point distances), like [`KdIndex::slots_within`].
+    #[inline]
+    pub fn slots_within_among(
+        &self,
+        q: &[f64; 3],
+        r2: f64,
+        below: usize,
+        near: &[LeafNear],
+        mut f: impl FnMut(u32),
+    ) {
+        for leaf in near {
+            if leaf.lo >= below || leaf.min2(q) >= r2 {
+                continue;
+            }
+            let hi = leaf.hi.min(below);
+            if leaf.max2(q) < r2 {
+                for s in leaf.lo..hi {
+                    f(s as u32);
+                }
+                continue;
+            }
+            for s in leaf.lo..hi {
+                if dist2(q, &self.pts[s]) < r2 {
+                    f(s as u32);
+                }
+            }
+        }
+    }
+}
+
 thread_local! {
     /// Per-thread kNN scratch for the index-returning wrappers: no allocation per query.
     static SLOTS: std::cell::RefCell<Vec<SlotNeighbor>> = const { std::cell::RefCell::new(Vec::new()) };
