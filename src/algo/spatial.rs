@@ -669,8 +669,11 @@ impl KdIndex {
                     }
                     let bbox = self.boxes[first_leaf + l];
                     self.leaves_near(&bbox, reach2(&bbox), &mut near);
+                    // The leaf itself first: it holds the nearest points of most of its queries,
+                    // which tightens kNN bounds and reaches count caps soonest.
                     cands.clear();
-                    cands.extend(near.iter().map(|x| x.1));
+                    cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo == lo));
+                    cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo != lo));
                     f(&LeafNear { lo, hi, bbox }, &cands, &mut out);
                     count += hi - lo;
                 }
@@ -725,6 +728,8 @@ impl KdIndex {
             worst: bound2,
             fill: false,
         };
+        // In the leaf-then-nearest-boxes order of `near` (sorting per query costs more than it
+        // prunes).
         for leaf in near {
             if !st.admits(leaf.min2(q)) {
                 continue;
@@ -758,7 +763,9 @@ impl KdIndex {
     {
         let reach = |b: &[[f64; 3]; 2]| match bound2 {
             Some(r2) => r2,
-            None => box_max2(&b[0], b),
+            // Half the squared diagonal: usually enough for k ≈ leaf size, and a smaller
+            // reach scans fewer leaves; the rare miss is redone over the tree.
+            None => 0.5 * box_max2(&b[0], b),
         };
         self.par_map_leaves(progress, stage, reach, |leaf, near, out| {
             let mut nb = Vec::with_capacity(k.min(1 << 12));
