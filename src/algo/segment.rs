@@ -5,14 +5,14 @@
 //! Non-finite points always get label −1. Neighbourhoods are re-queried instead of stored, so extra
 //! memory is O(n) (Open3D's DBSCAN stores all of them: its issue #1600).
 
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
 use rayon::prelude::*;
 use serde::Deserialize;
 
 use super::downsample::voxel_groups;
 use super::features::lstsq_plane;
-use super::spatial::{KdIndex, Neighbor, SplitMix64, is_finite3, par_map_indexed};
+use super::spatial::{KdIndex, Neighbor, SplitMix64, dist2, is_finite3, par_map_indexed};
 use super::{AlgoError, Progress};
 
 /// Lock-free union-find whose roots are always the smallest index of their set: links go from the
@@ -125,24 +125,57 @@ pub fn dbscan(
             );
         })?;
     let uf = MinUnionFind::new(m);
+    // Per leaf: one of its core slots (u32::MAX: none, so the leaf is skipped), and whether all its
+    // core points are known to be in one set (sets only grow, so this stays true): a leaf wholly
+    // inside a core point's ball then costs one union instead of one per point.
+    let leaves = index.leaf_slots();
+    let leaf_core: Vec<u32> = leaves
+        .iter()
+        .map(|&(lo, hi)| (lo..hi).find(|&t| core[t]).map_or(u32::MAX, |t| t as u32))
+        .collect();
+    let merged: Vec<AtomicBool> = leaves.iter().map(|_| AtomicBool::new(false)).collect();
     // Each core–core pair is united from its larger slot only: half the unions.
     index.par_map_leaves(progress, "dbscan: clusters", reach, |leaf, near, out| {
         for s in leaf.lo..leaf.hi {
-            if core[s] {
-                // The root of s is cached: in slot order most neighbours already share it, so a
-                // neighbour usually costs one `find` and no write.
-                let mut rs = uf.find(s as u32);
-                index.slots_within_among(&pts[s], r2, s, near, |t| {
-                    if core[t as usize] {
-                        let rt = uf.find(t);
-                        if rt != rs {
-                            uf.union(rs, rt);
-                            rs = uf.find(rs);
+            out.push(());
+            if !core[s] {
+                continue;
+            }
+            let q = &pts[s];
+            // The root of s is cached: in slot order most neighbours already share it, so a
+            // neighbour usually costs one `find` and no write.
+            let mut rs = uf.find(s as u32);
+            let mut unite = |t: usize| {
+                if core[t] {
+                    let rt = uf.find(t as u32);
+                    if rt != rs {
+                        uf.union(rs, rt);
+                        rs = uf.find(rs);
+                    }
+                }
+            };
+            for m in near {
+                if m.lo >= s || leaf_core[m.id] == u32::MAX || m.min2(q) >= r2 {
+                    continue;
+                }
+                let hi = m.hi.min(s);
+                if m.max2(q) < r2 {
+                    if merged[m.id].load(Ordering::Acquire) {
+                        unite(leaf_core[m.id] as usize);
+                    } else {
+                        (m.lo..hi).for_each(&mut unite);
+                        if m.hi <= s {
+                            merged[m.id].store(true, Ordering::Release);
                         }
                     }
-                });
+                    continue;
+                }
+                for (t, p) in pts.iter().enumerate().take(hi).skip(m.lo) {
+                    if dist2(q, p) < r2 {
+                        unite(t);
+                    }
+                }
             }
-            out.push(());
         }
     })?;
     progress.check()?;
@@ -167,6 +200,17 @@ pub fn dbscan(
         }
     }
     drop(root_label);
+    // Per leaf, the lowest cluster number among its core points (i32::MAX: none).
+    let leaf_min: Vec<i32> = leaves
+        .iter()
+        .map(|&(lo, hi)| {
+            (lo..hi)
+                .filter(|&t| core[t])
+                .map(|t| label[t])
+                .min()
+                .unwrap_or(i32::MAX)
+        })
+        .collect();
     // A border point joins the lowest-numbered cluster among its core neighbours.
     let border: Vec<i32> = index.par_map_leaves(
         progress,
@@ -177,12 +221,22 @@ pub fn dbscan(
                 if core[s] {
                     return label[s];
                 }
+                let q = &pts[s];
                 let mut best = i32::MAX;
-                index.slots_within_among(&pts[s], r2, m, near, |t| {
-                    if core[t as usize] {
-                        best = best.min(label[t as usize]);
+                for m in near {
+                    if leaf_min[m.id] >= best || m.min2(q) >= r2 {
+                        continue;
                     }
-                });
+                    if m.max2(q) < r2 {
+                        best = leaf_min[m.id];
+                        continue;
+                    }
+                    for t in m.lo..m.hi {
+                        if core[t] && dist2(q, &pts[t]) < r2 {
+                            best = best.min(label[t]);
+                        }
+                    }
+                }
                 if best == i32::MAX { -1 } else { best }
             }));
         },

@@ -547,6 +547,8 @@ impl KdIndex {
 /// A leaf within reach of a batch of queries: its slot range and tight bounding box.
 #[derive(Debug, Clone, Copy)]
 pub struct LeafNear {
+    /// Leaf number, 0-based in slot order (see [`KdIndex::leaf_slots`]).
+    pub id: usize,
     pub lo: usize,
     pub hi: usize,
     pub bbox: [[f64; 3]; 2],
@@ -608,13 +610,15 @@ impl KdIndex {
         }
         let bb = &self.boxes[at.node];
         let d = box_box_min2(bb, b);
-        if !(d < reach2) {
+        // NaN (an empty box or reach) is never within reach.
+        if d.partial_cmp(&reach2) != Some(std::cmp::Ordering::Less) {
             return;
         }
         if at.level == self.depth {
             out.push((
                 d,
                 LeafNear {
+                    id: at.node + 1 - (1usize << self.depth),
                     lo: at.lo,
                     hi: at.hi,
                     bbox: *bb,
@@ -674,7 +678,16 @@ impl KdIndex {
                     cands.clear();
                     cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo == lo));
                     cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo != lo));
-                    f(&LeafNear { lo, hi, bbox }, &cands, &mut out);
+                    f(
+                        &LeafNear {
+                            id: l,
+                            lo,
+                            hi,
+                            bbox,
+                        },
+                        &cands,
+                        &mut out,
+                    );
                     count += hi - lo;
                 }
                 let d = done.fetch_add(count, Ordering::Relaxed) + count;
@@ -693,6 +706,16 @@ impl KdIndex {
             )));
         }
         Ok(out)
+    }
+
+    /// The slot range of every leaf, by leaf number (empty ranges only in an empty index).
+    pub fn leaf_slots(&self) -> Vec<(usize, usize)> {
+        if self.pts.is_empty() {
+            return Vec::new();
+        }
+        (0..1usize << self.depth)
+            .map(|l| leaf_range(self.pts.len(), self.depth, l))
+            .collect()
     }
 
     /// Reorders per-slot results into ORIGINAL index order, with `missing` for non-finite points.
