@@ -44,26 +44,40 @@ pub fn c2c_with(
     if index.is_empty() {
         return Ok(vec![f64::NAN; cloud.len()]);
     }
-    par_map_spatial(cloud, f64::NAN, progress, "c2c: nearest neighbours", |i| {
-        let p = &cloud[i];
-        BUF.with(|b| {
-            let mut nb = b.borrow_mut();
-            index.knn_slots(p, 1, bound2, &mut nb);
-            match (nb.first(), max_distance) {
-                (Some(n), _) => n.dist2.sqrt(),
-                (None, Some(m)) => m,
-                (None, None) => f64::NAN,
-            }
-        })
-    })
+    let order = leaf_order(cloud)?;
+    par_map_in_order(
+        &order,
+        cloud.len(),
+        f64::NAN,
+        progress,
+        "c2c: nearest neighbours",
+        |i| {
+            let p = &cloud[i];
+            BUF.with(|b| {
+                let mut nb = b.borrow_mut();
+                index.knn_slots(p, 1, bound2, &mut nb);
+                match (nb.first(), max_distance) {
+                    (Some(n), _) => n.dist2.sqrt(),
+                    (None, Some(m)) => m,
+                    (None, None) => f64::NAN,
+                }
+            })
+        },
+    )
 }
 
-/// `f(i)` for every finite point `i` of `pts` in parallel, `fill` for the others. The points are
-/// visited in the leaf order of their own kd-tree, so that neighbouring queries walk the same
-/// leaves of the searched tree and keep them in cache (c2c at 1M points: 1.4 s in file order,
-/// 0.87 s in leaf order); results do not depend on the order.
-fn par_map_spatial<T, F>(
-    pts: &[[f64; 3]],
+/// The indices of the finite points of `pts` in the leaf order of their own kd-tree. Queries
+/// visited in this order walk the same leaves of the searched tree one after another and keep them
+/// in cache (c2c at 1M points: 1.4 s in file order, 0.87 s in leaf order).
+fn leaf_order(pts: &[[f64; 3]]) -> Result<Vec<u32>, AlgoError> {
+    Ok(KdIndex::new(pts)?.slot_ids().to_vec())
+}
+
+/// `f(i)` in parallel for every `i` of `order` (see [`leaf_order`]), `fill` for the other indices
+/// below `n`; results do not depend on the order.
+fn par_map_in_order<T, F>(
+    order: &[u32],
+    n: usize,
     fill: T,
     progress: &dyn Progress,
     stage: &str,
@@ -73,10 +87,8 @@ where
     T: Send + Clone,
     F: Fn(usize) -> T + Sync,
 {
-    let order = KdIndex::new(pts)?;
-    let order = order.slot_ids();
     let found = par_map_indexed(order.len(), progress, stage, |s| f(order[s] as usize))?;
-    let mut out = vec![fill; pts.len()];
+    let mut out = vec![fill; n];
     for (&i, v) in order.iter().zip(found) {
         out[i as usize] = v;
     }
@@ -281,9 +293,12 @@ pub fn m3c2(
     progress: &dyn Progress,
 ) -> Result<M3c2Result, AlgoError> {
     params.validate()?;
-    let normals = core_normals(epoch1, core, params, progress)?;
-    let per_core = par_map_spatial(
-        core,
+    // One visiting order serves both passes over the core points.
+    let order = leaf_order(core)?;
+    let normals = core_normals(epoch1, core, &order, params, progress)?;
+    let per_core = par_map_in_order(
+        &order,
+        core.len(),
         [Moments::default(); 2],
         progress,
         "m3c2: cylinders",
@@ -319,12 +334,13 @@ pub fn m3c2(
 fn core_normals(
     epoch1: &KdIndex,
     core: &[[f64; 3]],
+    order: &[u32],
     params: &M3c2Params,
     progress: &dyn Progress,
 ) -> Result<Vec<[f64; 3]>, AlgoError> {
     const NAN3: [f64; 3] = [f64::NAN; 3];
     let pts = epoch1.points();
-    par_map_spatial(core, NAN3, progress, "m3c2: normals", |i| {
+    par_map_in_order(order, core.len(), NAN3, progress, "m3c2: normals", |i| {
         let q = &core[i];
         let mut hood = Vec::new();
         epoch1.radius_visit_slots(q, params.normal_radius * params.normal_radius, |s, _| {
