@@ -363,14 +363,16 @@ pub struct DownloadQuery {
     /// ply (binary little-endian), ply-ascii, ply-be, pcd (binary), pcd-ascii, pcd-compressed
     /// (binary_compressed, LZF), las, laz, xyz (space-separated with a header row), csv.
     /// Default: the stored format, byte for byte. Fields the format cannot carry are named in
-    /// `X-Pointd-Dropped-Fields`.
+    /// `X-Pointd-Dropped-Fields`; points LAS/LAZ cannot hold (non-finite coordinates) are counted
+    /// in `X-Pointd-Dropped-Points`.
     pub format: Option<String>,
 }
 
 #[utoipa::path(get, path = "/v1/clouds/{id}/data", tag = "clouds", params(("id" = String, Path), DownloadQuery),
     responses(
         (status = 200, description = "The cloud file, streamed", content_type = "application/octet-stream", body = Vec<u8>,
-            headers(("X-Pointd-Dropped-Fields" = String, description = "Comma-separated fields the requested format cannot carry (absent when none)"))),
+            headers(("X-Pointd-Dropped-Fields" = String, description = "Comma-separated fields the requested format cannot carry (absent when none)"),
+                ("X-Pointd-Dropped-Points" = u64, description = "Points left out because the format cannot hold their non-finite coordinates (LAS/LAZ; absent when none)"))),
         (status = 404, body = ErrorBody), (status = 415, body = ErrorBody)))]
 pub async fn download(
     State(st): State<AppState>,
@@ -420,6 +422,9 @@ pub async fn download(
     {
         headers.1.insert(DROPPED_FIELDS, v);
     }
+    if !wanted.carries_non_finite() && rec.nan_count > 0 {
+        headers.1.insert(DROPPED_POINTS, rec.nan_count.into());
+    }
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
     let blobs = st.store.blobs.clone();
     let handle = tokio::runtime::Handle::current();
@@ -447,6 +452,9 @@ pub async fn download(
 
 /// Response header naming the fields a download format could not carry (comma-separated).
 const DROPPED_FIELDS: &str = "x-pointd-dropped-fields";
+
+/// Response header counting the points a download format could not hold (NaN/inf coordinates in LAS).
+const DROPPED_POINTS: &str = "x-pointd-dropped-points";
 
 /// A blocking `Write` that forwards chunks to a streaming response.
 struct ChannelWriter {

@@ -121,6 +121,12 @@ impl Format {
         }
     }
 
+    /// False for LAS/LAZ, whose integer coordinates cannot hold NaN or infinity: those points are
+    /// left out of the file.
+    pub fn carries_non_finite(self) -> bool {
+        !matches!(self, Format::Las | Format::Laz)
+    }
+
     /// Fields of `names` this format cannot write (LAS has a fixed record; the others carry any field).
     pub fn dropped_fields<'a>(self, names: impl IntoIterator<Item = &'a str>) -> Vec<String> {
         match self {

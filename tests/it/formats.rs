@@ -762,6 +762,7 @@ async fn http_formats_upload_download_and_errors() {
         r.headers().get("x-pointd-dropped-fields").is_none(),
         "rgb is carried"
     );
+    assert_eq!(r.headers()["x-pointd-dropped-points"], "97920");
     let las = r.bytes().await.unwrap().to_vec();
     let back = decode_bytes(&las).unwrap();
     assert_eq!(back.len(), 307200 - 97920, "NaN points cannot be quantised");
@@ -775,6 +776,7 @@ async fn http_formats_upload_download_and_errors() {
         .await
         .unwrap();
     assert_eq!(r.headers()["content-type"], "application/vnd.laszip");
+    assert_eq!(r.headers()["x-pointd-dropped-points"], "1");
     assert_eq!(
         r.headers()["x-pointd-dropped-fields"],
         "i8,u8,i16,u16,i32,u32,f32,f64,nx,ny,nz"
