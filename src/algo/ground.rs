@@ -16,7 +16,17 @@
 //!    elevationScaler · |∇DTM(x, y)|`, both bilinearly interpolated between cell centres. The
 //!    slope term forgives the larger error of a minimum-based DTM on steep terrain (the cell
 //!    minimum sits on the downhill side of its cell). Non-finite points are never ground.
-//! 6. **Refinement** (`refine`). Every point is re-tested against a least-squares plane through
+//! 6. **Second DTM.** The provisional DTM is a membrane across every object cell, and a
+//!    harmonic membrane has no interior maxima: over a ridge, embankment or terrace rim that the
+//!    openings cut (narrower than the disk) it runs metres below the ground. Step 5 still
+//!    accepts some real ground points inside those cells (where the cut is shallow), so the DTM
+//!    is rebuilt from the cell minima of the accepted points that also pass the refinement's
+//!    drop test (step 7, so that low vegetation does not become support), inpainted, and every
+//!    point is classified again with the same slope term and the point-level threshold
+//!    min(`elevationThreshold`, 0.4 m): this surface is made of points, not spanned across
+//!    objects. Once only: repeating it lets acceptance creep up walls (each accepted wall point
+//!    steepens the DTM, and the slope term then forgives the next one).
+//! 7. **Refinement** (`refine`). Every point is re-tested against a least-squares plane through
 //!    its 12 nearest accepted neighbours: accepted points more than 0.4 m + 1.0 · slope above it
 //!    are dropped (low vegetation that the slope term of step 5 let through), rejected points
 //!    within 0.4 m of it are taken back (ground at the rim of cut terrain). The plane is a
@@ -33,8 +43,10 @@
 //!   do not inflate it. About one point per cell is the finest grid that still has a real
 //!   minimum in most cells; finer grids mostly hold inpainted values, coarser ones blur edges.
 //!   The grid is capped at 16 cells per point (far outliers coarsen it rather than exhaust memory).
-//! - `windowMax` = 18 m: the radius of the largest object to remove (a 36 m building footprint),
-//!   a property of the scene type (urban/rural), not of the sensor, so it is given in metres.
+//! - `windowMax` = 20 m: the radius of the largest object to remove, i.e. a 40 m building
+//!   footprint (a large apartment block, school or hall; industrial halls beyond that need a
+//!   larger value). A property of the scene type, not of the sensor, so it is given in metres.
+//!   Cost grows with its square (disk radii 1..=windowMax/cellSize).
 //! - `slope` = 0.15 (rise/run), `elevationThreshold` = 0.5 m, `elevationScaler` = 1.25: the
 //!   published SMRF defaults (PDAL's). The threshold is a few times the vertical noise of
 //!   airborne LiDAR plus the grid error; the scaler adds the height error of a DTM read about one
@@ -44,13 +56,18 @@
 //!   neighbours for the reasons.
 //!
 //! # Score (ISPRS filter test, samples 11, 12, 21, 31, 51, these defaults)
-//! Mean total error 3.14% (samp11 8.6, samp12 2.7, samp21 1.2, samp31 1.5, samp51 1.6); see
-//! `tests/it/algo_ground.rs`. Without step 6 it is 3.58% (samp51 2.9: low vegetation on
-//! slopes). The defaults sit on a flat optimum: moving any one of slope, threshold, scaler,
-//! window or the three refinement constants by ±25% moves the mean by at best −0.004 and at
-//! worst +0.26 points (windowMax 13.5 m; slope 0.11 gives +0.23; the refinement constants
-//! stay within +0.05), so they are not fitted to these five. Choosing the refinement
-//! threshold and scaler on four samples and scoring the fifth gives a held-out mean of 3.24%.
+//! Mean total error 3.00% (2.998: samp11 8.31, samp12 2.60, samp21 0.99, samp31 1.66, samp51
+//! 1.43); see `tests/it/algo_ground.rs`. Without step 6 it is 3.14% (3.56% without steps 6
+//! and 7). The defaults sit on a flat optimum: moving any one of slope, threshold, scaler,
+//! window or the refinement constants by ±25% changes the mean by −0.013 to +0.14 points
+//! (slope ±25% costs +0.11/+0.14, windowMax 15 m +0.05; everything else stays within +0.08).
+//! Leave-one-out (choosing the point-level threshold and the refinement slope scaler on four
+//! samples, scoring the fifth) gives 3.03%; choosing windowMax (18/20/25 m) as well, 3.06%.
+//! Tried and not kept (each helps one sample and costs another as much): a terrain-derived
+//! `slope` (global, or the local DTM slope added to the opening threshold: samp11's type I
+//! falls from 10% to 5% but its type II doubles, the steep ground and the buildings standing
+//! on it are not separable by the openings), a biharmonic DTM membrane, a noise allowance in
+//! the opening threshold, iterating step 6 or 7, a robust (trimmed) refinement plane.
 //! What remains is mostly samp11 (a steep, built-up hillside): ground ridges and terrace rims
 //! narrower than the opening disk are cut by the openings (type I), and low objects within
 //! 0.4 m of the ground cannot be told from it by height alone (type II, all samples).
@@ -87,7 +104,7 @@ impl Default for SmrfParams {
         Self {
             cell_size: None,
             slope: 0.15,
-            window_max: 18.0,
+            window_max: 20.0,
             elevation_threshold: 0.5,
             elevation_scaler: 1.25,
         }
@@ -305,18 +322,36 @@ pub fn smrf(
     progress.report(0.95, "classify");
 
     // 5. Points against the DTM.
-    let thr = params.elevation_threshold;
     let scaler = params.elevation_scaler;
-    let flags: Vec<bool> = local
-        .par_iter()
-        .map(|p| {
-            let h = grid.bilinear(&dtm, p[0], p[1]);
-            let s = grid.bilinear(&gradient, p[0], p[1]);
-            (p[2] - h).abs() <= thr + scaler * s
-        })
-        .collect();
-    progress.report(0.97, "refine");
-    let flags = refine(&local, &flags, progress)?;
+    let flags = classify(
+        &local,
+        &grid,
+        &dtm,
+        &gradient,
+        params.elevation_threshold,
+        scaler,
+    );
+    progress.report(0.96, "second dtm");
+
+    // 6. Second DTM from the accepted points themselves.
+    let support = refine(&local, &flags, RefineMode::DropOnly, progress)?;
+    let mut dtm2 = vec![f64::NAN; nx * ny];
+    for (p, _) in local.iter().zip(&support).filter(|(_, g)| **g) {
+        let c = grid.index_of(p[0], p[1]);
+        dtm2[c] = dtm2[c].min(p[2]);
+    }
+    let flags = if dtm2.iter().any(|v| v.is_finite()) {
+        inpaint(&mut dtm2, &grid, progress)?;
+        let gradient2 = slope_magnitude(&dtm2, &grid);
+        let thr2 = params.elevation_threshold.min(REFINE_THRESHOLD);
+        classify(&local, &grid, &dtm2, &gradient2, thr2, scaler)
+    } else {
+        flags
+    };
+    progress.report(0.98, "refine");
+
+    // 7. Point-level refinement.
+    let flags = refine(&local, &flags, RefineMode::DropAndTakeBack, progress)?;
     for (&i, &g) in finite.iter().zip(&flags) {
         out.ground[i] = g;
     }
@@ -325,13 +360,34 @@ pub fn smrf(
     Ok(out)
 }
 
+/// A point is ground iff `|z − dtm| ≤ thr + scaler · |∇dtm|` at its position, both
+/// interpolated bilinearly between cell centres.
+fn classify(
+    local: &[[f64; 3]],
+    grid: &Grid,
+    dtm: &[f64],
+    gradient: &[f64],
+    thr: f64,
+    scaler: f64,
+) -> Vec<bool> {
+    local
+        .par_iter()
+        .map(|p| {
+            let h = grid.bilinear(dtm, p[0], p[1]);
+            let s = grid.bilinear(gradient, p[0], p[1]);
+            (p[2] - h).abs() <= thr + scaler * s
+        })
+        .collect()
+}
+
 /// Neighbours of the local ground plane in [`refine`]. A count rather than a radius so that it
 /// adapts to the point density: 12 neighbours span about two point spacings around the point,
 /// local enough to follow breaklines, enough to average the vertical noise of a plane fit.
 const REFINE_NEIGHBORS: usize = 12;
 /// Height (m) above the local ground plane beyond which a grid-accepted point is rejected, and
 /// within which a grid-rejected point is taken back: a few times the vertical noise of airborne
-/// LiDAR (≈ 0.1 m), below the 0.5 m grid tolerance because the plane has no grid error.
+/// LiDAR (≈ 0.1 m), below the 0.5 m grid tolerance because the plane has no grid error. Also
+/// the tolerance against the second DTM (step 6), a surface of point minima.
 const REFINE_THRESHOLD: f64 = 0.4;
 /// Extra allowance (m per unit slope) above the local plane: on steep terrain a plane through
 /// ~12 points misses the surface's curvature and roughness in proportion to the slope.
@@ -352,9 +408,11 @@ const REFINE_CHUNK: usize = 4096;
 ///   point the grid missed next to accepted ground, e.g. at the rim of a cut terrace.
 ///
 /// One pass only: iterating lets the re-acceptance creep into low objects step by step.
+/// With [`RefineMode::DropOnly`] rejected points stay rejected (the second DTM's support).
 fn refine(
     local: &[[f64; 3]],
     ground: &[bool],
+    mode: RefineMode,
     progress: &dyn Progress,
 ) -> Result<Vec<bool>, AlgoError> {
     let idx: Vec<usize> = (0..local.len()).filter(|&i| ground[i]).collect();
@@ -391,7 +449,10 @@ fn refine(
                         Some((h, slope)) if ground[i] => {
                             p[2] - h <= REFINE_THRESHOLD + REFINE_SCALER * slope
                         }
-                        Some((h, _)) => (p[2] - h).abs() <= REFINE_THRESHOLD,
+                        Some((h, _)) if mode == RefineMode::DropAndTakeBack => {
+                            (p[2] - h).abs() <= REFINE_THRESHOLD
+                        }
+                        Some(_) => false,
                         None => ground[i],
                     }
                 })
@@ -399,6 +460,13 @@ fn refine(
         })
         .collect();
     Ok(chunks?.concat())
+}
+
+/// What [`refine`] may change: drop accepted points only, or also take rejected ones back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RefineMode {
+    DropOnly,
+    DropAndTakeBack,
 }
 
 /// Least-squares plane z = a + b·dx + c·dy through `nb`, in coordinates relative to `p` (well

@@ -18,9 +18,9 @@ use crate::common::data;
 
 const SAMPLES: [&str; 5] = ["samp11", "samp12", "samp21", "samp31", "samp51"];
 
-/// Mean total error over the five samples with default parameters: measured 3.14%, rounded up.
-const MEAN_TOTAL_BOUND: f64 = 0.032;
-/// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 8.6%).
+/// Mean total error over the five samples with default parameters: measured 2.998% (issue #3: ≤ 3.0%).
+const MEAN_TOTAL_BOUND: f64 = 0.030;
+/// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 8.3%).
 const SAMPLE_TOTAL_BOUND: f64 = 0.09;
 
 struct Sample {
@@ -446,4 +446,45 @@ fn algo_ground_permutation_invariance() {
     for (k, &i) in perm.iter().enumerate() {
         assert_eq!(a.ground[i], b.ground[k]);
     }
+}
+
+#[test]
+fn algo_ground_embankment_narrower_than_the_window_stays_ground() {
+    // A 2 m embankment with a 10 m crown and 1:2 flanks on flat ground, plus a 10 m box
+    // building 4 m high. The openings cut the crown (it is narrower than the 40 m disk), and
+    // the provisional DTM spans it about a metre low; the second DTM, built from the ground
+    // points step 5 still accepts on it, recovers the crown (measured: 1.8% of the ground
+    // missed, 10% without the second DTM) while the roof stays off the ground.
+    let step = 0.5;
+    let (height, crown, flank) = (2.0, 10.0, 0.5);
+    let mut pts = Vec::new();
+    for j in 0..160usize {
+        for i in 0..160usize {
+            let x = i as f64 * step + ((i * 7 + j * 13) % 10) as f64 * 0.03 * step;
+            let y = j as f64 * step + ((i * 11 + j * 3) % 10) as f64 * 0.03 * step;
+            let d = (x - 40.0).abs();
+            let z = if d <= crown / 2.0 {
+                height
+            } else {
+                (height - (d - crown / 2.0) * flank).max(0.0)
+            };
+            pts.push([512_000.0 + x, 5_403_000.0 + y, 300.0 + z]);
+        }
+    }
+    let n_ground = pts.len();
+    for j in 0..=20 {
+        for i in 0..=20 {
+            let (x, y) = (10.0 + i as f64 * step, 10.0 + j as f64 * step);
+            pts.push([512_000.0 + x, 5_403_000.0 + y, 304.0]);
+        }
+    }
+    let r = smrf(&pts, &SmrfParams::default(), &NoProgress).unwrap();
+    let missed = r.ground[..n_ground].iter().filter(|&&g| !g).count();
+    assert!(
+        missed * 100 < 3 * n_ground,
+        "{missed} of {n_ground} ground points missed; {}",
+        summary(&r)
+    );
+    let roof_ground = r.ground[n_ground..].iter().filter(|&&g| g).count();
+    assert_eq!(roof_ground, 0, "{}", summary(&r));
 }
