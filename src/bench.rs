@@ -248,6 +248,16 @@ pub const CASES: &[Case] = &[
         },
     },
     Case {
+        name: "ground",
+        group: "segment",
+        prepare: |f| {
+            algo_case(f, "ground SMRF, default params", |p| {
+                let params = crate::algo::ground::SmrfParams::default();
+                crate::algo::ground::smrf(p, &params, &crate::algo::NoProgress).map(drop)
+            })
+        },
+    },
+    Case {
         name: "dbscan",
         group: "segment",
         prepare: |f| {
