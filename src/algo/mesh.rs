@@ -3,22 +3,41 @@
 //!
 //! Semantics, as in Open3D 0.20: take the 3D Delaunay tetrahedralisation, keep the tetrahedra
 //! whose circumradius is <= alpha, and emit the faces that belong to exactly one kept
-//! tetrahedron. Differences, on purpose:
-//! - the Delaunay is exact (see `delaunay.rs`), so raw UTM coordinates work (Open3D's Qhull plus
-//!   its determinant-based circumradius returns an empty mesh there);
-//! - triangles are oriented outward (away from their kept tetrahedron) instead of Open3D's sorted
-//!   indices, so vertex normals are meaningful; vertices are the points the triangles use, in
-//!   input order (Open3D uses Qhull's order); non-finite points are ignored;
-//! - fewer than 4 usable points give an empty mesh instead of an exception.
+//! tetrahedron. Two triangulations:
+//! - [`Triangulation::Qhull`] (default) reproduces Open3D's numbers: Qhull with Open3D's options
+//!   (`qhull_delaunay.rs`), Open3D's circumradius formula (4x4 determinants, Eigen's evaluation
+//!   order) and its skip of tetrahedra whose determinant is exactly 0 ("invalid tetra"). On
+//!   clouds far from the origin (UTM), where Open3D's determinants are noise and it returns an
+//!   empty mesh, the points are first translated by minus their centroid ([`open3d_offset`]);
+//! - [`Triangulation::Exact`]: our exact Delaunay (`delaunay.rs`) and an accurate, translation-free
+//!   circumradius. Mathematically exact (empty spheres, no flat tetrahedra), but on exactly
+//!   cospherical cells and tiny cells it differs from Open3D's artefacts (see the README).
+//!
+//! Both: triangles are oriented outward (away from their kept tetrahedron) instead of Open3D's
+//! sorted indices, so vertex normals are meaningful; vertices are the points the triangles use, in
+//! input order (Open3D uses Qhull's order), with their input coordinates; non-finite points are
+//! ignored; fewer than 4 usable points give an empty mesh instead of an exception.
 
 use std::collections::HashMap;
 
 use rayon::prelude::*;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::delaunay::{NONE, tetrahedralize};
+use super::qhull_delaunay::{QhullFailure, qhull_tetrahedra};
 use super::{AlgoError, Progress};
 use crate::cloud::TriMesh;
+
+/// Which Delaunay tetrahedralisation the alpha shape filters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Triangulation {
+    /// Qhull as Open3D runs it: Open3D's vertex and triangle counts.
+    #[default]
+    Qhull,
+    /// Our exact incremental Delaunay: no flat tetrahedra, accurate radii.
+    Exact,
+}
 
 /// Parameters of the `alphaShape` job.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -26,12 +45,17 @@ use crate::cloud::TriMesh;
 pub struct AlphaShapeParams {
     /// Keep tetrahedra with circumradius <= alpha (same unit as the coordinates).
     pub alpha: f64,
+    /// The tetrahedralisation to filter.
+    pub triangulation: Triangulation,
 }
 
 impl Default for AlphaShapeParams {
     fn default() -> Self {
         // Open3D has no default; 1 (metre) is a sensible one for scans in metres.
-        AlphaShapeParams { alpha: 1.0 }
+        AlphaShapeParams {
+            alpha: 1.0,
+            triangulation: Triangulation::default(),
+        }
     }
 }
 
@@ -52,14 +76,59 @@ impl AlphaShapeParams {
 /// that its normal points away from vertex `i`.
 const FACES: [[usize; 3]; 4] = [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]];
 
-/// The alpha shape of `positions` (Open3D semantics, see the module doc), with outward
+/// The alpha shape of `positions` with the default triangulation (Open3D's numbers), outward
 /// triangles and vertex normals.
 pub fn alpha_shape(
     positions: &[[f64; 3]],
     alpha: f64,
     progress: &dyn Progress,
 ) -> Result<TriMesh, AlgoError> {
-    AlphaShapeParams { alpha }.validate()?;
+    alpha_shape_with(
+        positions,
+        &AlphaShapeParams {
+            alpha,
+            triangulation: Triangulation::Qhull,
+        },
+        progress,
+    )
+}
+
+/// The alpha shape of `positions` on the chosen triangulation (see the module doc).
+pub fn alpha_shape_with(
+    positions: &[[f64; 3]],
+    params: &AlphaShapeParams,
+    progress: &dyn Progress,
+) -> Result<TriMesh, AlgoError> {
+    alpha_shape_used(positions, params, progress).map(|(mesh, _)| mesh)
+}
+
+/// As [`alpha_shape_with`], also returning the triangulation used: `Qhull` falls back to `Exact`
+/// when Qhull rejects the input as degenerate (flat, cospherical initial simplex, precision
+/// error). Open3D raises an exception there, so there is no Open3D figure to equal, and the exact
+/// Delaunay still gives the right answer (or no tetrahedra for flat input).
+pub fn alpha_shape_used(
+    positions: &[[f64; 3]],
+    params: &AlphaShapeParams,
+    progress: &dyn Progress,
+) -> Result<(TriMesh, Triangulation), AlgoError> {
+    params.validate()?;
+    if params.triangulation == Triangulation::Qhull {
+        match alpha_shape_open3d(positions, params.alpha, progress)? {
+            Ok(mesh) => return Ok((mesh, Triangulation::Qhull)),
+            Err(f) if f.degenerate => {}
+            Err(f) => return Err(f.into_algo_error()),
+        }
+    }
+    let mesh = alpha_shape_exact(positions, params.alpha, progress)?;
+    Ok((mesh, Triangulation::Exact))
+}
+
+/// The alpha shape on our exact Delaunay, with an accurate circumradius.
+fn alpha_shape_exact(
+    positions: &[[f64; 3]],
+    alpha: f64,
+    progress: &dyn Progress,
+) -> Result<TriMesh, AlgoError> {
     let dt = tetrahedralize(positions, progress)?;
     progress.check()?;
     progress.report(0.0, "alpha");
@@ -85,10 +154,16 @@ pub fn alpha_shape(
         }
     }
     progress.check()?;
+    let mesh = compact_mesh(positions, &faces);
+    progress.report(1.0, "alpha");
+    Ok(mesh)
+}
 
-    // Vertices: the used points, in input order.
+/// The mesh of `faces` (indices into `positions`): the used points become the vertices, in input
+/// order, and get vertex normals.
+fn compact_mesh(positions: &[[f64; 3]], faces: &[[u32; 3]]) -> TriMesh {
     let mut remap = vec![u32::MAX; positions.len()];
-    for f in &faces {
+    for f in faces {
         for &v in f {
             remap[v as usize] = 0;
         }
@@ -107,8 +182,166 @@ pub fn alpha_shape(
         vertex_normals: None,
     };
     mesh.vertex_normals = Some(vertex_normals(&mesh));
+    mesh
+}
+
+/// How far from the origin (in bounding-box diagonals) a cloud may lie before the Qhull route
+/// centres it. Open3D's circumradius determinants hold |p|^2 terms, so their cancellation costs
+/// about 4 log10(|p| / extent) digits: at 100 extents that is 8 of the double's 16, beyond it
+/// Open3D's radii turn to noise (samp11 lies at 1.5e4 extents and Open3D returns an empty mesh
+/// there). Closer clouds are triangulated as given, because centring changes Qhull's rounding and
+/// hence Open3D's flat-tetra fans on degenerate clouds (airplane, lamppost, min_cut and milk all
+/// give other counts when centred, and their references are Open3D on the raw coordinates).
+pub const FAR_FROM_ORIGIN: f64 = 100.0;
+
+/// The translation the Qhull route subtracts from `points`: their centroid (plain sequential sum
+/// over n, as numpy's `mean(axis=0)`) when they lie more than [`FAR_FROM_ORIGIN`] bounding-box
+/// diagonals from the origin, else `None`.
+pub fn open3d_offset(points: &[[f64; 3]]) -> Option<[f64; 3]> {
+    let first = points.first()?;
+    let (mut lo, mut hi, mut far) = (*first, *first, 0.0f64);
+    let mut sum = [0.0; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+            far = far.max(p[k].abs());
+            sum[k] += p[k];
+        }
+    }
+    let diag = dot(sub(&hi, &lo), sub(&hi, &lo)).sqrt();
+    (far > FAR_FROM_ORIGIN * diag).then(|| sum.map(|s| s / points.len() as f64))
+}
+
+/// The alpha shape as Open3D computes it, on Qhull's tetrahedra (see the module doc); the inner
+/// `Err` is Qhull's failure.
+fn alpha_shape_open3d(
+    positions: &[[f64; 3]],
+    alpha: f64,
+    progress: &dyn Progress,
+) -> Result<Result<TriMesh, QhullFailure>, AlgoError> {
+    let finite: Vec<u32> = (0..positions.len() as u32)
+        .filter(|&i| positions[i as usize].iter().all(|c| c.is_finite()))
+        .collect();
+    let mut pts: Vec<[f64; 3]> = finite.iter().map(|&i| positions[i as usize]).collect();
+    if let Some(c) = open3d_offset(&pts) {
+        for p in &mut pts {
+            *p = sub(p, &c);
+        }
+    }
+    let tets = match pts.len() {
+        0..4 => Vec::new(),
+        // Open3D's own special case: Qhull is not called for exactly 4 points.
+        4 => vec![[0, 1, 2, 3]],
+        _ => match qhull_tetrahedra(&pts) {
+            Ok(tets) => tets,
+            Err(f) => return Ok(Err(f)),
+        },
+    };
+    progress.check()?;
+    progress.report(0.0, "alpha");
+
+    // Open3D's |p|^2 is Eigen's squaredNorm: (x*x + y*y) + z*z.
+    let sqn: Vec<f64> = pts
+        .iter()
+        .map(|p| p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
+        .collect();
+    let keep: Vec<bool> = tets
+        .par_iter()
+        .map(|t| {
+            open3d_circumradius(t.map(|v| &pts[v as usize]), t.map(|v| sqn[v as usize]))
+                .is_some_and(|r| r <= alpha)
+        })
+        .collect();
+    progress.check()?;
+
+    // Open3D counts each kept tetrahedron's faces by vertex set and keeps those seen once.
+    let mut faces: Vec<([u32; 3], [u32; 3])> = Vec::new();
+    for (t, tet) in tets.iter().enumerate() {
+        if !keep[t] {
+            continue;
+        }
+        for opposite in 0..4 {
+            let mut f = [0u32; 3];
+            let mut k = 0;
+            for (j, &v) in tet.iter().enumerate() {
+                if j != opposite {
+                    f[k] = v;
+                    k += 1;
+                }
+            }
+            let mut key = f;
+            key.sort_unstable();
+            faces.push((key, orient_away(&pts, f, tet[opposite])));
+        }
+    }
+    faces.par_sort_unstable_by_key(|&(key, _)| key);
+    progress.check()?;
+    let mut single: Vec<[u32; 3]> = Vec::new();
+    let mut i = 0;
+    while i < faces.len() {
+        let mut j = i + 1;
+        while j < faces.len() && faces[j].0 == faces[i].0 {
+            j += 1;
+        }
+        if j == i + 1 {
+            single.push(faces[i].1.map(|v| finite[v as usize]));
+        }
+        i = j;
+    }
+    let mesh = compact_mesh(positions, &single);
     progress.report(1.0, "alpha");
-    Ok(mesh)
+    Ok(Ok(mesh))
+}
+
+/// `f` wound so that its normal points away from `opposite` (any winding when they are coplanar).
+fn orient_away(pts: &[[f64; 3]], f: [u32; 3], opposite: u32) -> [u32; 3] {
+    let c = |v: u32| {
+        let p = &pts[v as usize];
+        robust::Coord3D {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+        }
+    };
+    // orient3d > 0: `opposite` is below the plane of a, b, c seen counterclockwise from above.
+    if robust::orient3d(c(f[0]), c(f[1]), c(f[2]), c(opposite)) < 0.0 {
+        [f[0], f[2], f[1]]
+    } else {
+        f
+    }
+}
+
+/// Eigen's fixed-size 4x4 determinant (cofactors of 2x2 minors, `pmadd` as a separate multiply
+/// and add), in its exact evaluation order so the rounding is Open3D's.
+fn eigen_det4(m: &[[f64; 4]; 4]) -> f64 {
+    let det2 = |i0: usize, i1: usize| m[i0][0] * m[i1][1] - m[i1][0] * m[i0][1];
+    let det3 = |i0: usize, d0: f64, i1: usize, d1: f64, i2: usize, d2: f64| {
+        m[i0][2] * d0 + (-m[i1][2] * d1 + m[i2][2] * d2)
+    };
+    let (d01, d02, d03) = (det2(0, 1), det2(0, 2), det2(0, 3));
+    let (d12, d13, d23) = (det2(1, 2), det2(1, 3), det2(2, 3));
+    let d3_0 = det3(1, d23, 2, d13, 3, d12);
+    let d3_1 = det3(0, d23, 2, d03, 3, d02);
+    let d3_2 = det3(0, d13, 1, d03, 3, d01);
+    let d3_3 = det3(0, d12, 1, d02, 2, d01);
+    (-m[0][3] * d3_0 + m[1][3] * d3_1) + (-m[2][3] * d3_2 + m[3][3] * d3_3)
+}
+
+/// Open3D's circumradius (`CreateFromPointCloudAlphaShape`): sqrt(Dx^2 + Dy^2 + Dz^2 - 4ac) /
+/// (2|a|) from 4x4 determinants on the coordinates as given; `None` when `a` is exactly 0, the
+/// tetrahedra Open3D skips as invalid.
+pub fn open3d_circumradius(p: [&[f64; 3]; 4], sqn: [f64; 4]) -> Option<f64> {
+    let rows = |f: &dyn Fn(usize) -> [f64; 4]| [f(0), f(1), f(2), f(3)];
+    let a = eigen_det4(&rows(&|i| [p[i][0], p[i][1], p[i][2], 1.0]));
+    let c = eigen_det4(&rows(&|i| [sqn[i], p[i][0], p[i][1], p[i][2]]));
+    let dx = eigen_det4(&rows(&|i| [sqn[i], p[i][1], p[i][2], 1.0]));
+    let dy = eigen_det4(&rows(&|i| [sqn[i], p[i][0], p[i][2], 1.0]));
+    let dz = eigen_det4(&rows(&|i| [sqn[i], p[i][0], p[i][1], 1.0]));
+    if a == 0.0 {
+        return None;
+    }
+    Some((dx * dx + dy * dy + dz * dz - 4.0 * a * c).sqrt() / (2.0 * a.abs()))
 }
 
 /// Circumradius of a tetrahedron; +inf when it is flat.

@@ -10,6 +10,7 @@ pub mod filter;
 pub mod fpfh;
 pub mod ground;
 pub mod mesh;
+pub mod qhull_delaunay;
 pub mod raycast;
 pub mod register;
 pub mod render;

@@ -73,7 +73,7 @@ async fn not_found() -> ApiError {
         crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
-        crate::jobs::alpha_shape::Params,
+        crate::jobs::alpha_shape::Params, crate::jobs::alpha_shape::TriangulationParam,
         crate::jobs::downsample::Params, crate::jobs::downsample::Method,
         crate::jobs::filter::Params, crate::jobs::filter::Method, crate::jobs::filter::Mode,
         crate::jobs::filter::SmoothMethod,

@@ -1,12 +1,13 @@
-//! `alphaShape` job: Open3D `create_from_point_cloud_alpha_shape` on an exact Delaunay tetrahedralisation;
-//! the mesh is an artifact in PLY (binary, with faces), OBJ and GLB.
+//! `alphaShape` job: Open3D `create_from_point_cloud_alpha_shape`, on Qhull's tetrahedra as Open3D
+//! runs it (default, Open3D's counts) or on our exact Delaunay; the mesh is an artifact in PLY
+//! (binary, with faces), OBJ and GLB.
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, positive};
 use crate::algo::Progress;
-use crate::algo::mesh::{alpha_shape, mesh_stats};
+use crate::algo::mesh::{AlphaShapeParams, Triangulation, alpha_shape_used, mesh_stats};
 use crate::io::mesh::{write_glb, write_obj};
 use crate::io::ply::{Encoding, write_mesh};
 
@@ -17,6 +18,24 @@ use crate::io::ply::{Encoding, write_mesh};
 pub struct Params {
     /// Keep the tetrahedra whose circumradius is <= alpha (in the cloud's units; required).
     pub alpha: f64,
+    /// `qhull` (default): Qhull with Open3D's options and Open3D's circumradius, so the counts
+    /// are Open3D's (clouds far from the origin are centred first, where Open3D itself fails).
+    /// `exact`: our exact Delaunay and an accurate radius; no flat tetrahedra on cospherical
+    /// points, so it can differ from Open3D on CAD-like or quantised clouds.
+    #[serde(default)]
+    pub triangulation: TriangulationParam,
+}
+
+/// The tetrahedralisation the alpha shape filters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[schema(as = AlphaTriangulation)]
+#[serde(rename_all = "lowercase")]
+pub enum TriangulationParam {
+    /// Qhull `d Qbb Qt` and Open3D's circumradius: Open3D's vertex and triangle counts.
+    #[default]
+    Qhull,
+    /// Exact incremental Delaunay (robust predicates) and an accurate circumradius.
+    Exact,
 }
 
 impl Params {
@@ -32,7 +51,14 @@ pub fn run(
 ) -> Result<JobOutput, JobError> {
     let cloud = inputs.take_cloud()?;
     progress.report(0.0, "tetrahedralising");
-    let mesh = alpha_shape(&cloud.positions, p.alpha, progress)?;
+    let params = AlphaShapeParams {
+        alpha: p.alpha,
+        triangulation: match p.triangulation {
+            TriangulationParam::Qhull => Triangulation::Qhull,
+            TriangulationParam::Exact => Triangulation::Exact,
+        },
+    };
+    let (mesh, used) = alpha_shape_used(&cloud.positions, &params, progress)?;
     progress.report(0.9, "encoding");
     let stats = mesh_stats(&mesh);
     let encode = |name: &str, media: &str, f: &dyn Fn(&mut Vec<u8>) -> std::io::Result<()>| {
@@ -57,6 +83,12 @@ pub fn run(
     let mut summary = serde_json::to_value(stats).unwrap_or_default();
     summary["inputPoints"] = cloud.len().into();
     summary["alpha"] = p.alpha.into();
+    // `exact` also when `qhull` was asked for but Qhull rejected the input as degenerate.
+    summary["triangulation"] = match used {
+        Triangulation::Qhull => "qhull",
+        Triangulation::Exact => "exact",
+    }
+    .into();
     Ok(JobOutput {
         summary,
         clouds: vec![],

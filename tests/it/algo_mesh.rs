@@ -5,7 +5,8 @@
 
 use pointd::algo::delaunay::{NONE, Tetrahedralization, insphere, orient, tetrahedralize};
 use pointd::algo::mesh::{
-    alpha_shape, check_mesh, is_watertight, mesh_stats, non_manifold_edges, surface_area, volume,
+    AlphaShapeParams, Triangulation, alpha_shape, alpha_shape_with, check_mesh, is_watertight,
+    mesh_stats, non_manifold_edges, open3d_circumradius, open3d_offset, surface_area, volume,
 };
 use pointd::algo::{AlgoError, FlagProgress, NoProgress};
 use proptest::prelude::*;
@@ -46,12 +47,16 @@ const CLOUDS: [&str; 8] = [
 
 /// Runs the alpha shape on a reference cloud; returns (ours, open3d) as (vertices, triangles,
 /// area).
-fn run_reference(name: &str) -> ((u64, u64, f64), (u64, u64, f64)) {
+fn run_reference(name: &str, triangulation: Triangulation) -> ((u64, u64, f64), (u64, u64, f64)) {
     let r = reference(name);
     let pts = read_xyz64(name);
     assert_eq!(pts.len() as u64, r["points"].as_u64().unwrap(), "{name}");
     let alpha = r["params"]["alpha"].as_f64().unwrap();
-    let mesh = alpha_shape(&pts, alpha, &NoProgress).unwrap();
+    let params = AlphaShapeParams {
+        alpha,
+        triangulation,
+    };
+    let mesh = alpha_shape_with(&pts, &params, &NoProgress).unwrap();
     check_mesh(&mesh).unwrap_or_else(|e| panic!("{name}: {e}"));
     let ours = (
         mesh.vertices.len() as u64,
@@ -63,13 +68,13 @@ fn run_reference(name: &str) -> ((u64, u64, f64), (u64, u64, f64)) {
         r["triangles"].as_u64().unwrap(),
         r["surface_area"].as_f64().unwrap(),
     );
-    eprintln!("{name}: ours {ours:?} / open3d {o3d:?}");
+    eprintln!("{name} ({triangulation:?}): ours {ours:?} / open3d {o3d:?}");
     (ours, o3d)
 }
 
 /// Exact match: same vertex and triangle counts, area within 1e-6 relative.
-fn check_reference(name: &str) {
-    let (ours, o3d) = run_reference(name);
+fn check_reference(name: &str, triangulation: Triangulation) {
+    let (ours, o3d) = run_reference(name, triangulation);
     assert_eq!(
         (ours.0, ours.1),
         (o3d.0, o3d.1),
@@ -81,18 +86,17 @@ fn check_reference(name: &str) {
     );
 }
 
-/// Known difference, two Open3D artefacts (checked by recounting Open3D's own tetrahedra in
-/// Python with an accurate circumradius):
+/// The exact triangulation against Open3D. It differs by two Open3D artefacts (checked by
+/// recounting Open3D's own tetrahedra in Python with an accurate circumradius):
 /// - Qhull ("d Qbb Qt") triangulates exactly cospherical cells (CAD vertices, quantised scans) as
 ///   fans with flat tetrahedra, which Open3D skips ("invalid tetra"), leaving extra faces
 ///   (lamppost: all of the gap; airplane: 154 flat tets);
 /// - Open3D's circumradius (4x4 determinants on raw coordinates) cancels catastrophically for
-///   small cells, so it keeps cells bigger than alpha (milk: all of the gap; also on a generated
-///   0..50 m scene: 417666 vs 389810 triangles from identical tetrahedra).
+///   small cells, so it keeps cells bigger than alpha (milk: all of the gap).
 ///
-/// Our Delaunay is exact and our radius accurate, so bound the gap instead of matching it.
-fn check_reference_close(name: &str) {
-    let (ours, o3d) = run_reference(name);
+/// The exact Delaunay and radius have neither, so bound the gap instead of matching it.
+fn check_exact_close(name: &str) {
+    let (ours, o3d) = run_reference(name, Triangulation::Exact);
     let rel = |a: f64, b: f64| ((a - b) / b).abs();
     assert!(
         rel(ours.0 as f64, o3d.0 as f64) < 0.03,
@@ -109,39 +113,145 @@ fn check_reference_close(name: &str) {
     );
 }
 
+// The default (Qhull) triangulation equals Open3D on all 8 clouds. samp11 is raw UTM: Open3D
+// itself returns an empty mesh there, the reference is Open3D on the centred cloud, and the
+// service centres such far-from-origin clouds the same way (`open3d_offset`).
 #[test]
-fn reference_airplane_close() {
-    check_reference_close(CLOUDS[0]);
+fn reference_airplane_exact() {
+    check_reference(CLOUDS[0], Triangulation::Qhull);
 }
 #[test]
 fn reference_cow_exact() {
-    check_reference(CLOUDS[1]);
+    check_reference(CLOUDS[1], Triangulation::Qhull);
 }
 #[test]
 fn reference_big_porsche_exact() {
-    check_reference(CLOUDS[2]);
+    check_reference(CLOUDS[2], Triangulation::Qhull);
 }
 #[test]
-fn reference_lamppost_close() {
-    check_reference_close(CLOUDS[3]);
+fn reference_lamppost_exact() {
+    check_reference(CLOUDS[3], Triangulation::Qhull);
 }
 #[test]
-fn reference_min_cut_close() {
-    check_reference_close(CLOUDS[4]);
+fn reference_min_cut_exact() {
+    check_reference(CLOUDS[4], Triangulation::Qhull);
 }
 #[test]
-fn reference_milk_close() {
-    check_reference_close(CLOUDS[5]);
+fn reference_milk_exact() {
+    check_reference(CLOUDS[5], Triangulation::Qhull);
 }
 #[test]
-fn reference_samp11_raw_utm_close() {
-    // Raw UTM coordinates (Open3D itself returns an empty mesh here; the reference is Open3D on
-    // the centred cloud). y is float32 at 5.4e6, i.e. quantised to 0.5 m: many exact ties.
-    check_reference_close(CLOUDS[6]);
+fn reference_samp11_raw_utm_exact() {
+    check_reference(CLOUDS[6], Triangulation::Qhull);
 }
 #[test]
 fn reference_street_a_exact() {
-    check_reference(CLOUDS[7]);
+    check_reference(CLOUDS[7], Triangulation::Qhull);
+}
+
+#[test]
+fn only_far_from_origin_clouds_are_centred() {
+    for name in CLOUDS {
+        let pts = read_xyz64(name);
+        assert_eq!(
+            open3d_offset(&pts).is_some(),
+            name == "samp11-utm",
+            "{name}"
+        );
+    }
+    // numpy's mean(axis=0) of samp11, as the reference note gives it.
+    let c = open3d_offset(&read_xyz64("samp11-utm")).unwrap();
+    for (got, want) in c.iter().zip([512767.011, 5403707.59, 356.171]) {
+        assert!((got - want).abs() < 5e-3, "{c:?}");
+    }
+}
+
+#[test]
+fn exact_triangulation_matches_open3d_where_it_has_no_artefacts() {
+    for name in ["cow", "big_porsche", "street_a"] {
+        check_reference(name, Triangulation::Exact);
+    }
+}
+
+#[test]
+fn exact_triangulation_stays_close_on_degenerate_clouds() {
+    for name in [
+        "airplane",
+        "lamppost",
+        "min_cut_segmentation_tutorial",
+        "milk",
+        "samp11-utm",
+    ] {
+        check_exact_close(name);
+    }
+}
+
+#[test]
+fn qhull_failures_come_back_as_errors_and_fall_back_to_exact() {
+    use pointd::algo::mesh::alpha_shape_used;
+    use pointd::algo::qhull_delaunay::qhull_tetrahedra;
+    // Cospherical initial simplex (duplicates of two sites): Qhull's QH6239, caught, not an abort.
+    let pts = vec![
+        [1.0, 3.0, 0.0],
+        [1.0, 3.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+    ];
+    let f = qhull_tetrahedra(&pts).unwrap_err();
+    assert!(f.degenerate && f.message.contains("QH6239"), "{f:?}");
+    // Flat input: QH6154 (singular initial simplex).
+    let f = qhull_tetrahedra(&lattice(5, 5, 1, 1.0, [0.0; 3])).unwrap_err();
+    assert!(f.degenerate, "{f:?}");
+    // The job's route falls back to the exact Delaunay there: the 8 corners of a cube are
+    // cospherical (QH6239; Open3D raises), the exact alpha shape is the cube.
+    let cube = lattice(2, 2, 2, 1.0, [0.0; 3]);
+    assert!(qhull_tetrahedra(&cube).unwrap_err().degenerate);
+    let params = AlphaShapeParams {
+        alpha: 10.0,
+        triangulation: Triangulation::Qhull,
+    };
+    let (mesh, used) = alpha_shape_used(&cube, &params, &NoProgress).unwrap();
+    assert_eq!(used, Triangulation::Exact);
+    check_mesh(&mesh).unwrap();
+    assert_eq!((mesh.vertices.len(), mesh.triangles.len()), (8, 12));
+    assert!((volume(&mesh).unwrap() - 1.0).abs() < 1e-12);
+    // Not degenerate: Qhull is used.
+    let (_, used) =
+        alpha_shape_used(&lattice(3, 3, 3, 1.0, [0.0; 3]), &params, &NoProgress).unwrap();
+    assert_eq!(used, Triangulation::Qhull);
+    // Qhull runs on many threads at once (one reentrant qhT per call).
+    let street = read_xyz64("street_a");
+    let want = shape(&street, 1.0, Triangulation::Qhull).triangles.len();
+    let counts: Vec<usize> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..4)
+            .map(|_| s.spawn(|| shape(&street, 1.0, Triangulation::Qhull).triangles.len()))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(counts, vec![want; 4]);
+}
+
+#[test]
+fn open3d_circumradius_matches_the_accurate_one_on_well_conditioned_tets() {
+    let p = [
+        [0.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, 1.0],
+    ];
+    let sq = p.map(|q| q[0] * q[0] + q[1] * q[1] + q[2] * q[2]);
+    let r = open3d_circumradius([&p[0], &p[1], &p[2], &p[3]], sq).unwrap();
+    assert!((r - 3f64.sqrt() / 2.0).abs() < 1e-15, "{r}");
+    // Flat (coplanar) tetrahedron: Open3D's "invalid tetra", skipped.
+    let f = [
+        [0.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [1.0, 1.0, 0.0],
+    ];
+    let sq = f.map(|q| q[0] * q[0] + q[1] * q[1] + q[2] * q[2]);
+    assert_eq!(open3d_circumradius([&f[0], &f[1], &f[2], &f[3]], sq), None);
 }
 
 #[test]
@@ -403,8 +513,13 @@ fn delaunay_duplicates_and_degenerate_small_inputs() {
     for pts in cases {
         let dt = tetrahedralize(&pts, &NoProgress).unwrap();
         assert!(dt.tets.is_empty());
-        let mesh = alpha_shape(&pts, 1.0, &NoProgress).unwrap();
-        assert!(mesh.triangles.is_empty() && mesh.vertices.is_empty());
+        for t in BOTH {
+            let mesh = shape(&pts, 1.0, t);
+            assert!(
+                mesh.triangles.is_empty() && mesh.vertices.is_empty(),
+                "{t:?}"
+            );
+        }
     }
     // Exactly 4 points: one tet; non-finite points around it are ignored.
     let pts = vec![
@@ -416,20 +531,47 @@ fn delaunay_duplicates_and_degenerate_small_inputs() {
     ];
     let dt = tetrahedralize(&pts, &NoProgress).unwrap();
     assert_eq!(dt.tets.len(), 1);
-    let mesh = alpha_shape(&pts, 10.0, &NoProgress).unwrap();
-    assert_eq!((mesh.vertices.len(), mesh.triangles.len()), (4, 4));
-    assert!(is_watertight(&mesh));
-    assert!(
-        (volume(&mesh).unwrap() - 1.0 / 6.0).abs() < 1e-12,
-        "outward orientation"
-    );
+    for t in BOTH {
+        let mesh = shape(&pts, 10.0, t);
+        assert_eq!((mesh.vertices.len(), mesh.triangles.len()), (4, 4));
+        assert!(is_watertight(&mesh));
+        assert!(
+            (volume(&mesh).unwrap() - 1.0 / 6.0).abs() < 1e-12,
+            "outward orientation ({t:?})"
+        );
+    }
+}
+
+const BOTH: [Triangulation; 2] = [Triangulation::Qhull, Triangulation::Exact];
+
+fn shape(pts: &[[f64; 3]], alpha: f64, triangulation: Triangulation) -> pointd::cloud::TriMesh {
+    let params = AlphaShapeParams {
+        alpha,
+        triangulation,
+    };
+    alpha_shape_with(pts, &params, &NoProgress).unwrap()
 }
 
 #[test]
 fn alpha_shape_cube_lattice_is_watertight_with_outward_normals() {
+    for t in BOTH {
+        cube_lattice_case(t);
+    }
+}
+
+fn cube_lattice_case(t: Triangulation) {
     let pts = lattice(4, 4, 4, 1.0, [10.0, 20.0, 30.0]);
-    let mesh = alpha_shape(&pts, 100.0, &NoProgress).unwrap();
+    let mesh = shape(&pts, 100.0, t);
     check_mesh(&mesh).unwrap();
+    if t == Triangulation::Qhull {
+        // Open3D 0.20 on the same 64 points (same order): 64 vertices, 224 triangles, area 112,
+        // not watertight: Qhull fans each cospherical cube cell with flat tetrahedra, Open3D
+        // skips those, and the faces around them stay. Equal to Open3D, artefact included.
+        assert_eq!((mesh.vertices.len(), mesh.triangles.len()), (64, 224));
+        assert!((surface_area(&mesh) - 112.0).abs() < 1e-9);
+        assert!(shape(&pts, 0.1, t).triangles.is_empty());
+        return;
+    }
     // Alpha larger than everything: the convex hull of the cube (27 surface... 56 boundary pts).
     assert_eq!(mesh.vertices.len(), 4 * 4 * 4 - 2 * 2 * 2);
     assert!(is_watertight(&mesh));
@@ -449,7 +591,7 @@ fn alpha_shape_cube_lattice_is_watertight_with_outward_normals() {
         );
     }
     // Tiny alpha: nothing survives.
-    let mesh = alpha_shape(&pts, 0.1, &NoProgress).unwrap();
+    let mesh = shape(&pts, 0.1, t);
     assert!(mesh.triangles.is_empty());
 }
 
@@ -540,62 +682,146 @@ proptest! {
 
     #[test]
     fn prop_alpha_shape_mesh_is_clean(pts in arb_points(10..60), alpha in 5.0f64..200.0) {
-        let mesh = alpha_shape(&pts, alpha, &NoProgress).unwrap();
-        prop_assert!(check_mesh(&mesh).is_ok());
-        let s = mesh_stats(&mesh);
-        if let Some(v) = s.volume {
-            prop_assert!(v > 0.0, "outward orientation gives positive volume");
+        for t in BOTH {
+            let mesh = shape(&pts, alpha, t);
+            prop_assert!(check_mesh(&mesh).is_ok());
+            let s = mesh_stats(&mesh);
+            if let Some(v) = s.volume {
+                prop_assert!(v > 0.0, "outward orientation gives positive volume");
+            }
         }
+    }
+
+    #[test]
+    fn prop_qhull_and_exact_agree_on_random_points(pts in arb_points(10..60), alpha in 5.0f64..200.0) {
+        // Random reals: no ties, well-conditioned radii, so both routes give the same surface.
+        let a = shape(&pts, alpha, Triangulation::Qhull);
+        let b = shape(&pts, alpha, Triangulation::Exact);
+        prop_assert_eq!(a.vertices.len(), b.vertices.len());
+        prop_assert_eq!(a.triangles.len(), b.triangles.len());
+        let (sa, sb) = (surface_area(&a), surface_area(&b));
+        prop_assert!((sa - sb).abs() <= 1e-9 * sa.max(1.0), "{} vs {}", sa, sb);
+    }
+
+    #[test]
+    fn prop_qhull_alpha_shape_is_clean_on_degenerate_integer_points(pts in arb_int_points(4..60), alpha in 0.5f64..3.0) {
+        let mesh = shape(&pts, alpha, Triangulation::Qhull);
+        prop_assert!(check_mesh(&mesh).is_ok(), "{:?}", check_mesh(&mesh));
     }
 }
 
 /// Timing helper, not a test: `ALPHA_BENCH=/tmp/scene300k.xyz64:0.5 cargo test --release --test it
 /// algo_mesh::bench_alpha -- --ignored --nocapture` (files from fixtures/mesh/bench_open3d.py).
+/// Times both triangulations, best of 3 each.
 #[test]
 #[ignore]
 fn bench_alpha() {
     let spec = std::env::var("ALPHA_BENCH").unwrap_or_default();
     for item in spec.split(',').filter(|s| !s.is_empty()) {
         let (path, alpha) = item.rsplit_once(':').unwrap();
-        let bytes = std::fs::read(path).unwrap();
-        let n = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
-        let f = |i: usize| f64::from_le_bytes(bytes[16 + 8 * i..24 + 8 * i].try_into().unwrap());
-        let pts: Vec<[f64; 3]> = (0..n)
-            .map(|i| [f(3 * i), f(3 * i + 1), f(3 * i + 2)])
-            .collect();
+        let pts = read_xyz64_file(std::path::Path::new(path));
         let alpha: f64 = alpha.parse().unwrap();
-        let mut best = f64::INFINITY;
-        let mut mesh = None;
-        for _ in 0..3 {
-            let t0 = std::time::Instant::now();
-            let dt = tetrahedralize(&pts, &NoProgress).unwrap();
-            let t_dt = t0.elapsed().as_secs_f64();
-            if std::env::var("ALPHA_BENCH_CHECK").is_ok() {
-                check_delaunay_local(&pts, &dt);
-                eprintln!("locally Delaunay: ok");
+        for t in BOTH {
+            let mut best = f64::INFINITY;
+            let mut mesh = None;
+            for _ in 0..3 {
+                let t0 = std::time::Instant::now();
+                let m = shape(&pts, alpha, t);
+                best = best.min(t0.elapsed().as_secs_f64());
+                mesh = Some(m);
             }
-            let kept = dt
-                .tets
-                .iter()
-                .filter(|t| pointd::algo::mesh::circumradius(t.map(|v| &pts[v as usize])) <= alpha)
-                .count();
-            eprintln!("kept tets: {kept}");
-            let m = alpha_shape(&pts, alpha, &NoProgress).unwrap();
-            let total = t0.elapsed().as_secs_f64() - t_dt;
+            let m = mesh.unwrap();
             eprintln!(
-                "{path}: delaunay {t_dt:.3}s ({} tets), alpha_shape {total:.3}s",
-                dt.tets.len()
+                "{path} alpha={alpha} {t:?}: vertices={} triangles={} area={:.10} best_of_3={best:.3}s threads={}",
+                m.vertices.len(),
+                m.triangles.len(),
+                surface_area(&m),
+                rayon::current_num_threads()
             );
-            best = best.min(total);
-            mesh = Some(m);
         }
-        let m = mesh.unwrap();
-        eprintln!(
-            "{path} alpha={alpha}: vertices={} triangles={} area={:.10} best_of_3={best:.3}s threads={}",
-            m.vertices.len(),
-            m.triangles.len(),
-            surface_area(&m),
-            rayon::current_num_threads()
-        );
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
+    use crate::common::{TestServer, run_job, upload};
+    let srv = TestServer::start().await;
+    // Uploaded as double PLY of the coordinates Open3D read (the ascii PLY/PCD readers round
+    // `float` text to f32, Open3D keeps strtod's double; binary files decode identically).
+    for name in CLOUDS {
+        let mut cloud = pointd::cloud::PointCloud::from_positions(read_xyz64(name));
+        cloud.position_type = pointd::cloud::ScalarType::F64;
+        let bytes = crate::common::encode_ply(&cloud);
+        let id = upload(&srv, bytes, name).await["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let r = reference(name);
+        let job = run_job(
+            &srv,
+            serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
+                "params": {"alpha": r["params"]["alpha"]}}),
+        )
+        .await;
+        assert_eq!(job["status"], "succeeded", "{name}: {job}");
+        let s = &job["result"]["summary"];
+        assert_eq!(s["triangulation"], "qhull", "{name}: {s}");
+        assert_eq!(
+            (&s["vertices"], &s["triangles"]),
+            (&r["vertices"], &r["triangles"]),
+            "{name}: {s}"
+        );
+        let (a, b) = (
+            s["surfaceArea"].as_f64().unwrap(),
+            r["surface_area"].as_f64().unwrap(),
+        );
+        assert!(((a - b) / b).abs() < 1e-6, "{name}: {a} vs {b}");
+    }
+    // samp11's original file (binary PCD, raw UTM) decodes to the same doubles: same figures.
+    let id = upload(
+        &srv,
+        std::fs::read(data("pcd/terrain/samp11-utm.pcd")).unwrap(),
+        "s",
+    )
+    .await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let job = run_job(
+        &srv,
+        serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id}, "params": {"alpha": 5.0}}),
+    )
+    .await;
+    let (s, r) = (&job["result"]["summary"], reference("samp11-utm"));
+    assert_eq!(
+        (&s["vertices"], &s["triangles"]),
+        (&r["vertices"], &r["triangles"]),
+        "{s}"
+    );
+    // The exact triangulation on request; an unknown one is rejected naming the field.
+    let id = upload(&srv, std::fs::read(data("pcd/lamppost.pcd")).unwrap(), "l").await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let job = run_job(
+        &srv,
+        serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
+            "params": {"alpha": 0.1, "triangulation": "exact"}}),
+    )
+    .await;
+    let s = &job["result"]["summary"];
+    assert_eq!(s["triangulation"], "exact", "{s}");
+    assert!(s["triangles"].as_u64().unwrap() < 2098, "{s}");
+    let r = crate::common::client()
+        .post(srv.url("/v1/jobs"))
+        .json(
+            &serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
+            "params": {"alpha": 0.1, "triangulation": "delaunator"}}),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert!(body.to_string().contains("triangulation"), "{body}");
 }
