@@ -1,5 +1,9 @@
 # Multi-stage build: compile in the Rust image, run as an unprivileged user on a slim base.
 FROM rust:1.95-bookworm AS build
+# The qhull crate compiles Qhull from source and generates its bindings with bindgen (libclang).
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libclang-dev \
+ && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY src ./src
