@@ -1,6 +1,7 @@
 //! Pure point-cloud algorithms. Only math crates (nalgebra, kiddo, rayon): no io, tokio, sqlx or axum
 //! (enforced by `tests/it/architecture.rs`).
 
+pub mod cellgrid;
 pub mod change;
 pub mod delaunay;
 pub mod depth;

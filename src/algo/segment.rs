@@ -5,14 +5,18 @@
 //! Non-finite points always get label −1. Neighbourhoods are re-queried instead of stored, so extra
 //! memory is O(n) (Open3D's DBSCAN stores all of them: its issue #1600).
 
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicU32, Ordering};
 
 use rayon::prelude::*;
 use serde::Deserialize;
 
+use super::cellgrid::CellGrid;
 use super::downsample::voxel_groups;
 use super::features::lstsq_plane;
-use super::spatial::{KdIndex, Neighbor, SplitMix64, dist2, is_finite3, par_map_indexed};
+use super::spatial::{
+    KdIndex, Neighbor, SplitMix64, box_box_min2, box_max2, box_min2, dist2, is_finite3,
+    par_map_indexed,
+};
 use super::{AlgoError, Progress};
 
 /// Lock-free union-find whose roots are always the smallest index of their set: links go from the
@@ -92,10 +96,17 @@ impl Default for DbscanParams {
 }
 
 /// DBSCAN with Open3D's semantics (strict d < eps; minPoints counts the point itself).
-/// Clusters are numbered 0.. in order of their first core point; a border point reachable from
-/// several clusters joins the lowest-numbered one, which is what Open3D's sequential expansion
-/// does. Core flags come from parallel radius counts, clusters from a parallel union-find over
-/// core–core pairs, border labels from a second parallel pass: no neighbourhood is stored.
+/// Clusters are numbered 0.. in order of their first core point by input index; a border point
+/// reachable from several clusters joins the lowest-numbered one, which is what Open3D's sequential
+/// expansion does. Both depend only on the core flags and the core–core components, so any
+/// order of computing them gives Open3D's labels exactly.
+///
+/// Runs on a grid of cells of side eps/√3 ([`CellGrid`]). A cell whose box diagonal is below eps
+/// ("tight": all its points are pairwise neighbours) with ≥ minPoints points is all core without a
+/// distance; other points count their neighbours up to minPoints. Core points of a tight cell are
+/// one set of a union-find; two cells are joined as soon as ANY pair of their core points is within
+/// eps, and not tested at all once they are in one set. A border point takes the lowest cluster
+/// number among the cells holding a core point within eps. No neighbourhood is stored.
 pub fn dbscan(
     positions: &[[f64; 3]],
     params: DbscanParams,
@@ -109,131 +120,208 @@ pub fn dbscan(
     }
     check_len(positions.len())?;
     let n = positions.len();
-    let index = KdIndex::new(positions)?;
     let r2 = eps * eps;
-    // Everything runs in slot (tree) order, where neighbours are adjacent in memory; only the
-    // numbering goes back to input order. Counting stops at minPoints: that decides "core".
-    let m = index.len();
-    // Queries run a leaf at a time against the leaves within eps of it (see `par_map_leaves`).
-    let pts = index.points();
-    let reach = |_: &[[f64; 3]; 2]| r2;
-    let core: Vec<bool> =
-        index.par_map_leaves(progress, "dbscan: core points", reach, |leaf, near, out| {
-            out.extend(
-                (leaf.lo..leaf.hi)
-                    .map(|s| index.count_among(&pts[s], r2, min_points, near) >= min_points),
-            );
-        })?;
-    let uf = MinUnionFind::new(m);
-    // Per leaf: one of its core slots (u32::MAX: none, so the leaf is skipped), and whether all its
-    // core points are known to be in one set (sets only grow, so this stays true): a leaf wholly
-    // inside a core point's ball then costs one union instead of one per point.
-    let leaves = index.leaf_slots();
-    let leaf_core: Vec<u32> = leaves
-        .iter()
-        .map(|&(lo, hi)| (lo..hi).find(|&t| core[t]).map_or(u32::MAX, |t| t as u32))
-        .collect();
-    let merged: Vec<AtomicBool> = leaves.iter().map(|_| AtomicBool::new(false)).collect();
-    // Each core–core pair is united from its larger slot only: half the unions.
-    index.par_map_leaves(progress, "dbscan: clusters", reach, |leaf, near, out| {
-        for s in leaf.lo..leaf.hi {
-            out.push(());
-            if !core[s] {
-                continue;
-            }
-            let q = &pts[s];
-            // The root of s is cached: in slot order most neighbours already share it, so a
-            // neighbour usually costs one `find` and no write.
-            let mut rs = uf.find(s as u32);
-            let mut unite = |t: usize| {
-                if core[t] {
-                    let rt = uf.find(t as u32);
-                    if rt != rs {
-                        uf.union(rs, rt);
-                        rs = uf.find(rs);
-                    }
-                }
-            };
-            for m in near {
-                if m.lo >= s || leaf_core[m.id] == u32::MAX || m.min2(q) >= r2 {
-                    continue;
-                }
-                let hi = m.hi.min(s);
-                if m.max2(q) < r2 {
-                    if merged[m.id].load(Ordering::Acquire) {
-                        unite(leaf_core[m.id] as usize);
-                    } else {
-                        (m.lo..hi).for_each(&mut unite);
-                        if m.hi <= s {
-                            merged[m.id].store(true, Ordering::Release);
-                        }
-                    }
-                    continue;
-                }
-                for (t, p) in pts.iter().enumerate().take(hi).skip(m.lo) {
-                    if dist2(q, p) < r2 {
-                        unite(t);
-                    }
-                }
-            }
-        }
-    })?;
-    progress.check()?;
-    // Clusters are numbered in order of their first core point by INPUT index.
-    let ids = index.slot_ids();
-    let mut slot_of = vec![u32::MAX; n];
-    for (s, &i) in ids.iter().enumerate() {
-        slot_of[i as usize] = s as u32;
-    }
-    let mut root_label = vec![-1i32; m];
-    let mut label = vec![-1i32; m];
-    let mut next = 0i32;
-    for &s in &slot_of {
-        let s = s as usize;
-        if s < m && core[s] {
-            let r = uf.find(s as u32) as usize;
-            if root_label[r] < 0 {
-                root_label[r] = next;
-                next += 1;
-            }
-            label[s] = root_label[r];
-        }
-    }
-    drop(root_label);
-    // Per leaf, the lowest cluster number among its core points (i32::MAX: none).
-    let leaf_min: Vec<i32> = leaves
-        .iter()
-        .map(|&(lo, hi)| {
-            (lo..hi)
-                .filter(|&t| core[t])
-                .map(|t| label[t])
-                .min()
-                .unwrap_or(i32::MAX)
+    let mut grid = CellGrid::new(positions, eps)?;
+    let cells = grid.cell_count();
+    // The box bound is exact for f64 `dist2` (monotone rounding), so "tight" is a proof.
+    let tight: Vec<bool> = (0..cells)
+        .map(|c| {
+            let b = grid.cell_box(c);
+            dist2(&b[0], &b[1]) < r2
         })
         .collect();
-    // A border point joins the lowest-numbered cluster among its core neighbours.
-    let border: Vec<i32> = index.par_map_leaves(
+    let size: Vec<usize> = (0..cells)
+        .map(|c| {
+            let (lo, hi) = grid.cell_range(c);
+            hi - lo
+        })
+        .collect();
+    let all_core = |c: usize| tight[c] && size[c] >= min_points;
+    let core: Vec<bool> = {
+        let pts = grid.points();
+        let g = &grid;
+        grid.par_map_cells(
+            progress,
+            "dbscan: core points",
+            |c| !all_core(c),
+            |_, _| true,
+            |c, near, out| {
+                let (lo, hi) = g.cell_range(c);
+                if all_core(c) {
+                    out.extend((lo..hi).map(|_| true));
+                    return;
+                }
+                out.extend(pts[lo..hi].iter().map(|q| {
+                    let mut k = 0;
+                    for &b in near {
+                        if k >= min_points {
+                            break;
+                        }
+                        let (blo, bhi) = g.cell_range(b as usize);
+                        let bb = g.cell_box(b as usize);
+                        if box_min2(q, bb) >= r2 {
+                            continue;
+                        }
+                        if box_max2(q, bb) < r2 {
+                            k += bhi - blo;
+                            continue;
+                        }
+                        k += pts[blo..bhi].iter().filter(|p| dist2(q, p) < r2).count();
+                    }
+                    k >= min_points
+                }));
+            },
+        )?
+    };
+    // From here on the core points come first in every cell: cell c's are `lo..lo + ncore[c]`.
+    let ncore = grid.flagged_first(&core);
+    drop(core);
+    let grid = grid;
+    let pts = grid.points();
+    let m = pts.len();
+    let cores = |c: usize| {
+        let lo = grid.cell_range(c).0;
+        lo..lo + ncore[c] as usize
+    };
+    let empty = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+    let core_box: Vec<[[f64; 3]; 2]> = (0..cells)
+        .into_par_iter()
+        .map(|c| {
+            let mut b = empty;
+            for p in &pts[cores(c)] {
+                for a in 0..3 {
+                    b[0][a] = b[0][a].min(p[a]);
+                    b[1][a] = b[1][a].max(p[a]);
+                }
+            }
+            b
+        })
+        .collect();
+    // Union-find over slots, with each tight cell's core points already one set.
+    let parent: Vec<AtomicU32> = (0..cells)
+        .into_par_iter()
+        .flat_map_iter(|c| {
+            let (lo, hi) = grid.cell_range(c);
+            let split = lo + ncore[c] as usize;
+            let whole = tight[c];
+            (lo..hi).map(move |s| AtomicU32::new(if whole && s < split { lo } else { s } as u32))
+        })
+        .collect();
+    let uf = MinUnionFind { parent };
+    // Whether some core point of cell a is within eps of some core point of cell b.
+    let any_pair = |a: usize, b: usize| {
+        let bb = &core_box[b];
+        pts[cores(a)].iter().any(|q| {
+            box_min2(q, bb) < r2
+                && (box_max2(q, bb) < r2 || pts[cores(b)].iter().any(|p| dist2(q, p) < r2))
+        })
+    };
+    // Each cell pair is linked from its larger cell only.
+    grid.par_map_cells(
+        progress,
+        "dbscan: clusters",
+        |c| ncore[c] > 0,
+        |c, b| b < c && ncore[b] > 0,
+        |c, near, _out: &mut Vec<()>| {
+            if ncore[c] == 0 {
+                return;
+            }
+            if !tight[c] {
+                for s in cores(c) {
+                    for t in cores(c).start..s {
+                        if dist2(&pts[s], &pts[t]) < r2 {
+                            uf.union(s as u32, t as u32);
+                        }
+                    }
+                }
+            }
+            let rep = cores(c).start as u32;
+            for &b in near {
+                let b = b as usize;
+                if b >= c || ncore[b] == 0 || box_box_min2(&core_box[c], &core_box[b]) >= r2 {
+                    continue;
+                }
+                if tight[c] && tight[b] {
+                    let other = cores(b).start as u32;
+                    if uf.find(rep) != uf.find(other) && any_pair(c, b) {
+                        uf.union(rep, other);
+                    }
+                    continue;
+                }
+                for s in cores(c) {
+                    for t in cores(b) {
+                        if dist2(&pts[s], &pts[t]) < r2 {
+                            uf.union(s as u32, t as u32);
+                        }
+                    }
+                }
+            }
+        },
+    )?;
+    progress.check()?;
+    // Clusters are numbered in order of their first core point by INPUT index: per set root, the
+    // smallest input index, then the roots sorted by it.
+    let ids = grid.slot_ids();
+    let mut first = vec![u32::MAX; m];
+    for c in 0..cells {
+        if tight[c] && ncore[c] > 0 {
+            let r = uf.find(cores(c).start as u32) as usize;
+            let i = ids[cores(c)].iter().copied().min().unwrap_or(u32::MAX);
+            first[r] = first[r].min(i);
+            continue;
+        }
+        for s in cores(c) {
+            let r = uf.find(s as u32) as usize;
+            first[r] = first[r].min(ids[s]);
+        }
+    }
+    let mut roots: Vec<(u32, u32)> = first
+        .iter()
+        .enumerate()
+        .filter(|x| *x.1 != u32::MAX)
+        .map(|(r, &i)| (i, r as u32))
+        .collect();
+    roots.par_sort_unstable();
+    for (l, &(_, r)) in roots.iter().enumerate() {
+        first[r as usize] = l as u32;
+    }
+    drop(roots);
+    let core_label: Vec<i32> = (0..m)
+        .into_par_iter()
+        .map(|s| first[uf.find(s as u32) as usize] as i32)
+        .collect();
+    drop(first);
+    // Per cell, the lowest cluster number among its core points (i32::MAX: none).
+    let cell_min: Vec<i32> = (0..cells)
+        .into_par_iter()
+        .map(|c| cores(c).map(|s| core_label[s]).min().unwrap_or(i32::MAX))
+        .collect();
+    let labels: Vec<i32> = grid.par_map_cells(
         progress,
         "dbscan: border points",
-        reach,
-        |leaf, near, out| {
-            out.extend((leaf.lo..leaf.hi).map(|s| {
-                if core[s] {
-                    return label[s];
-                }
-                let q = &pts[s];
+        |c| size[c] > ncore[c] as usize,
+        |_, b| ncore[b] > 0,
+        |c, near, out| {
+            let (lo, hi) = grid.cell_range(c);
+            let split = lo + ncore[c] as usize;
+            out.extend_from_slice(&core_label[lo..split]);
+            out.extend(pts[split..hi].iter().map(|q| {
                 let mut best = i32::MAX;
-                for m in near {
-                    if leaf_min[m.id] >= best || m.min2(q) >= r2 {
+                for &b in near {
+                    let b = b as usize;
+                    if cell_min[b] >= best || box_min2(q, &core_box[b]) >= r2 {
                         continue;
                     }
-                    if m.max2(q) < r2 {
-                        best = leaf_min[m.id];
+                    if box_max2(q, &core_box[b]) < r2 {
+                        best = cell_min[b];
                         continue;
                     }
-                    for t in m.lo..m.hi {
-                        if core[t] && dist2(q, &pts[t]) < r2 {
-                            best = best.min(label[t]);
+                    for t in cores(b) {
+                        if core_label[t] < best && dist2(q, &pts[t]) < r2 {
+                            best = core_label[t];
+                            if tight[b] {
+                                break;
+                            }
                         }
                     }
                 }
@@ -242,7 +330,7 @@ pub fn dbscan(
         },
     )?;
     progress.report(1.0, "dbscan");
-    Ok(index.slots_to_original(border, n, -1))
+    Ok(grid.slots_to_original(labels, n, -1))
 }
 
 /// Parameters of [`segment_plane`] / [`segment_planes`].

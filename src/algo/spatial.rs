@@ -72,7 +72,7 @@ pub struct KdIndex {
 /// Lower bound of the squared distance from `q` to any point in box `b`. Rounding is monotone, so
 /// it is never above the `dist2` of a point inside the box: pruning on it is exact.
 #[inline]
-fn box_min2(q: &[f64; 3], b: &[[f64; 3]; 2]) -> f64 {
+pub fn box_min2(q: &[f64; 3], b: &[[f64; 3]; 2]) -> f64 {
     let mut s = 0.0;
     for a in 0..3 {
         let d = if q[a] < b[0][a] {
@@ -89,7 +89,7 @@ fn box_min2(q: &[f64; 3], b: &[[f64; 3]; 2]) -> f64 {
 
 /// Upper bound of the squared distance from `q` to any point in box `b` (same monotonicity).
 #[inline]
-fn box_max2(q: &[f64; 3], b: &[[f64; 3]; 2]) -> f64 {
+pub fn box_max2(q: &[f64; 3], b: &[[f64; 3]; 2]) -> f64 {
     let mut s = 0.0;
     for a in 0..3 {
         let d = (q[a] - b[0][a]).abs().max((b[1][a] - q[a]).abs());
@@ -572,7 +572,7 @@ impl LeafNear {
 /// `lo_b − hi_a` is at most `q − p` and rounding is monotone, so the computed bound is never above
 /// a computed point distance: a leaf beyond reach of a leaf's box is beyond reach of its points.
 #[inline]
-fn box_box_min2(a: &[[f64; 3]; 2], b: &[[f64; 3]; 2]) -> f64 {
+pub fn box_box_min2(a: &[[f64; 3]; 2], b: &[[f64; 3]; 2]) -> f64 {
     let mut s = 0.0;
     for k in 0..3 {
         let d = if b[0][k] > a[1][k] {

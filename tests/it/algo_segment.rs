@@ -112,6 +112,80 @@ proptest! {
     }
 }
 
+/// Lattice clouds for the grid DBSCAN: many duplicates, points exactly on cell boundaries, eps an
+/// exact lattice distance (ties at d == eps must stay non-neighbours: strict <), dense cells of
+/// more than minPoints points, optionally at UTM scale; plus NaN/inf points.
+fn lattice_cloud() -> impl Strategy<Value = (Vec<[f64; 3]>, f64)> {
+    (
+        prop_oneof![Just(0.1f64), Just(0.25), Just(0.3), Just(0.5)],
+        prop_oneof![
+            Just(1.0f64),
+            Just(2.0),
+            Just(3f64.sqrt()),
+            Just(2f64.sqrt()),
+            Just(0.5),
+            0.4f64..3.0
+        ],
+        prop_oneof![Just([0.0, 0.0, 0.0]), Just([512_000.0, 5_403_000.0, 100.0])],
+        prop::collection::vec(
+            prop_oneof![
+                8 => (0i32..6, 0i32..6, 0i32..3).prop_map(|(x, y, z)| [x as f64, y as f64, z as f64]),
+                1 => Just([f64::NAN, 0.0, 0.0]),
+            ],
+            0..160,
+        ),
+    )
+        .prop_map(|(sp, k, off, v)| {
+            let pts = v
+                .iter()
+                .map(|q| [off[0] + q[0] * sp, off[1] + q[1] * sp, off[2] + q[2] * sp])
+                .collect();
+            (pts, sp * k)
+        })
+}
+
+proptest! {
+    #[test]
+    fn algo_dbscan_matches_open3d_transcription_on_lattices((pts, eps) in lattice_cloud(), min_points in 0usize..14) {
+        let got = dbscan(&pts, DbscanParams { eps, min_points }, &NoProgress).unwrap();
+        prop_assert_eq!(got, open3d_dbscan(&pts, eps, min_points));
+    }
+}
+
+/// More points than one parallel work unit of the grid (4096), so cluster links and border choices
+/// cross unit boundaries: dense ground patches, walls, a sparse volume of noise and duplicates.
+#[test]
+fn algo_dbscan_matches_open3d_transcription_across_work_units() {
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut pts = Vec::new();
+    for i in 0..9000 {
+        let (x, y) = (next() * 12.0, next() * 12.0);
+        let p = match i % 9 {
+            0..=5 => [x, y, next() * 0.05],
+            6 => [x.floor(), y, next() * 3.0],
+            7 => [x, y, next() * 6.0],
+            _ => [(x * 4.0).round() / 4.0, (y * 4.0).round() / 4.0, 0.5],
+        };
+        pts.push(p);
+    }
+    for (eps, min_points) in [(0.3, 8), (0.25, 4), (0.15, 3)] {
+        let got = dbscan(&pts, DbscanParams { eps, min_points }, &NoProgress).unwrap();
+        let want = open3d_dbscan(&pts, eps, min_points);
+        let clusters = want.iter().copied().max().unwrap_or(-1);
+        assert!(
+            clusters > 3,
+            "eps {eps}: only {clusters} clusters, the test is too easy"
+        );
+        assert_eq!(got, want, "eps {eps}, minPoints {min_points}");
+    }
+}
+
 #[test]
 fn algo_dbscan_matches_open3d_references() {
     for (name, path) in REFERENCE_CLOUDS {
