@@ -156,13 +156,8 @@ proptest! {
 /// cross unit boundaries: dense ground patches, walls, a sparse volume of noise and duplicates.
 #[test]
 fn algo_dbscan_matches_open3d_transcription_across_work_units() {
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut rng = pointd::algo::spatial::SplitMix64(7);
+    let mut next = || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
     let mut pts = Vec::new();
     for i in 0..9000 {
         let (x, y) = (next() * 12.0, next() * 12.0);
