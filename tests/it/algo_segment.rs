@@ -193,6 +193,8 @@ fn algo_dbscan_matches_open3d_references() {
         let want: Vec<i32> = serde_json::from_value(r["labels"].clone()).unwrap();
         let got = dbscan(&pts, p, &NoProgress).unwrap();
         same_partition(&got, &want).unwrap_or_else(|e| panic!("{name}: {e}"));
+        // Open3D's numbering and border choices too, label for label.
+        assert_eq!(got, want, "{name}: labels");
         if name == "samp11-utm" {
             let shifted: Vec<[f64; 3]> = pts
                 .iter()
