@@ -41,8 +41,7 @@ pub struct CellGrid {
     reach: u64,
     /// Bits of y in a column key (x above them).
     ybits: u32,
-    /// Bits of z in a cell key, and their mask (x, y above them).
-    zbits: u32,
+    /// The z bits of a cell key (x, y above them).
     zmask: u64,
     r2: f64,
 }
@@ -117,7 +116,6 @@ impl CellGrid {
                 chunks: Vec::new(),
                 reach: 1,
                 ybits: 0,
-                zbits: 0,
                 zmask: 0,
                 r2,
             });
@@ -203,7 +201,6 @@ impl CellGrid {
             chunks,
             reach,
             ybits: yb,
-            zbits: zb,
             zmask: (1 << zb) - 1,
             r2,
         })
@@ -377,16 +374,12 @@ impl Walk {
             while *ptr < g.col_key.len() && g.col_key[*ptr] < lo {
                 *ptr += 1;
             }
-            let run = self.cols.len();
             let mut j = *ptr;
             while j < g.col_key.len() && g.col_key[j] <= hi {
                 self.cols
                     .push((g.col_start[j] as usize, g.col_start[j + 1] as usize));
                 j += 1;
             }
-            // Within the run, the nearest y first too.
-            let dy = |c: &(usize, usize)| (g.cell_key[c.0] >> g.zbits & ymask).abs_diff(y);
-            self.cols[run..].sort_by_key(dy);
         }
     }
 
