@@ -42,7 +42,9 @@
 //!   counted on a grid of twice the naive bbox spacing so that holes and irregular footprints
 //!   do not inflate it. About one point per cell is the finest grid that still has a real
 //!   minimum in most cells; finer grids mostly hold inpainted values, coarser ones blur edges.
-//!   The grid is capped at 16 cells per point (far outliers coarsen it rather than exhaust memory).
+//!   The grid is capped at 16 cells per point (far outliers coarsen it rather than exhaust memory),
+//!   and the auto cell is at least 0.5 m ([`MIN_AUTO_CELL`]: dense ground-based scans would
+//!   otherwise pay the fourth power of a tiny cell in the openings).
 //! - `windowMax` = 20 m: the radius of the largest object to remove, i.e. a 40 m building
 //!   footprint (a large apartment block, school or hall; industrial halls beyond that need a
 //!   larger value). A property of the scene type, not of the sensor, so it is given in metres.
@@ -176,6 +178,13 @@ pub struct GroundResult {
 /// pass a larger `cellSize` (or crop) rather than have the job exhaust memory.
 const MAX_CELLS: usize = 1 << 26;
 
+/// The finest automatic cell (m). The openings cost cells × (windowMax / cellSize)², i.e. the
+/// inverse fourth power of the cell: a terrestrial or mobile scan at 100 points/m² would get
+/// 0.1 m cells and spend minutes (277 s on the 1M-point bench scene) resolving ground detail
+/// that object removal at metre scale does not need. Airborne surveys (the ISPRS samples, about
+/// 1 m spacing) are above this floor and unaffected.
+const MIN_AUTO_CELL: f64 = 0.5;
+
 /// Slope (per cell of radius) of the one-cell low-outlier test, as in Pingel et al.
 const LOW_SLOPE: f64 = 5.0;
 
@@ -232,7 +241,7 @@ pub fn smrf(
             // surveys have about one cell per point (holes and water add a few), so coarsen
             // until the grid has at most 16 cells per point.
             let cap = (16 * local.len() + 4096).min(MAX_CELLS) as f64;
-            let mut c = auto_cell_size(&local, extent);
+            let mut c = auto_cell_size(&local, extent).max(MIN_AUTO_CELL);
             while ((extent[0] / c).floor() + 1.0) * ((extent[1] / c).floor() + 1.0) > cap {
                 c *= 2.0;
             }
