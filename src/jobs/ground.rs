@@ -24,7 +24,7 @@ pub enum GroundMethod {
 #[serde(rename_all = "camelCase", default, deny_unknown_fields)]
 pub struct Params {
     pub method: GroundMethod,
-    /// Grid cell in metres; null = auto (the mean point spacing).
+    /// Grid cell in metres; null = auto (the mean point spacing, at least 0.5 m).
     pub cell_size: Option<f64>,
     /// Largest terrain slope (rise/run) kept as ground.
     pub slope: f64,
