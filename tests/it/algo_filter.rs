@@ -149,6 +149,38 @@ proptest! {
     }
 }
 
+/// Clouds big enough for many kd leaves (leaf-batched kNN of SOR): a fine lattice with
+/// duplicates, a dense cluster and scattered points, optionally at UTM scale.
+fn leafy_cloud() -> impl Strategy<Value = Vec<[f64; 3]>> {
+    (
+        prop::collection::vec(
+            prop_oneof![
+                3 => (0i32..12, 0i32..12, 0i32..3).prop_map(|(x, y, z)| [x as f64 * 0.25, y as f64 * 0.25, z as f64 * 0.1]),
+                3 => (0.0f64..0.3, 0.0f64..0.3, 0.0f64..0.3).prop_map(|(x, y, z)| [x, y, z]),
+                2 => (-3.0f64..6.0, -3.0f64..6.0, -1.0f64..1.0).prop_map(|(x, y, z)| [x, y, z]),
+                1 => Just([f64::NAN, 0.0, 0.0]),
+            ],
+            100..700,
+        ),
+        any::<bool>(),
+    )
+        .prop_map(|(pts, utm)| {
+            let shift = if utm { [5.0e5, 5.4e6, 300.0] } else { [0.0; 3] };
+            pts.iter().map(|p| [p[0] + shift[0], p[1] + shift[1], p[2] + shift[2]]).collect()
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    #[test]
+    fn algo_sor_many_leaves_matches_brute_force(pts in leafy_cloud(), k in 1usize..30, ratio in 0.0f64..3.0, dz: bool) {
+        let p = StatisticalParams { nb_neighbors: k, std_ratio: ratio, drop_zero_distance: dz };
+        let got = statistical_outlier(&pts, p, &NoProgress).unwrap();
+        prop_assert_eq!(got, brute_sor(&pts, k, ratio, dz));
+    }
+}
+
 fn kept(mask: &[bool]) -> Vec<u64> {
     (0..mask.len())
         .filter(|&i| !mask[i])
