@@ -46,6 +46,19 @@ pub struct CellGrid {
     r2: f64,
 }
 
+/// The tight bounding box `[lo, hi]` of `pts`; inverted (lo = +inf, hi = −inf) when empty, so
+/// every box distance to it is infinite.
+pub fn tight_box(pts: &[[f64; 3]]) -> [[f64; 3]; 2] {
+    let mut b = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+    for p in pts {
+        for a in 0..3 {
+            b[0][a] = b[0][a].min(p[a]);
+            b[1][a] = b[1][a].max(p[a]);
+        }
+    }
+    b
+}
+
 /// Bits needed to hold `v`.
 fn bits_for(v: u64) -> u32 {
     64 - v.leading_zeros()
@@ -157,16 +170,7 @@ impl CellGrid {
         drop(keys);
         let cell_box: Vec<[[f64; 3]; 2]> = cell_start
             .par_windows(2)
-            .map(|w| {
-                let mut b = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
-                for p in &pts[w[0] as usize..w[1] as usize] {
-                    for a in 0..3 {
-                        b[0][a] = b[0][a].min(p[a]);
-                        b[1][a] = b[1][a].max(p[a]);
-                    }
-                }
-                b
-            })
+            .map(|w| tight_box(&pts[w[0] as usize..w[1] as usize]))
             .collect();
         let mut col_key = Vec::new();
         let mut col_start = Vec::new();

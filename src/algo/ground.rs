@@ -263,12 +263,7 @@ pub fn smrf(
     out.grid_height = ny;
 
     // 1. Minimum surface.
-    let mut zmin = vec![f64::NAN; nx * ny];
-    for p in &local {
-        let c = grid.index_of(p[0], p[1]);
-        // NaN.min(z) == z, so the first point initialises the cell.
-        zmin[c] = zmin[c].min(p[2]);
-    }
+    let zmin = cell_minima(local.iter(), &grid);
     let occupied: Vec<bool> = zmin.iter().map(|v| v.is_finite()).collect();
     out.occupied_cells = occupied.iter().filter(|&&o| o).count();
     let mut surface = zmin.clone();
@@ -344,11 +339,14 @@ pub fn smrf(
 
     // 6. Second DTM from the accepted points themselves.
     let support = refine(&local, &flags, RefineMode::DropOnly, progress)?;
-    let mut dtm2 = vec![f64::NAN; nx * ny];
-    for (p, _) in local.iter().zip(&support).filter(|(_, g)| **g) {
-        let c = grid.index_of(p[0], p[1]);
-        dtm2[c] = dtm2[c].min(p[2]);
-    }
+    let mut dtm2 = cell_minima(
+        local
+            .iter()
+            .zip(&support)
+            .filter(|(_, g)| **g)
+            .map(|(p, _)| p),
+        &grid,
+    );
     let flags = if dtm2.iter().any(|v| v.is_finite()) {
         inpaint(&mut dtm2, &grid, progress)?;
         let gradient2 = slope_magnitude(&dtm2, &grid);
@@ -367,6 +365,17 @@ pub fn smrf(
     out.ground_points = flags.iter().filter(|&&g| g).count();
     progress.report(1.0, "done");
     Ok(out)
+}
+
+/// The lowest z of the points in each cell; NaN where a cell has none.
+fn cell_minima<'a>(points: impl Iterator<Item = &'a [f64; 3]>, grid: &Grid) -> Vec<f64> {
+    let mut zmin = vec![f64::NAN; grid.nx * grid.ny];
+    for p in points {
+        let c = grid.index_of(p[0], p[1]);
+        // NaN.min(z) == z, so the first point initialises the cell.
+        zmin[c] = zmin[c].min(p[2]);
+    }
+    zmin
 }
 
 /// A point is ground iff `|z − dtm| ≤ thr + scaler · |∇dtm|` at its position, both

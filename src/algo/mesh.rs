@@ -261,15 +261,8 @@ fn alpha_shape_open3d(
         if !keep[t] {
             continue;
         }
-        for opposite in 0..4 {
-            let mut f = [0u32; 3];
-            let mut k = 0;
-            for (j, &v) in tet.iter().enumerate() {
-                if j != opposite {
-                    f[k] = v;
-                    k += 1;
-                }
-            }
+        for (opposite, face) in FACES.iter().enumerate() {
+            let f = face.map(|k| tet[k]);
             let mut key = f;
             key.sort_unstable();
             faces.push((key, orient_away(&pts, f, tet[opposite])));

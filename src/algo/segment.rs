@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use rayon::prelude::*;
 use serde::Deserialize;
 
-use super::cellgrid::CellGrid;
+use super::cellgrid::{CellGrid, tight_box};
 use super::downsample::voxel_groups;
 use super::features::lstsq_plane;
 use super::spatial::{
@@ -176,26 +176,15 @@ pub fn dbscan(
     // From here on the core points come first in every cell: cell c's are `lo..lo + ncore[c]`.
     let ncore = grid.flagged_first(&core);
     drop(core);
-    let grid = grid;
     let pts = grid.points();
     let m = pts.len();
     let cores = |c: usize| {
         let lo = grid.cell_range(c).0;
         lo..lo + ncore[c] as usize
     };
-    let empty = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
     let core_box: Vec<[[f64; 3]; 2]> = (0..cells)
         .into_par_iter()
-        .map(|c| {
-            let mut b = empty;
-            for p in &pts[cores(c)] {
-                for a in 0..3 {
-                    b[0][a] = b[0][a].min(p[a]);
-                    b[1][a] = b[1][a].max(p[a]);
-                }
-            }
-            b
-        })
+        .map(|c| tight_box(&pts[cores(c)]))
         .collect();
     // Union-find over slots, with each tight cell's core points already one set.
     let parent: Vec<AtomicU32> = (0..cells)
