@@ -23,11 +23,49 @@ fn dir(theta: f64, phi: f64) -> V3 {
     [phi.cos() * theta.cos(), phi.cos() * theta.sin(), phi.sin()]
 }
 
-/// Casts from `p + s v` back along -v: for a convex shape with outward normal `n` at `p` and
-/// v·n > 0, the first surface point on the way is `p` itself, at distance `s`.
-fn check_first_hit(shape: Shape, p: V3, n: V3, v: V3, s: f64) -> Result<(), TestCaseError> {
-    let v = norm(v);
-    prop_assume!(dot(v, n) > 0.1);
+fn cross(a: V3, b: V3) -> V3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// A unit direction `tilt` radians away from the unit normal `n`, at angle `azimuth` around it.
+/// Built inside the cone rather than filtered with `prop_assume`, so no case is ever rejected
+/// (rejection made the run depend on luck: one CI run hit proptest's global reject limit).
+fn off_normal(n: V3, tilt: f64, azimuth: f64) -> V3 {
+    let helper = if n[0].abs() < 0.9 {
+        [1.0, 0.0, 0.0]
+    } else {
+        [0.0, 1.0, 0.0]
+    };
+    let t1 = norm(cross(n, helper));
+    let t2 = cross(n, t1);
+    let (st, ct) = tilt.sin_cos();
+    let (sa, ca) = azimuth.sin_cos();
+    norm([
+        ct * n[0] + st * (ca * t1[0] + sa * t2[0]),
+        ct * n[1] + st * (ca * t1[1] + sa * t2[1]),
+        ct * n[2] + st * (ca * t1[2] + sa * t2[2]),
+    ])
+}
+
+/// Largest tilt from the normal the hit checks use: cos(1.47) > 0.1 keeps grazing rays out,
+/// whose hit distance is ill-conditioned.
+const MAX_TILT: f64 = 1.47;
+
+/// Casts from `p + s v` back along -v, where `v` is `tilt` away from the outward normal `n` at
+/// `p`: for a convex shape the first surface point on the way is `p` itself, at distance `s`.
+fn check_first_hit(
+    shape: Shape,
+    p: V3,
+    n: V3,
+    (tilt, azimuth): (f64, f64),
+    s: f64,
+) -> Result<(), TestCaseError> {
+    let v = off_normal(n, tilt, azimuth);
+    prop_assert!(dot(v, n) > 0.1);
     let o = [p[0] + s * v[0], p[1] + s * v[1], p[2] + s * v[2]];
     let d = [-v[0], -v[1], -v[2]];
     let scene = Scene::new(vec![shape], None);
@@ -58,18 +96,18 @@ proptest! {
     #[test]
     fn sphere_hits_match_closed_form(
         c in prop::array::uniform3(-50.0f64..50.0), r in 0.05f64..10.0,
-        th in 0.0f64..TAU, ph in -1.5f64..1.5, vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0,
+        th in 0.0f64..TAU, ph in -1.5f64..1.5, vt in 0.0f64..TAU, vp in 0.0f64..MAX_TILT, s in 0.1f64..80.0,
     ) {
         let n = dir(th, ph);
         let p = [c[0] + r * n[0], c[1] + r * n[1], c[2] + r * n[2]];
-        check_first_hit(Shape::Sphere { center: c, radius: r }, p, n, dir(vt, vp), s)?;
+        check_first_hit(Shape::Sphere { center: c, radius: r }, p, n, (vp, vt), s)?;
     }
 
     #[test]
     fn yawed_box_hits_match_closed_form(
         c in prop::array::uniform3(-50.0f64..50.0), h in prop::array::uniform3(0.1f64..5.0),
         yaw in -3.2f64..3.2, face in 0usize..6, u in -0.99f64..0.99, w in -0.99f64..0.99,
-        vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0,
+        vt in 0.0f64..TAU, vp in 0.0f64..MAX_TILT, s in 0.1f64..80.0,
     ) {
         // A point on face `face` in the box frame, then rotated by yaw.
         let axis = face / 2;
@@ -84,30 +122,31 @@ proptest! {
         let rot = |q: V3| [yaw.cos() * q[0] - yaw.sin() * q[1], yaw.sin() * q[0] + yaw.cos() * q[1], q[2]];
         let lp = rot(local);
         let p = [c[0] + lp[0], c[1] + lp[1], c[2] + lp[2]];
-        check_first_hit(Shape::Box { center: c, half: h, yaw }, p, rot(ln), dir(vt, vp), s)?;
+        check_first_hit(Shape::Box { center: c, half: h, yaw }, p, rot(ln), (vp, vt), s)?;
     }
 
     #[test]
     fn cylinder_hits_match_closed_form(
         b in prop::array::uniform3(-50.0f64..50.0), r in 0.05f64..3.0, height in 0.1f64..10.0,
         side in 0usize..3, ang in 0.0f64..TAU, f in 0.01f64..0.99,
-        vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0,
+        vt in 0.0f64..TAU, vp in 0.0f64..MAX_TILT, s in 0.1f64..80.0,
     ) {
         let (p, n) = match side {
             0 => ([b[0] + r * ang.cos(), b[1] + r * ang.sin(), b[2] + f * height], [ang.cos(), ang.sin(), 0.0]),
             1 => ([b[0] + f * r * ang.cos(), b[1] + f * r * ang.sin(), b[2]], [0.0, 0.0, -1.0]),
             _ => ([b[0] + f * r * ang.cos(), b[1] + f * r * ang.sin(), b[2] + height], [0.0, 0.0, 1.0]),
         };
-        check_first_hit(Shape::Cylinder { base: b, radius: r, height }, p, n, dir(vt, vp), s)?;
+        check_first_hit(Shape::Cylinder { base: b, radius: r, height }, p, n, (vp, vt), s)?;
     }
 
     #[test]
     fn triangle_hits_match_closed_form(
         a in prop::array::uniform3(-20.0f64..20.0), bb in prop::array::uniform3(-20.0f64..20.0),
-        cc in prop::array::uniform3(-20.0f64..20.0), u in 0.01f64..0.98, w in 0.01f64..0.98,
-        vt in 0.0f64..TAU, vp in -1.5f64..1.5, s in 0.1f64..80.0, flip in any::<bool>(),
+        cc in prop::array::uniform3(-20.0f64..20.0), u in 0.01f64..0.97, wf in 0.0f64..1.0,
+        vt in 0.0f64..TAU, vp in 0.0f64..MAX_TILT, s in 0.1f64..80.0, flip in any::<bool>(),
     ) {
-        prop_assume!(u + w < 0.99);
+        // Inside the triangle with a margin: u, w > 0.01 and u + w < 0.99.
+        let w = 0.01 + wf * (0.98 - u - 0.01);
         let e1 = [bb[0] - a[0], bb[1] - a[1], bb[2] - a[2]];
         let e2 = [cc[0] - a[0], cc[1] - a[1], cc[2] - a[2]];
         let cr = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
@@ -116,7 +155,7 @@ proptest! {
         let mut n = norm(cr);
         if flip { n = [-n[0], -n[1], -n[2]]; }
         let p = [a[0] + u * e1[0] + w * e2[0], a[1] + u * e1[1] + w * e2[1], a[2] + u * e1[2] + w * e2[2]];
-        check_first_hit(Shape::Triangle { a, b: bb, c: cc }, p, n, dir(vt, vp), s)?;
+        check_first_hit(Shape::Triangle { a, b: bb, c: cc }, p, n, (vp, vt), s)?;
     }
 
     #[test]
