@@ -32,16 +32,21 @@ pub fn covariance_eigen(
     let m = [m[0] / nf, m[1] / nf, m[2] / nf];
     let mut c = [0.0f64; 6];
     for p in points {
-        let d = [p[0] - m[0], p[1] - m[1], p[2] - m[2]];
-        c[0] += d[0] * d[0];
-        c[1] += d[0] * d[1];
-        c[2] += d[0] * d[2];
-        c[3] += d[1] * d[1];
-        c[4] += d[1] * d[2];
-        c[5] += d[2] * d[2];
+        add_outer(&mut c, [p[0] - m[0], p[1] - m[1], p[2] - m[2]]);
     }
     let c = c.map(|v| v / nf);
     Some(sym_eigen(c))
+}
+
+/// Adds d·dᵀ to a symmetric 3×3 held as [xx, xy, xz, yy, yz, zz].
+#[inline]
+pub fn add_outer(c: &mut [f64; 6], d: [f64; 3]) {
+    c[0] += d[0] * d[0];
+    c[1] += d[0] * d[1];
+    c[2] += d[0] * d[2];
+    c[3] += d[1] * d[1];
+    c[4] += d[1] * d[2];
+    c[5] += d[2] * d[2];
 }
 
 /// Eigen-decomposition of a symmetric 3×3 given as [xx, xy, xz, yy, yz, zz], sorted ascending
@@ -72,7 +77,16 @@ pub fn lstsq_plane(points: impl Iterator<Item = [f64; 3]> + Clone) -> Option<[f6
     }
     let m = m.map(|v| v / n as f64);
     let (_, vecs) = covariance_eigen(points)?;
-    let nv = vecs[0];
+    plane_through(m, vecs[0])
+}
+
+/// The plane [a, b, c, d] of population covariance `cov` ([xx, xy, xz, yy, yz, zz]) about
+/// `mean`: the smallest eigenvector through the mean. `None` if not finite.
+pub fn plane_from_covariance(mean: [f64; 3], cov: [f64; 6]) -> Option<[f64; 4]> {
+    plane_through(mean, sym_eigen(cov).1[0])
+}
+
+fn plane_through(m: [f64; 3], nv: [f64; 3]) -> Option<[f64; 4]> {
     let d = -(nv[0] * m[0] + nv[1] * m[1] + nv[2] * m[2]);
     let out = [nv[0], nv[1], nv[2], d];
     out.iter().all(|v| v.is_finite()).then_some(out)

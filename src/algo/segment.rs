@@ -5,14 +5,14 @@
 //! Non-finite points always get label −1. Neighbourhoods are re-queried instead of stored, so extra
 //! memory is O(n) (Open3D's DBSCAN stores all of them: its issue #1600).
 
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 use serde::Deserialize;
 
 use super::cellgrid::{CellGrid, tight_box};
 use super::downsample::voxel_groups;
-use super::features::lstsq_plane;
+use super::features::{add_outer, lstsq_plane, plane_from_covariance};
 use super::spatial::{
     KdIndex, Neighbor, SplitMix64, box_box_min2, box_max2, box_min2, dist2, is_finite3,
     par_map_indexed,
@@ -425,7 +425,7 @@ pub fn segment_plane_among(
         )));
     }
     let cand: Vec<usize> = candidates
-        .iter()
+        .par_iter()
         .copied()
         .filter(|&i| is_finite3(&positions[i]))
         .collect();
@@ -445,10 +445,20 @@ pub fn segment_plane_among(
             s
         })
         .collect();
-    let evaluate = |m: &[f64; 4]| -> (usize, f64) {
-        let (cnt, err) = cand
-            .par_chunks(1 << 14)
+    // A hypothesis's inlier count and RMSE, or `None` as soon as it provably has fewer than
+    // `need` inliers (more than n − need misses): such a sample can never become the best, so
+    // abandoning it changes nothing. Where one plane dominates, a bad sample is dropped after
+    // a small fraction of the points. Chunk partials are summed in chunk order (thread-count
+    // independent).
+    let evaluate = |m: &[f64; 4], need: usize| -> Option<(usize, f64)> {
+        let max_miss = cand.len().saturating_sub(need);
+        let missed = AtomicUsize::new(0);
+        let parts: Vec<Option<(usize, f64)>> = cand
+            .par_chunks(PLANE_CHUNK)
             .map(|ch| {
+                if missed.load(Ordering::Relaxed) > max_miss {
+                    return None;
+                }
                 let mut cnt = 0usize;
                 let mut err = 0.0;
                 for &i in ch {
@@ -458,108 +468,207 @@ pub fn segment_plane_among(
                         err += d * d;
                     }
                 }
-                (cnt, err)
+                let miss = ch.len() - cnt;
+                (missed.fetch_add(miss, Ordering::Relaxed) + miss <= max_miss).then_some((cnt, err))
             })
-            .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
-        (
+            .collect();
+        let (mut cnt, mut err) = (0, 0.0);
+        for part in parts {
+            let (c, e) = part?;
+            cnt += c;
+            err += e;
+        }
+        Some((
             cnt,
             if cnt > 0 {
                 (err / cnt as f64).sqrt()
             } else {
                 0.0
             },
-        )
+        ))
     };
     let mut best: Option<([f64; 4], usize, f64)> = None;
     let mut break_at = num_iterations;
-    const BATCH: usize = 16;
     let mut it = 0;
+    // Iterations run in order, each parallel over the points, so every sample is measured
+    // against the best count so far.
     while it < num_iterations.min(break_at) {
-        progress.check()?;
-        progress.report(it as f64 / num_iterations as f64, "plane: ransac");
-        let hi = (it + BATCH).min(num_iterations);
-        let results: Vec<Option<([f64; 4], usize, f64)>> = samples[it..hi]
-            .par_iter()
-            .map(|s| {
-                let pts: Vec<[f64; 3]> = s.iter().map(|&i| positions[i]).collect();
-                plane_from_points(&pts).map(|m| {
-                    let (c, r) = evaluate(&m);
-                    (m, c, r)
-                })
-            })
-            .collect();
-        for (k, r) in results.into_iter().enumerate() {
-            if it + k >= break_at {
-                break;
-            }
-            let Some((m, c, rmse)) = r else { continue };
-            let better = match best {
-                None => c > 0,
-                Some((_, bc, br)) => c > bc || (c == bc && rmse < br),
-            };
-            if better {
-                best = Some((m, c, rmse));
-                let fitness = c as f64 / cand.len() as f64;
-                break_at = if fitness < 1.0 {
-                    let b = (1.0 - probability).ln() / (1.0 - fitness.powi(ransac_n as i32)).ln();
-                    if b.is_finite() {
-                        (b.max(0.0) as usize).min(num_iterations)
-                    } else {
-                        num_iterations
-                    }
-                } else {
-                    0
-                };
-            }
+        if it % 16 == 0 {
+            progress.check()?;
+            progress.report(it as f64 / num_iterations as f64, "plane: ransac");
         }
-        it = hi;
+        let pts: Vec<[f64; 3]> = samples[it].iter().map(|&i| positions[i]).collect();
+        it += 1;
+        let Some(m) = plane_from_points(&pts) else {
+            continue;
+        };
+        let Some((c, rmse)) = evaluate(&m, best.map_or(1, |b| b.1)) else {
+            continue;
+        };
+        let better = match best {
+            None => c > 0,
+            Some((_, bc, br)) => c > bc || (c == bc && rmse < br),
+        };
+        if better {
+            best = Some((m, c, rmse));
+            let fitness = c as f64 / cand.len() as f64;
+            break_at = if fitness < 1.0 {
+                let b = (1.0 - probability).ln() / (1.0 - fitness.powi(ransac_n as i32)).ln();
+                if b.is_finite() {
+                    (b.max(0.0) as usize).min(num_iterations)
+                } else {
+                    num_iterations
+                }
+            } else {
+                0
+            };
+        }
     }
     let Some((m, _, _)) = best else {
         return Ok(None);
     };
-    let inliers_of = |m: &[f64; 4]| -> Vec<usize> {
-        cand.iter()
-            .copied()
-            .filter(|&i| plane_dist(m, &positions[i]) < t)
-            .collect()
-    };
-    let refit = |inl: &[usize], prev: [f64; 4]| -> [f64; 4] {
-        let mut model = lstsq_plane(inl.iter().map(|&i| positions[i])).unwrap_or(prev);
+    // Local optimisation (LO-RANSAC): refit the best sample's plane by least squares on its
+    // inliers, and while the refit plane gathers more inliers than the one it was fitted to,
+    // take them and refit again. Open3D stops after the first refit; this only ever adds
+    // inliers, and makes the count far less dependent on the luck of the samples.
+    let refit = |fit: &InlierFit, prev: [f64; 4]| -> [f64; 4] {
+        let mut model = fit.plane(&cand, positions, t).unwrap_or(prev);
         // Keep the previous orientation so the sign is stable across refits.
         if model[0] * prev[0] + model[1] * prev[1] + model[2] * prev[2] < 0.0 {
             model = model.map(|v| -v);
         }
         model
     };
-    let mut inliers = inliers_of(&m);
-    let mut model = refit(&inliers, m);
-    // Local optimisation (LO-RANSAC): while the refit plane gathers more inliers than the one it
-    // was fitted to, take them and refit again. Open3D stops after the first refit; this only
-    // ever adds inliers, and makes the count far less dependent on the luck of the samples.
+    let mut fitted_to = m;
+    let mut fit = InlierFit::of(&cand, positions, &m, t);
+    let mut model = refit(&fit, m);
     for _ in 0..10 {
         progress.check()?;
-        let next = inliers_of(&model);
-        if next.len() <= inliers.len() {
+        let next = InlierFit::of(&cand, positions, &model, t);
+        if next.count <= fit.count {
             break;
         }
-        inliers = next;
-        model = refit(&inliers, model);
+        fit = next;
+        fitted_to = model;
+        model = refit(&fit, model);
+    }
+    // The inliers the returned model was fitted to, and their RMSE to it.
+    let parts: Vec<(Vec<usize>, f64)> = cand
+        .par_chunks(PLANE_CHUNK)
+        .map(|ch| {
+            let mut inl = Vec::new();
+            let mut sq = 0.0;
+            for &i in ch {
+                if plane_dist(&fitted_to, &positions[i]) < t {
+                    inl.push(i);
+                    sq += plane_dist(&model, &positions[i]).powi(2);
+                }
+            }
+            (inl, sq)
+        })
+        .collect();
+    let mut inliers = Vec::with_capacity(fit.count);
+    let mut sq = 0.0;
+    for (inl, s) in parts {
+        inliers.extend(inl);
+        sq += s;
     }
     let rmse = if inliers.is_empty() {
         0.0
     } else {
-        (inliers
-            .iter()
-            .map(|&i| plane_dist(&model, &positions[i]).powi(2))
-            .sum::<f64>()
-            / inliers.len() as f64)
-            .sqrt()
+        (sq / inliers.len() as f64).sqrt()
     };
     Ok(Some(Plane {
         model,
         inliers,
         rmse,
     }))
+}
+
+/// Candidates per parallel chunk of the plane passes. Partial sums are combined in chunk order,
+/// so every result is the same whatever the thread count.
+const PLANE_CHUNK: usize = 1 << 14;
+
+/// The inliers of one model (`|n·p + d| < t`): their count and their sum relative to the first
+/// candidate (which keeps the sums small at UTM scale).
+struct InlierFit {
+    model: [f64; 4],
+    count: usize,
+    sum: [f64; 3],
+    origin: [f64; 3],
+}
+
+impl InlierFit {
+    fn of(cand: &[usize], positions: &[[f64; 3]], model: &[f64; 4], t: f64) -> InlierFit {
+        let origin = positions[cand[0]];
+        let parts: Vec<(usize, [f64; 3])> = cand
+            .par_chunks(PLANE_CHUNK)
+            .map(|ch| {
+                let (mut n, mut s) = (0usize, [0.0; 3]);
+                for &i in ch {
+                    let p = &positions[i];
+                    if plane_dist(model, p) < t {
+                        n += 1;
+                        s = [
+                            s[0] + (p[0] - origin[0]),
+                            s[1] + (p[1] - origin[1]),
+                            s[2] + (p[2] - origin[2]),
+                        ];
+                    }
+                }
+                (n, s)
+            })
+            .collect();
+        let (mut count, mut sum) = (0, [0.0; 3]);
+        for (n, s) in parts {
+            count += n;
+            sum = [sum[0] + s[0], sum[1] + s[1], sum[2] + s[2]];
+        }
+        InlierFit {
+            model: *model,
+            count,
+            sum,
+            origin,
+        }
+    }
+
+    /// Least-squares plane of these inliers: the covariance about their mean in a second pass
+    /// (two passes, as [`lstsq_plane`], so nothing cancels). `None` below 3 inliers.
+    fn plane(&self, cand: &[usize], positions: &[[f64; 3]], t: f64) -> Option<[f64; 4]> {
+        if self.count < 3 {
+            return None;
+        }
+        let nf = self.count as f64;
+        let o = self.origin;
+        // Mean relative to the origin; the covariance is shift-invariant, so it is summed there.
+        let mr = self.sum.map(|v| v / nf);
+        let parts: Vec<[f64; 6]> = cand
+            .par_chunks(PLANE_CHUNK)
+            .map(|ch| {
+                let mut c = [0.0; 6];
+                for &i in ch {
+                    let p = &positions[i];
+                    if plane_dist(&self.model, p) < t {
+                        let d = [
+                            p[0] - o[0] - mr[0],
+                            p[1] - o[1] - mr[1],
+                            p[2] - o[2] - mr[2],
+                        ];
+                        add_outer(&mut c, d);
+                    }
+                }
+                c
+            })
+            .collect();
+        let mut cov = [0.0; 6];
+        for c in parts {
+            for k in 0..6 {
+                cov[k] += c[k];
+            }
+        }
+        let mean = [o[0] + mr[0], o[1] + mr[1], o[2] + mr[2]];
+        plane_from_covariance(mean, cov.map(|v| v / nf))
+    }
 }
 
 /// One RANSAC plane over all finite points (see [`segment_plane_among`]).

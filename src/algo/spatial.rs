@@ -235,7 +235,10 @@ impl KdIndex {
         while (items.len() >> depth) > LEAF {
             depth += 1;
         }
-        partition(&mut items, depth);
+        // The splits go on below the leaves until single points, without nodes: the leaves are
+        // those of `depth` levels, and inside each leaf consecutive slots are near each other,
+        // which is what the warm-started kNN of `par_knn_slots` relies on.
+        partition(&mut items, depth + LEAF.ilog2() + 1);
         let n_nodes = (1usize << (depth + 1)) - 1;
         let first_leaf = (1usize << depth) - 1;
         let mut boxes = vec![[[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]]; n_nodes];
@@ -741,29 +744,62 @@ impl KdIndex {
         near: &[LeafNear],
         out: &mut Vec<SlotNeighbor>,
     ) {
+        self.knn_among_bounded(q, k, bound2, false, near, out)
+    }
+
+    /// [`KdIndex::knn_among`]; `tight` says that `bound2` is already close to the k-th distance
+    /// (a warm start), so the candidates are not cut back as soon as k are in.
+    fn knn_among_bounded(
+        &self,
+        q: &[f64; 3],
+        k: usize,
+        bound2: f64,
+        tight: bool,
+        near: &[LeafNear],
+        out: &mut Vec<SlotNeighbor>,
+    ) {
         out.clear();
         if k == 0 || bound2.is_nan() || bound2 <= 0.0 {
             return;
         }
-        let mut st = Knn {
-            out,
-            k,
-            worst: bound2,
-            fill: false,
+        // dist2 of finite points is never NaN, so the plain comparison is a total order.
+        let by_dist = |a: &SlotNeighbor, b: &SlotNeighbor| {
+            a.dist2
+                .partial_cmp(&b.dist2)
+                .unwrap_or(std::cmp::Ordering::Equal)
         };
-        // In the leaf-then-nearest-boxes order of `near` (sorting per query costs more than it
-        // prunes).
+        // Candidates are appended unordered; once k are in (without a tight bound), and whenever
+        // 3k have piled up, they are cut back to the k nearest by a linear-time selection, which
+        // tightens `worst`. Keeping `out` sorted on every admission spent ~45 % of a 20-NN run
+        // shifting elements; cutting back after every leaf spent ~35 % in selections.
+        let mut worst = bound2;
+        let mut cut = tight;
         for leaf in near {
-            if !st.admits(leaf.min2(q)) {
+            if leaf.min2(q) >= worst {
                 continue;
             }
             for s in leaf.lo..leaf.hi {
                 let d = dist2(q, &self.pts[s]);
-                if st.admits(d) {
-                    st.push(s as u32, d);
+                if d < worst {
+                    out.push(SlotNeighbor {
+                        slot: s as u32,
+                        dist2: d,
+                    });
                 }
             }
+            if (!cut && out.len() >= k) || out.len() > 3 * k {
+                cut = true;
+                out.select_nth_unstable_by(k - 1, by_dist);
+                out.truncate(k);
+                worst = out[k - 1].dist2;
+            }
         }
+        if out.len() > 2 * k {
+            out.select_nth_unstable_by(k - 1, by_dist);
+            out.truncate(k);
+        }
+        out.sort_unstable_by(|a, b| by_dist(a, b).then(a.slot.cmp(&b.slot)));
+        out.truncate(k);
     }
 
     /// Every indexed point's kNN (bounded by `d² < bound2` when given, as [`KdIndex::knn_slots`]),
@@ -793,17 +829,31 @@ impl KdIndex {
         self.par_map_leaves(progress, stage, reach, |leaf, near, out| {
             let mut nb = Vec::with_capacity(k.min(1 << 12));
             let reach2 = reach(&leaf.bbox);
+            // The previous query's position and k-th distance: its k neighbours are within
+            // r + |q − prev| of q (triangle inequality), so k points lie inside that ball, and
+            // a scan bounded by it is exact whenever it finds k. Consecutive slots are close,
+            // so the warm bound starts near the answer instead of at the leaf's reach.
+            let mut prev: Option<([f64; 3], f64)> = None;
             for s in leaf.lo..leaf.hi {
                 let q = &self.pts[s];
-                match bound2 {
-                    Some(b2) => self.knn_among(q, k, b2, near, &mut nb),
-                    None => {
-                        self.knn_among(q, k, reach2, near, &mut nb);
+                let warm = prev.map(|(p, r2)| {
+                    // Inflated past rounding, and positive so exact duplicates (r = 0) are found.
+                    let w = (r2.sqrt() + dist2(q, &p).sqrt()) * (1.0 + 1e-9);
+                    (w * w).max(f64::MIN_POSITIVE)
+                });
+                match warm {
+                    Some(w) if w < reach2 => {
+                        self.knn_among_bounded(q, k, w, true, near, &mut nb);
                         if nb.len() < k {
-                            self.knn_slots(q, k, None, &mut nb);
+                            self.knn_among(q, k, reach2, near, &mut nb);
                         }
                     }
+                    _ => self.knn_among(q, k, reach2, near, &mut nb),
                 }
+                if nb.len() < k && bound2.is_none() {
+                    self.knn_slots(q, k, None, &mut nb);
+                }
+                prev = (nb.len() == k).then(|| (*q, nb[k - 1].dist2));
                 out.push(f(s, &nb));
             }
         })

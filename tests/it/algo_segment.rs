@@ -251,6 +251,42 @@ fn algo_plane_matches_open3d_references() {
     }
 }
 
+/// RANSAC abandons a sample once it provably has fewer inliers than the best so far; which chunks
+/// are counted before that depends on scheduling, so the plane must not depend on the threads.
+#[test]
+fn algo_plane_is_the_same_on_any_thread_count() {
+    let pts = load_positions("scenes/street_a.ply");
+    let p = PlaneParams {
+        distance_threshold: 0.05,
+        seed: 7,
+        ..Default::default()
+    };
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| segment_plane(&pts, p, &NoProgress).unwrap().unwrap())
+    };
+    let one = run(1);
+    for threads in [2, 3, 4] {
+        assert_eq!(run(threads), one, "{threads} threads");
+    }
+    // The reported RMSE is that of the returned inliers to the returned model.
+    let m = &one.model;
+    let sq: f64 = one
+        .inliers
+        .iter()
+        .map(|&i| {
+            let q = pts[i];
+            (m[0] * q[0] + m[1] * q[1] + m[2] * q[2] + m[3]).powi(2)
+        })
+        .sum();
+    let rmse = (sq / one.inliers.len() as f64).sqrt();
+    assert!((rmse - one.rmse).abs() <= 1e-12, "{rmse} vs {}", one.rmse);
+    assert!(one.inliers.windows(2).all(|w| w[0] < w[1]), "ascending");
+}
+
 #[test]
 fn algo_planes_sequential_and_edge_cases() {
     // Two parallel planes 1 apart plus a NaN: two planes, labels 0/1, NaN unassigned.
