@@ -65,21 +65,24 @@ fn bits_for(v: u64) -> u32 {
 }
 
 /// Sorts `keys` ascending, carrying `idx` along, by an LSD radix sort over the low `bits` bits:
-/// stable (equal keys keep their input order) and O(n) per 11-bit digit.
+/// stable (equal keys keep their input order) and O(n) per digit.
 fn radix_sort(keys: &mut Vec<u64>, idx: &mut Vec<u32>, bits: u32) {
-    const DIGIT: u32 = 11;
+    // As few passes of at most 12-bit digits as cover the key (a 24-bit key takes two passes,
+    // not three of 11 bits); 4096 counters still fit in L1.
+    let passes = bits.div_ceil(12).max(1);
+    let digit_bits = bits.div_ceil(passes).max(1);
     let n = keys.len();
     let (mut k2, mut i2) = (vec![0u64; n], vec![0u32; n]);
-    let mut count = vec![0usize; 1 << DIGIT];
+    let mut count = vec![0usize; 1 << digit_bits];
     let mut shift = 0;
     while shift < bits {
-        let digit = |k: u64| ((k >> shift) & ((1 << DIGIT) - 1)) as usize;
+        let digit = |k: u64| ((k >> shift) & ((1 << digit_bits) - 1)) as usize;
         count.iter_mut().for_each(|c| *c = 0);
         for &k in keys.iter() {
             count[digit(k)] += 1;
         }
         if count.contains(&n) {
-            shift += DIGIT;
+            shift += digit_bits;
             continue;
         }
         let mut sum = 0;
@@ -96,7 +99,7 @@ fn radix_sort(keys: &mut Vec<u64>, idx: &mut Vec<u32>, bits: u32) {
         }
         std::mem::swap(keys, &mut k2);
         std::mem::swap(idx, &mut i2);
-        shift += DIGIT;
+        shift += digit_bits;
     }
 }
 
@@ -145,17 +148,18 @@ impl CellGrid {
         let top = [raw(hi[0], 0), raw(hi[1], 1), raw(hi[2], 2)].map(|t| t + reach);
         let [xb, yb, zb] = top.map(|t| bits_for(t + reach));
         let axis_key = |v: f64, a: usize| (raw(v, a) + reach).min(top[a]);
-        let (mut keys, mut ids): (Vec<u64>, Vec<u32>) = positions
+        // Two indexed collects: an unzip of a filtered parallel iterator cost ~3× as much.
+        let mut ids: Vec<u32> = (0..positions.len() as u32)
+            .into_par_iter()
+            .filter(|&i| is_finite3(&positions[i as usize]))
+            .collect();
+        let mut keys: Vec<u64> = ids
             .par_iter()
-            .enumerate()
-            .filter(|(_, p)| is_finite3(p))
-            .map(|(i, p)| {
-                let k = (axis_key(p[0], 0) << (yb + zb))
-                    | (axis_key(p[1], 1) << zb)
-                    | axis_key(p[2], 2);
-                (k, i as u32)
+            .map(|&i| {
+                let p = &positions[i as usize];
+                (axis_key(p[0], 0) << (yb + zb)) | (axis_key(p[1], 1) << zb) | axis_key(p[2], 2)
             })
-            .unzip();
+            .collect();
         radix_sort(&mut keys, &mut ids, xb + yb + zb);
         let pts: Vec<[f64; 3]> = ids.par_iter().map(|&i| positions[i as usize]).collect();
         let mut cell_start = Vec::new();
