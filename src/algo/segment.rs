@@ -389,8 +389,9 @@ fn plane_dist(m: &[f64; 4], p: &[f64; 3]) -> f64 {
 /// RANSAC plane over the finite points among `candidates` (Open3D `segment_plane`): inlier iff
 /// |n·p + d| < t; best = most inliers, ties by lower RMSE; adaptive stop once
 /// `log(1 − probability) / log(1 − fitness^ransacN)` iterations are done. The samples are drawn
-/// from `seed` up front and evaluated in parallel batches whose results are merged in iteration
-/// order, so the answer depends on the seed only (not on the thread count).
+/// from `seed` up front and evaluated in iteration order, each in parallel over the points with
+/// partial sums combined in chunk order, so the answer depends on the seed only (not on the
+/// thread count).
 /// The best sample is then refit by least squares on its inliers, and (beyond Open3D) refit again
 /// on the refit plane's inliers for as long as that gains inliers; the returned inliers are those
 /// the returned model was fitted to. `Ok(None)` if there are fewer than ransacN candidates or no

@@ -237,7 +237,7 @@ impl KdIndex {
         }
         // The splits go on below the leaves until single points, without nodes: the leaves are
         // those of `depth` levels, and inside each leaf consecutive slots are near each other,
-        // which is what the warm-started kNN of `par_knn_slots` relies on.
+        // which keeps the warm start of `par_knn_slots` tight.
         partition(&mut items, depth + LEAF.ilog2() + 1);
         let n_nodes = (1usize << (depth + 1)) - 1;
         let first_leaf = (1usize << depth) - 1;
