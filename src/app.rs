@@ -8,7 +8,7 @@ use std::time::Duration;
 use tokio::sync::watch;
 
 use crate::config::Config;
-use crate::http::{AppState, router};
+use crate::http::{AppState, Dispatch, router};
 use crate::store::{Store, StoreError, jobs};
 use crate::worker::{MAX_ATTEMPTS, Scheduler, WorkerConfig};
 
@@ -90,7 +90,7 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
     let addr = listener.local_addr().map_err(AppError::Serve)?;
     let state = AppState {
         store,
-        scheduler,
+        scheduler: Arc::new(scheduler),
         cfg: Arc::new(cfg),
         started: Arc::new(std::time::Instant::now()),
     };
@@ -135,4 +135,22 @@ async fn shutdown_signal() {
     #[cfg(not(unix))]
     let term = std::future::pending::<()>();
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
+
+impl Dispatch for Scheduler {
+    fn wake(&self) {
+        Scheduler::wake(self)
+    }
+    fn subscribe(&self) -> watch::Receiver<u64> {
+        Scheduler::subscribe(self)
+    }
+    fn cancel_running(&self, id: &str) {
+        Scheduler::cancel_running(self, id)
+    }
+    fn running_count(&self) -> usize {
+        Scheduler::running_count(self)
+    }
+    fn job_changed(&self) {
+        Scheduler::job_changed(self)
+    }
 }

@@ -6,8 +6,14 @@ pub mod algo;
 pub mod app;
 /// The benchmark harness behind `pointd bench`.
 pub mod bench;
+/// `pointd run`: one job on local files, without a server.
+pub mod cli;
+/// The stable error codes and the `ErrorCode` mapping of domain errors.
+pub mod code;
 /// The data model: point clouds and meshes.
 pub mod cloud;
+/// Clouds between blobs and memory, shared by the worker and the HTTP handlers.
+pub mod codec;
 /// Configuration from flags and `POINTD_*` environment variables.
 pub mod config;
 /// HTTP API (axum), the one error response type, and the OpenAPI document.

@@ -10,7 +10,7 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use nalgebra::{Matrix3, SymmetricEigen};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::spatial::{KdIndex, SlotNeighbor, is_finite3};
 use super::{AlgoError, Progress};
@@ -200,8 +200,10 @@ pub fn local_shapes(
     Ok(index.slots_to_original(by_slot, positions.len(), missing))
 }
 
-/// How to choose the sign of each normal.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+/// How to choose the sign of each normal. Also the `features` job's `orient` param: its schema
+/// (a description of the type, no I/O) is derived here so there is one enum, not a copy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[schema(as = NormalOrient)]
 #[serde(rename_all = "camelCase")]
 pub enum Orient {
     /// Whatever the eigen-solver returns (Open3D without prior normals: arbitrary).
@@ -249,13 +251,24 @@ pub fn normals(
     let shapes = local_shapes(positions, params.search, progress)?;
     let curv: Vec<f64> = shapes.iter().map(LocalShape::curvature).collect();
     let mut n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
+    orient_normals(positions, &mut n, &params, progress)?;
+    Ok((n, curv))
+}
+
+/// Flips normals as `params.orient` asks (the search fields of `params` are not used).
+pub fn orient_normals(
+    positions: &[[f64; 3]],
+    n: &mut [[f64; 3]],
+    params: &NormalParams,
+    progress: &dyn Progress,
+) -> Result<(), AlgoError> {
     match params.orient {
         Orient::None => {}
-        Orient::Viewpoint => orient_towards(positions, &mut n, params.viewpoint),
-        Orient::Direction => orient_along(&mut n, params.direction),
-        Orient::Consistent => orient_consistent(positions, &mut n, params.consistent_k, progress)?,
+        Orient::Viewpoint => orient_towards(positions, n, params.viewpoint),
+        Orient::Direction => orient_along(n, params.direction),
+        Orient::Consistent => orient_consistent(positions, n, params.consistent_k, progress)?,
     }
-    Ok((n, curv))
+    Ok(())
 }
 
 #[inline]

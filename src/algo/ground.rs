@@ -116,8 +116,11 @@ impl Default for SmrfParams {
 impl SmrfParams {
     /// Checks every field; the error names the camelCase field.
     pub fn validate(&self) -> Result<(), AlgoError> {
-        fn bad(field: &str, rule: &str, v: f64) -> AlgoError {
-            AlgoError::InvalidInput(format!("{field} must be {rule}, got {v}"))
+        fn bad(field: &'static str, rule: &str, v: f64) -> AlgoError {
+            AlgoError::InvalidParam {
+                field,
+                message: format!("must be {rule}, got {v}"),
+            }
         }
         if let Some(c) = self.cell_size
             && !(c.is_finite() && c >= 0.0)

@@ -30,6 +30,12 @@ pub enum AlgoError {
     Canceled,
     #[error("{0}")]
     InvalidInput(String),
+    /// A parameter is out of its range: `field` is its camelCase name, `message` the rule it breaks.
+    #[error("{field} {message}")]
+    InvalidParam {
+        field: &'static str,
+        message: String,
+    },
 }
 
 /// What a running algorithm sees of its job: it reports progress and asks whether to stop.

@@ -208,6 +208,141 @@ impl Shape {
     }
 }
 
+/// A box turned by a yaw about its vertical axis: the slab test in the box frame.
+#[inline(always)]
+fn hit_box(o: &V3, d: &V3, tmin: f64, tmax: f64, center: &V3, half: &V3, (cos, sin): (f64, f64)) -> Option<(f64, u8)> {
+    // Into the box frame: rotate by -yaw about the vertical through the centre.
+    let rx = o[0] - center[0];
+    let ry = o[1] - center[1];
+    let lo = [cos * rx + sin * ry, -sin * rx + cos * ry, o[2] - center[2]];
+    let ld = [cos * d[0] + sin * d[1], -sin * d[0] + cos * d[1], d[2]];
+    let mut t_in = f64::NEG_INFINITY;
+    let mut t_out = f64::INFINITY;
+    let mut face_in = 0u8;
+    let mut face_out = 0u8;
+    for k in 0..3 {
+        if ld[k] == 0.0 {
+            if lo[k].abs() > half[k] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / ld[k];
+        let (mut a, mut b) = ((-half[k] - lo[k]) * inv, (half[k] - lo[k]) * inv);
+        // Face codes: 2k for the -k face, 2k+1 for the +k face.
+        let (mut fa, mut fb) = (2 * k as u8, 2 * k as u8 + 1);
+        if a > b {
+            std::mem::swap(&mut a, &mut b);
+            std::mem::swap(&mut fa, &mut fb);
+        }
+        if a > t_in {
+            t_in = a;
+            face_in = fa;
+        }
+        if b < t_out {
+            t_out = b;
+            face_out = fb;
+        }
+    }
+    if t_in > t_out {
+        return None;
+    }
+    if t_in > tmin && t_in < tmax {
+        Some((t_in, face_in))
+    } else if t_in <= tmin && t_out > tmin && t_out < tmax {
+        Some((t_out, face_out))
+    } else {
+        None
+    }
+}
+
+/// A sphere: the nearer root of the quadratic that lies in the interval.
+#[inline(always)]
+fn hit_sphere(o: &V3, d: &V3, tmin: f64, tmax: f64, center: &V3, r2: f64) -> Option<(f64, u8)> {
+    let oc = sub(o, center);
+    let a = dot(d, d);
+    let b = dot(&oc, d);
+    let c = dot(&oc, &oc) - r2;
+    let disc = b * b - a * c;
+    if disc < 0.0 {
+        return None;
+    }
+    let s = disc.sqrt();
+    let t0 = (-b - s) / a;
+    let t1 = (-b + s) / a;
+    if t0 > tmin && t0 < tmax {
+        Some((t0, 0))
+    } else if t1 > tmin && t1 < tmax {
+        Some((t1, 0))
+    } else {
+        None
+    }
+}
+
+/// An upright capped cylinder: the side, then both caps.
+#[inline(always)]
+fn hit_cylinder(o: &V3, d: &V3, tmin: f64, tmax: f64, base: &V3, r2: f64, height: f64) -> Option<(f64, u8)> {
+    let ox = o[0] - base[0];
+    let oy = o[1] - base[1];
+    let oz = o[2] - base[2];
+    let mut best = tmax;
+    let mut face = u8::MAX;
+    let a = d[0] * d[0] + d[1] * d[1];
+    if a > 0.0 {
+        let b = ox * d[0] + oy * d[1];
+        let c = ox * ox + oy * oy - r2;
+        let disc = b * b - a * c;
+        if disc >= 0.0 {
+            let s = disc.sqrt();
+            for t in [(-b - s) / a, (-b + s) / a] {
+                let z = oz + t * d[2];
+                if t > tmin && t < best && (0.0..=height).contains(&z) {
+                    best = t;
+                    face = 0;
+                    break;
+                }
+            }
+        }
+    }
+    if d[2] != 0.0 {
+        for (zc, f) in [(0.0, 1u8), (height, 2u8)] {
+            let t = (zc - oz) / d[2];
+            if t > tmin && t < best {
+                let x = ox + t * d[0];
+                let y = oy + t * d[1];
+                if x * x + y * y <= r2 {
+                    best = t;
+                    face = f;
+                }
+            }
+        }
+    }
+    (face != u8::MAX).then_some((best, face))
+}
+
+/// A triangle (Möller–Trumbore).
+#[inline(always)]
+fn hit_triangle(o: &V3, d: &V3, tmin: f64, tmax: f64, a: &V3, e1: &V3, e2: &V3) -> Option<(f64, u8)> {
+    let p = cross(d, e2);
+    let det = dot(e1, &p);
+    if det == 0.0 || !det.is_finite() {
+        return None;
+    }
+    let inv = 1.0 / det;
+    let s = sub(o, a);
+    let u = dot(&s, &p) * inv;
+    if !(0.0..=1.0).contains(&u) {
+        return None;
+    }
+    let q = cross(&s, e1);
+    let v = dot(d, &q) * inv;
+    if v < 0.0 || u + v > 1.0 {
+        return None;
+    }
+    let t = dot(e2, &q) * inv;
+    (t > tmin && t < tmax).then_some((t, 0))
+}
+
 impl Prim {
     /// Nearest intersection in the open interval (tmin, tmax), with a face code for `normal`.
     #[inline(always)]
@@ -218,130 +353,10 @@ impl Prim {
                 half,
                 cos,
                 sin,
-            } => {
-                // Into the box frame: rotate by -yaw about the vertical through the centre.
-                let rx = o[0] - center[0];
-                let ry = o[1] - center[1];
-                let lo = [cos * rx + sin * ry, -sin * rx + cos * ry, o[2] - center[2]];
-                let ld = [cos * d[0] + sin * d[1], -sin * d[0] + cos * d[1], d[2]];
-                let mut t_in = f64::NEG_INFINITY;
-                let mut t_out = f64::INFINITY;
-                let mut face_in = 0u8;
-                let mut face_out = 0u8;
-                for k in 0..3 {
-                    if ld[k] == 0.0 {
-                        if lo[k].abs() > half[k] {
-                            return None;
-                        }
-                        continue;
-                    }
-                    let inv = 1.0 / ld[k];
-                    let (mut a, mut b) = ((-half[k] - lo[k]) * inv, (half[k] - lo[k]) * inv);
-                    // Face codes: 2k for the -k face, 2k+1 for the +k face.
-                    let (mut fa, mut fb) = (2 * k as u8, 2 * k as u8 + 1);
-                    if a > b {
-                        std::mem::swap(&mut a, &mut b);
-                        std::mem::swap(&mut fa, &mut fb);
-                    }
-                    if a > t_in {
-                        t_in = a;
-                        face_in = fa;
-                    }
-                    if b < t_out {
-                        t_out = b;
-                        face_out = fb;
-                    }
-                }
-                if t_in > t_out {
-                    return None;
-                }
-                if t_in > tmin && t_in < tmax {
-                    Some((t_in, face_in))
-                } else if t_in <= tmin && t_out > tmin && t_out < tmax {
-                    Some((t_out, face_out))
-                } else {
-                    None
-                }
-            }
-            Prim::Sphere { center, r2 } => {
-                let oc = sub(o, center);
-                let a = dot(d, d);
-                let b = dot(&oc, d);
-                let c = dot(&oc, &oc) - r2;
-                let disc = b * b - a * c;
-                if disc < 0.0 {
-                    return None;
-                }
-                let s = disc.sqrt();
-                let t0 = (-b - s) / a;
-                let t1 = (-b + s) / a;
-                if t0 > tmin && t0 < tmax {
-                    Some((t0, 0))
-                } else if t1 > tmin && t1 < tmax {
-                    Some((t1, 0))
-                } else {
-                    None
-                }
-            }
-            Prim::Cylinder { base, r2, height } => {
-                let ox = o[0] - base[0];
-                let oy = o[1] - base[1];
-                let oz = o[2] - base[2];
-                let mut best = tmax;
-                let mut face = u8::MAX;
-                let a = d[0] * d[0] + d[1] * d[1];
-                if a > 0.0 {
-                    let b = ox * d[0] + oy * d[1];
-                    let c = ox * ox + oy * oy - r2;
-                    let disc = b * b - a * c;
-                    if disc >= 0.0 {
-                        let s = disc.sqrt();
-                        for t in [(-b - s) / a, (-b + s) / a] {
-                            let z = oz + t * d[2];
-                            if t > tmin && t < best && (0.0..=*height).contains(&z) {
-                                best = t;
-                                face = 0;
-                                break;
-                            }
-                        }
-                    }
-                }
-                if d[2] != 0.0 {
-                    for (zc, f) in [(0.0, 1u8), (*height, 2u8)] {
-                        let t = (zc - oz) / d[2];
-                        if t > tmin && t < best {
-                            let x = ox + t * d[0];
-                            let y = oy + t * d[1];
-                            if x * x + y * y <= *r2 {
-                                best = t;
-                                face = f;
-                            }
-                        }
-                    }
-                }
-                (face != u8::MAX).then_some((best, face))
-            }
-            Prim::Triangle { a, e1, e2 } => {
-                // Möller–Trumbore.
-                let p = cross(d, e2);
-                let det = dot(e1, &p);
-                if det == 0.0 || !det.is_finite() {
-                    return None;
-                }
-                let inv = 1.0 / det;
-                let s = sub(o, a);
-                let u = dot(&s, &p) * inv;
-                if !(0.0..=1.0).contains(&u) {
-                    return None;
-                }
-                let q = cross(&s, e1);
-                let v = dot(d, &q) * inv;
-                if v < 0.0 || u + v > 1.0 {
-                    return None;
-                }
-                let t = dot(e2, &q) * inv;
-                (t > tmin && t < tmax).then_some((t, 0))
-            }
+            } => hit_box(o, d, tmin, tmax, center, half, (*cos, *sin)),
+            Prim::Sphere { center, r2 } => hit_sphere(o, d, tmin, tmax, center, *r2),
+            Prim::Cylinder { base, r2, height } => hit_cylinder(o, d, tmin, tmax, base, *r2, *height),
+            Prim::Triangle { a, e1, e2 } => hit_triangle(o, d, tmin, tmax, a, e1, e2),
         }
     }
 

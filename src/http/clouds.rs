@@ -11,11 +11,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
+use crate::code::Code;
 use super::error::{ApiError, ErrorBody};
 use crate::io::{self, DecodeLimits, Format};
 use crate::store::clouds::{self, CloudFilter};
 use crate::store::{BlobWriter, CloudRecord};
-use crate::worker::{cloud_row, load_cloud};
+use crate::codec::{self, cloud_row, lower_thread_priority};
 
 /// Upload options.
 #[derive(Debug, Deserialize, IntoParams)]
@@ -49,14 +50,7 @@ pub async fn upload(
     let limit = st.cfg.max_upload_bytes;
     let declared = declared_length(&headers, limit)?;
     let format = match q.format.as_deref() {
-        Some(f) => Some(Format::parse(f).ok_or_else(|| {
-            ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_format",
-                format!("unknown format `{f}`; supported: {}", io::FORMAT_NAMES),
-            )
-            .with_details(serde_json::json!({"field": "format"}))
-        })?),
+        Some(f) => Some(parse_format(f)?),
         None => None,
     };
     let is_multipart = headers
@@ -66,7 +60,7 @@ pub async fn upload(
     let rec = if is_multipart {
         let mut mp = Multipart::from_request(req, &st)
             .await
-            .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "invalid_params", e.body_text()))?;
+            .map_err(|e| ApiError::new(Code::InvalidParams, e.body_text()))?;
         loop {
             let field = mp.next_field().await.map_err(multipart_error(limit))?;
             let Some(field) = field else {
@@ -121,6 +115,17 @@ pub(super) fn declared_length(headers: &HeaderMap, limit: u64) -> Result<Option<
     Ok(declared)
 }
 
+/// A `?format=` value, or 415 naming the formats there are.
+fn parse_format(f: &str) -> Result<Format, ApiError> {
+    Format::parse(f).ok_or_else(|| {
+        ApiError::new(
+            Code::UnsupportedFormat,
+            format!("unknown format `{f}`; supported: {}", io::FORMAT_NAMES),
+        )
+        .with_details(serde_json::json!({"field": "format"}))
+    })
+}
+
 fn strip_extension(file: &str) -> String {
     let base = file.rsplit(['/', '\\']).next().unwrap_or(file);
     match base.rsplit_once('.') {
@@ -134,46 +139,21 @@ fn multipart_error(limit: u64) -> impl Fn(axum::extract::multipart::MultipartErr
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
             ApiError::too_large(limit)
         } else {
-            ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "invalid_params",
+            ApiError::new(Code::InvalidParams,
                 format!("bad multipart body: {}", e.body_text()),
             )
         }
     }
 }
 
-fn body_error(e: &axum::Error) -> ApiError {
-    ApiError::new(
-        StatusCode::BAD_REQUEST,
-        "invalid_params",
+pub(super) fn body_error(e: &axum::Error) -> ApiError {
+    ApiError::new(Code::InvalidParams,
         format!("reading the body failed: {e}"),
     )
 }
 
 /// Bytes of the upload kept for sniffing.
 const SNIFF_BYTES: usize = 4096;
-
-/// A blocking `Read` fed by the upload stream, so the decoder runs on a blocking thread while bytes arrive.
-struct ChannelReader {
-    rx: tokio::sync::mpsc::Receiver<Bytes>,
-    cur: Bytes,
-}
-
-impl std::io::Read for ChannelReader {
-    fn read(&mut self, out: &mut [u8]) -> std::io::Result<usize> {
-        while self.cur.is_empty() {
-            match self.rx.blocking_recv() {
-                Some(b) => self.cur = b,
-                None => return Ok(0),
-            }
-        }
-        let n = out.len().min(self.cur.len());
-        out[..n].copy_from_slice(&self.cur[..n]);
-        let _ = self.cur.split_to(n);
-        Ok(n)
-    }
-}
 
 /// Streams an upload into a new blob while a decoder validates it on a blocking thread; commits the blob
 /// and the cloud row only when both succeed. Any failure leaves nothing behind.
@@ -199,9 +179,7 @@ async fn ingest(
         }
     }
     if head.is_empty() {
-        return Err(ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "malformed_cloud",
+        return Err(ApiError::new(Code::MalformedCloud,
             "the body is empty; expected a cloud file (ply, pcd, las, laz, xyz)",
         )
         .with_details(serde_json::json!({"byte": 0, "expected": "a file header"})));
@@ -209,9 +187,7 @@ async fn ingest(
     let format = match format.or_else(|| io::sniff(&head)) {
         Some(f) => f,
         None => {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_format",
+            return Err(ApiError::new(Code::UnsupportedFormat,
                 format!(
                     "the body is not a recognised cloud format ({}); supported: PLY, PCD, LAS/LAZ, XYZ/CSV text (use ?format= to override sniffing)",
                     io::describe_head(&head)
@@ -231,20 +207,8 @@ async fn ingest(
         body_len,
     };
     let decoder = tokio::task::spawn_blocking(move || {
-        crate::worker::lower_thread_priority();
-        let mut reader = std::io::BufReader::with_capacity(
-            1 << 20,
-            ChannelReader {
-                rx,
-                cur: Bytes::new(),
-            },
-        );
-        let cloud = io::decode(format, &mut reader, limits)?;
-        // Keep consuming whatever follows the last element, so the stored blob holds every uploaded
-        // byte (downloads in the upload's format are byte-exact) rather than stopping short.
-        std::io::copy(&mut reader, &mut std::io::sink())
-            .map_err(|e| io::FormatError::Io(e.to_string()))?;
-        Ok::<_, io::FormatError>(cloud)
+        lower_thread_priority();
+        codec::decode_stream(rx, format, limits)
     });
     let mut writer = st.store.blobs.create().await?;
     let streamed = stream_into(&mut writer, &tx, first, &mut chunks, limit).await;
@@ -382,14 +346,7 @@ pub async fn download(
     let rec = clouds::get(&st.store.db, &id).await?;
     let stored = Format::parse(&rec.format);
     let wanted = match q.format.as_deref() {
-        Some(f) => Format::parse(f).ok_or_else(|| {
-            ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_format",
-                format!("unknown format `{f}`; supported: {}", io::FORMAT_NAMES),
-            )
-            .with_details(serde_json::json!({"field": "format"}))
-        })?,
+        Some(f) => parse_format(f)?,
         None => stored.unwrap_or(Format::Ply),
     };
     let filename = format!("{}.{}", rec.name, wanted.extension());
@@ -430,20 +387,8 @@ pub async fn download(
     let handle = tokio::runtime::Handle::current();
     let max_points = st.cfg.max_points;
     tokio::task::spawn_blocking(move || {
-        crate::worker::lower_thread_priority();
-        let cloud = match load_cloud(&blobs, &handle, &rec, max_points) {
-            Ok(c) => c,
-            Err(e) => {
-                let _ = tx.blocking_send(Err(std::io::Error::other(e.to_string())));
-                return;
-            }
-        };
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, ChannelWriter { tx: tx.clone() });
-        let res = io::encode(wanted, &cloud, &mut w).and_then(|_| std::io::Write::flush(&mut w));
-        if let Err(e) = res {
-            tracing::error!(error = %e, "encoding a download failed");
-            let _ = tx.blocking_send(Err(e));
-        }
+        lower_thread_priority();
+        codec::transcode_to_channel(&blobs, &handle, &rec, max_points, wanted, tx);
     });
     let stream =
         futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|x| (x, rx)) });
@@ -455,23 +400,6 @@ const DROPPED_FIELDS: &str = "x-pointd-dropped-fields";
 
 /// Response header counting the points a download format could not hold (NaN/inf coordinates in LAS).
 const DROPPED_POINTS: &str = "x-pointd-dropped-points";
-
-/// A blocking `Write` that forwards chunks to a streaming response.
-struct ChannelWriter {
-    tx: tokio::sync::mpsc::Sender<Result<Bytes, std::io::Error>>,
-}
-
-impl std::io::Write for ChannelWriter {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.tx
-            .blocking_send(Ok(Bytes::copy_from_slice(buf)))
-            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "client went away"))?;
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        Ok(())
-    }
-}
 
 /// Streams a blob chunk by chunk; memory stays at one chunk whatever the blob's size.
 pub fn blob_body(blobs: Arc<dyn crate::store::BlobStore>, blob: String) -> Body {

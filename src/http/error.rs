@@ -6,7 +6,9 @@ use serde::Serialize;
 use serde_json::{Value, json};
 use utoipa::ToSchema;
 
+use crate::code::{Code, ErrorCode};
 use crate::io::FormatError;
+use crate::io::image::ImageError;
 use crate::jobs::JobError;
 use crate::store::StoreError;
 
@@ -16,12 +18,11 @@ pub struct ErrorBody {
     pub error: ErrorDetail,
 }
 
-/// A stable snake_case `code` (listed in the README), a human message, and optional details.
+/// A stable snake_case `code` (the `Code` schema lists them all), a human message, and optional
+/// details.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorDetail {
-    /// invalid_params, invalid_json, not_found, conflict, payload_too_large, unsupported_format,
-    /// malformed_cloud, queue_full, insufficient_storage, internal.
-    pub code: String,
+    pub code: Code,
     pub message: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
@@ -31,16 +32,15 @@ pub struct ErrorDetail {
 /// An error on its way to becoming a response.
 #[derive(Debug)]
 pub struct ApiError {
-    pub status: StatusCode,
-    pub code: &'static str,
+    pub code: Code,
     pub message: String,
     pub details: Option<Value>,
 }
 
 impl ApiError {
-    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> ApiError {
+    /// An error with `code`; its HTTP status is the code's (see `Code`).
+    pub fn new(code: Code, message: impl Into<String>) -> ApiError {
         ApiError {
-            status,
             code,
             message: message.into(),
             details: None,
@@ -52,19 +52,25 @@ impl ApiError {
         self
     }
 
+    /// The response status: the code's, or 500 for a code no response carries.
+    pub fn status(&self) -> StatusCode {
+        self.code
+            .http_status()
+            .and_then(|s| StatusCode::from_u16(s).ok())
+            .unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
+    }
+
     pub fn invalid_params(message: impl Into<String>, field: &str) -> ApiError {
-        ApiError::new(StatusCode::BAD_REQUEST, "invalid_params", message)
-            .with_details(json!({"field": field}))
+        ApiError::new(Code::InvalidParams, message).with_details(json!({"field": field}))
     }
 
     pub fn not_found(message: impl Into<String>) -> ApiError {
-        ApiError::new(StatusCode::NOT_FOUND, "not_found", message)
+        ApiError::new(Code::NotFound, message)
     }
 
     pub fn too_large(limit: u64) -> ApiError {
         ApiError::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "payload_too_large",
+            Code::PayloadTooLarge,
             format!("the upload exceeds the limit of {limit} bytes (POINTD_MAX_UPLOAD_BYTES)"),
         )
         .with_details(json!({"limitBytes": limit}))
@@ -74,8 +80,7 @@ impl ApiError {
     pub fn internal(context: &str, cause: &dyn std::fmt::Display) -> ApiError {
         tracing::error!(%cause, "{context}");
         ApiError::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            "internal",
+            Code::Internal,
             "internal error; the server log has the details",
         )
     }
@@ -83,17 +88,16 @@ impl ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
+        let status = self.status();
         let body = ErrorBody {
             error: ErrorDetail {
-                code: self.code.to_string(),
+                code: self.code,
                 message: self.message,
                 details: self.details,
             },
         };
-        let mut resp = (self.status, axum::Json(body)).into_response();
-        if self.status == StatusCode::TOO_MANY_REQUESTS
-            || self.status == StatusCode::SERVICE_UNAVAILABLE
-        {
+        let mut resp = (status, axum::Json(body)).into_response();
+        if status == StatusCode::TOO_MANY_REQUESTS || status == StatusCode::SERVICE_UNAVAILABLE {
             resp.headers_mut().insert(
                 axum::http::header::RETRY_AFTER,
                 axum::http::HeaderValue::from_static("5"),
@@ -105,23 +109,21 @@ impl IntoResponse for ApiError {
 
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> ApiError {
+        let code = e.code();
         match e {
             StoreError::NotFound { what, id } => {
                 ApiError::not_found(format!("{what} {id} not found"))
             }
-            StoreError::Conflict(m) => ApiError::new(StatusCode::CONFLICT, "conflict", m),
+            StoreError::Conflict(m) => ApiError::new(code, m),
             StoreError::QueueFull { limit } => ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "queue_full",
+                code,
                 format!("the job queue is full ({limit} queued); retry later"),
             )
             .with_details(json!({"limit": limit})),
-            StoreError::InsufficientStorage(m) => ApiError::new(
-                StatusCode::INSUFFICIENT_STORAGE,
-                "insufficient_storage",
-                "the server is out of storage space",
-            )
-            .with_details(json!({"cause": m})),
+            StoreError::InsufficientStorage(m) => {
+                ApiError::new(code, "the server is out of storage space")
+                    .with_details(json!({"cause": m}))
+            }
             other => ApiError::internal("storage error", &other),
         }
     }
@@ -130,35 +132,28 @@ impl From<StoreError> for ApiError {
 impl From<JobError> for ApiError {
     fn from(e: JobError) -> ApiError {
         match &e {
-            JobError::InvalidParams { field, .. } => {
-                let mut err =
-                    ApiError::new(StatusCode::BAD_REQUEST, "invalid_params", e.to_string());
-                if let Some(f) = field {
-                    err = err.with_details(json!({"field": f}));
-                }
+            JobError::InvalidParams { .. } => {
+                let details = e.details();
+                let mut err = ApiError::new(e.code(), e.to_string());
+                err.details = details;
                 err
             }
-            JobError::UnknownType(t) => {
-                ApiError::new(StatusCode::BAD_REQUEST, "invalid_params", e.to_string())
-                    .with_details(json!({"field": "type", "value": t, "known": crate::jobs::KINDS}))
-            }
-            JobError::InvalidInput(m) => {
-                ApiError::new(StatusCode::BAD_REQUEST, "invalid_params", m.clone())
-            }
-            JobError::Canceled => ApiError::new(StatusCode::CONFLICT, "conflict", "canceled"),
-            JobError::Failed { code, message } => {
-                ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, code, message.clone())
-            }
+            JobError::UnknownType(t) => ApiError::new(e.code(), e.to_string())
+                .with_details(json!({"field": "type", "value": t, "known": crate::jobs::KINDS})),
+            // Before a job runs, unsuitable inputs are the request's fault.
+            JobError::InvalidInput(m) => ApiError::new(Code::InvalidParams, m.clone()),
+            JobError::Canceled => ApiError::new(Code::Conflict, "canceled"),
+            JobError::Failed { code, message } => ApiError::new(*code, message.clone()),
         }
     }
 }
 
 impl From<FormatError> for ApiError {
     fn from(e: FormatError) -> ApiError {
+        let code = e.code();
         match e {
             FormatError::Unsupported(m) => ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_format",
+                code,
                 format!("{m}; supported: ply (ascii, binary_little_endian, binary_big_endian)"),
             ),
             FormatError::Malformed {
@@ -166,12 +161,21 @@ impl From<FormatError> for ApiError {
                 line,
                 byte,
                 expected,
-            } => ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "malformed_cloud", message)
+            } => ApiError::new(code, message)
                 .with_details(json!({"line": line, "byte": byte, "expected": expected})),
-            FormatError::TooLarge(m) => {
-                ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", m)
-            }
+            FormatError::TooLarge(m) => ApiError::new(code, m),
             FormatError::Io(m) => ApiError::internal("reading an upload", &m),
+        }
+    }
+}
+
+impl From<ImageError> for ApiError {
+    fn from(e: ImageError) -> ApiError {
+        let code = e.code();
+        match e {
+            ImageError::Unsupported(m) | ImageError::Malformed(m) | ImageError::TooLarge(m) => {
+                ApiError::new(code, m)
+            }
         }
     }
 }

@@ -11,7 +11,8 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use crate::io::image::{self as imageio, ImageError};
+use crate::code::Code;
+use crate::io::image as imageio;
 use crate::store::images::{self, ImageRecord};
 use crate::store::new_id;
 
@@ -21,20 +22,6 @@ use crate::store::new_id;
 pub struct ImageUploadQuery {
     /// Name of the image (default `image`).
     pub name: Option<String>,
-}
-
-fn image_error(e: ImageError) -> ApiError {
-    match e {
-        ImageError::Unsupported(m) => {
-            ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_format", m)
-        }
-        ImageError::Malformed(m) => {
-            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "malformed_image", m)
-        }
-        ImageError::TooLarge(m) => {
-            ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", m)
-        }
-    }
 }
 
 #[utoipa::path(
@@ -62,22 +49,14 @@ pub async fn upload(
     let mut body = Vec::with_capacity(declared.unwrap_or(0).min(64 << 20) as usize);
     let mut chunks = req.into_body().into_data_stream();
     while let Some(chunk) = chunks.next().await {
-        let chunk = chunk.map_err(|e| {
-            ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "invalid_params",
-                format!("reading the body failed: {e}"),
-            )
-        })?;
+        let chunk = chunk.map_err(|e| super::clouds::body_error(&e))?;
         if (body.len() + chunk.len()) as u64 > limit {
             return Err(ApiError::too_large(limit));
         }
         body.extend_from_slice(&chunk);
     }
     if body.is_empty() {
-        return Err(ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "malformed_image",
+        return Err(ApiError::new(Code::MalformedImage,
             format!(
                 "the body is empty; expected an image file: {}",
                 imageio::SUPPORTED
@@ -88,12 +67,12 @@ pub async fn upload(
     let body = Bytes::from(body);
     let decoded = body.clone();
     let (format, img) = tokio::task::spawn_blocking(move || {
-        crate::worker::lower_thread_priority();
+        crate::codec::lower_thread_priority();
         imageio::decode(&decoded, max_pixels)
     })
     .await
     .map_err(|e| ApiError::internal("image decoder task", &e))?
-    .map_err(image_error)?;
+    ?;
     let mut writer = st.store.blobs.create().await?;
     if let Err(e) = writer.write(&body).await {
         writer.abort().await;

@@ -11,8 +11,9 @@ use serde_json::{Value, json};
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
+use crate::code::Code;
 use super::error::{ApiError, ErrorBody};
-use crate::jobs::JobSpec;
+use crate::jobs::{GivenInputs, JobSpec};
 use crate::store::jobs::{
     self as jobstore, CancelOutcome, JobFilter, JobInputs, JobRecord, JobStatus, NewJob,
 };
@@ -44,9 +45,7 @@ pub struct CreateJob {
         (status = 429, description = "The queue is full (queue_full)", body = ErrorBody)))]
 pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
     let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
-        ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "invalid_json",
+        ApiError::new(Code::InvalidJson,
             format!("the body is not a valid job request: {e}"),
         )
         .with_details(json!({"line": e.line(), "column": e.column()}))
@@ -56,56 +55,14 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
     for r in spec.artifact_inputs() {
         jobstore::artifact(&st.store.db, &r.job, &r.name).await?;
     }
-    let need = spec.inputs();
-    if need.cloud && req.inputs.cloud.is_none() {
-        return Err(ApiError::invalid_params(
-            format!("job type {} needs inputs.cloud", req.kind),
-            "inputs.cloud",
-        ));
-    }
-    if !need.cloud && req.inputs.cloud.is_some() {
-        return Err(ApiError::invalid_params(
-            format!("job type {} takes no inputs.cloud", req.kind),
-            "inputs.cloud",
-        ));
-    }
-    if need.reference != req.inputs.reference.is_some() {
-        let msg = if need.reference { "needs" } else { "takes no" };
-        return Err(ApiError::invalid_params(
-            format!("job type {} {msg} inputs.reference", req.kind),
-            "inputs.reference",
-        ));
-    }
-    if req.inputs.epochs.len() < need.min_epochs
-        || (need.min_epochs == 0 && !req.inputs.epochs.is_empty())
-    {
-        return Err(ApiError::invalid_params(
-            format!(
-                "job type {} needs at least {} inputs.epochs, got {}",
-                req.kind,
-                need.min_epochs,
-                req.inputs.epochs.len()
-            ),
-            "inputs.epochs",
-        ));
-    }
-    let given = req.inputs.image_roles();
-    for (role, required) in need.images {
-        if *required && !given.iter().any(|(r, _)| r == role) {
-            return Err(ApiError::invalid_params(
-                format!("job type {} needs inputs.{role} (an image id)", req.kind),
-                &format!("inputs.{role}"),
-            ));
-        }
-    }
-    for (role, _) in &given {
-        if !need.images.iter().any(|(r, _)| r == role) {
-            return Err(ApiError::invalid_params(
-                format!("job type {} takes no inputs.{role}", req.kind),
-                &format!("inputs.{role}"),
-            ));
-        }
-    }
+    let given = GivenInputs {
+        cloud: req.inputs.cloud.is_some(),
+        reference: req.inputs.reference.is_some(),
+        epochs: req.inputs.epochs.len(),
+        images: req.inputs.image_roles().into_iter().map(|(r, _)| r).collect(),
+    };
+    spec.inputs()
+        .check(&req.kind, &given, |role| format!("inputs.{role}"))?;
     let job = NewJob {
         id: new_id("job"),
         kind: spec.kind().to_string(),

@@ -1,5 +1,5 @@
 //! The HTTP API (axum): routes, shared state, health, and the OpenAPI document (utoipa, Swagger UI at /docs).
-//! Handlers are thin: they parse, call `store`/`jobs`/`worker`, and map errors through `ApiError`.
+//! Handlers are thin: they parse, call `store`/`jobs` and the scheduler (through `Dispatch`), and map errors through `ApiError`.
 
 pub mod clouds;
 pub mod error;
@@ -17,14 +17,28 @@ use utoipa_swagger_ui::SwaggerUi;
 
 use crate::config::Config;
 use crate::store::Store;
-use crate::worker::Scheduler;
 use error::ApiError;
+
+/// What handlers need of the scheduler. `app` implements it for `worker::Scheduler`, so `http`
+/// depends on no worker code.
+pub trait Dispatch: Send + Sync {
+    /// Wakes the claim loop (call after an enqueue).
+    fn wake(&self);
+    /// A receiver that changes whenever any job finishes.
+    fn subscribe(&self) -> tokio::sync::watch::Receiver<u64>;
+    /// Flips the cancel flag of a running job, if this process runs it.
+    fn cancel_running(&self, id: &str);
+    /// Jobs running in this process now.
+    fn running_count(&self) -> usize;
+    /// Called after a queued job was canceled in the database, so waiters see it at once.
+    fn job_changed(&self);
+}
 
 /// What every handler can reach.
 #[derive(Clone)]
 pub struct AppState {
     pub store: Store,
-    pub scheduler: Scheduler,
+    pub scheduler: Arc<dyn Dispatch>,
     pub cfg: Arc<Config>,
     pub started: Arc<std::time::Instant>,
 }
@@ -67,34 +81,14 @@ async fn not_found() -> ApiError {
         jobs::create, jobs::list, jobs::get, jobs::cancel, jobs::artifact,
         images::upload, images::list, images::get, images::download, images::delete,
     ),
+    modifiers(&KindSchemas),
     components(schemas(
-        error::ErrorBody, error::ErrorDetail, Health,
+        error::ErrorBody, error::ErrorDetail, crate::code::Code, Health,
         crate::store::CloudRecord, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
         crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
-        crate::jobs::alpha_shape::Params, crate::jobs::alpha_shape::TriangulationParam,
-        crate::jobs::downsample::Params, crate::jobs::downsample::Method,
-        crate::jobs::filter::Params, crate::jobs::filter::Method, crate::jobs::filter::Mode,
-        crate::jobs::filter::SmoothMethod,
-        crate::jobs::segment::Params, crate::jobs::segment::Method,
-        crate::jobs::features::Params, crate::jobs::features::Feature, crate::jobs::features::Orient,
-        crate::jobs::ground::Params, crate::jobs::ground::GroundMethod,
-        crate::jobs::pipeline::PipelineRequest, crate::jobs::pipeline::StepRequest,
-        crate::jobs::change_detection::Params, crate::jobs::change_detection::Method,
-        crate::jobs::change_detection::Orientation, crate::jobs::change_detection::CorePoints,
-        crate::jobs::change_detection::AllPoints, crate::jobs::change_detection::Regions,
-        crate::jobs::change_detection::Align, crate::jobs::change_detection::AlignMethod,
-        crate::jobs::change_series::Params, crate::jobs::change_series::Mode,
-        crate::jobs::simulate::Params, crate::jobs::simulate::SimulateMethod,
-        crate::jobs::simulate::SensorPreset, crate::jobs::simulate::SensorParams,
-        crate::jobs::simulate::SceneParams, crate::jobs::simulate::GroundParams,
-        crate::jobs::simulate::TerrainParams, crate::jobs::simulate::BoxParams,
-        crate::jobs::simulate::SphereParams, crate::jobs::simulate::CylinderParams,
-        crate::jobs::simulate::MeshParams, crate::jobs::simulate::PoseParams,
-        crate::jobs::simulate::TrajectoryParams,
         crate::store::images::ImageRecord, images::ImagePage,
-        crate::jobs::depth_to_cloud::Params, crate::jobs::stereo::Params, crate::jobs::stereo::StereoMethod,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),
@@ -104,6 +98,20 @@ async fn not_found() -> ApiError {
     )
 )]
 pub struct ApiDoc;
+
+/// Adds every job kind's params schema from the kind registry (`jobs::kinds!`).
+struct KindSchemas;
+
+impl utoipa::Modify for KindSchemas {
+    fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
+        let mut schemas = Vec::new();
+        crate::jobs::params_schemas(&mut schemas);
+        let components = api.components.get_or_insert_with(Default::default);
+        for (name, schema) in schemas {
+            components.schemas.entry(name).or_insert(schema);
+        }
+    }
+}
 
 /// The OpenAPI document as pretty JSON (what `pointd openapi` prints and `openapi/openapi.json` holds).
 pub fn openapi_json() -> String {

@@ -71,6 +71,131 @@ fn crate_err(e: las::Error) -> FormatError {
     )
 }
 
+/// The columns of a LAS read, one per dimension the point format has, filled point by point.
+struct Columns {
+    format: las::point::Format,
+    positions: Vec<[f64; 3]>,
+    intensity: Vec<u16>,
+    return_number: Vec<u8>,
+    number_of_returns: Vec<u8>,
+    classification: Vec<u8>,
+    scan_angle: Vec<f32>,
+    user_data: Vec<u8>,
+    point_source_id: Vec<u16>,
+    gps_time: Vec<f64>,
+    rgb: [Vec<u16>; 3],
+    nir: Vec<u16>,
+    /// One column per name of `FLAGS`, in order.
+    flags: [Vec<u8>; 7],
+}
+
+impl Columns {
+    fn new(n: usize, format: las::point::Format) -> Columns {
+        Columns {
+            format,
+            positions: Vec::with_capacity(n),
+            intensity: Vec::with_capacity(n),
+            return_number: Vec::with_capacity(n),
+            number_of_returns: Vec::with_capacity(n),
+            classification: Vec::with_capacity(n),
+            scan_angle: Vec::with_capacity(n),
+            user_data: Vec::with_capacity(n),
+            point_source_id: Vec::with_capacity(n),
+            gps_time: Vec::new(),
+            rgb: Default::default(),
+            nir: Vec::new(),
+            flags: Default::default(),
+        }
+    }
+
+    fn push(&mut self, p: &las::Point) {
+        let format = self.format;
+        self.positions.push([p.x, p.y, p.z]);
+        // Legacy formats spell "overlap" as class 12, which the crate turns into a flag.
+        let legacy_overlap = p.is_overlap && !format.is_extended;
+        for (k, v) in [
+            (p.scan_direction == las::point::ScanDirection::LeftToRight) as u8,
+            p.is_edge_of_flight_line as u8,
+            p.is_synthetic as u8,
+            p.is_key_point as u8,
+            p.is_withheld as u8,
+            (p.is_overlap && !legacy_overlap) as u8,
+            p.scanner_channel,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            self.flags[k].push(v);
+        }
+        self.intensity.push(p.intensity);
+        self.return_number.push(p.return_number);
+        self.number_of_returns.push(p.number_of_returns);
+        self.classification.push(if legacy_overlap {
+            12
+        } else {
+            u8::from(p.classification)
+        });
+        self.scan_angle.push(p.scan_angle);
+        self.user_data.push(p.user_data);
+        self.point_source_id.push(p.point_source_id);
+        if format.has_gps_time {
+            self.gps_time.push(p.gps_time.unwrap_or(0.0));
+        }
+        if format.has_color {
+            let c = p.color.unwrap_or_default();
+            self.rgb[0].push(c.red);
+            self.rgb[1].push(c.green);
+            self.rgb[2].push(c.blue);
+        }
+        if format.has_nir {
+            self.nir.push(p.nir.unwrap_or(0));
+        }
+    }
+
+    /// The cloud: the format's dimensions as fields, and the flag columns that are not all zero.
+    fn into_cloud(self) -> PointCloud {
+        let format = self.format;
+        let mut fields = vec![
+            ("intensity", FieldData::U16(self.intensity)),
+            ("return_number", FieldData::U8(self.return_number)),
+            ("number_of_returns", FieldData::U8(self.number_of_returns)),
+            ("classification", FieldData::U8(self.classification)),
+            ("scan_angle", FieldData::F32(self.scan_angle)),
+            ("user_data", FieldData::U8(self.user_data)),
+            ("point_source_id", FieldData::U16(self.point_source_id)),
+        ];
+        if format.has_gps_time {
+            fields.push(("gps_time", FieldData::F64(self.gps_time)));
+        }
+        if format.has_color {
+            let [r, g, b] = self.rgb;
+            fields.push(("red", FieldData::U16(r)));
+            fields.push(("green", FieldData::U16(g)));
+            fields.push(("blue", FieldData::U16(b)));
+        }
+        if format.has_nir {
+            fields.push(("nir", FieldData::U16(self.nir)));
+        }
+        for (name, values) in FLAGS.iter().zip(self.flags) {
+            if values.iter().any(|&v| v != 0) {
+                fields.push((name, FieldData::U8(values)));
+            }
+        }
+        PointCloud {
+            positions: self.positions,
+            position_type: ScalarType::F64,
+            fields: fields
+                .into_iter()
+                .map(|(name, data)| Field {
+                    name: name.into(),
+                    data,
+                })
+                .collect(),
+            meta: Default::default(),
+        }
+    }
+}
+
 /// Reads a LAS or LAZ file.
 pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
     let mut buf = Vec::new();
@@ -140,19 +265,7 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
     let t = header.transforms();
     let version = header.version();
     // LAZ has no minimum size per point, so reserve by what arrived; vectors grow past it if needed.
-    let n = usize::try_from(points.min(file_len)).unwrap_or(0);
-    let mut positions = Vec::with_capacity(n);
-    let mut intensity = Vec::with_capacity(n);
-    let mut ret = Vec::with_capacity(n);
-    let mut nret = Vec::with_capacity(n);
-    let mut class = Vec::with_capacity(n);
-    let mut angle = Vec::with_capacity(n);
-    let mut user = Vec::with_capacity(n);
-    let mut source = Vec::with_capacity(n);
-    let mut gps = Vec::new();
-    let mut rgb: [Vec<u16>; 3] = Default::default();
-    let mut nir = Vec::new();
-    let mut flags: [Vec<u8>; 7] = Default::default();
+    let mut columns = Columns::new(usize::try_from(points.min(file_len)).unwrap_or(0), format);
     let mut done = 0u64;
     while done < points {
         let data = r.read_points(CHUNK.min(points - done)).map_err(crate_err)?;
@@ -164,88 +277,11 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
             ));
         }
         for p in data.points() {
-            let p = p.map_err(crate_err)?;
-            positions.push([p.x, p.y, p.z]);
-            let legacy_overlap = p.is_overlap && !format.is_extended;
-            for (k, v) in [
-                (p.scan_direction == las::point::ScanDirection::LeftToRight) as u8,
-                p.is_edge_of_flight_line as u8,
-                p.is_synthetic as u8,
-                p.is_key_point as u8,
-                p.is_withheld as u8,
-                (p.is_overlap && !legacy_overlap) as u8,
-                p.scanner_channel,
-            ]
-            .into_iter()
-            .enumerate()
-            {
-                flags[k].push(v);
-            }
-            intensity.push(p.intensity);
-            ret.push(p.return_number);
-            nret.push(p.number_of_returns);
-            // Legacy formats spell "overlap" as class 12, which the crate turns into a flag.
-            class.push(if p.is_overlap && !format.is_extended {
-                12
-            } else {
-                u8::from(p.classification)
-            });
-            angle.push(p.scan_angle);
-            user.push(p.user_data);
-            source.push(p.point_source_id);
-            if format.has_gps_time {
-                gps.push(p.gps_time.unwrap_or(0.0));
-            }
-            if format.has_color {
-                let c = p.color.unwrap_or_default();
-                rgb[0].push(c.red);
-                rgb[1].push(c.green);
-                rgb[2].push(c.blue);
-            }
-            if format.has_nir {
-                nir.push(p.nir.unwrap_or(0));
-            }
+            columns.push(&p.map_err(crate_err)?);
         }
         done += data.len() as u64;
     }
-    let mut fields = vec![
-        ("intensity", FieldData::U16(intensity)),
-        ("return_number", FieldData::U8(ret)),
-        ("number_of_returns", FieldData::U8(nret)),
-        ("classification", FieldData::U8(class)),
-        ("scan_angle", FieldData::F32(angle)),
-        ("user_data", FieldData::U8(user)),
-        ("point_source_id", FieldData::U16(source)),
-    ];
-    if format.has_gps_time {
-        fields.push(("gps_time", FieldData::F64(gps)));
-    }
-    if format.has_color {
-        let [r, g, b] = rgb;
-        fields.push(("red", FieldData::U16(r)));
-        fields.push(("green", FieldData::U16(g)));
-        fields.push(("blue", FieldData::U16(b)));
-    }
-    if format.has_nir {
-        fields.push(("nir", FieldData::U16(nir)));
-    }
-    for (name, values) in FLAGS.iter().zip(flags) {
-        if values.iter().any(|&v| v != 0) {
-            fields.push((name, FieldData::U8(values)));
-        }
-    }
-    let mut cloud = PointCloud {
-        positions,
-        position_type: ScalarType::F64,
-        fields: fields
-            .into_iter()
-            .map(|(name, data)| Field {
-                name: name.into(),
-                data,
-            })
-            .collect(),
-        meta: Default::default(),
-    };
+    let mut cloud = columns.into_cloud();
     let mut plain_format = format;
     plain_format.is_compressed = false;
     cloud.meta.las = Some(LasMeta {

@@ -39,7 +39,7 @@ pub enum TriangulationParam {
 }
 
 impl Params {
-    pub fn validate(&self) -> Result<(), JobError> {
+    pub fn normalise(&mut self) -> Result<(), JobError> {
         positive("alpha", self.alpha)
     }
 }
@@ -64,7 +64,7 @@ pub fn run(
     let encode = |name: &str, media: &str, f: &dyn Fn(&mut Vec<u8>) -> std::io::Result<()>| {
         let mut bytes = Vec::new();
         f(&mut bytes).map_err(|e| JobError::Failed {
-            code: "internal",
+            code: crate::code::Code::Internal,
             message: format!("encoding {name} failed: {e}"),
         })?;
         Ok::<_, JobError>(OutputArtifact {

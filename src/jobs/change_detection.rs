@@ -167,15 +167,7 @@ impl Params {
         }
         match self.method {
             Method::C2c => {
-                let given = [
-                    ("normalRadius", self.normal_radius.is_some()),
-                    ("cylinderRadius", self.cylinder_radius.is_some()),
-                    ("registrationError", self.registration_error.is_some()),
-                    ("orientation", self.orientation.is_some()),
-                    ("viewpoint", self.viewpoint.is_some()),
-                    ("corePoints", self.core_points.is_some()),
-                    ("regions", self.regions.is_some()),
-                ];
+                let given = super::given_fields(&*self, &["method"]);
                 super::only_fields("c2c", &["maxDistance", "align"], &given)?;
                 if let Some(m) = self.max_distance {
                     positive("maxDistance", m)?;

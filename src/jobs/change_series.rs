@@ -41,9 +41,9 @@ pub struct Params {
     pub measure: cd::Params,
 }
 
-impl Params {
+impl super::KindParams for Params {
     /// Parses strictly: `mode`, then the rest exactly as `changeDetection` params.
-    pub fn parse(params: &Value) -> Result<Params, JobError> {
+    fn parse(params: &Value) -> Result<Params, JobError> {
         let mut rest = match params {
             Value::Null => serde_json::Map::new(),
             Value::Object(m) => m.clone(),
@@ -62,6 +62,10 @@ impl Params {
         let mut measure: cd::Params = parse_params(&Value::Object(rest))?;
         measure.normalise()?;
         Ok(Params { mode, measure })
+    }
+
+    fn to_json(&self) -> Value {
+        super::to_json(self)
     }
 }
 

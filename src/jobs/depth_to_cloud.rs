@@ -52,7 +52,7 @@ pub struct Params {
 }
 
 impl Params {
-    pub fn validate(&self) -> Result<(), JobError> {
+    pub fn normalise(&mut self) -> Result<(), JobError> {
         for (name, v) in [
             ("fx", self.fx),
             ("fy", self.fy),

@@ -52,14 +52,8 @@ pub struct Params {
 }
 
 impl Params {
-    pub fn validate(&self) -> Result<(), JobError> {
-        let given = [
-            ("voxelSize", self.voxel_size.is_some()),
-            ("everyK", self.every_k.is_some()),
-            ("ratio", self.ratio.is_some()),
-            ("count", self.count.is_some()),
-            ("seed", self.seed.is_some()),
-        ];
+    pub fn normalise(&mut self) -> Result<(), JobError> {
+        let given = super::given_fields(&*self, &["method"]);
         match self.method {
             Method::Voxel | Method::VoxelNearest => {
                 let name = if self.method == Method::Voxel {

@@ -33,21 +33,7 @@ pub enum Feature {
     Fpfh,
 }
 
-/// How to choose each normal's sign.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
-#[schema(as = NormalOrient)]
-#[serde(rename_all = "camelCase")]
-pub enum Orient {
-    /// As the eigen-solver returns it (Open3D's default: arbitrary sign).
-    #[default]
-    None,
-    /// Towards `viewpoint` (Open3D `orient_normals_towards_camera_location`).
-    Viewpoint,
-    /// Along `direction` (Open3D `orient_normals_to_align_with_direction`).
-    Direction,
-    /// Consistent over a minimum spanning tree of the kNN graph (Hoppe et al.).
-    Consistent,
-}
+pub use crate::algo::features::Orient;
 
 /// Parameters of `features`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -90,7 +76,7 @@ impl Default for Params {
 }
 
 impl Params {
-    pub fn validate(&self) -> Result<(), JobError> {
+    pub fn normalise(&mut self) -> Result<(), JobError> {
         if self.features.is_empty() {
             return Err(JobError::invalid(
                 "features",
@@ -169,14 +155,13 @@ pub fn run(
         match feature {
             Feature::Normals => {
                 let mut n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
-                match p.orient {
-                    Orient::None => {}
-                    Orient::Viewpoint => fx::orient_towards(&cloud.positions, &mut n, p.viewpoint),
-                    Orient::Direction => fx::orient_along(&mut n, p.direction),
-                    Orient::Consistent => {
-                        fx::orient_consistent(&cloud.positions, &mut n, 10, progress)?
-                    }
-                }
+                let orient = fx::NormalParams {
+                    orient: p.orient,
+                    viewpoint: p.viewpoint,
+                    direction: p.direction,
+                    ..Default::default()
+                };
+                fx::orient_normals(&cloud.positions, &mut n, &orient, progress)?;
                 undefined = shapes.iter().filter(|s| s.neighbors < 3).count();
                 cloud.set_triple(names::NORMALS, &n, ScalarType::F32);
                 oriented = Some(n);

@@ -111,21 +111,7 @@ pub struct Params {
 impl Params {
     /// Validates and fills the method's defaults, so stored params show what ran.
     pub fn normalise(&mut self) -> Result<(), JobError> {
-        let given = [
-            ("nbNeighbors", self.nb_neighbors.is_some()),
-            ("stdRatio", self.std_ratio.is_some()),
-            ("dropZeroDistance", self.drop_zero_distance.is_some()),
-            ("nbPoints", self.nb_points.is_some()),
-            ("radius", self.radius.is_some()),
-            ("smoothMethod", self.smooth_method.is_some()),
-            ("polynomialOrder", self.polynomial_order.is_some()),
-            ("axis", self.axis.is_some()),
-            ("min", self.min.is_some()),
-            ("max", self.max.is_some()),
-            ("minBound", self.min_bound.is_some()),
-            ("maxBound", self.max_bound.is_some()),
-            ("invert", self.invert.is_some()),
-        ];
+        let given = super::given_fields(&*self, &["method", "mode"]);
         match self.method {
             Method::StatisticalOutlier => {
                 only_fields(

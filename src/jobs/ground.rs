@@ -61,16 +61,8 @@ impl Params {
         }
     }
 
-    pub fn validate(&self) -> Result<(), JobError> {
-        self.smrf().validate().map_err(|e| {
-            let msg = e.to_string();
-            let field = msg
-                .split_whitespace()
-                .next()
-                .unwrap_or("params")
-                .to_string();
-            JobError::invalid(&field, format!("params.{msg}"))
-        })
+    pub fn normalise(&mut self) -> Result<(), JobError> {
+        Ok(self.smrf().validate()?)
     }
 }
 

@@ -19,6 +19,7 @@ use serde::de::DeserializeOwned;
 use serde_json::Value;
 
 use crate::algo::{AlgoError, Progress};
+use crate::code::{Code, ErrorCode};
 use crate::cloud::PointCloud;
 use crate::cloud::image::Image;
 
@@ -41,7 +42,7 @@ pub enum JobError {
     Canceled,
     /// Any other failure, with a stable code.
     #[error("{message}")]
-    Failed { code: &'static str, message: String },
+    Failed { code: Code, message: String },
 }
 
 impl From<AlgoError> for JobError {
@@ -49,11 +50,20 @@ impl From<AlgoError> for JobError {
         match e {
             AlgoError::Canceled => JobError::Canceled,
             AlgoError::InvalidInput(m) => JobError::InvalidInput(m),
+            AlgoError::InvalidParam { field, .. } => JobError::invalid(field, format!("params.{e}")),
         }
     }
 }
 
 impl JobError {
+    /// An `internal` failure; its message is stored with the job, so it names no internals.
+    pub fn internal(message: impl Into<String>) -> JobError {
+        JobError::Failed {
+            code: Code::Internal,
+            message: message.into(),
+        }
+    }
+
     pub fn invalid(field: &str, message: impl Into<String>) -> JobError {
         JobError::InvalidParams {
             message: message.into(),
@@ -61,32 +71,25 @@ impl JobError {
         }
     }
 
-    /// The stable error code (see README).
-    pub fn code(&self) -> &'static str {
+    /// `details` of the error body: the offending field, when there is one.
+    pub fn details(&self) -> Option<Value> {
         match self {
-            JobError::InvalidParams { .. } | JobError::UnknownType(_) => "invalid_params",
-            JobError::InvalidInput(_) => "invalid_input",
-            JobError::Canceled => "canceled",
-            JobError::Failed { code, .. } => code,
+            JobError::InvalidParams { field: Some(f), .. } => Some(serde_json::json!({"field": f})),
+            _ => None,
         }
     }
 }
 
-/// Every job type, as written in `type`.
-pub const KINDS: &[&str] = &[
-    "alphaShape",
-    "changeDetection",
-    "changeSeries",
-    "depthToCloud",
-    "downsample",
-    "features",
-    "filter",
-    "ground",
-    "pipeline",
-    "segment",
-    "simulate",
-    "stereo",
-];
+impl ErrorCode for JobError {
+    fn code(&self) -> Code {
+        match self {
+            JobError::InvalidParams { .. } | JobError::UnknownType(_) => Code::InvalidParams,
+            JobError::InvalidInput(_) => Code::InvalidInput,
+            JobError::Canceled => Code::Canceled,
+            JobError::Failed { code, .. } => *code,
+        }
+    }
+}
 
 /// Which inputs a kind needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -97,6 +100,69 @@ pub struct InputSpec {
     pub min_epochs: usize,
     /// Image inputs by role (`depth`, `color`, `left`, `right`), each with whether it is required.
     pub images: &'static [(&'static str, bool)],
+}
+
+/// Which inputs a request gives, whatever names them (cloud and image ids over HTTP, file paths in
+/// the CLI), so both front ends judge them by one rule.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct GivenInputs {
+    pub cloud: bool,
+    pub reference: bool,
+    pub epochs: usize,
+    /// Image roles given (`depth`, `color`, `left`, `right`).
+    pub images: Vec<&'static str>,
+}
+
+impl InputSpec {
+    /// Rejects inputs that `kind` needs and are missing, or that it does not take. `name` spells
+    /// a role (`cloud`, `reference`, `epochs`, an image role) as the caller's user writes it
+    /// (`inputs.cloud`, `--input`); it names the field in the error.
+    pub fn check(
+        &self,
+        kind: &str,
+        given: &GivenInputs,
+        name: impl Fn(&str) -> String,
+    ) -> Result<(), JobError> {
+        let reject = |role: &str, what: &str| {
+            let field = name(role);
+            Err(JobError::invalid(
+                &field,
+                format!("job type {kind} {what} {field}"),
+            ))
+        };
+        for (role, needed, present) in [
+            ("cloud", self.cloud, given.cloud),
+            ("reference", self.reference, given.reference),
+        ] {
+            if needed != present {
+                return reject(role, if needed { "needs" } else { "takes no" });
+            }
+        }
+        if self.min_epochs == 0 && given.epochs > 0 {
+            return reject("epochs", "takes no");
+        }
+        if given.epochs < self.min_epochs {
+            let field = name("epochs");
+            return Err(JobError::invalid(
+                &field,
+                format!(
+                    "job type {kind} needs at least {} {field}, got {}",
+                    self.min_epochs, given.epochs
+                ),
+            ));
+        }
+        for (role, required) in self.images {
+            if *required && !given.images.contains(role) {
+                return reject(role, "needs");
+            }
+        }
+        for role in &given.images {
+            if !self.images.iter().any(|(r, _)| r == role) {
+                return reject(role, "takes no");
+            }
+        }
+        Ok(())
+    }
 }
 
 const ONE_CLOUD: InputSpec = InputSpec {
@@ -142,21 +208,243 @@ const STEREO_PAIR: InputSpec = InputSpec {
     images: &[("left", true), ("right", true)],
 };
 
-/// A job's parameters, parsed and validated. One variant per kind.
-#[derive(Debug, Clone, PartialEq)]
-pub enum JobSpec {
-    AlphaShape(alpha_shape::Params),
-    ChangeDetection(change_detection::Params),
-    ChangeSeries(change_series::Params),
-    DepthToCloud(depth_to_cloud::Params),
-    Downsample(downsample::Params),
-    Features(features::Params),
-    Filter(filter::Params),
-    Ground(ground::Params),
-    Pipeline(pipeline::Pipeline),
-    Segment(segment::Params),
-    Simulate(simulate::Params),
-    Stereo(stereo::Params),
+/// The params of one job kind. Every kind follows this one convention: `parse` reads the JSON
+/// strictly and checks it once, at the edge, filling defaults; `to_json` gives the normalised
+/// params as stored and echoed.
+pub trait KindParams: Sized {
+    fn parse(params: &Value) -> Result<Self, JobError>;
+    fn to_json(&self) -> Value;
+}
+
+/// The usual `KindParams`: serde with strict field names, then the type's `normalise`.
+macro_rules! serde_params {
+    ($($t:ty),* $(,)?) => {$(
+        impl KindParams for $t {
+            fn parse(params: &Value) -> Result<Self, JobError> {
+                let mut p: $t = parse_params(params)?;
+                p.normalise()?;
+                Ok(p)
+            }
+            fn to_json(&self) -> Value {
+                to_json(self)
+            }
+        }
+    )*};
+}
+
+serde_params!(
+    alpha_shape::Params,
+    change_detection::Params,
+    depth_to_cloud::Params,
+    downsample::Params,
+    features::Params,
+    filter::Params,
+    ground::Params,
+    segment::Params,
+    simulate::Params,
+    stereo::Params,
+);
+
+/// What the registry knows of a kind without parsing params (see `kinds!`).
+#[derive(Debug, Clone, Copy)]
+pub struct KindInfo {
+    /// The `type` string.
+    pub kind: &'static str,
+    /// The inputs it takes.
+    pub inputs: InputSpec,
+    /// The name of its params schema in the OpenAPI document.
+    pub schema: fn() -> String,
+    /// Params that parse: the defaults, plus any required fields.
+    pub example: &'static str,
+    /// Its test modules under `tests/it/` (reference or property tests among them).
+    pub tests: &'static [&'static str],
+}
+
+fn schema_name<T: utoipa::ToSchema>() -> String {
+    T::name().into_owned()
+}
+
+/// Declares every job kind, one row each; `KINDS`, `REGISTRY`, `JobSpec` and its parse and
+/// dispatch, and the OpenAPI params schemas all come from these rows. Adding a kind is one row
+/// here plus its module (see CONTRIBUTING.md).
+macro_rules! kinds {
+    ($(
+        $variant:ident = $name:literal {
+            params: $params:ty,
+            schema: $schema:ty,
+            inputs: $inputs:expr,
+            run: $run:path,
+            example: $example:literal,
+            tests: [$($test:literal),+ $(,)?] $(,)?
+        }
+    )*) => {
+        /// Every job type, as written in `type`.
+        pub const KINDS: &[&str] = &[$($name),*];
+
+        /// Every kind's static facts, in `KINDS` order.
+        pub const REGISTRY: &[KindInfo] = &[$(KindInfo {
+            kind: $name,
+            inputs: $inputs,
+            schema: schema_name::<$schema>,
+            example: $example,
+            tests: &[$($test),+],
+        }),*];
+
+        /// A job's parameters, parsed and validated. One variant per kind.
+        #[derive(Debug, Clone, PartialEq)]
+        pub enum JobSpec {
+            $($variant($params)),*
+        }
+
+        /// Adds every kind's params schema, and the schemas they use, to the OpenAPI document.
+        pub fn params_schemas(
+            out: &mut Vec<(String, utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>)>,
+        ) {
+            $(
+                out.push((schema_name::<$schema>(), <$schema as utoipa::PartialSchema>::schema()));
+                <$schema as utoipa::ToSchema>::schemas(out);
+            )*
+        }
+
+        impl JobSpec {
+            /// Parses and validates `params` for `kind`, filling defaults.
+            pub fn parse(kind: &str, params: &Value) -> Result<JobSpec, JobError> {
+                Ok(match kind {
+                    $($name => JobSpec::$variant(<$params as KindParams>::parse(params)?),)*
+                    other => return Err(JobError::UnknownType(other.to_string())),
+                })
+            }
+
+            pub fn kind(&self) -> &'static str {
+                match self {
+                    $(JobSpec::$variant(_) => $name,)*
+                }
+            }
+
+            /// The normalised params (defaults filled in), as stored and returned.
+            pub fn params_json(&self) -> Value {
+                match self {
+                    $(JobSpec::$variant(p) => KindParams::to_json(p),)*
+                }
+            }
+
+            pub fn inputs(&self) -> InputSpec {
+                match self {
+                    $(JobSpec::$variant(_) => $inputs,)*
+                }
+            }
+
+            /// Runs the job on loaded inputs. Called on the rayon pool; never panics on user input.
+            pub fn run(
+                &self,
+                inputs: LoadedInputs,
+                progress: &dyn Progress,
+            ) -> Result<JobOutput, JobError> {
+                match self {
+                    $(JobSpec::$variant(p) => $run(p, inputs, progress),)*
+                }
+            }
+        }
+    };
+}
+
+kinds! {
+    AlphaShape = "alphaShape" {
+        params: alpha_shape::Params,
+        schema: alpha_shape::Params,
+        inputs: ONE_CLOUD,
+        run: alpha_shape::run,
+        example: "{}",
+        tests: ["algo_mesh", "jobs"],
+    }
+    ChangeDetection = "changeDetection" {
+        params: change_detection::Params,
+        schema: change_detection::Params,
+        inputs: CLOUD_AND_REFERENCE,
+        run: change_detection::run,
+        example: "{}",
+        tests: ["algo_change", "change"],
+    }
+    ChangeSeries = "changeSeries" {
+        params: change_series::Params,
+        schema: change_series::Params,
+        inputs: EPOCHS,
+        run: change_series::run,
+        example: "{}",
+        tests: ["algo_change", "change"],
+    }
+    DepthToCloud = "depthToCloud" {
+        params: depth_to_cloud::Params,
+        schema: depth_to_cloud::Params,
+        inputs: DEPTH_IMAGE,
+        run: depth_to_cloud::run,
+        example: r#"{"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}"#,
+        tests: ["algo_depth", "images"],
+    }
+    Downsample = "downsample" {
+        params: downsample::Params,
+        schema: downsample::Params,
+        inputs: ONE_CLOUD,
+        run: downsample::run,
+        example: "{}",
+        tests: ["algo_downsample", "jobs"],
+    }
+    Features = "features" {
+        params: features::Params,
+        schema: features::Params,
+        inputs: ONE_CLOUD,
+        run: features::run,
+        example: "{}",
+        tests: ["algo_features", "jobs"],
+    }
+    Filter = "filter" {
+        params: filter::Params,
+        schema: filter::Params,
+        inputs: ONE_CLOUD,
+        run: filter::run,
+        example: "{}",
+        tests: ["algo_filter", "jobs"],
+    }
+    Ground = "ground" {
+        params: ground::Params,
+        schema: ground::Params,
+        inputs: ONE_CLOUD,
+        run: ground::run,
+        example: "{}",
+        tests: ["algo_ground", "jobs"],
+    }
+    Pipeline = "pipeline" {
+        params: pipeline::Pipeline,
+        schema: pipeline::PipelineRequest,
+        inputs: ONE_CLOUD,
+        run: pipeline::run,
+        example: r#"{"steps": [{"type": "downsample"}]}"#,
+        tests: ["jobs"],
+    }
+    Segment = "segment" {
+        params: segment::Params,
+        schema: segment::Params,
+        inputs: ONE_CLOUD,
+        run: segment::run,
+        example: "{}",
+        tests: ["algo_segment", "jobs"],
+    }
+    Simulate = "simulate" {
+        params: simulate::Params,
+        schema: simulate::Params,
+        inputs: NO_INPUTS,
+        run: simulate::run,
+        example: "{}",
+        tests: ["algo_simulate", "simulate"],
+    }
+    Stereo = "stereo" {
+        params: stereo::Params,
+        schema: stereo::Params,
+        inputs: STEREO_PAIR,
+        run: stereo::run,
+        example: r#"{"focalLength": 500.0, "baseline": 0.1}"#,
+        tests: ["algo_stereo", "images"],
+    }
 }
 
 /// Inputs loaded in memory, by role.
@@ -262,111 +550,6 @@ fn to_json<T: Serialize>(v: &T) -> Value {
 }
 
 impl JobSpec {
-    /// Parses and validates `params` for `kind`, filling defaults.
-    pub fn parse(kind: &str, params: &Value) -> Result<JobSpec, JobError> {
-        Ok(match kind {
-            "alphaShape" => {
-                let p: alpha_shape::Params = parse_params(params)?;
-                p.validate()?;
-                JobSpec::AlphaShape(p)
-            }
-            "changeDetection" => {
-                let mut p: change_detection::Params = parse_params(params)?;
-                p.normalise()?;
-                JobSpec::ChangeDetection(p)
-            }
-            "changeSeries" => JobSpec::ChangeSeries(change_series::Params::parse(params)?),
-            "depthToCloud" => {
-                let p: depth_to_cloud::Params = parse_params(params)?;
-                p.validate()?;
-                JobSpec::DepthToCloud(p)
-            }
-            "downsample" => {
-                let p: downsample::Params = parse_params(params)?;
-                p.validate()?;
-                JobSpec::Downsample(p)
-            }
-            "features" => {
-                let p: features::Params = parse_params(params)?;
-                p.validate()?;
-                JobSpec::Features(p)
-            }
-            "filter" => {
-                let mut p: filter::Params = parse_params(params)?;
-                p.normalise()?;
-                JobSpec::Filter(p)
-            }
-            "ground" => {
-                let p: ground::Params = parse_params(params)?;
-                p.validate()?;
-                JobSpec::Ground(p)
-            }
-            "pipeline" => JobSpec::Pipeline(pipeline::Pipeline::parse(params)?),
-            "segment" => {
-                let mut p: segment::Params = parse_params(params)?;
-                p.normalise()?;
-                JobSpec::Segment(p)
-            }
-            "simulate" => {
-                let mut p: simulate::Params = parse_params(params)?;
-                p.normalise()?;
-                JobSpec::Simulate(p)
-            }
-            "stereo" => {
-                let p: stereo::Params = parse_params(params)?;
-                p.validate()?;
-                JobSpec::Stereo(p)
-            }
-            other => return Err(JobError::UnknownType(other.to_string())),
-        })
-    }
-
-    pub fn kind(&self) -> &'static str {
-        match self {
-            JobSpec::AlphaShape(_) => "alphaShape",
-            JobSpec::ChangeDetection(_) => "changeDetection",
-            JobSpec::ChangeSeries(_) => "changeSeries",
-            JobSpec::DepthToCloud(_) => "depthToCloud",
-            JobSpec::Downsample(_) => "downsample",
-            JobSpec::Features(_) => "features",
-            JobSpec::Filter(_) => "filter",
-            JobSpec::Ground(_) => "ground",
-            JobSpec::Pipeline(_) => "pipeline",
-            JobSpec::Segment(_) => "segment",
-            JobSpec::Simulate(_) => "simulate",
-            JobSpec::Stereo(_) => "stereo",
-        }
-    }
-
-    /// The normalised params (defaults filled in), as stored and returned.
-    pub fn params_json(&self) -> Value {
-        match self {
-            JobSpec::AlphaShape(p) => to_json(p),
-            JobSpec::ChangeDetection(p) => to_json(p),
-            JobSpec::ChangeSeries(p) => to_json(p),
-            JobSpec::DepthToCloud(p) => to_json(p),
-            JobSpec::Downsample(p) => to_json(p),
-            JobSpec::Features(p) => to_json(p),
-            JobSpec::Filter(p) => to_json(p),
-            JobSpec::Ground(p) => to_json(p),
-            JobSpec::Pipeline(p) => p.to_json(),
-            JobSpec::Segment(p) => to_json(p),
-            JobSpec::Simulate(p) => to_json(p),
-            JobSpec::Stereo(p) => to_json(p),
-        }
-    }
-
-    pub fn inputs(&self) -> InputSpec {
-        match self {
-            JobSpec::ChangeDetection(_) => CLOUD_AND_REFERENCE,
-            JobSpec::ChangeSeries(_) => EPOCHS,
-            JobSpec::Simulate(_) => NO_INPUTS,
-            JobSpec::DepthToCloud(_) => DEPTH_IMAGE,
-            JobSpec::Stereo(_) => STEREO_PAIR,
-            _ => ONE_CLOUD,
-        }
-    }
-
     /// Input clouds named inside the params (e.g. an M3C2 `corePoints` cloud id), as
     /// (cloud id, role): checked at create time like the other inputs, loaded by the worker into
     /// `LoadedInputs::extra` under their role.
@@ -412,46 +595,31 @@ impl JobSpec {
         !matches!(self, JobSpec::AlphaShape(_))
     }
 
-    /// Runs the job on loaded inputs. Called on the rayon pool; never panics on user input.
-    pub fn run(
-        &self,
-        inputs: LoadedInputs,
-        progress: &dyn Progress,
-    ) -> Result<JobOutput, JobError> {
-        match self {
-            JobSpec::AlphaShape(p) => alpha_shape::run(p, inputs, progress),
-            JobSpec::ChangeDetection(p) => change_detection::run(p, inputs, progress),
-            JobSpec::ChangeSeries(p) => change_series::run(p, inputs, progress),
-            JobSpec::DepthToCloud(p) => depth_to_cloud::run(p, inputs, progress),
-            JobSpec::Downsample(p) => downsample::run(p, inputs, progress),
-            JobSpec::Features(p) => features::run(p, inputs, progress),
-            JobSpec::Filter(p) => filter::run(p, inputs, progress),
-            JobSpec::Ground(p) => ground::run(p, inputs, progress),
-            JobSpec::Pipeline(p) => pipeline::run(p, inputs, progress),
-            JobSpec::Segment(p) => segment::run(p, inputs, progress),
-            JobSpec::Simulate(p) => simulate::run(p, inputs, progress),
-            JobSpec::Stereo(p) => stereo::run(p, inputs, progress),
-        }
+}
+
+/// The per-method params given, read off the serialized params: every per-method field is an
+/// `Option` skipped when `None`, so what serializes, minus the `common` fields every method
+/// takes, was given.
+pub(crate) fn given_fields(params: &impl Serialize, common: &[&str]) -> Vec<String> {
+    match to_json(params) {
+        Value::Object(m) => m
+            .into_iter()
+            .filter(|(k, v)| !v.is_null() && !common.contains(&k.as_str()))
+            .map(|(k, _)| k)
+            .collect(),
+        _ => Vec::new(),
     }
 }
 
-/// Rejects params that the chosen method does not take: `given` lists (name, present) pairs.
-pub(crate) fn only_fields(
-    method: &str,
-    allowed: &[&str],
-    given: &[(&str, bool)],
-) -> Result<(), JobError> {
-    for (name, present) in given {
-        if *present && !allowed.contains(name) {
-            return Err(JobError::invalid(
-                name,
-                format!(
-                    "params.{name} is not a parameter of method {method}; it takes {allowed:?}"
-                ),
-            ));
-        }
+/// Rejects params that the chosen method does not take (`given` from `given_fields`).
+pub(crate) fn only_fields(method: &str, allowed: &[&str], given: &[String]) -> Result<(), JobError> {
+    match given.iter().find(|name| !allowed.contains(&name.as_str())) {
+        Some(name) => Err(JobError::invalid(
+            name,
+            format!("params.{name} is not a parameter of method {method}; it takes {allowed:?}"),
+        )),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// The value of a required parameter, or an error naming it.

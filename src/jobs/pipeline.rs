@@ -37,8 +37,8 @@ pub struct Pipeline {
     pub steps: Vec<(JobSpec, bool)>,
 }
 
-impl Pipeline {
-    pub fn parse(params: &Value) -> Result<Pipeline, JobError> {
+impl super::KindParams for Pipeline {
+    fn parse(params: &Value) -> Result<Pipeline, JobError> {
         let req: PipelineRequest = super::parse_params(params)?;
         if req.steps.is_empty() || req.steps.len() > 32 {
             return Err(JobError::invalid(
@@ -84,7 +84,7 @@ impl Pipeline {
         Ok(Pipeline { steps })
     }
 
-    pub fn to_json(&self) -> Value {
+    fn to_json(&self) -> Value {
         let steps: Vec<Value> = self
             .steps
             .iter()
@@ -139,7 +139,7 @@ pub fn run(
         summaries.push(json!({"type": spec.kind(), "summary": out.summary}));
         let mut clouds = out.clouds.into_iter();
         let next = clouds.next().ok_or_else(|| JobError::Failed {
-            code: "internal",
+            code: crate::code::Code::Internal,
             message: format!("step {} produced no cloud", i + 1),
         })?;
         if *keep && i + 1 < count {

@@ -88,24 +88,7 @@ pub struct Params {
 impl Params {
     /// Validates and fills the method's defaults.
     pub fn normalise(&mut self) -> Result<(), JobError> {
-        let given = [
-            ("distanceThreshold", self.distance_threshold.is_some()),
-            ("ransacN", self.ransac_n.is_some()),
-            ("numIterations", self.num_iterations.is_some()),
-            ("probability", self.probability.is_some()),
-            ("maxPlanes", self.max_planes.is_some()),
-            ("minInliers", self.min_inliers.is_some()),
-            ("seed", self.seed.is_some()),
-            ("eps", self.eps.is_some()),
-            ("minPoints", self.min_points.is_some()),
-            ("tolerance", self.tolerance.is_some()),
-            ("minSize", self.min_size.is_some()),
-            ("maxSize", self.max_size.is_some()),
-            ("knn", self.knn.is_some()),
-            ("angleThresholdDeg", self.angle_threshold_deg.is_some()),
-            ("curvatureThreshold", self.curvature_threshold.is_some()),
-            ("voxelSize", self.voxel_size.is_some()),
-        ];
+        let given = super::given_fields(&*self, &["method"]);
         match self.method {
             Method::Plane => {
                 only_fields(

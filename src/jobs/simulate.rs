@@ -310,14 +310,7 @@ fn unit_interval(name: &str, v: f64) -> Result<(), JobError> {
 impl Params {
     /// Rejects fields of the other method, fills defaults, and validates every value.
     pub fn normalise(&mut self) -> Result<(), JobError> {
-        let given = [
-            ("count", self.count.is_some()),
-            ("size", self.size.is_some()),
-            ("sensor", self.sensor.is_some()),
-            ("scene", self.scene.is_some()),
-            ("poses", self.poses.is_some()),
-            ("trajectory", self.trajectory.is_some()),
-        ];
+        let given = super::given_fields(&*self, &["method", "seed"]);
         match self.method {
             SimulateMethod::Random => {
                 super::only_fields("random", &["count", "size"], &given)?;

@@ -106,7 +106,7 @@ pub struct Params {
 }
 
 impl Params {
-    pub fn validate(&self) -> Result<(), JobError> {
+    pub fn normalise(&mut self) -> Result<(), JobError> {
         positive("focalLength", self.focal_length)?;
         positive("baseline", self.baseline)?;
         for (name, v) in [("cx", self.cx), ("cy", self.cy)] {
@@ -244,7 +244,7 @@ pub fn run(
         FieldData::F32(pixels.iter().map(|&i| disp.values[i]).collect()),
     );
     let png = disparity_png(&disp.values, w, h).map_err(|e| JobError::Failed {
-        code: "internal",
+        code: crate::code::Code::Internal,
         message: format!("encoding the disparity PNG failed: {e}"),
     })?;
     let summary = json!({

@@ -497,7 +497,7 @@ pub enum CancelOutcome {
 
 pub async fn request_cancel(db: &SqlitePool, id: &str) -> Result<CancelOutcome, StoreError> {
     let err = serde_json::json!(ErrorInfo {
-        code: "canceled".into(),
+        code: crate::code::Code::Canceled.name().into(),
         message: "canceled by request before it started".into(),
         details: None
     })
@@ -532,7 +532,7 @@ pub async fn recover_interrupted(
 ) -> Result<(u64, u64), StoreError> {
     let mut tx = super::write_tx(db).await?;
     let err = serde_json::json!(ErrorInfo {
-        code: "interrupted".into(),
+        code: crate::code::Code::Interrupted.name().into(),
         message: format!(
             "the service stopped while this job was running, {max_attempts} times; giving up"
         ),

@@ -9,17 +9,20 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use serde_json::json;
 use tokio::sync::{Notify, Semaphore, watch};
 
 use crate::algo::Progress;
+use crate::code::{Code, ErrorCode};
 use crate::cloud::PointCloud;
-use crate::io::{self, DecodeLimits, Format};
+use crate::io::{self, Format};
 use crate::jobs::{JobError, JobOutput, JobSpec, LoadedInputs};
 use crate::store::blobs::{BlobReader, BlobSink};
 use crate::store::images::{self, ImageRecord};
 use crate::store::jobs::{self as jobstore, ErrorInfo, JobRecord, JobStatus, NewArtifact};
-use crate::store::{CloudRecord, NewCloud, Store, StoreError, clouds, new_id};
+use crate::store::{Store, StoreError, clouds};
+
+pub use crate::codec::lower_thread_priority;
+use crate::codec::{cloud_row, load_cloud};
 
 /// How many times a job may be started before an interruption fails it.
 pub const MAX_ATTEMPTS: u32 = 3;
@@ -197,7 +200,7 @@ impl Scheduler {
             Ok(()) => Ok(()),
             Err(JobError::Canceled) if control.timed_out.load(Ordering::Relaxed) => {
                 let e = ErrorInfo {
-                    code: "timeout".into(),
+                    code: Code::Timeout.name().into(),
                     message: format!(
                         "the job ran longer than the limit of {} s",
                         self.cfg.max_job_wall.as_secs()
@@ -208,21 +211,17 @@ impl Scheduler {
             }
             Err(JobError::Canceled) => {
                 let e = ErrorInfo {
-                    code: "canceled".into(),
+                    code: Code::Canceled.name().into(),
                     message: "canceled by request while running".into(),
                     details: None,
                 };
                 jobstore::finish_unsuccessfully(db, &id, JobStatus::Canceled, &e).await
             }
             Err(e) => {
-                let details = match &e {
-                    JobError::InvalidParams { field: Some(f), .. } => Some(json!({"field": f})),
-                    _ => None,
-                };
                 let info = ErrorInfo {
-                    code: e.code().into(),
+                    code: e.code().name().into(),
                     message: e.to_string(),
-                    details,
+                    details: e.details(),
                 };
                 jobstore::finish_unsuccessfully(db, &id, JobStatus::Failed, &info).await
             }
@@ -322,7 +321,7 @@ impl Scheduler {
         })
         .await
         .map_err(|_| JobError::Failed {
-            code: "internal",
+            code: Code::Internal,
             message: "the job failed with an internal error".into(),
         })??;
         control.check()?;
@@ -389,7 +388,7 @@ impl Scheduler {
             })
             .await
             .map_err(|_| JobError::Failed {
-                code: "internal",
+                code: Code::Internal,
                 message: "storing the results failed".into(),
             })?
             .map_err(|e| store_failure("storing the results", e))?;
@@ -406,28 +405,16 @@ fn store_failure(what: &str, e: StoreError) -> JobError {
             JobError::InvalidInput(format!("{w} {id} no longer exists"))
         }
         StoreError::InsufficientStorage(m) => JobError::Failed {
-            code: "insufficient_storage",
+            code: Code::InsufficientStorage,
             message: format!("{what}: {m}"),
         },
         other => {
             tracing::error!(error = %other, "{what} failed");
             JobError::Failed {
-                code: "internal",
+                code: Code::Internal,
                 message: format!("{what} failed with an internal error"),
             }
         }
-    }
-}
-
-/// Lowers the calling thread's scheduling priority (Linux nice +10). Compute threads call it so that
-/// when the cores are saturated, the async runtime's threads (health checks, polls, status updates)
-/// still get the CPU first. Elsewhere it does nothing.
-pub fn lower_thread_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: setpriority takes plain integers; on Linux, PRIO_PROCESS with id 0 targets the calling
-    // thread only. Failure (e.g. a seccomp policy) just leaves the priority as it was.
-    unsafe {
-        libc::setpriority(libc::PRIO_PROCESS, 0, 10);
     }
 }
 
@@ -446,40 +433,11 @@ pub fn run_guarded<T: Send>(
                 .unwrap_or_else(|| "unknown panic".into());
             tracing::error!(panic = %what, "a job panicked");
             Err(JobError::Failed {
-                code: "internal",
+                code: Code::Internal,
                 message: "the job failed with an internal error".into(),
             })
         }
     }
-}
-
-/// Decodes a stored cloud from its blob. Runs on a blocking thread.
-pub fn load_cloud(
-    blobs: &Arc<dyn crate::store::BlobStore>,
-    handle: &tokio::runtime::Handle,
-    rec: &CloudRecord,
-    max_points: u64,
-) -> Result<PointCloud, JobError> {
-    let format = Format::parse(&rec.format).ok_or_else(|| JobError::Failed {
-        code: "internal",
-        message: format!(
-            "cloud {} has an unknown stored format {}",
-            rec.id, rec.format
-        ),
-    })?;
-    let reader = std::io::BufReader::with_capacity(
-        1 << 20,
-        BlobReader::new(blobs.clone(), handle.clone(), &rec.blob_id),
-    );
-    io::decode(
-        format,
-        reader,
-        DecodeLimits {
-            max_points,
-            body_len: Some(rec.size_bytes),
-        },
-    )
-    .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
 }
 
 /// Decodes a stored image from its blob (read whole: images are decoded from memory). Runs on a
@@ -496,7 +454,7 @@ pub fn load_image(
         &mut bytes,
     )
     .map_err(|e| JobError::Failed {
-        code: "internal",
+        code: Code::Internal,
         message: format!("reading image {} failed: {e}", rec.id),
     })?;
     io::image::decode(&bytes, max_pixels)
@@ -523,37 +481,5 @@ pub fn write_cloud(
             sink.abort();
             Err(StoreError::Corrupt(format!("encoding failed: {e}")))
         }
-    }
-}
-
-/// Metadata row for a cloud held in memory.
-pub fn cloud_row(
-    cloud: &PointCloud,
-    blob: &crate::store::BlobInfo,
-    name: String,
-    format: Format,
-    source_job: Option<String>,
-) -> NewCloud {
-    NewCloud {
-        id: new_id("cld"),
-        name,
-        format: format.as_str().to_string(),
-        point_count: cloud.len() as u64,
-        nan_count: cloud.nan_count() as u64,
-        bounds: cloud
-            .bounds()
-            .map(|(min, max)| crate::store::Bounds { min, max }),
-        fields: cloud
-            .fields
-            .iter()
-            .map(|f| crate::store::FieldInfo {
-                name: f.name.clone(),
-                ty: f.data.scalar_type().name().to_string(),
-            })
-            .collect(),
-        size_bytes: blob.size_bytes,
-        sha256: blob.sha256.clone(),
-        blob_id: blob.id.clone(),
-        source_job,
     }
 }

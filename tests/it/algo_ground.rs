@@ -231,7 +231,7 @@ fn algo_ground_params_json_and_validation() {
         assert!(
             matches!(
                 smrf(&pts, &bad, &NoProgress),
-                Err(AlgoError::InvalidInput(_))
+                Err(AlgoError::InvalidParam { .. })
             ),
             "{bad:?}"
         );

@@ -77,3 +77,44 @@ fn every_module_starts_with_a_doc_line() {
         );
     }
 }
+
+#[test]
+fn http_does_not_import_worker() {
+    // Handlers reach the scheduler only through `http::Dispatch`, and decode or encode clouds
+    // through `codec`, which the worker shares.
+    let files = rust_files(&src("http"));
+    assert!(files.len() >= 2);
+    for f in files {
+        let text = std::fs::read_to_string(&f).expect("read");
+        for line in text.lines() {
+            let code = line.split("//").next().unwrap_or("");
+            assert!(
+                !code.contains("crate::worker") && !code.contains("worker::"),
+                "{} imports the worker: {line}",
+                f.display()
+            );
+        }
+    }
+}
+
+#[test]
+fn error_codes_are_spelled_only_in_the_code_table() {
+    for f in rust_files(&src("")) {
+        if f == src("code.rs") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&f).expect("read");
+        for c in pointd::code::Code::ALL {
+            // `canceled` is also a job status, spelled as such in the store.
+            if *c == pointd::code::Code::Canceled {
+                continue;
+            }
+            let literal = format!("\"{}\"", c.name());
+            assert!(
+                !text.contains(&literal),
+                "{} spells the error code {literal}; use `Code::{c:?}`",
+                f.display()
+            );
+        }
+    }
+}

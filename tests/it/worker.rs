@@ -14,7 +14,7 @@ fn a_panicking_job_fails_alone_and_the_pool_lives_on() {
     let r: Result<u32, JobError> = run_guarded(&pool, || panic!("boom in an algorithm"));
     match r {
         Err(JobError::Failed { code, message }) => {
-            assert_eq!(code, "internal");
+            assert_eq!(code, pointd::code::Code::Internal);
             assert!(!message.contains("boom"), "internals leaked: {message}");
         }
         other => panic!("expected internal failure, got {other:?}"),
@@ -30,7 +30,7 @@ fn a_panicking_job_fails_alone_and_the_pool_lives_on() {
     assert!(matches!(
         r,
         Err(JobError::Failed {
-            code: "internal",
+            code: pointd::code::Code::Internal,
             ..
         })
     ));
