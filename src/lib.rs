@@ -8,10 +8,10 @@ pub mod app;
 pub mod bench;
 /// `pointd run`: one job on local files, without a server.
 pub mod cli;
-/// The stable error codes and the `ErrorCode` mapping of domain errors.
-pub mod code;
 /// The data model: point clouds and meshes.
 pub mod cloud;
+/// The stable error codes and the `ErrorCode` mapping of domain errors.
+pub mod code;
 /// Clouds between blobs and memory, shared by the worker and the HTTP handlers.
 pub mod codec;
 /// Configuration from flags and `POINTD_*` environment variables.

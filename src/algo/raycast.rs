@@ -210,7 +210,15 @@ impl Shape {
 
 /// A box turned by a yaw about its vertical axis: the slab test in the box frame.
 #[inline(always)]
-fn hit_box(o: &V3, d: &V3, tmin: f64, tmax: f64, center: &V3, half: &V3, (cos, sin): (f64, f64)) -> Option<(f64, u8)> {
+fn hit_box(
+    o: &V3,
+    d: &V3,
+    tmin: f64,
+    tmax: f64,
+    center: &V3,
+    half: &V3,
+    (cos, sin): (f64, f64),
+) -> Option<(f64, u8)> {
     // Into the box frame: rotate by -yaw about the vertical through the centre.
     let rx = o[0] - center[0];
     let ry = o[1] - center[1];
@@ -281,7 +289,15 @@ fn hit_sphere(o: &V3, d: &V3, tmin: f64, tmax: f64, center: &V3, r2: f64) -> Opt
 
 /// An upright capped cylinder: the side, then both caps.
 #[inline(always)]
-fn hit_cylinder(o: &V3, d: &V3, tmin: f64, tmax: f64, base: &V3, r2: f64, height: f64) -> Option<(f64, u8)> {
+fn hit_cylinder(
+    o: &V3,
+    d: &V3,
+    tmin: f64,
+    tmax: f64,
+    base: &V3,
+    r2: f64,
+    height: f64,
+) -> Option<(f64, u8)> {
     let ox = o[0] - base[0];
     let oy = o[1] - base[1];
     let oz = o[2] - base[2];
@@ -322,7 +338,15 @@ fn hit_cylinder(o: &V3, d: &V3, tmin: f64, tmax: f64, base: &V3, r2: f64, height
 
 /// A triangle (Möller–Trumbore).
 #[inline(always)]
-fn hit_triangle(o: &V3, d: &V3, tmin: f64, tmax: f64, a: &V3, e1: &V3, e2: &V3) -> Option<(f64, u8)> {
+fn hit_triangle(
+    o: &V3,
+    d: &V3,
+    tmin: f64,
+    tmax: f64,
+    a: &V3,
+    e1: &V3,
+    e2: &V3,
+) -> Option<(f64, u8)> {
     let p = cross(d, e2);
     let det = dot(e1, &p);
     if det == 0.0 || !det.is_finite() {
@@ -355,7 +379,9 @@ impl Prim {
                 sin,
             } => hit_box(o, d, tmin, tmax, center, half, (*cos, *sin)),
             Prim::Sphere { center, r2 } => hit_sphere(o, d, tmin, tmax, center, *r2),
-            Prim::Cylinder { base, r2, height } => hit_cylinder(o, d, tmin, tmax, base, *r2, *height),
+            Prim::Cylinder { base, r2, height } => {
+                hit_cylinder(o, d, tmin, tmax, base, *r2, *height)
+            }
             Prim::Triangle { a, e1, e2 } => hit_triangle(o, d, tmin, tmax, a, e1, e2),
         }
     }

@@ -200,7 +200,10 @@ impl RunArgs {
             // An unknown name is a bad argument, like bad params: exit 2.
             Some(f) => Format::parse(f).ok_or_else(|| RunError {
                 exit: Code::InvalidParams.exit_code(),
-                ..RunError::new(Code::UnsupportedFormat, format!("unknown output format {f}"))
+                ..RunError::new(
+                    Code::UnsupportedFormat,
+                    format!("unknown output format {f}"),
+                )
             }),
             None => Ok(path
                 .extension()

@@ -11,12 +11,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
-use crate::code::Code;
 use super::error::{ApiError, ErrorBody};
+use crate::code::Code;
+use crate::codec::{self, cloud_row, lower_thread_priority};
 use crate::io::{self, DecodeLimits, Format};
 use crate::store::clouds::{self, CloudFilter};
 use crate::store::{BlobWriter, CloudRecord};
-use crate::codec::{self, cloud_row, lower_thread_priority};
 
 /// Upload options.
 #[derive(Debug, Deserialize, IntoParams)]
@@ -139,7 +139,8 @@ fn multipart_error(limit: u64) -> impl Fn(axum::extract::multipart::MultipartErr
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
             ApiError::too_large(limit)
         } else {
-            ApiError::new(Code::InvalidParams,
+            ApiError::new(
+                Code::InvalidParams,
                 format!("bad multipart body: {}", e.body_text()),
             )
         }
@@ -147,9 +148,7 @@ fn multipart_error(limit: u64) -> impl Fn(axum::extract::multipart::MultipartErr
 }
 
 pub(super) fn body_error(e: &axum::Error) -> ApiError {
-    ApiError::new(Code::InvalidParams,
-        format!("reading the body failed: {e}"),
-    )
+    ApiError::new(Code::InvalidParams, format!("reading the body failed: {e}"))
 }
 
 /// Bytes of the upload kept for sniffing.
@@ -179,7 +178,8 @@ async fn ingest(
         }
     }
     if head.is_empty() {
-        return Err(ApiError::new(Code::MalformedCloud,
+        return Err(ApiError::new(
+            Code::MalformedCloud,
             "the body is empty; expected a cloud file (ply, pcd, las, laz, xyz)",
         )
         .with_details(serde_json::json!({"byte": 0, "expected": "a file header"})));

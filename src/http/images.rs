@@ -56,7 +56,8 @@ pub async fn upload(
         body.extend_from_slice(&chunk);
     }
     if body.is_empty() {
-        return Err(ApiError::new(Code::MalformedImage,
+        return Err(ApiError::new(
+            Code::MalformedImage,
             format!(
                 "the body is empty; expected an image file: {}",
                 imageio::SUPPORTED
@@ -71,8 +72,7 @@ pub async fn upload(
         imageio::decode(&decoded, max_pixels)
     })
     .await
-    .map_err(|e| ApiError::internal("image decoder task", &e))?
-    ?;
+    .map_err(|e| ApiError::internal("image decoder task", &e))??;
     let mut writer = st.store.blobs.create().await?;
     if let Err(e) = writer.write(&body).await {
         writer.abort().await;

@@ -11,8 +11,8 @@ use serde_json::{Value, json};
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
-use crate::code::Code;
 use super::error::{ApiError, ErrorBody};
+use crate::code::Code;
 use crate::jobs::{GivenInputs, JobSpec};
 use crate::store::jobs::{
     self as jobstore, CancelOutcome, JobFilter, JobInputs, JobRecord, JobStatus, NewJob,
@@ -45,7 +45,8 @@ pub struct CreateJob {
         (status = 429, description = "The queue is full (queue_full)", body = ErrorBody)))]
 pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
     let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
-        ApiError::new(Code::InvalidJson,
+        ApiError::new(
+            Code::InvalidJson,
             format!("the body is not a valid job request: {e}"),
         )
         .with_details(json!({"line": e.line(), "column": e.column()}))
@@ -59,7 +60,12 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
         cloud: req.inputs.cloud.is_some(),
         reference: req.inputs.reference.is_some(),
         epochs: req.inputs.epochs.len(),
-        images: req.inputs.image_roles().into_iter().map(|(r, _)| r).collect(),
+        images: req
+            .inputs
+            .image_roles()
+            .into_iter()
+            .map(|(r, _)| r)
+            .collect(),
     };
     spec.inputs()
         .check(&req.kind, &given, |role| format!("inputs.{role}"))?;

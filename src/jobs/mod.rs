@@ -19,9 +19,9 @@ use serde::de::DeserializeOwned;
 use serde_json::Value;
 
 use crate::algo::{AlgoError, Progress};
-use crate::code::{Code, ErrorCode};
 use crate::cloud::PointCloud;
 use crate::cloud::image::Image;
+use crate::code::{Code, ErrorCode};
 
 /// Why a job could not be created or did not succeed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -50,7 +50,9 @@ impl From<AlgoError> for JobError {
         match e {
             AlgoError::Canceled => JobError::Canceled,
             AlgoError::InvalidInput(m) => JobError::InvalidInput(m),
-            AlgoError::InvalidParam { field, .. } => JobError::invalid(field, format!("params.{e}")),
+            AlgoError::InvalidParam { field, .. } => {
+                JobError::invalid(field, format!("params.{e}"))
+            }
         }
     }
 }
@@ -594,7 +596,6 @@ impl JobSpec {
     pub fn produces_cloud(&self) -> bool {
         !matches!(self, JobSpec::AlphaShape(_))
     }
-
 }
 
 /// The per-method params given, read off the serialized params: every per-method field is an
@@ -612,7 +613,11 @@ pub(crate) fn given_fields(params: &impl Serialize, common: &[&str]) -> Vec<Stri
 }
 
 /// Rejects params that the chosen method does not take (`given` from `given_fields`).
-pub(crate) fn only_fields(method: &str, allowed: &[&str], given: &[String]) -> Result<(), JobError> {
+pub(crate) fn only_fields(
+    method: &str,
+    allowed: &[&str],
+    given: &[String],
+) -> Result<(), JobError> {
     match given.iter().find(|name| !allowed.contains(&name.as_str())) {
         Some(name) => Err(JobError::invalid(
             name,

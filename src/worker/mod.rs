@@ -12,8 +12,8 @@ use std::time::Duration;
 use tokio::sync::{Notify, Semaphore, watch};
 
 use crate::algo::Progress;
-use crate::code::{Code, ErrorCode};
 use crate::cloud::PointCloud;
+use crate::code::{Code, ErrorCode};
 use crate::io::{self, Format};
 use crate::jobs::{JobError, JobOutput, JobSpec, LoadedInputs};
 use crate::store::blobs::{BlobReader, BlobSink};

@@ -52,7 +52,12 @@ fn every_kind_is_complete() {
         assert_eq!(again, job, "{}", k.kind);
         assert_eq!(again.params_json(), echoed, "{}", k.kind);
         let page = root().join(format!("docs/jobs/{}.md", k.kind));
-        assert!(page.is_file(), "{}: no docs page {}", k.kind, page.display());
+        assert!(
+            page.is_file(),
+            "{}: no docs page {}",
+            k.kind,
+            page.display()
+        );
         // Its tests: listed modules that exist, that run, and among them an oracle (reference
         // fixtures or proptest) and the job type itself.
         let mut oracle = false;
@@ -68,8 +73,16 @@ fn every_kind_is_complete() {
             oracle |= text.contains("proptest!") || text.contains("reference(");
             named |= text.contains(&format!("\"{}\"", k.kind));
         }
-        assert!(oracle, "{}: no reference or property test in {:?}", k.kind, k.tests);
-        assert!(named, "{}: no test in {:?} runs the job type", k.kind, k.tests);
+        assert!(
+            oracle,
+            "{}: no reference or property test in {:?}",
+            k.kind, k.tests
+        );
+        assert!(
+            named,
+            "{}: no test in {:?} runs the job type",
+            k.kind, k.tests
+        );
     }
 }
 
