@@ -9,9 +9,12 @@ use utoipa::ToSchema;
 macro_rules! codes {
     ($( $(#[$doc:meta])* $variant:ident = $name:literal, $status:literal, $exit:literal; )*) => {
         /// A stable snake_case error code, as it appears in `error.code`.
+        // utoipa ignores per-variant renames made by a macro, so the names follow `rename_all`;
+        // the test `registry::the_spec_lists_exactly_the_codes` holds them equal to `$name`.
         #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, ToSchema)]
+        #[serde(rename_all = "snake_case")]
         pub enum Code {
-            $( $(#[$doc])* #[serde(rename = $name)] $variant, )*
+            $( $(#[$doc])* $variant, )*
         }
 
         impl Code {

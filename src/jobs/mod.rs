@@ -356,7 +356,7 @@ kinds! {
         schema: alpha_shape::Params,
         inputs: ONE_CLOUD,
         run: alpha_shape::run,
-        example: "{}",
+        example: r#"{"alpha": 0.2}"#,
         tests: ["algo_mesh", "jobs"],
     }
     ChangeDetection = "changeDetection" {

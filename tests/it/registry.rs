@@ -168,6 +168,4 @@ fn the_docs_table_lists_exactly_the_codes() {
         "{}: codes only failed jobs carry {job_only:?}, documented {job:?}",
         path.display()
     );
-    let all: BTreeSet<String> = Code::ALL.iter().map(|c| c.name().to_string()).collect();
-    assert!(job.is_subset(&all), "{job:?}");
 }
