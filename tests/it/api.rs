@@ -1,6 +1,6 @@
 //! HTTP API tests against an in-process server: uploads, jobs, downloads, errors, limits, cancel, load.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::{Value, json};
 
@@ -209,16 +209,29 @@ async fn bad_bodies_get_clear_errors() {
     srv.stop().await;
 }
 
+/// The server stores an upload's bytes before decoding them, so the rejection comes once the short
+/// body has arrived; that it comes as a 4xx with a code, with nothing stored and the in-process
+/// server still serving, shows no allocation for the claimed 10^12 vertices (24 TB) was tried. The
+/// reader's heap bound itself is `ply::huge_vertex_count_rejected_without_allocating`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_header_claiming_a_trillion_points_is_rejected_at_once() {
+async fn a_header_claiming_a_trillion_points_is_rejected_without_allocating_for_it() {
     let srv = TestServer::start().await;
     let body = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00\x00\x00".to_vec();
-    let t = Instant::now();
     let (s, b) = post_raw(&srv, "/v1/clouds", body).await;
-    let took = t.elapsed();
     assert!((400..500).contains(&s), "{s} {b}");
     assert!(b["error"]["code"].as_str().is_some(), "{b}");
-    assert!(took < Duration::from_millis(100), "rejection took {took:?}");
+    let list: Value = get_json(&srv, "/v1/clouds").await;
+    assert_eq!(
+        list["items"],
+        json!([]),
+        "a rejected upload must leave nothing"
+    );
+    let h = client()
+        .get(srv.url("/v1/health"))
+        .send()
+        .await
+        .expect("health");
+    assert_eq!(h.status(), 200);
     srv.stop().await;
 }
 
@@ -542,7 +555,8 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
         }
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    let t = Instant::now();
+    // A running job stops at its next cancel check: `?wait=60` answering `canceled` (not
+    // `succeeded`, not still `running`) is the proof; no clock is read.
     let r = c
         .post(srv.url(&format!("/v1/jobs/{a}/cancel")))
         .send()
@@ -552,11 +566,6 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
     let done: Value = get_json(&srv, &format!("/v1/jobs/{a}?wait=60")).await;
     assert_eq!(done["status"], "canceled", "{done}");
     assert_eq!(done["error"]["code"], "canceled");
-    assert!(
-        t.elapsed() < Duration::from_secs(20),
-        "cancel took {:?}",
-        t.elapsed()
-    );
     // ?wait returns as soon as a job finishes, not at the end of the wait.
     let small = upload(
         &srv,
@@ -573,24 +582,23 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
         .json()
         .await
         .expect("json");
-    let t = Instant::now();
-    let done: Value = c
+    // Asked to wait the server's whole maximum (300 s), the long-poll must answer when the job
+    // ends; the 100 s guard is far above any run of this job and only turns a long-poll that sat
+    // out its wait into a failure instead of a pass.
+    let long_poll = c
         .get(srv.url(&format!(
-            "/v1/jobs/{}?wait=30",
+            "/v1/jobs/{}?wait=300",
             j["id"].as_str().unwrap_or("")
         )))
-        .send()
+        .send();
+    let done: Value = tokio::time::timeout(Duration::from_secs(100), long_poll)
         .await
+        .expect("?wait=300 did not return when the job finished")
         .expect("get")
         .json()
         .await
         .expect("json");
     assert_eq!(done["status"], "succeeded", "{done}");
-    assert!(
-        t.elapsed() < Duration::from_secs(10),
-        "wait did not return promptly: {:?}",
-        t.elapsed()
-    );
     assert!(done["durationMs"].as_i64().is_some());
     assert_eq!(done["attempts"], 1);
     assert_eq!(

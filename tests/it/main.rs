@@ -1,5 +1,9 @@
 //! Integration tests: one binary, one module per area.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
+
+#[global_allocator]
+static ALLOCATOR: alloc::Counting = alloc::Counting;
+
 mod algo_change;
 mod algo_depth;
 mod algo_downsample;
@@ -13,12 +17,14 @@ mod algo_simulate;
 mod algo_smooth;
 mod algo_stereo;
 mod algo_utm;
+mod alloc;
 mod api;
 mod architecture;
 mod catalogue_api;
 mod change;
 mod common;
 mod formats;
+mod health;
 mod images;
 mod jobs;
 mod openapi;

@@ -2,13 +2,12 @@
 // Tests fail loudly by design.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::time::{Duration, Instant};
-
 use pointd::cloud::{Field, FieldData, PointCloud, ScalarType, TriMesh};
 use pointd::io::ply::{self, Encoding};
 use pointd::io::{self as pio, DecodeLimits, Format, FormatError};
 use proptest::prelude::*;
 
+use crate::alloc::peak_bytes;
 use crate::common::data;
 
 const ENCODINGS: [Encoding; 3] = [
@@ -763,16 +762,17 @@ fn bad_binary_list_count_names_the_byte() {
     assert!(msg.contains("2.5"), "{msg}");
 }
 
+/// A header may claim any count; the reader must refuse it without allocating for it. The bound is
+/// on the heap the reader holds, not on milliseconds: reserving for the claimed 10^12 vertices
+/// (12 TB of positions), or any share of them, would show here whatever the machine's speed. The
+/// reader's own up-front reserve for a body of unknown length is 65 536 records (1.5 MB of f64
+/// positions), which the 4 MiB bound leaves room for.
 #[test]
-fn huge_vertex_count_rejected_fast_without_allocating() {
+fn huge_vertex_count_rejected_without_allocating() {
+    const BOUND: usize = 4 << 20;
     let text = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0";
-    let t = Instant::now();
-    let e = read(text).unwrap_err();
-    assert!(
-        t.elapsed() < Duration::from_millis(100),
-        "{:?}",
-        t.elapsed()
-    );
+    let (e, peak) = peak_bytes(|| read(text).unwrap_err());
+    assert!(peak < BOUND, "the reader held {peak} bytes");
     let FormatError::TooLarge(msg) = e else {
         panic!("{e:?}")
     };
@@ -786,20 +786,18 @@ fn huge_vertex_count_rejected_fast_without_allocating() {
         max_points: u64::MAX,
         body_len: Some(text.len() as u64),
     };
-    let t = Instant::now();
-    let (_, _, byte) = malformed_parts(ply::read(&text[..], unlimited).unwrap_err());
+    let (e, peak) = peak_bytes(|| ply::read(&text[..], unlimited).unwrap_err());
+    assert!(peak < BOUND, "the reader held {peak} bytes");
+    let (_, _, byte) = malformed_parts(e);
     assert_eq!(byte, Some(text.len() as u64 - 4));
     let unknown = DecodeLimits {
         max_points: u64::MAX,
         body_len: None,
     };
-    let (msg, _, byte) = malformed_parts(ply::read(&text[..], unknown).unwrap_err());
+    let (e, peak) = peak_bytes(|| ply::read(&text[..], unknown).unwrap_err());
+    assert!(peak < BOUND, "the reader held {peak} bytes");
+    let (msg, _, byte) = malformed_parts(e);
     assert_eq!(byte, Some(text.len() as u64), "{msg}");
-    assert!(
-        t.elapsed() < Duration::from_millis(100),
-        "{:?}",
-        t.elapsed()
-    );
 }
 
 #[test]

@@ -1,13 +1,14 @@
-//! Load test in its own test binary: cargo runs test binaries one after another, so no other test
-//! competes for the two cores while it measures `/v1/health` latency (inside the shared `it`
-//! binary, a debug-build algorithm test running alongside once pushed an answer to 59 ms).
+//! Load report (`cargo bench --bench load`): 50 clients upload and run voxel jobs at once while
+//! a prober measures `/v1/health`; prints latency percentiles and throughput. It reports numbers
+//! and asserts only correctness: latency depends on the machine, so it is a benchmark, not a test
+//! (`tests/it/health.rs` proves the property, that health never waits on workers or the database).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-#[path = "../it/common.rs"]
+#[path = "../tests/it/common.rs"]
 mod common;
 
 use common::*;
@@ -16,8 +17,7 @@ use common::*;
 /// one whose threads are niced, as clients on other machines would not take the server's cores.
 /// (With the clients at the server's priority in the same process, the load generator itself
 /// delayed health answers to 76 ms on a 2-core VM.)
-#[test]
-fn fifty_concurrent_uploads_and_jobs_while_health_stays_fast() {
+fn main() {
     let server_rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -48,20 +48,19 @@ async fn clients(srv: std::sync::Arc<TestServer>) {
                 .expect("runtime");
             rt.block_on(async move {
                 let c = client();
-                let mut worst = Duration::ZERO;
-                let mut n = 0;
+                let mut times = Vec::new();
                 while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                     let t = Instant::now();
                     let r = c.get(&url).send().await.expect("health");
                     assert_eq!(r.status(), 200);
-                    worst = worst.max(t.elapsed());
-                    n += 1;
+                    times.push(t.elapsed());
                     tokio::time::sleep(Duration::from_millis(10)).await;
                 }
-                (worst, n)
+                times
             })
         })
     };
+    let started = Instant::now();
     let mut tasks = Vec::new();
     for i in 0..50 {
         let srv = srv.clone();
@@ -79,13 +78,21 @@ async fn clients(srv: std::sync::Arc<TestServer>) {
     for t in tasks {
         t.await.expect("task");
     }
+    let wall = started.elapsed();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let (worst, n) = prober.join().expect("prober");
-    eprintln!("health: {n} probes, slowest {worst:?}");
-    assert!(n > 5, "health was probed only {n} times");
-    assert!(
-        worst < Duration::from_millis(50),
-        "slowest health answer took {worst:?}"
+    let mut times = prober.join().expect("prober");
+    assert!(!times.is_empty(), "health was never probed");
+    times.sort();
+    let pct = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize];
+    println!(
+        "load: 50 uploads + voxel jobs in {:.2} s ({:.1} jobs/s); health: {} probes, p50 {:?}, p99 {:?}, max {:?}; threads {}",
+        wall.as_secs_f64(),
+        50.0 / wall.as_secs_f64(),
+        times.len(),
+        pct(0.5),
+        pct(0.99),
+        times[times.len() - 1],
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
     );
     let list: Value = get_json(&srv, "/v1/jobs?status=succeeded&limit=1000").await;
     assert_eq!(list["items"].as_array().map(Vec::len), Some(50));
