@@ -12,7 +12,7 @@ pub mod cloud;
 pub mod config;
 /// HTTP API (axum), the one error response type, and the OpenAPI document.
 pub mod http;
-/// File formats: PLY today; sniffing, streaming decode and encode.
+/// File formats (PLY, PCD, LAS/LAZ, XYZ/CSV, images): sniffing, streaming decode and encode.
 pub mod io;
 /// Job kinds: params, validation, and running on in-memory inputs.
 pub mod jobs;

@@ -1,7 +1,6 @@
 //! A uniform grid of cubic cells for fixed-radius queries over every point (DBSCAN): the finite
 //! points sorted by cell, each cell's tight bounding box, and the cells near a cell found by
 //! walking the sorted cell keys. No hash map and no neighbour list is stored: O(n) memory.
-//! Pure math: no io, tokio, sqlx or axum.
 //!
 //! Exactness does not rest on the cell geometry: callers prune and accept with the cells' actual
 //! bounding boxes (whose bounds are exact for f64 `dist2`, see `spatial::box_min2`), and the cell
@@ -148,7 +147,7 @@ impl CellGrid {
         let top = [raw(hi[0], 0), raw(hi[1], 1), raw(hi[2], 2)].map(|t| t + reach);
         let [xb, yb, zb] = top.map(|t| bits_for(t + reach));
         let axis_key = |v: f64, a: usize| (raw(v, a) + reach).min(top[a]);
-        // Two indexed collects: an unzip of a filtered parallel iterator cost ~3× as much.
+        // Two indexed collects: an unzip of a filtered parallel iterator costs several times more.
         let mut ids: Vec<u32> = (0..positions.len() as u32)
             .into_par_iter()
             .filter(|&i| is_finite3(&positions[i as usize]))

@@ -1,5 +1,5 @@
 //! Change detection between two captures: cloud-to-cloud distances (Open3D), M3C2 (py4dgeo's
-//! conventions), distance statistics and change regions. Pure math: no io, tokio, sqlx or axum.
+//! conventions), distance statistics and change regions.
 
 use super::features::covariance_eigen;
 use super::segment::{DbscanParams, dbscan};
@@ -68,7 +68,7 @@ pub fn c2c_with(
 
 /// The indices of the finite points of `pts` in the leaf order of their own kd-tree. Queries
 /// visited in this order walk the same leaves of the searched tree one after another and keep them
-/// in cache (c2c at 1M points: 1.4 s in file order, 0.87 s in leaf order).
+/// in cache.
 fn leaf_order(pts: &[[f64; 3]]) -> Result<Vec<u32>, AlgoError> {
     Ok(KdIndex::new(pts)?.slot_ids().to_vec())
 }

@@ -1,5 +1,5 @@
 //! 3D Delaunay tetrahedralisation: incremental Bowyer–Watson with exact predicates (`robust`) and
-//! symbolic perturbation. Pure math: no io, tokio, sqlx or axum.
+//! symbolic perturbation.
 //!
 //! Design, and why:
 //! - Exact geometry. Coordinates are centred and scaled by a power of two in a way that is exact

@@ -1,5 +1,5 @@
 //! Downsampling: voxel grid (Open3D `voxel_down_sample` semantics), nearest-to-centroid voxel,
-//! uniform, random and farthest-point sampling. Pure math: no io, tokio, sqlx or axum.
+//! uniform, random and farthest-point sampling.
 //!
 //! Non-finite points (NaN/inf) are ignored everywhere: they belong to no voxel and are never selected.
 

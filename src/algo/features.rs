@@ -1,6 +1,5 @@
 //! Local shape features: normals (Open3D hybrid-search semantics), curvature (λmin/Σλ), eigenvalue
-//! features, normal orientation (viewpoint, direction, MST-consistent). Pure math: no io, tokio,
-//! sqlx or axum.
+//! features, normal orientation (viewpoint, direction, MST-consistent).
 //!
 //! Covariances are population covariances computed around the neighbourhood mean (two passes),
 //! not Open3D's raw cumulants E[ppᵀ] − E[p]E[p]ᵀ, which cancel catastrophically at UTM scale

@@ -1,6 +1,5 @@
 //! Point filters returning an outlier mask (true = would be removed): statistical and radius
-//! outlier removal (Open3D-exact), pass-through, crop box and non-finite. Pure math: no io,
-//! tokio, sqlx or axum.
+//! outlier removal (Open3D-exact), pass-through, crop box and non-finite.
 //!
 //! Non-finite points (NaN/inf in any coordinate) are always flagged `true`: they are never anyone's
 //! neighbour and never count towards the statistics. Memory is O(n): one neighbourhood per thread.

@@ -1,7 +1,6 @@
 //! Fast Point Feature Histograms (Rusu et al. 2009) with Open3D's `compute_fpfh_feature` semantics:
 //! 33 bins (3 × 11), SPFH from the pair features of each point with its neighbours, FPFH = SPFH +
-//! the 1/d²-weighted neighbour SPFHs, each 11-bin block rescaled to sum 100. Pure math: no io,
-//! tokio, sqlx or axum.
+//! the 1/d²-weighted neighbour SPFHs, each 11-bin block rescaled to sum 100.
 //!
 //! Neighbourhoods are those of `SearchParams` (Open3D's hybrid search with a radius, kNN without),
 //! sorted by distance; the first (nearest: the point itself) is skipped, as in Open3D. Memory is the

@@ -1,4 +1,4 @@
-//! Ground classification: an SMRF-class (Pingel et al. 2013) morphological filter on plain slices; pure math, no io/tokio/sqlx/axum/store/http.
+//! Ground classification: an SMRF-class (Pingel et al. 2013) morphological filter on plain slices.
 //!
 //! # Algorithm
 //! 1. **Minimum surface.** Rasterise the finite points into a grid of `cellSize` cells holding
@@ -180,7 +180,7 @@ const MAX_CELLS: usize = 1 << 26;
 
 /// The finest automatic cell (m). The openings cost cells × (windowMax / cellSize)², i.e. the
 /// inverse fourth power of the cell: a terrestrial or mobile scan at 100 points/m² would get
-/// 0.1 m cells and spend minutes (277 s on the 1M-point bench scene) resolving ground detail
+/// 0.1 m cells and spend minutes resolving ground detail
 /// that object removal at metre scale does not need. Airborne surveys (the ISPRS samples, about
 /// 1 m spacing) are above this floor and unaffected.
 const MIN_AUTO_CELL: f64 = 0.5;

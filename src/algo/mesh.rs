@@ -1,5 +1,5 @@
 //! Alpha-shape surface reconstruction (Open3D `create_from_point_cloud_alpha_shape` semantics)
-//! and triangle-mesh measures / checks. Pure math: no io, tokio, sqlx or axum.
+//! and triangle-mesh measures / checks.
 //!
 //! Semantics, as in Open3D 0.20: take the 3D Delaunay tetrahedralisation, keep the tetrahedra
 //! whose circumradius is <= alpha, and emit the faces that belong to exactly one kept
@@ -11,7 +11,8 @@
 //!   empty mesh, the points are first translated by minus their centroid ([`open3d_offset`]);
 //! - [`Triangulation::Exact`]: our exact Delaunay (`delaunay.rs`) and an accurate, translation-free
 //!   circumradius. Mathematically exact (empty spheres, no flat tetrahedra), but on exactly
-//!   cospherical cells and tiny cells it differs from Open3D's artefacts (see the README).
+//!   cospherical cells and tiny cells it differs from Open3D's artefacts (see
+//!   docs/jobs/alphaShape.md).
 //!
 //! Both: triangles are oriented outward (away from their kept tetrahedron) instead of Open3D's
 //! sorted indices, so vertex normals are meaningful; vertices are the points the triangles use, in

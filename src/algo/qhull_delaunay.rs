@@ -1,5 +1,5 @@
 //! Delaunay tetrahedralisation by Qhull with Open3D's options, for Open3D-equal alpha shapes.
-//! Pure math (Qhull is C, built from source by the `qhull` crate): no io, tokio, sqlx or axum.
+//! Qhull is C, built from source by the `qhull` crate.
 //!
 //! Open3D 0.20 (`Qhull::ComputeDelaunayTetrahedralization`) runs Qhull through libqhullcpp with
 //! `"d Qbb Qt"`: libqhullcpp sets `PROJECTdelaunay`, so Qhull itself lifts the points to the

@@ -1,5 +1,5 @@
 //! Rigid registration: point-to-plane ICP (Open3D's `registration_icp` with
-//! `TransformationEstimationPointToPlane`). Pure math: no io, tokio, sqlx or axum.
+//! `TransformationEstimationPointToPlane`).
 
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use rayon::prelude::*;

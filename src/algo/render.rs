@@ -1,6 +1,6 @@
 //! A pinhole ray renderer for ground truth: planes and axis-aligned boxes with a seeded procedural
 //! (value-noise) texture, rendered as rectified stereo views with exact disparity and an occlusion
-//! mask, or as a depth image. Pure math, used by tests and `pointd bench`.
+//! mask, or as a depth image. Used by tests and `pointd bench`.
 //!
 //! Camera frame as OpenCV and Open3D: x right, y down, z forward; the left camera sits at the origin,
 //! the right one at (baseline, 0, 0), both looking down +z.

@@ -1,6 +1,5 @@
 //! Segmentation into i32 labels (−1 = noise/unassigned): DBSCAN (Open3D-exact partition), RANSAC
 //! planes, PCL Euclidean clusters, PCL region growing and voxel connected components.
-//! Pure math: no io, tokio, sqlx or axum.
 //!
 //! Non-finite points always get label −1. Neighbourhoods are re-queried instead of stored, so extra
 //! memory is O(n) (Open3D's DBSCAN stores all of them: its issue #1600).

@@ -1,5 +1,5 @@
 //! Surface smoothing: moving-least-squares projection (PCL `MovingLeastSquares`, SIMPLE projection)
-//! and Gaussian RBF averaging. Pure math: no io, tokio, sqlx or axum.
+//! and Gaussian RBF averaging.
 //!
 //! Both use the radius neighbours (d < radius, the point itself included) and Gaussian weights
 //! exp(−d²/h²) with h = radius (PCL's default `sqrGaussParam` = radius²). Neighbours are processed

@@ -1,5 +1,4 @@
 //! Spatial indexing shared by all algorithms: an own f64 kd-tree ([`KdIndex`]) and voxel hashing.
-//! Pure math: no io, tokio, sqlx or axum.
 //!
 //! Distance semantics follow Open3D (nanoflann): squared distances are `dx²+dy²+dz²` computed in
 //! f64 on the raw coordinates, and every radius test is strict (`d² < r²`). Non-finite points
@@ -43,12 +42,14 @@ pub struct SlotNeighbor {
     pub dist2: f64,
 }
 
-/// Most points per leaf (leaves hold about LEAF/2 to LEAF). On the 1M bench scene 12..48 were
-/// within noise of each other for 20-NN, radius counts and DBSCAN; 6 and 96 were ~15% slower.
+/// Most points per leaf (leaves hold about LEAF/2 to LEAF). Leaf sizes from 12 to 48 performed
+/// alike on the bench scene for 20-NN, radius counts and DBSCAN; much smaller or larger ones were
+/// slower (re-measure with `pointd bench` before changing it).
 const LEAF: usize = 32;
 
 /// A balanced kd-tree over the finite points of a slice, written for the all-points queries of
-/// this crate (kiddo's per-query result `Vec`s and generic visitors cost ~10× here).
+/// this crate (kiddo allocates a result `Vec` per query and visits through generics, which
+/// dominates such queries).
 ///
 /// The finite points are copied in leaf order (each leaf's points are contiguous, and leaves that
 /// are close in space are close in memory), so running every point's query in slot order is

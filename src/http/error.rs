@@ -16,7 +16,7 @@ pub struct ErrorBody {
     pub error: ErrorDetail,
 }
 
-/// A stable snake_case `code` (listed in the README), a human message, and optional details.
+/// A stable snake_case `code` (listed in docs/api.md), a human message, and optional details.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// invalid_params, invalid_json, not_found, conflict, payload_too_large, unsupported_format,

@@ -18,7 +18,7 @@ pub enum GroundMethod {
     Smrf,
 }
 
-/// Parameters of `ground`. The defaults are one principled set for all clouds (see README: ISPRS score).
+/// Parameters of `ground`. The defaults are one principled set for all clouds (see docs/exactness.md: ground on ISPRS).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[schema(as = GroundParams)]
 #[serde(rename_all = "camelCase", default, deny_unknown_fields)]

@@ -61,7 +61,7 @@ impl JobError {
         }
     }
 
-    /// The stable error code (see README).
+    /// The stable error code (see docs/api.md).
     pub fn code(&self) -> &'static str {
         match self {
             JobError::InvalidParams { .. } | JobError::UnknownType(_) => "invalid_params",

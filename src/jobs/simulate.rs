@@ -23,7 +23,7 @@ pub enum SimulateMethod {
     Lidar,
 }
 
-/// Sensor models with published vertical angle tables (see README).
+/// Sensor models with published vertical angle tables (see docs/jobs/simulate.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 pub enum SensorPreset {
     #[serde(rename = "vlp16")]

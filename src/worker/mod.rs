@@ -1,6 +1,6 @@
 //! The scheduler: claims queued jobs atomically, runs them on the shared rayon pool from
 //! `spawn_blocking` (the tokio runtime never computes), reports progress, honours cancel and wall-time
-//! limits, isolates panics, and stores results. No axum here.
+//! limits, isolates panics, and stores results.
 
 use std::collections::HashMap;
 use std::io::BufWriter;
