@@ -1,4 +1,5 @@
-//! Shared test helpers: fixture paths, loading clouds.
+//! Shared test helpers: fixture paths, loading clouds, a live server, and the requests every API
+//! test makes (post, submit, wait, assert a refusal).
 #![allow(dead_code)]
 
 use std::path::PathBuf;
@@ -56,6 +57,43 @@ impl TestServer {
     }
 }
 
+/// Anything that serves the API: an in-process [`TestServer`], or the base URL (`http://host:port`)
+/// of a `pointd serve` process.
+pub trait Api {
+    fn url(&self, path: &str) -> String;
+}
+
+impl Api for TestServer {
+    fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+}
+
+impl Api for str {
+    fn url(&self, path: &str) -> String {
+        format!("{self}{path}")
+    }
+}
+
+impl Api for String {
+    fn url(&self, path: &str) -> String {
+        format!("{self}{path}")
+    }
+}
+
+// Callers holding `&TestServer` or `Arc<TestServer>` pass them as they are.
+impl<T: Api + ?Sized> Api for &T {
+    fn url(&self, path: &str) -> String {
+        (**self).url(path)
+    }
+}
+
+impl<T: Api + ?Sized> Api for std::sync::Arc<T> {
+    fn url(&self, path: &str) -> String {
+        (**self).url(path)
+    }
+}
+
 pub fn client() -> reqwest::Client {
     reqwest::Client::builder()
         .timeout(Duration::from_secs(120))
@@ -63,47 +101,90 @@ pub fn client() -> reqwest::Client {
         .expect("client")
 }
 
-/// Uploads bytes as a raw body and returns the JSON answer (asserting 201).
-pub async fn upload(srv: &TestServer, bytes: Vec<u8>, name: &str) -> serde_json::Value {
+/// The status and JSON body of an answer.
+async fn answer(r: reqwest::Response) -> (u16, serde_json::Value) {
+    let status = r.status().as_u16();
+    (status, r.json().await.expect("json answer"))
+}
+
+/// POSTs a JSON body to `path`; returns the status and the JSON answer.
+pub async fn post_json(
+    api: &(impl Api + ?Sized),
+    path: &str,
+    body: &serde_json::Value,
+) -> (u16, serde_json::Value) {
     let r = client()
-        .post(srv.url(&format!("/v1/clouds?name={name}")))
-        .body(bytes)
+        .post(api.url(path))
+        .json(body)
         .send()
         .await
-        .expect("upload");
-    let status = r.status();
-    let body: serde_json::Value = r.json().await.expect("json");
+        .expect("post");
+    answer(r).await
+}
+
+/// POSTs raw bytes to `path` (an upload); returns the status and the JSON answer.
+pub async fn post_bytes(
+    api: &(impl Api + ?Sized),
+    path: &str,
+    body: Vec<u8>,
+) -> (u16, serde_json::Value) {
+    let r = client()
+        .post(api.url(path))
+        .body(body)
+        .send()
+        .await
+        .expect("post");
+    answer(r).await
+}
+
+/// Uploads bytes as a raw body and returns the JSON answer (asserting 201).
+pub async fn upload(api: &(impl Api + ?Sized), bytes: Vec<u8>, name: &str) -> serde_json::Value {
+    let (status, body) = post_bytes(api, &format!("/v1/clouds?name={name}"), bytes).await;
     assert_eq!(status, 201, "upload failed: {body}");
     body
 }
 
-/// Posts a job and waits for it to finish; returns the final job JSON.
-pub async fn run_job(srv: &TestServer, job: serde_json::Value) -> serde_json::Value {
-    let c = client();
-    let r = c
-        .post(srv.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .expect("post job");
-    let status = r.status();
-    let body: serde_json::Value = r.json().await.expect("json");
-    assert_eq!(status, 202, "job rejected: {body}");
-    let id = body["id"].as_str().expect("id").to_string();
-    wait_job(srv, &id).await
+/// Posts a job, asserting 202; returns its id.
+pub async fn submit_job(api: &(impl Api + ?Sized), job: &serde_json::Value) -> String {
+    let (status, body) = post_json(api, "/v1/jobs", job).await;
+    assert_eq!(status, 202, "job rejected: {job} → {body}");
+    body["id"].as_str().expect("id").to_string()
 }
 
-pub async fn wait_job(srv: &TestServer, id: &str) -> serde_json::Value {
-    let c = client();
+/// Posts a job and waits for it to finish; returns the final job JSON.
+pub async fn run_job(api: &(impl Api + ?Sized), job: serde_json::Value) -> serde_json::Value {
+    let id = submit_job(api, &job).await;
+    wait_job(api, &id).await
+}
+
+/// Posts a job that must be refused at creation: 400 `invalid_params` whose `details.field` is
+/// `field`. Returns the error body for further checks.
+pub async fn assert_invalid(
+    api: &(impl Api + ?Sized),
+    job: &serde_json::Value,
+    field: &str,
+) -> serde_json::Value {
+    let (status, body) = post_json(api, "/v1/jobs", job).await;
+    assert_eq!(status, 400, "{job} → {body}");
+    assert_eq!(body["error"]["code"], "invalid_params", "{job} → {body}");
+    assert_eq!(body["error"]["details"]["field"], field, "{job} → {body}");
+    body
+}
+
+/// Asks for a job to be canceled; returns the status and the JSON answer.
+pub async fn cancel_job(api: &(impl Api + ?Sized), id: &str) -> (u16, serde_json::Value) {
+    let r = client()
+        .post(api.url(&format!("/v1/jobs/{id}/cancel")))
+        .send()
+        .await
+        .expect("cancel");
+    answer(r).await
+}
+
+/// Long-polls a job until it is terminal; returns the final job JSON.
+pub async fn wait_job(api: &(impl Api + ?Sized), id: &str) -> serde_json::Value {
     for _ in 0..20 {
-        let j: serde_json::Value = c
-            .get(srv.url(&format!("/v1/jobs/{id}?wait=30")))
-            .send()
-            .await
-            .expect("get job")
-            .json()
-            .await
-            .expect("json");
+        let j = get_json(api, &format!("/v1/jobs/{id}?wait=30")).await;
         let s = j["status"].as_str().unwrap_or("");
         if matches!(s, "succeeded" | "failed" | "canceled") {
             return j;
@@ -112,10 +193,10 @@ pub async fn wait_job(srv: &TestServer, id: &str) -> serde_json::Value {
     panic!("job {id} did not finish");
 }
 
-pub async fn download(srv: &TestServer, cloud: &str, format: Option<&str>) -> Vec<u8> {
+pub async fn download(api: &(impl Api + ?Sized), cloud: &str, format: Option<&str>) -> Vec<u8> {
     let q = format.map(|f| format!("?format={f}")).unwrap_or_default();
     let r = client()
-        .get(srv.url(&format!("/v1/clouds/{cloud}/data{q}")))
+        .get(api.url(&format!("/v1/clouds/{cloud}/data{q}")))
         .send()
         .await
         .expect("download");
@@ -211,13 +292,50 @@ pub fn load_ply(rel: &str) -> pointd::cloud::PointCloud {
 }
 
 /// GETs a path and decodes the JSON body.
-pub async fn get_json(srv: &TestServer, path: &str) -> serde_json::Value {
+pub async fn get_json(api: &(impl Api + ?Sized), path: &str) -> serde_json::Value {
     client()
-        .get(srv.url(path))
+        .get(api.url(path))
         .send()
         .await
         .expect("get")
         .json()
         .await
         .expect("json")
+}
+
+/// Downloads a job artifact from its listing entry, checking the status, media type and size
+/// against that entry.
+pub async fn fetch_artifact(api: &(impl Api + ?Sized), a: &serde_json::Value) -> Vec<u8> {
+    let r = client()
+        .get(api.url(a["href"].as_str().expect("href")))
+        .send()
+        .await
+        .expect("artifact");
+    assert_eq!(r.status(), 200);
+    assert_eq!(
+        r.headers()["content-type"],
+        a["mediaType"].as_str().expect("media")
+    );
+    let body = r.bytes().await.expect("bytes").to_vec();
+    assert_eq!(body.len() as u64, a["sizeBytes"].as_u64().expect("size"));
+    body
+}
+
+/// The first result cloud of a job, which must have succeeded, downloaded and decoded.
+pub async fn result_cloud(
+    api: &(impl Api + ?Sized),
+    job: &serde_json::Value,
+) -> pointd::cloud::PointCloud {
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let id = job["result"]["clouds"][0].as_str().expect("result cloud");
+    decode_ply(&download(api, id, None).await)
+}
+
+/// Runs `pointd run ARGS` (the binary this test build made) and returns its output.
+pub fn pointd_run(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
+        .arg("run")
+        .args(args)
+        .output()
+        .expect("run pointd")
 }

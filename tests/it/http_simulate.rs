@@ -1,11 +1,11 @@
-//! The `simulate` job over HTTP and `pointd run`: no inputs, reproducible bytes, validation naming
+//! The `simulate` job over HTTP: no inputs, reproducible bytes, validation naming
 //! the field, the ray limit, and meshes read from an earlier job's artifact.
 
 use serde_json::{Value, json};
 
-use crate::common::{TestServer, client, decode_ply, download, run_job, upload};
+use crate::common::*;
 
-fn street(seed: u64, car_x: f64) -> Value {
+pub(crate) fn street(seed: u64, car_x: f64) -> Value {
     json!({"type": "simulate", "params": {
         "method": "lidar", "seed": seed,
         "sensor": {"preset": "vlp16", "azimuthResolutionDeg": 0.4, "rangeNoiseStd": 0.02, "dropout": 0.05},
@@ -19,18 +19,7 @@ fn street(seed: u64, car_x: f64) -> Value {
     }})
 }
 
-async fn post(srv: &TestServer, job: Value) -> (u16, Value) {
-    let r = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap())
-}
-
-async fn result_cloud(srv: &TestServer, job: Value) -> (Value, Vec<u8>) {
+async fn run_and_download(srv: &TestServer, job: Value) -> (Value, Vec<u8>) {
     let j = run_job(srv, job).await;
     assert_eq!(j["status"], "succeeded", "{j}");
     let id = j["result"]["clouds"][0].as_str().unwrap().to_string();
@@ -41,7 +30,7 @@ async fn result_cloud(srv: &TestServer, job: Value) -> (Value, Vec<u8>) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn simulate_makes_a_downloadable_reproducible_scan_without_inputs() {
     let srv = TestServer::start().await;
-    let (j, a) = result_cloud(&srv, street(7, 12.0)).await;
+    let (j, a) = run_and_download(&srv, street(7, 12.0)).await;
     let s = &j["result"]["summary"];
     assert_eq!(s["rays"], 16 * 900 * 3);
     assert_eq!(
@@ -69,12 +58,12 @@ async fn simulate_makes_a_downloadable_reproducible_scan_without_inputs() {
     );
     // Defaults were filled in and are reported.
     assert_eq!(j["params"]["sensor"]["maxRange"], 100.0);
-    let (_, b) = result_cloud(&srv, street(7, 12.0)).await;
+    let (_, b) = run_and_download(&srv, street(7, 12.0)).await;
     assert_eq!(a, b, "same request, same bytes");
-    let (_, c) = result_cloud(&srv, street(8, 12.0)).await;
+    let (_, c) = run_and_download(&srv, street(8, 12.0)).await;
     assert_ne!(a, c, "another seed, other noise");
     // The seed course's cube is the default method.
-    let (j, r) = result_cloud(&srv, json!({"type": "simulate", "params": {"seed": 1}})).await;
+    let (j, r) = run_and_download(&srv, json!({"type": "simulate", "params": {"seed": 1}})).await;
     assert_eq!(j["result"]["summary"]["points"], 1000);
     let cube = decode_ply(&r);
     assert!(
@@ -134,36 +123,31 @@ async fn simulate_validation_names_the_field() {
         (json!({"method": "random", "count": 100_001}), "count"),
     ];
     for (params, field) in cases {
-        let (status, body) = post(&srv, json!({"type": "simulate", "params": params})).await;
-        assert_eq!(status, 400, "{params}: {body}");
-        assert_eq!(body["error"]["code"], "invalid_params", "{body}");
-        assert_eq!(body["error"]["details"]["field"], field, "{params}: {body}");
+        assert_invalid(&srv, &json!({"type": "simulate", "params": params}), field).await;
     }
     // Three frames fit (86400 rays).
-    let (status, body) = post(
+    submit_job(
         &srv,
-        json!({"type": "simulate", "params": {"method": "lidar",
+        &json!({"type": "simulate", "params": {"method": "lidar",
         "trajectory": {"start": [0, 0, 2], "end": [9, 0, 2], "frames": 3}}}),
     )
     .await;
-    assert_eq!(status, 202, "{body}");
     // A simulation takes no input cloud.
-    let id = upload(
-        &srv,
-        crate::common::encode_ply(&crate::common::synthetic_cloud(100, [0.0; 3])),
-        "x",
-    )
-    .await["id"]
+    let id = upload(&srv, encode_ply(&synthetic_cloud(100, [0.0; 3])), "x").await["id"]
         .as_str()
         .unwrap()
         .to_string();
-    let (status, body) = post(&srv, json!({"type": "simulate", "inputs": {"cloud": id}})).await;
-    assert_eq!(status, 400, "{body}");
-    assert_eq!(body["error"]["details"]["field"], "inputs.cloud");
-    // A mesh from a job that does not exist.
-    let (status, body) = post(
+    assert_invalid(
         &srv,
-        json!({"type": "simulate", "params": {"method": "lidar",
+        &json!({"type": "simulate", "inputs": {"cloud": id}}),
+        "inputs.cloud",
+    )
+    .await;
+    // A mesh from a job that does not exist.
+    let (status, body) = post_json(
+        &srv,
+        "/v1/jobs",
+        &json!({"type": "simulate", "params": {"method": "lidar",
         "scene": {"meshes": [{"job": "job_missing"}]}}}),
     )
     .await;
@@ -174,7 +158,7 @@ async fn simulate_validation_names_the_field() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn simulate_scans_a_mesh_made_by_an_alpha_shape_job() {
     let srv = TestServer::start().await;
-    let bytes = std::fs::read(crate::common::data("ply/cow.ply")).unwrap();
+    let bytes = std::fs::read(data("ply/cow.ply")).unwrap();
     let cow = upload(&srv, bytes, "cow").await["id"]
         .as_str()
         .unwrap()
@@ -187,7 +171,7 @@ async fn simulate_scans_a_mesh_made_by_an_alpha_shape_job() {
     assert_eq!(alpha["status"], "succeeded", "{alpha}");
     let alpha_id = alpha["id"].as_str().unwrap();
     let triangles = alpha["result"]["summary"]["triangles"].as_u64().unwrap();
-    let (j, bytes) = result_cloud(&srv, json!({"type": "simulate", "params": {
+    let (j, bytes) = run_and_download(&srv, json!({"type": "simulate", "params": {
         "method": "lidar", "seed": 1,
         "sensor": {"preset": "os1-64", "rangeNoiseStd": 0},
         "scene": {"ground": null, "meshes": [{"job": alpha_id, "artifact": "mesh.ply", "offset": [3, 0, 0], "reflectivity": 0.7}]},
@@ -197,7 +181,7 @@ async fn simulate_scans_a_mesh_made_by_an_alpha_shape_job() {
     assert_eq!(s["triangles"].as_u64(), Some(triangles));
     assert!(s["returns"].as_u64().unwrap() > 100, "{s}");
     // Every return lies on the cow, moved by the offset.
-    let cow_cloud = crate::common::load_ply("ply/cow.ply");
+    let cow_cloud = load_ply("ply/cow.ply");
     let (lo, hi) = cow_cloud.bounds().unwrap();
     let scan = decode_ply(&bytes);
     for p in &scan.positions {
@@ -210,36 +194,4 @@ async fn simulate_scans_a_mesh_made_by_an_alpha_shape_job() {
         }
     }
     srv.stop().await;
-}
-
-fn pointd_run(args: &[&std::ffi::OsStr]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
-        .arg("run")
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-#[test]
-fn pointd_run_simulates_without_an_input() {
-    let dir = tempfile::tempdir().unwrap();
-    let job = dir.path().join("job.json");
-    let out = dir.path().join("scan.ply");
-    std::fs::write(&job, street(1, 10.0).to_string()).unwrap();
-    let (j, o) = (job.as_os_str(), out.as_os_str());
-    let r = pointd_run(&["--job".as_ref(), j, "--output".as_ref(), o]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let s: Value = serde_json::from_slice(&r.stdout).unwrap();
-    let cloud = decode_ply(&std::fs::read(&out).unwrap());
-    assert_eq!(s["returns"].as_u64(), Some(cloud.len() as u64));
-    // A simulation reads no input file.
-    let r = pointd_run(&["--job".as_ref(), j, "--input".as_ref(), o]);
-    assert_eq!(r.status.code(), Some(2));
-    // Meshes from job artifacts need the service.
-    let mesh_job = json!({"type": "simulate", "params": {"method": "lidar",
-        "scene": {"meshes": [{"job": "job_x"}]}}});
-    std::fs::write(&job, mesh_job.to_string()).unwrap();
-    let r = pointd_run(&["--job".as_ref(), j]);
-    assert_eq!(r.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&r.stderr).contains("artifact"));
 }

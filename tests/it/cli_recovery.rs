@@ -4,7 +4,7 @@
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use serde_json::{Value, json};
+use serde_json::json;
 
 use crate::common::*;
 
@@ -56,36 +56,15 @@ async fn a_job_killed_mid_run_completes_after_restart() {
     let base = format!("http://127.0.0.1:{port}");
     let mut child = spawn_server(dir.path(), port);
     wait_healthy(&base).await;
-    let c = client();
     let bytes = encode_ply(&synthetic_cloud(4_000_000, [0.0; 3]));
-    let rec: Value = c
-        .post(format!("{base}/v1/clouds?name=big"))
-        .body(bytes)
-        .send()
-        .await
-        .expect("upload")
-        .json()
-        .await
-        .expect("json");
-    let job: Value = c
-        .post(format!("{base}/v1/jobs"))
-        .json(&json!({"type": "downsample", "inputs": {"cloud": rec["id"]}, "params": {"method": "voxel", "voxelSize": 0.01}}))
-        .send()
-        .await
-        .expect("post")
-        .json()
-        .await
-        .expect("json");
-    let id = job["id"].as_str().expect("id").to_string();
+    let rec = upload(&base, bytes, "big").await;
+    let id = submit_job(
+        &base,
+        &json!({"type": "downsample", "inputs": {"cloud": rec["id"]}, "params": {"method": "voxel", "voxelSize": 0.01}}),
+    )
+    .await;
     loop {
-        let j: Value = c
-            .get(format!("{base}/v1/jobs/{id}"))
-            .send()
-            .await
-            .expect("get")
-            .json()
-            .await
-            .expect("json");
+        let j = get_json(&base, &format!("/v1/jobs/{id}")).await;
         match j["status"].as_str() {
             Some("queued") => tokio::time::sleep(Duration::from_millis(2)).await,
             Some("running") => break,
@@ -99,42 +78,12 @@ async fn a_job_killed_mid_run_completes_after_restart() {
 
     let mut child = spawn_server(dir.path(), port);
     wait_healthy(&base).await;
-    let done: Value = {
-        let mut j = Value::Null;
-        for _ in 0..10 {
-            j = c
-                .get(format!("{base}/v1/jobs/{id}?wait=30"))
-                .send()
-                .await
-                .expect("get")
-                .json()
-                .await
-                .expect("json");
-            if j["status"] == "succeeded" || j["status"] == "failed" {
-                break;
-            }
-        }
-        j
-    };
+    let done = wait_job(&base, &id).await;
     assert_eq!(done["status"], "succeeded", "{done}");
     assert_eq!(done["attempts"], 2, "{done}");
     let out = done["result"]["clouds"][0].as_str().expect("result");
-    let meta: Value = c
-        .get(format!("{base}/v1/clouds/{out}"))
-        .send()
-        .await
-        .expect("meta")
-        .json()
-        .await
-        .expect("json");
-    let body = c
-        .get(format!("{base}/v1/clouds/{out}/data"))
-        .send()
-        .await
-        .expect("data")
-        .bytes()
-        .await
-        .expect("bytes");
+    let meta = get_json(&base, &format!("/v1/clouds/{out}")).await;
+    let body = download(&base, out, None).await;
     let sha = {
         use sha2::Digest;
         hex::encode(sha2::Sha256::digest(&body))
@@ -151,14 +100,7 @@ async fn a_job_killed_mid_run_completes_after_restart() {
             .expect("count")
     );
     // Exactly one result cloud: the killed attempt left nothing behind.
-    let list: Value = c
-        .get(format!("{base}/v1/clouds?uploaded=false"))
-        .send()
-        .await
-        .expect("list")
-        .json()
-        .await
-        .expect("json");
+    let list = get_json(&base, "/v1/clouds?uploaded=false").await;
     assert_eq!(list["items"].as_array().map(Vec::len), Some(1), "{list}");
     let _ = child.kill();
     let _ = child.wait();

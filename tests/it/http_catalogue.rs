@@ -1,30 +1,8 @@
-//! tests: catalogue_api — filter smooth and features edges/fpfh through `POST /v1/jobs`, artifacts served.
+//! Filter smooth and features edges/fpfh through `POST /v1/jobs`, and their artifacts served.
 
 use serde_json::json;
 
 use crate::common::*;
-
-async fn first_cloud(srv: &TestServer, job: &serde_json::Value) -> pointd::cloud::PointCloud {
-    let id = job["result"]["clouds"][0].as_str().expect("cloud");
-    decode_ply(&download(srv, id, None).await)
-}
-
-/// Downloads an artifact, checking its status, media type and size against the job's listing.
-async fn fetch(srv: &TestServer, a: &serde_json::Value) -> Vec<u8> {
-    let r = client()
-        .get(srv.url(a["href"].as_str().expect("href")))
-        .send()
-        .await
-        .expect("artifact");
-    assert_eq!(r.status(), 200);
-    assert_eq!(
-        r.headers()["content-type"],
-        a["mediaType"].as_str().expect("media")
-    );
-    let body = r.bytes().await.expect("bytes").to_vec();
-    assert_eq!(body.len() as u64, a["sizeBytes"].as_u64().expect("size"));
-    body
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn smooth_edges_and_fpfh_run_through_the_api() {
@@ -41,20 +19,17 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
     .await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["params"]["smoothMethod"], "mls", "{job}");
-    let out = first_cloud(&srv, &job).await;
+    let out = result_cloud(&srv, &job).await;
     assert_eq!(out.len(), cloud.len());
     assert!(out.field("intensity").is_some() && out.field("nx").is_some());
     // mode label is rejected, naming the field.
-    let r = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "filter", "inputs": {"cloud": id},
-                      "params": {"method": "smooth", "radius": 0.2, "mode": "label"}}))
-        .send()
-        .await
-        .expect("post");
-    assert_eq!(r.status(), 400);
-    let b: serde_json::Value = r.json().await.expect("json");
-    assert_eq!(b["error"]["details"]["field"], "mode", "{b}");
+    assert_invalid(
+        &srv,
+        &json!({"type": "filter", "inputs": {"cloud": id},
+                "params": {"method": "smooth", "radius": 0.2, "mode": "label"}}),
+        "mode",
+    )
+    .await;
     // Features with edges and fpfh: the edge field and both artifacts.
     let job = run_job(
         &srv,
@@ -94,7 +69,7 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
     )
     .expect("fpfh");
     for a in arts {
-        let body = fetch(&srv, a).await;
+        let body = fetch_artifact(&srv, a).await;
         if a["name"] == "edges.ply" {
             let head = String::from_utf8_lossy(&body[..400]).to_string();
             assert!(
@@ -115,7 +90,7 @@ async fn smooth_edges_and_fpfh_run_through_the_api() {
             }
         }
     }
-    let out = first_cloud(&srv, &job).await;
+    let out = result_cloud(&srv, &job).await;
     assert!(out.field("edge").is_some());
     srv.stop().await;
 }

@@ -1,5 +1,5 @@
-//! Every job kind through `POST /v1/jobs` and through `pointd run`: params normalised, outputs and
-//! summaries as documented, and results identical to the algorithms' reference-tested output.
+//! Every job kind through `POST /v1/jobs` (`pointd run` is in `cli_jobs`): params normalised,
+//! outputs and summaries as documented, and results identical to the algorithms' reference-tested output.
 
 use serde_json::{Value, json};
 
@@ -8,12 +8,6 @@ use crate::common::*;
 async fn cloud_id(srv: &TestServer, file: &str) -> String {
     let rec = upload(srv, std::fs::read(data(file)).expect("fixture"), "c").await;
     rec["id"].as_str().expect("id").to_string()
-}
-
-async fn result_cloud(srv: &TestServer, job: &Value) -> pointd::cloud::PointCloud {
-    assert_eq!(job["status"], "succeeded", "{job}");
-    let id = job["result"]["clouds"][0].as_str().expect("result cloud");
-    decode_ply(&download(srv, id, None).await)
 }
 
 fn kept_from_reference(name: &str, op: &str) -> Vec<usize> {
@@ -181,15 +175,12 @@ async fn features_ground_and_pipeline_run_through_the_api() {
     let steps = job["result"]["summary"]["steps"].as_array().expect("steps");
     assert_eq!(steps.len(), 3);
     // Invalid steps are named.
-    let r = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "pipeline", "inputs": {"cloud": id}, "params": {"steps": [{"type": "downsample", "params": {"method": "voxel", "voxelSize": 0}}]}}))
-        .send()
-        .await
-        .expect("post");
-    assert_eq!(r.status(), 400);
-    let b: Value = r.json().await.expect("json");
-    assert_eq!(b["error"]["details"]["field"], "steps[0].voxelSize", "{b}");
+    assert_invalid(
+        &srv,
+        &json!({"type": "pipeline", "inputs": {"cloud": id}, "params": {"steps": [{"type": "downsample", "params": {"method": "voxel", "voxelSize": 0}}]}}),
+        "steps[0].voxelSize",
+    )
+    .await;
     srv.stop().await;
 }
 
@@ -226,103 +217,9 @@ async fn method_specific_params_are_checked() {
     ];
     for (mut job, field) in cases {
         job["inputs"] = json!({"cloud": id});
-        let r = client()
-            .post(srv.url("/v1/jobs"))
-            .json(&job)
-            .send()
-            .await
-            .expect("post");
-        assert_eq!(r.status(), 400, "{job}");
-        let b: Value = r.json().await.expect("json");
-        assert!(b.to_string().contains(field), "{job} → {b}");
+        assert_invalid(&srv, &job, field).await;
     }
     srv.stop().await;
-}
-
-#[test]
-fn pointd_run_executes_a_job_on_files_with_exit_codes() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let job = dir.path().join("job.json");
-    std::fs::write(
-        &job,
-        r#"{"type":"downsample","params":{"method":"voxel","voxelSize":0.2}}"#,
-    )
-    .expect("job");
-    let out = dir.path().join("out.ply");
-    let summary = dir.path().join("summary.json");
-    let run = |args: &[&std::ffi::OsStr]| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
-            .arg("run")
-            .args(args)
-            .output()
-            .expect("run")
-    };
-    let r = run(&[
-        "--job".as_ref(),
-        job.as_os_str(),
-        "--input".as_ref(),
-        data("scenes/street_a.ply").as_os_str(),
-        "--output".as_ref(),
-        out.as_os_str(),
-        "--summary".as_ref(),
-        summary.as_os_str(),
-    ]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let s: Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
-    let written = decode_ply(&std::fs::read(&out).expect("output"));
-    assert_eq!(s["outputPoints"].as_u64(), Some(written.len() as u64));
-    assert_eq!(
-        written.len() as u64,
-        reference("street_a", "voxel")["count"]
-            .as_u64()
-            .expect("count")
-    );
-    // Bad params: exit 2 with the error JSON on stderr.
-    std::fs::write(
-        &job,
-        r#"{"type":"downsample","params":{"method":"voxel","voxelSize":-3}}"#,
-    )
-    .expect("job");
-    let r = run(&[
-        "--job".as_ref(),
-        job.as_os_str(),
-        "--input".as_ref(),
-        data("scenes/street_a.ply").as_os_str(),
-    ]);
-    assert_eq!(r.status.code(), Some(2));
-    let e: Value = serde_json::from_str(
-        String::from_utf8_lossy(&r.stderr)
-            .lines()
-            .last()
-            .unwrap_or(""),
-    )
-    .expect("error json");
-    assert_eq!(e["error"]["code"], "invalid_params");
-    // Unreadable input: exit 3.
-    std::fs::write(
-        &job,
-        r#"{"type":"downsample","params":{"method":"voxel","voxelSize":1}}"#,
-    )
-    .expect("job");
-    let junk = dir.path().join("junk.ply");
-    std::fs::write(
-        &junk,
-        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n",
-    )
-    .expect("junk");
-    let r = run(&[
-        "--job".as_ref(),
-        job.as_os_str(),
-        "--input".as_ref(),
-        junk.as_os_str(),
-    ]);
-    assert_eq!(
-        r.status.code(),
-        Some(3),
-        "{}",
-        String::from_utf8_lossy(&r.stderr)
-    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -353,18 +250,7 @@ async fn alpha_shape_job_serves_its_mesh_as_ply_obj_and_glb() {
         .collect();
     assert_eq!(names, ["mesh.ply", "mesh.obj", "mesh.glb"]);
     for a in arts {
-        let r = client()
-            .get(srv.url(a["href"].as_str().expect("href")))
-            .send()
-            .await
-            .expect("artifact");
-        assert_eq!(r.status(), 200);
-        assert_eq!(
-            r.headers()["content-type"],
-            a["mediaType"].as_str().expect("media")
-        );
-        let body = r.bytes().await.expect("bytes");
-        assert_eq!(body.len() as u64, a["sizeBytes"].as_u64().expect("size"));
+        let body = fetch_artifact(&srv, a).await;
         match a["name"].as_str() {
             Some("mesh.ply") => {
                 let text = String::from_utf8_lossy(&body[..600.min(body.len())]).to_string();

@@ -1,5 +1,5 @@
 //! The images API (upload, metadata, download, delete, limits, errors) and the depthToCloud and
-//! stereo jobs over HTTP and `pointd run`.
+//! stereo jobs over HTTP.
 
 use pointd::algo::render::scenes;
 use pointd::cloud::image::{Image, Pixels};
@@ -8,7 +8,7 @@ use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 
 use crate::algo_stereo::{BASELINE, CAM};
-use crate::common::{TestServer, client, data, decode_ply, download, get_json, run_job};
+use crate::common::*;
 
 fn png(img: &Image) -> Vec<u8> {
     let mut out = Vec::new();
@@ -16,24 +16,13 @@ fn png(img: &Image) -> Vec<u8> {
     out
 }
 
-async fn post_image(srv: &TestServer, bytes: Vec<u8>, name: &str) -> (u16, Value) {
-    let r = client()
-        .post(srv.url(&format!("/v1/images?name={name}")))
-        .body(bytes)
-        .send()
-        .await
-        .expect("post image");
-    let status = r.status().as_u16();
-    (status, r.json().await.expect("json"))
-}
-
 async fn upload_image(srv: &TestServer, bytes: Vec<u8>, name: &str) -> String {
-    let (status, body) = post_image(srv, bytes, name).await;
+    let (status, body) = post_bytes(srv, &format!("/v1/images?name={name}"), bytes).await;
     assert_eq!(status, 201, "{body}");
     body["id"].as_str().unwrap().to_string()
 }
 
-fn stereo_pair() -> (Vec<u8>, Vec<u8>, pointd::algo::render::StereoRender) {
+pub(crate) fn stereo_pair() -> (Vec<u8>, Vec<u8>, pointd::algo::render::StereoRender) {
     let r = scenes::boxes(7).render_stereo(&CAM, BASELINE, 3);
     let to_png = |v: &[f32]| {
         let px = v
@@ -146,7 +135,7 @@ async fn bad_uploads_get_clear_errors() {
         c.max_points = 5000;
     })
     .await;
-    let (s, b) = post_image(&srv, b"hello, not an image".to_vec(), "x").await;
+    let (s, b) = post_bytes(&srv, "/v1/images?name=x", b"hello, not an image".to_vec()).await;
     assert_eq!(
         (s, b["error"]["code"].as_str()),
         (415, Some("unsupported_format")),
@@ -154,32 +143,32 @@ async fn bad_uploads_get_clear_errors() {
     );
     let mut broken = b"\x89PNG\r\n\x1a\n".to_vec();
     broken.extend_from_slice(&[0u8; 40]);
-    let (s, b) = post_image(&srv, broken, "x").await;
+    let (s, b) = post_bytes(&srv, "/v1/images?name=x", broken).await;
     assert_eq!(
         (s, b["error"]["code"].as_str()),
         (422, Some("malformed_image")),
         "{b}"
     );
-    let (s, b) = post_image(&srv, b"Pf\n4 x\n-1\n".to_vec(), "x").await;
+    let (s, b) = post_bytes(&srv, "/v1/images?name=x", b"Pf\n4 x\n-1\n".to_vec()).await;
     assert_eq!(s, 422, "{b}");
     assert!(
         b["error"]["message"].as_str().unwrap().contains("height"),
         "{b}"
     );
-    let (s, b) = post_image(&srv, b"Pf\n4 3\n-1\n\0\0\0\0".to_vec(), "x").await;
+    let (s, b) = post_bytes(&srv, "/v1/images?name=x", b"Pf\n4 3\n-1\n\0\0\0\0".to_vec()).await;
     assert_eq!(s, 422, "{b}");
-    let (s, b) = post_image(&srv, Vec::new(), "x").await;
+    let (s, b) = post_bytes(&srv, "/v1/images?name=x", Vec::new()).await;
     assert_eq!(s, 422, "{b}");
     // 100 × 100 = 10 000 pixels, over the 5 000 limit: refused from the header.
     let big = png(&Image::grey(100, 100, Pixels::U8(vec![0; 10_000])).unwrap());
     assert!(big.len() < 20_000);
-    let (s, b) = post_image(&srv, big, "x").await;
+    let (s, b) = post_bytes(&srv, "/v1/images?name=x", big).await;
     assert_eq!(
         (s, b["error"]["code"].as_str()),
         (413, Some("payload_too_large")),
         "{b}"
     );
-    let (s, b) = post_image(&srv, vec![7u8; 30_000], "x").await;
+    let (s, b) = post_bytes(&srv, "/v1/images?name=x", vec![7u8; 30_000]).await;
     assert_eq!(
         (s, b["error"]["code"].as_str()),
         (413, Some("payload_too_large")),
@@ -223,39 +212,32 @@ async fn depth_to_cloud_over_http_matches_open3d() {
         }
     }
     // Input validation: required role, wrong role, unknown image.
-    for (inputs, field, status) in [
-        (json!({}), "inputs.depth", 400),
-        (json!({"depth": depth, "left": color}), "inputs.left", 400),
-        (
-            json!({"depth": depth, "cloud": "cld_x"}),
-            "inputs.cloud",
-            400,
-        ),
+    for (inputs, field) in [
+        (json!({}), "inputs.depth"),
+        (json!({"depth": depth, "left": color}), "inputs.left"),
+        (json!({"depth": depth, "cloud": "cld_x"}), "inputs.cloud"),
     ] {
-        let resp = client()
-            .post(srv.url("/v1/jobs"))
-            .json(&json!({"type": "depthToCloud", "inputs": inputs, "params": params}))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(resp.status().as_u16(), status);
-        let b: Value = resp.json().await.unwrap();
-        assert_eq!(b["error"]["details"]["field"], field, "{b}");
+        assert_invalid(
+            &srv,
+            &json!({"type": "depthToCloud", "inputs": inputs, "params": params}),
+            field,
+        )
+        .await;
     }
-    let resp = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "depthToCloud", "inputs": {"depth": "img_nope"}, "params": params}))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(resp.status().as_u16(), 404);
-    let resp = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "depthToCloud", "inputs": {"depth": depth}, "params": {"fx": 1}}))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(resp.status().as_u16(), 400);
+    let (status, _) = post_json(
+        &srv,
+        "/v1/jobs",
+        &json!({"type": "depthToCloud", "inputs": {"depth": "img_nope"}, "params": params}),
+    )
+    .await;
+    assert_eq!(status, 404);
+    let (status, _) = post_json(
+        &srv,
+        "/v1/jobs",
+        &json!({"type": "depthToCloud", "inputs": {"depth": depth}, "params": {"fx": 1}}),
+    )
+    .await;
+    assert_eq!(status, 400);
     srv.stop().await;
 }
 
@@ -333,6 +315,9 @@ async fn stereo_over_http_gives_disparity_png_and_cloud() {
     .await;
     assert_eq!(job["status"], "failed");
     assert_eq!(job["error"]["code"], "invalid_input", "{job}");
+    let stereo = |params: Value| {
+        json!({"type": "stereo", "inputs": {"left": left, "right": right}, "params": params})
+    };
     for (params, field) in [
         (
             json!({"focalLength": 300, "baseline": 0.1, "numDisparities": 0}),
@@ -346,21 +331,23 @@ async fn stereo_over_http_gives_disparity_png_and_cloud() {
             json!({"focalLength": 300, "baseline": 0.1, "p1": 50, "p2": 20}),
             "p2",
         ),
-        (json!({"baseline": 0.1}), "focalLength"),
     ] {
-        let resp = client()
-            .post(srv.url("/v1/jobs"))
-            .json(&json!({"type": "stereo", "inputs": {"left": left, "right": right}, "params": params}))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(resp.status().as_u16(), 400);
-        let b: Value = resp.json().await.unwrap();
+        let b = assert_invalid(&srv, &stereo(params), field).await;
         assert!(
             b["error"]["message"].as_str().unwrap().contains(field),
             "{b}"
         );
     }
+    // A missing required param: the message names it.
+    let (status, b) = post_json(&srv, "/v1/jobs", &stereo(json!({"baseline": 0.1}))).await;
+    assert_eq!(status, 400);
+    assert!(
+        b["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("focalLength"),
+        "{b}"
+    );
     srv.stop().await;
 }
 
@@ -373,21 +360,13 @@ async fn image_in_use_cannot_be_deleted() {
     // Several jobs queue behind one worker, so the images stay inputs of an unfinished job.
     let mut ids = Vec::new();
     for _ in 0..3 {
-        let resp = client()
-            .post(srv.url("/v1/jobs"))
-            .json(
-                &json!({"type": "stereo", "inputs": {"left": left, "right": right},
-                          "params": {"focalLength": 300, "baseline": 0.1, "numDisparities": 128}}),
-            )
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(resp.status(), 202);
         ids.push(
-            resp.json::<Value>().await.unwrap()["id"]
-                .as_str()
-                .unwrap()
-                .to_string(),
+            submit_job(
+                &srv,
+                &json!({"type": "stereo", "inputs": {"left": left, "right": right},
+                        "params": {"focalLength": 300, "baseline": 0.1, "numDisparities": 128}}),
+            )
+            .await,
         );
     }
     let del = client()
@@ -399,12 +378,8 @@ async fn image_in_use_cannot_be_deleted() {
     let b: Value = del.json().await.unwrap();
     assert_eq!(b["error"]["code"], "conflict");
     for j in &ids {
-        client()
-            .post(srv.url(&format!("/v1/jobs/{j}/cancel")))
-            .send()
-            .await
-            .unwrap();
-        crate::common::wait_job(&srv, j).await;
+        cancel_job(&srv, j).await;
+        wait_job(&srv, j).await;
     }
     let del = client()
         .delete(srv.url(&format!("/v1/images/{left}")))
@@ -413,86 +388,4 @@ async fn image_in_use_cannot_be_deleted() {
         .unwrap();
     assert_eq!(del.status(), 204);
     srv.stop().await;
-}
-
-#[test]
-fn pointd_run_takes_image_files() {
-    let dir = tempfile::tempdir().unwrap();
-    let (l, r, _) = stereo_pair();
-    let (lp, rp) = (dir.path().join("l.png"), dir.path().join("r.png"));
-    std::fs::write(&lp, l).unwrap();
-    std::fs::write(&rp, r).unwrap();
-    let job = dir.path().join("job.json");
-    std::fs::write(
-        &job,
-        json!({"type": "stereo", "params": {"focalLength": CAM.f, "baseline": BASELINE, "numDisparities": 32}})
-            .to_string(),
-    )
-    .unwrap();
-    let out = dir.path().join("out.ply");
-    let run = |args: &[&std::ffi::OsStr]| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
-            .arg("run")
-            .args(args)
-            .output()
-            .expect("run")
-    };
-    let res = run(&[
-        "--job".as_ref(),
-        job.as_os_str(),
-        "--left".as_ref(),
-        lp.as_os_str(),
-        "--right".as_ref(),
-        rp.as_os_str(),
-        "--output".as_ref(),
-        out.as_os_str(),
-    ]);
-    assert!(
-        res.status.success(),
-        "{}",
-        String::from_utf8_lossy(&res.stderr)
-    );
-    let summary: Value = serde_json::from_slice(&res.stdout).unwrap();
-    let cloud = decode_ply(&std::fs::read(&out).unwrap());
-    assert_eq!(
-        cloud.len() as u64,
-        summary["outputPoints"].as_u64().unwrap()
-    );
-    assert!(dir.path().join("disparity.png").exists());
-    // A missing required image is a usage error (exit 2).
-    let res = run(&[
-        "--job".as_ref(),
-        job.as_os_str(),
-        "--left".as_ref(),
-        lp.as_os_str(),
-    ]);
-    assert_eq!(res.status.code(), Some(2));
-    // depthToCloud from a depth PNG.
-    let djob = dir.path().join("djob.json");
-    std::fs::write(
-        &djob,
-        json!({"type": "depthToCloud", "params": {"fx": 52.0, "fy": 50.0, "cx": 31.5, "cy": 23.25}})
-            .to_string(),
-    )
-    .unwrap();
-    let dout = dir.path().join("d.ply");
-    let res = run(&[
-        "--job".as_ref(),
-        djob.as_os_str(),
-        "--depth".as_ref(),
-        data("depth/depth.png").as_os_str(),
-        "--output".as_ref(),
-        dout.as_os_str(),
-    ]);
-    assert!(
-        res.status.success(),
-        "{}",
-        String::from_utf8_lossy(&res.stderr)
-    );
-    let refj: Value = serde_json::from_str(
-        &std::fs::read_to_string(data("depth/open3d_reference.json")).unwrap(),
-    )
-    .unwrap();
-    let cloud = decode_ply(&std::fs::read(&dout).unwrap());
-    assert_eq!(cloud.len(), refj["plain"].as_array().unwrap().len());
 }
