@@ -315,9 +315,7 @@ async fn stereo_over_http_gives_disparity_png_and_cloud() {
     .await;
     assert_eq!(job["status"], "failed");
     assert_eq!(job["error"]["code"], "invalid_input", "{job}");
-    let stereo = |params: Value| {
-        json!({"type": "stereo", "inputs": {"left": left, "right": right}, "params": params})
-    };
+    let stereo = |params: Value| json!({"type": "stereo", "inputs": {"left": left, "right": right}, "params": params});
     for (params, field) in [
         (
             json!({"focalLength": 300, "baseline": 0.1, "numDisparities": 0}),
