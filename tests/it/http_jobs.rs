@@ -1,7 +1,7 @@
 //! Every job kind through `POST /v1/jobs` (`pointd run` is in `cli_jobs`): params normalised,
 //! outputs and summaries as documented, and results identical to the algorithms' reference-tested output.
 
-use serde_json::{Value, json};
+use serde_json::json;
 
 use crate::common::*;
 
