@@ -211,7 +211,7 @@ async fn method_specific_params_are_checked() {
         ),
         (
             json!({"type": "features", "params": {"features": ["wings"]}}),
-            "features",
+            "features[0]",
         ),
         (json!({"type": "ground", "params": {"slope": -1}}), "slope"),
     ];
