@@ -141,9 +141,10 @@ pub struct Case {
     pub prepare: for<'a> fn(&'a Fixture) -> Result<Prepared<'a>, String>,
 }
 
-/// Every benchmark, in the order they run.
+pub mod ground_suite;
 mod raycast;
 
+/// Every benchmark, in the order they run.
 pub const CASES: &[Case] = &[
     Case {
         name: "ply-read-binary",

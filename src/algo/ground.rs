@@ -99,6 +99,53 @@ pub struct SmrfParams {
     pub elevation_threshold: f64,
     /// Extra height tolerance per unit of DTM slope.
     pub elevation_scaler: f64,
+    /// Internal constants, exposed for the suite's sweeps only (not part of the job API).
+    #[doc(hidden)]
+    pub tuning: Tuning,
+}
+
+/// The filter's internal constants. Not a job parameter: they describe LiDAR and the method, and
+/// the defaults were chosen on the synthetic suite (`bench::ground_suite`).
+#[doc(hidden)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct Tuning {
+    pub low_slope: f64,
+    pub low_radius: usize,
+    pub slope_adapt: f64,
+    pub refine_threshold: f64,
+    pub refine_scaler: f64,
+    pub second_threshold: f64,
+    pub low_point_depth: f64,
+}
+
+impl Tuning {
+    /// The constants before the suite (issue #3): for before/after comparisons.
+    pub fn previous() -> Tuning {
+        Tuning {
+            low_slope: 5.0,
+            low_radius: 1,
+            slope_adapt: 0.0,
+            refine_threshold: 0.4,
+            refine_scaler: 1.0,
+            second_threshold: 0.4,
+            low_point_depth: 0.0,
+        }
+    }
+}
+
+impl Default for Tuning {
+    fn default() -> Self {
+        Tuning {
+            low_slope: LOW_SLOPE,
+            low_radius: 1,
+            slope_adapt: 0.0,
+            refine_threshold: REFINE_THRESHOLD,
+            refine_scaler: REFINE_SCALER,
+            second_threshold: REFINE_THRESHOLD,
+            low_point_depth: 0.0,
+        }
+    }
 }
 
 impl Default for SmrfParams {
@@ -109,6 +156,7 @@ impl Default for SmrfParams {
             window_max: 20.0,
             elevation_threshold: 0.5,
             elevation_scaler: 1.25,
+            tuning: Tuning::default(),
         }
     }
 }
@@ -262,8 +310,22 @@ pub fn smrf(
     out.grid_width = nx;
     out.grid_height = ny;
 
+    let tun = params.tuning;
+    let low_points = if tun.low_point_depth > 0.0 {
+        low_points(&local, tun.low_point_depth, progress)?
+    } else {
+        vec![false; local.len()]
+    };
+
     // 1. Minimum surface.
-    let zmin = cell_minima(local.iter(), &grid);
+    let zmin = cell_minima(
+        local
+            .iter()
+            .zip(&low_points)
+            .filter(|(_, l)| !**l)
+            .map(|(p, _)| p),
+        &grid,
+    );
     let occupied: Vec<bool> = zmin.iter().map(|v| v.is_finite()).collect();
     out.occupied_cells = occupied.iter().filter(|&&o| o).count();
     let mut surface = zmin.clone();
@@ -272,7 +334,16 @@ pub fn smrf(
 
     // 2. Low outliers: pits in the minimum surface (opening of the inverted surface).
     let inverted: Vec<f64> = surface.iter().map(|v| -v).collect();
-    let low = progressive_filter(&inverted, &grid, LOW_SLOPE, 1, progress, 0.0, 0.0)?;
+    let low = progressive_filter(
+        &inverted,
+        &grid,
+        tun.low_slope,
+        None,
+        tun.low_radius.max(1),
+        progress,
+        0.0,
+        0.0,
+    )?;
     out.low_cells = low.iter().filter(|&&l| l).count();
     if out.low_cells > 0 {
         for (c, s) in surface.iter_mut().enumerate() {
@@ -295,10 +366,20 @@ pub fn smrf(
 
     // 3. Objects by progressive opening.
     let max_radius = ((params.window_max / cell).ceil() as usize).max(1);
+    let regional = if tun.slope_adapt > 0.0 {
+        let e = morph(&surface, &grid, max_radius, Extremum::Min, progress)?;
+        let o = morph(&e, &grid, max_radius, Extremum::Max, progress)?;
+        let mut s = slope_magnitude(&o, &grid);
+        s.iter_mut().for_each(|v| *v *= tun.slope_adapt);
+        Some(s)
+    } else {
+        None
+    };
     let object = progressive_filter(
         &surface,
         &grid,
         params.slope,
+        regional.as_deref(),
         max_radius,
         progress,
         0.25,
@@ -338,7 +419,7 @@ pub fn smrf(
     progress.report(0.96, "second dtm");
 
     // 6. Second DTM from the accepted points themselves.
-    let support = refine(&local, &flags, RefineMode::DropOnly, progress)?;
+    let support = refine(&local, &flags, RefineMode::DropOnly, &tun, progress)?;
     let mut dtm2 = cell_minima(
         local
             .iter()
@@ -350,7 +431,7 @@ pub fn smrf(
     let flags = if dtm2.iter().any(|v| v.is_finite()) {
         inpaint(&mut dtm2, &grid, progress)?;
         let gradient2 = slope_magnitude(&dtm2, &grid);
-        let thr2 = params.elevation_threshold.min(REFINE_THRESHOLD);
+        let thr2 = params.elevation_threshold.min(tun.second_threshold);
         classify(&local, &grid, &dtm2, &gradient2, thr2, scaler)
     } else {
         flags
@@ -358,7 +439,12 @@ pub fn smrf(
     progress.report(0.98, "refine");
 
     // 7. Point-level refinement.
-    let flags = refine(&local, &flags, RefineMode::DropAndTakeBack, progress)?;
+    let flags = refine(&local, &flags, RefineMode::DropAndTakeBack, &tun, progress)?;
+    let flags: Vec<bool> = flags
+        .iter()
+        .zip(&low_points)
+        .map(|(&g, &l)| g && !l)
+        .collect();
     for (&i, &g) in finite.iter().zip(&flags) {
         out.ground[i] = g;
     }
@@ -431,6 +517,7 @@ fn refine(
     local: &[[f64; 3]],
     ground: &[bool],
     mode: RefineMode,
+    tun: &Tuning,
     progress: &dyn Progress,
 ) -> Result<Vec<bool>, AlgoError> {
     let idx: Vec<usize> = (0..local.len()).filter(|&i| ground[i]).collect();
@@ -465,14 +552,67 @@ fn refine(
                         .map(|q| local[q]);
                     match local_plane(p, nb) {
                         Some((h, slope)) if ground[i] => {
-                            p[2] - h <= REFINE_THRESHOLD + REFINE_SCALER * slope
+                            p[2] - h <= tun.refine_threshold + tun.refine_scaler * slope
                         }
                         Some((h, _)) if mode == RefineMode::DropAndTakeBack => {
-                            (p[2] - h).abs() <= REFINE_THRESHOLD
+                            (p[2] - h).abs() <= tun.refine_threshold
                         }
                         Some(_) => false,
                         None => ground[i],
                     }
+                })
+                .collect())
+        })
+        .collect();
+    Ok(chunks?.concat())
+}
+
+/// Neighbours of the point-level low-outlier test.
+const LOW_NEIGHBORS: usize = 8;
+/// Slope allowance (rise/run) of that test: a real pit's wall may be this steep.
+const LOW_POINT_SLOPE: f64 = 1.0;
+
+/// Points lying more than `depth` below every one of their [`LOW_NEIGHBORS`] nearest (xy)
+/// neighbours, each allowed [`LOW_POINT_SLOPE`] times its distance: multipath and other returns
+/// from under the surface. Terrain is continuous, so a true ground point has ground neighbours at
+/// its level; a low outlier has nothing near it. Found before the minimum surface, which they
+/// would otherwise pull down (and the openings with it).
+fn low_points(
+    local: &[[f64; 3]],
+    depth: f64,
+    progress: &dyn Progress,
+) -> Result<Vec<bool>, AlgoError> {
+    if local.len() <= LOW_NEIGHBORS || local.len() > u32::MAX as usize {
+        return Ok(vec![false; local.len()]);
+    }
+    let pts: Vec<[f64; 2]> = local.iter().map(|p| [p[0], p[1]]).collect();
+    let tree: ImmutableKdTree<f64, 2> = ImmutableKdTree::new_from_slice(&pts)
+        .map_err(|e| AlgoError::InvalidInput(format!("kd-tree construction failed: {e:?}")))?;
+    let kq = NonZeroUsize::new(LOW_NEIGHBORS + 1).unwrap_or(NonZeroUsize::MIN);
+    let chunks: Result<Vec<Vec<bool>>, AlgoError> = local
+        .par_chunks(REFINE_CHUNK)
+        .enumerate()
+        .map(|(ci, chunk)| {
+            progress.check()?;
+            Ok(chunk
+                .iter()
+                .enumerate()
+                .map(|(j, p)| {
+                    let i = ci * REFINE_CHUNK + j;
+                    let found = tree
+                        .query(&[p[0], p[1]])
+                        .nearest_n::<SquaredEuclidean<f64>>(kq)
+                        .execute();
+                    found
+                        .iter()
+                        .filter(|r| r.item as usize != i)
+                        .map(|r| {
+                            let q = local[r.item as usize];
+                            q[2] - LOW_POINT_SLOPE * r.distance.sqrt()
+                        })
+                        .fold(f64::INFINITY, f64::min)
+                        - p[2]
+                        > depth
                 })
                 .collect())
         })
@@ -649,6 +789,7 @@ fn progressive_filter(
     z: &[f64],
     g: &Grid,
     slope: f64,
+    extra: Option<&[f64]>,
     max_radius: usize,
     progress: &dyn Progress,
     base: f64,
@@ -659,15 +800,26 @@ fn progressive_filter(
         progress.check()?;
         let eroded = morph(z, g, r, Extremum::Min, progress)?;
         let opened = morph(&eroded, g, r, Extremum::Max, progress)?;
-        let thr = slope * r as f64 * g.cell;
-        flagged
-            .par_iter_mut()
-            .zip(z.par_iter().zip(opened.par_iter()))
-            .for_each(|(f, (a, b))| {
-                if a - b > thr {
-                    *f = true;
-                }
-            });
+        let step = r as f64 * g.cell;
+        let thr = slope * step;
+        match extra {
+            None => flagged
+                .par_iter_mut()
+                .zip(z.par_iter().zip(opened.par_iter()))
+                .for_each(|(f, (a, b))| {
+                    if a - b > thr {
+                        *f = true;
+                    }
+                }),
+            Some(extra) => flagged
+                .par_iter_mut()
+                .zip(z.par_iter().zip(opened.par_iter()).zip(extra.par_iter()))
+                .for_each(|(f, ((a, b), e))| {
+                    if a - b > thr + e * step {
+                        *f = true;
+                    }
+                }),
+        }
         if span > 0.0 {
             progress.report(base + span * r as f64 / max_radius as f64, "objects");
         }

@@ -58,6 +58,7 @@ impl Params {
             window_max: self.window_max,
             elevation_threshold: self.elevation_threshold,
             elevation_scaler: self.elevation_scaler,
+            ..SmrfParams::default()
         }
     }
 

@@ -12,6 +12,7 @@
 use std::time::Instant;
 
 use pointd::algo::ground::{GroundResult, SmrfParams, smrf};
+use pointd::bench::ground_suite::{self, KINDS, score};
 use pointd::algo::{AlgoError, FlagProgress, NoProgress};
 
 use crate::common::data;
@@ -22,6 +23,9 @@ const SAMPLES: [&str; 5] = ["samp11", "samp12", "samp21", "samp31", "samp51"];
 const MEAN_TOTAL_BOUND: f64 = 0.030;
 /// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 8.3%).
 const SAMPLE_TOTAL_BOUND: f64 = 0.09;
+/// Mean total error and kappa on the CI synthetic suite ([`CI_SUITE`]).
+const SUITE_TOTAL_BOUND: f64 = 0.10;
+const SUITE_KAPPA_BOUND: f64 = 0.5;
 
 struct Sample {
     name: String,
@@ -74,37 +78,6 @@ fn load(name: &str) -> Sample {
         name: name.to_string(),
         positions,
         reference,
-    }
-}
-
-#[derive(Debug, Clone, Copy)]
-struct Score {
-    total: f64,
-    type1: f64,
-    type2: f64,
-    kappa: f64,
-}
-
-/// ISPRS scoring (tests/data/README-sources.md) plus Cohen's kappa.
-fn score(reference: &[bool], predicted: &[bool]) -> Score {
-    assert_eq!(reference.len(), predicted.len());
-    let (mut gg, mut go, mut og, mut oo) = (0f64, 0f64, 0f64, 0f64);
-    for (&r, &p) in reference.iter().zip(predicted) {
-        match (r, p) {
-            (true, true) => gg += 1.0,
-            (true, false) => go += 1.0,
-            (false, true) => og += 1.0,
-            (false, false) => oo += 1.0,
-        }
-    }
-    let n = gg + go + og + oo;
-    let po = (gg + oo) / n;
-    let pe = ((gg + go) * (gg + og) + (og + oo) * (go + oo)) / (n * n);
-    Score {
-        total: (go + og) / n,
-        type1: go / (gg + go),
-        type2: og / (og + oo),
-        kappa: (po - pe) / (1.0 - pe),
     }
 }
 
@@ -487,4 +460,128 @@ fn algo_ground_embankment_narrower_than_the_window_stays_ground() {
     );
     let roof_ground = r.ground[n_ground..].iter().filter(|&&g| g).count();
     assert_eq!(roof_ground, 0, "{}", summary(&r));
+}
+
+/// Per-tile scores of `params` on tiles `0..count` of the suite with `seed` (edge `size` m).
+fn suite_scores(
+    params: &[SmrfParams],
+    count: usize,
+    seed: u64,
+    size: f64,
+    verbose: bool,
+) -> Vec<Vec<(ground_suite::Kind, ground_suite::Score)>> {
+    let mut out = vec![Vec::new(); params.len()];
+    for i in 0..count {
+        let (kind, s) = ground_suite::tile_spec(i, seed);
+        let t = ground_suite::tile(kind, s, size);
+        for (k, p) in params.iter().enumerate() {
+            let r = smrf(&t.positions, p, &NoProgress).expect("smrf");
+            let sc = score(&t.ground, &r.ground);
+            if verbose {
+                println!(
+                    "tile {i:>4} {:<10} {:>7} pts {:>5.1}/m² set {k}: total {:>6.2}% I {:>6.2}% II {:>6.2}% kappa {:.3}",
+                    kind.name(),
+                    t.positions.len(),
+                    t.density,
+                    100.0 * sc.total,
+                    100.0 * sc.type1,
+                    100.0 * sc.type2,
+                    sc.kappa
+                );
+            }
+            out[k].push((kind, sc));
+        }
+    }
+    out
+}
+
+/// Mean total error and mean kappa of a list of tile scores, overall and per kind (printed).
+fn suite_summary(label: &str, scores: &[(ground_suite::Kind, ground_suite::Score)]) -> (f64, f64) {
+    let mean = |f: &dyn Fn(&ground_suite::Score) -> f64, kind: Option<ground_suite::Kind>| {
+        let v: Vec<f64> = scores
+            .iter()
+            .filter(|(k, _)| kind.is_none_or(|w| w == *k))
+            .map(|(_, s)| f(s))
+            .collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    };
+    let mut line = format!("{label}:");
+    for k in KINDS {
+        line += &format!(
+            " {} {:.2}%/{:.3}",
+            k.name(),
+            100.0 * mean(&|s| s.total, Some(k)),
+            mean(&|s| s.kappa, Some(k))
+        );
+    }
+    let (t, kap) = (mean(&|s| s.total, None), mean(&|s| s.kappa, None));
+    println!(
+        "{line} | mean total {:.3}% typeI {:.2}% typeII {:.2}% kappa {:.4}",
+        100.0 * t,
+        100.0 * mean(&|s| s.type1, None),
+        100.0 * mean(&|s| s.type2, None),
+        kap
+    );
+    (t, kap)
+}
+
+/// Seed and size of the CI suite: 12 tiles (two of each kind), 96 m.
+const CI_SUITE: (usize, u64, f64) = (12, 20261217, 96.0);
+
+#[test]
+fn algo_ground_synthetic_suite_default_params() {
+    let (count, seed, size) = CI_SUITE;
+    let scores = suite_scores(&[SmrfParams::default()], count, seed, size, true);
+    let (total, kappa) = suite_summary("defaults", &scores[0]);
+    assert!(total <= SUITE_TOTAL_BOUND, "suite mean total {total:.4}");
+    assert!(kappa >= SUITE_KAPPA_BOUND, "suite mean kappa {kappa:.4}");
+}
+
+/// The tuning suite: `SUITE_TILES` (240) tiles of `SUITE_SIZE` (128) m with `SUITE_SEED` (1),
+/// scored with every parameter set of `SMRF_PARAMS` (a JSON object or array; default: the
+/// defaults). A tool, not a check: run it in release.
+#[test]
+#[ignore]
+fn algo_ground_synthetic_suite_score_params() {
+    let env = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
+    let count: usize = env("SUITE_TILES", "240").parse().unwrap();
+    let size: f64 = env("SUITE_SIZE", "128").parse().unwrap();
+    let seed: u64 = env("SUITE_SEED", "1").parse().unwrap();
+    let raw = env("SMRF_PARAMS", "{}");
+    let params: Vec<SmrfParams> = if raw.trim_start().starts_with('[') {
+        serde_json::from_str(&raw).unwrap()
+    } else {
+        vec![serde_json::from_str(&raw).unwrap()]
+    };
+    let verbose = std::env::var("SUITE_VERBOSE").is_ok();
+    let scores = suite_scores(&params, count, seed, size, verbose);
+    for (p, s) in params.iter().zip(&scores) {
+        suite_summary(&format!("{p:?}"), s);
+    }
+}
+
+/// Times `smrf` on the `pointd bench` street scene (`GROUND_TIME_POINTS`, default 1M) with the
+/// defaults and with the pre-suite tuning (issue #3's constants, none of the new mechanisms),
+/// best of `GROUND_TIME_REPEAT` (3). A tool for the 1.5× speed budget; prints, asserts nothing.
+#[test]
+#[ignore]
+fn algo_ground_time_against_previous_tuning() {
+    let env = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
+    let n: usize = env("GROUND_TIME_POINTS", "1000000").parse().unwrap();
+    let repeat: usize = env("GROUND_TIME_REPEAT", "3").parse().unwrap();
+    let cloud = pointd::bench::lidar_cloud(n, 42);
+    let previous = SmrfParams {
+        tuning: pointd::algo::ground::Tuning::previous(),
+        ..SmrfParams::default()
+    };
+    for (label, p) in [("previous", previous), ("defaults", SmrfParams::default())] {
+        let mut best = f64::INFINITY;
+        for _ in 0..repeat.max(1) {
+            let t = Instant::now();
+            let r = smrf(&cloud.positions, &p, &NoProgress).unwrap();
+            best = best.min(t.elapsed().as_secs_f64());
+            std::hint::black_box(r);
+        }
+        println!("{label}: {n} points, best of {repeat}: {best:.3} s");
+    }
 }
