@@ -322,10 +322,11 @@ impl Builder {
     fn tree(&mut self, c: [f64; 2], crown: f64, height: f64) {
         let g = self.relief.height(c[0], c[1]);
         let trunk_top = g + (height - 2.0 * crown).max(1.0);
+        let trunk = self.range(0.12, 0.3);
         self.push(
             Shape::Cylinder {
                 base: [c[0], c[1], g - 0.5],
-                radius: self.range(0.12, 0.3),
+                radius: trunk,
                 height: trunk_top - g + 0.5,
             },
             Label::Vegetation,
@@ -335,10 +336,11 @@ impl Builder {
         for _ in 0..blobs {
             let (a, r) = (self.angle(), crown * self.u().sqrt() * 0.7);
             let z = centre[2] + crown * self.range(-0.6, 0.6);
+            let radius = crown * self.range(0.3, 0.55);
             self.push(
                 Shape::Sphere {
                     center: [centre[0] + r * a.cos(), centre[1] + r * a.sin(), z],
-                    radius: crown * self.range(0.3, 0.55),
+                    radius,
                 },
                 Label::Vegetation,
             );
@@ -580,7 +582,8 @@ pub fn tile(kind: Kind, seed: u64, size: f64) -> Tile {
             b.relief.slope = [g * d[0], g * d[1]];
             b.relief.rolling = rolling(b.range(0.05, 0.3), b.range(80.0, 200.0));
             // The plaza itself stays open.
-            b.taken.push([0.5 * size, 0.5 * size, b.range(15.0, 35.0)]);
+            let open = b.range(15.0, 35.0);
+            b.taken.push([0.5 * size, 0.5 * size, open]);
         }
         Kind::Forest => {
             let g = b.range(0.0, 0.5);
