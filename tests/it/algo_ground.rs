@@ -24,8 +24,8 @@ const MEAN_TOTAL_BOUND: f64 = 0.030;
 /// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 8.3%).
 const SAMPLE_TOTAL_BOUND: f64 = 0.09;
 /// Mean total error and kappa on the CI synthetic suite ([`CI_SUITE`]).
-const SUITE_TOTAL_BOUND: f64 = 0.10;
-const SUITE_KAPPA_BOUND: f64 = 0.5;
+const SUITE_TOTAL_BOUND: f64 = 0.07; // measured 6.76% (defaults, 2026-12-17)
+const SUITE_KAPPA_BOUND: f64 = 0.75; // measured 0.765
 
 struct Sample {
     name: String,
