@@ -31,17 +31,12 @@ async fn health_answers_while_the_worker_is_busy_and_the_databases_are_locked() 
     let rec = upload(&srv, encode_ply(&synthetic_cloud(40_000, [0.0; 3])), "busy").await;
     // ~11 000 neighbours per point: seconds of work, so the job is still computing when the
     // locks are taken; once they are held it cannot store a result before they are released.
-    let job: Value = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "filter", "inputs": {"cloud": rec["id"]},
-            "params": {"method": "radiusOutlier", "nbPoints": 8, "radius": 3.0}}))
-        .send()
-        .await
-        .expect("post")
-        .json()
-        .await
-        .expect("json");
-    let id = job["id"].as_str().expect("id").to_string();
+    let id = submit_job(
+        &srv,
+        &json!({"type": "filter", "inputs": {"cloud": rec["id"]},
+            "params": {"method": "radiusOutlier", "nbPoints": 8, "radius": 3.0}}),
+    )
+    .await;
     let mut running = false;
     for _ in 0..2000 {
         let j = get_json(&srv, &format!("/v1/jobs/{id}")).await;
@@ -76,12 +71,8 @@ async fn health_answers_while_the_worker_is_busy_and_the_databases_are_locked() 
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     drop(locks);
-    let r = c
-        .post(srv.url(&format!("/v1/jobs/{id}/cancel")))
-        .send()
-        .await
-        .expect("cancel");
-    assert!(r.status().is_success(), "{}", r.status());
+    let (status, body) = cancel_job(&srv, &id).await;
+    assert!((200..300).contains(&status), "{status} {body}");
     let done = get_json(&srv, &format!("/v1/jobs/{id}?wait=120")).await;
     assert!(
         matches!(
