@@ -630,7 +630,7 @@ enum RefineMode {
 /// Least-squares plane z = a + b·dx + c·dy through `nb`, in coordinates relative to `p` (well
 /// conditioned whatever the cloud's offset): returns the plane's height at `p` and its slope
 /// √(b² + c²), or `None` with fewer than 3 neighbours.
-fn local_plane(p: &[f64; 3], nb: impl Iterator<Item = [f64; 3]>) -> Option<(f64, f64)> {
+pub fn local_plane(p: &[f64; 3], nb: impl Iterator<Item = [f64; 3]>) -> Option<(f64, f64)> {
     let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut sz, mut sxz, mut syz) =
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for q in nb {
@@ -718,10 +718,10 @@ fn auto_cell_size(local: &[[f64; 3]], extent: [f64; 2]) -> f64 {
 
 /// A regular grid over the local (bbox-min-relative) xy plane; row-major, rows along y.
 #[derive(Debug, Clone, Copy)]
-struct Grid {
-    nx: usize,
-    ny: usize,
-    cell: f64,
+pub struct Grid {
+    pub nx: usize,
+    pub ny: usize,
+    pub cell: f64,
 }
 
 impl Grid {
@@ -828,19 +828,19 @@ fn progressive_filter(
 }
 
 #[derive(Clone, Copy)]
-enum Extremum {
+pub enum Extremum {
     Min,
     Max,
 }
 
 impl Extremum {
-    fn pick(self, a: f64, b: f64) -> f64 {
+    pub fn pick(self, a: f64, b: f64) -> f64 {
         match self {
             Extremum::Min => a.min(b),
             Extremum::Max => a.max(b),
         }
     }
-    fn identity(self) -> f64 {
+    pub fn identity(self) -> f64 {
         match self {
             Extremum::Min => f64::INFINITY,
             Extremum::Max => f64::NEG_INFINITY,
@@ -852,7 +852,7 @@ impl Extremum {
 /// ignored. The disk is a stack of horizontal spans; each span is a 1-D sliding extremum
 /// (van Herk / Gil–Werman, O(1) per cell whatever its width), so the cost is O(cells · r)
 /// rather than O(cells · r²).
-fn morph(
+pub fn morph(
     z: &[f64],
     g: &Grid,
     r: usize,
@@ -884,7 +884,7 @@ fn morph(
 
 /// `acc[x] = ext(acc[x], ext over src[x−w..=x+w])` for a row, in O(len) via block prefix and
 /// suffix extrema over the row padded by `w` identity values on both sides.
-fn sliding(
+pub fn sliding(
     src: &[f64],
     w: usize,
     ext: Extremum,
@@ -935,7 +935,7 @@ fn sliding(
 /// Coarse to fine: the coarser level (2×2 means of the known cells) is solved first, upsampled
 /// bilinearly as the initial guess, then smoothed by red–black Gauss–Seidel on the unknown
 /// cells only, so large holes (buildings, water) converge in O(cells) work.
-fn inpaint(v: &mut [f64], g: &Grid, progress: &dyn Progress) -> Result<(), AlgoError> {
+pub fn inpaint(v: &mut [f64], g: &Grid, progress: &dyn Progress) -> Result<(), AlgoError> {
     progress.check()?;
     let (nx, ny) = (g.nx, g.ny);
     let known: Vec<bool> = v.iter().map(|x| x.is_finite()).collect();
@@ -1042,114 +1042,4 @@ fn relax(v: &mut [f64], known: &[bool], nx: usize, ny: usize, colour: usize) {
             }
         }
     });
-}
-
-#[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn sliding_matches_brute_force() {
-        let src: Vec<f64> = (0..37).map(|i| ((i * 7919) % 31) as f64).collect();
-        for w in 0..12 {
-            for ext in [Extremum::Min, Extremum::Max] {
-                let mut acc = vec![ext.identity(); src.len()];
-                let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
-                sliding(&src, w, ext, &mut acc, &mut a, &mut b, &mut c);
-                for (x, &got) in acc.iter().enumerate() {
-                    let lo = x.saturating_sub(w);
-                    let hi = (x + w).min(src.len() - 1);
-                    let want = src[lo..=hi]
-                        .iter()
-                        .copied()
-                        .fold(ext.identity(), |m, v| ext.pick(m, v));
-                    assert_eq!(got, want, "w={w} x={x}");
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn morph_matches_brute_force_disk() {
-        let g = Grid {
-            nx: 13,
-            ny: 9,
-            cell: 1.0,
-        };
-        let z: Vec<f64> = (0..g.nx * g.ny)
-            .map(|i| ((i * 104729) % 53) as f64)
-            .collect();
-        for r in 1..6 {
-            let e = morph(&z, &g, r, Extremum::Min, &crate::algo::NoProgress).unwrap();
-            for y in 0..g.ny as i64 {
-                for x in 0..g.nx as i64 {
-                    let mut m = f64::INFINITY;
-                    for sy in 0..g.ny as i64 {
-                        for sx in 0..g.nx as i64 {
-                            let d2 = (sx - x).pow(2) + (sy - y).pow(2);
-                            if d2 <= (r * r) as i64 {
-                                m = m.min(z[(sy * g.nx as i64 + sx) as usize]);
-                            }
-                        }
-                    }
-                    assert_eq!(e[(y * g.nx as i64 + x) as usize], m, "r={r} ({x},{y})");
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn local_plane_fits_planes_and_survives_degenerate_neighbours() {
-        let p = [10.0, 20.0, 0.0];
-        let plane = |x: f64, y: f64| 3.0 + 0.5 * x - 0.25 * y;
-        let nb: Vec<[f64; 3]> = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.5), (0.3, -1.2), (2.0, 2.0)]
-            .iter()
-            .map(|&(dx, dy)| [p[0] + dx, p[1] + dy, plane(p[0] + dx, p[1] + dy)])
-            .collect();
-        let (h, s) = local_plane(&p, nb.iter().copied()).unwrap();
-        assert!((h - plane(p[0], p[1])).abs() < 1e-6, "{h}");
-        assert!(
-            (s - (0.5f64.powi(2) + 0.25f64.powi(2)).sqrt()).abs() < 1e-6,
-            "{s}"
-        );
-        // Collinear: the slope across the line is 0, the height along it is still exact.
-        let line: Vec<[f64; 3]> = (1..6)
-            .map(|i| [p[0] + i as f64, p[1], 0.1 * i as f64])
-            .collect();
-        let (h, s) = local_plane(&p, line.into_iter()).unwrap();
-        assert!(h.abs() < 1e-6 && (s - 0.1).abs() < 1e-6, "{h} {s}");
-        // Coincident: the mean height, slope 0.
-        let same = vec![[p[0], p[1], 2.0]; 4];
-        let (h, s) = local_plane(&p, same.into_iter()).unwrap();
-        assert!((h - 2.0).abs() < 1e-9 && s.abs() < 1e-9, "{h} {s}");
-        assert_eq!(local_plane(&p, nb[..2].iter().copied()), None);
-    }
-
-    #[test]
-    fn inpaint_reproduces_a_plane() {
-        let g = Grid {
-            nx: 40,
-            ny: 30,
-            cell: 1.0,
-        };
-        let plane = |x: usize, y: usize| 2.0 + 0.1 * x as f64 - 0.05 * y as f64;
-        let mut v: Vec<f64> = (0..g.nx * g.ny)
-            .map(|c| {
-                let (x, y) = (c % g.nx, c / g.nx);
-                // Known: the border and a sparse lattice; a big hole in the middle.
-                let hole = (10..30).contains(&x) && (8..22).contains(&y);
-                if !hole && (x % 3 == 0 || y % 4 == 0) {
-                    plane(x, y)
-                } else {
-                    f64::NAN
-                }
-            })
-            .collect();
-        inpaint(&mut v, &g, &crate::algo::NoProgress).unwrap();
-        for (c, &got) in v.iter().enumerate() {
-            let want = plane(c % g.nx, c / g.nx);
-            assert!((got - want).abs() < 0.05, "cell {c}: {got} vs {want}");
-        }
-    }
 }

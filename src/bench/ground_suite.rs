@@ -105,7 +105,11 @@ pub fn score(reference: &[bool], predicted: &[bool]) -> Score {
         total: (go + og) / n,
         type1: ratio(go, gg + go),
         type2: ratio(og, og + oo),
-        kappa: if pe < 1.0 { (po - pe) / (1.0 - pe) } else { 1.0 },
+        kappa: if pe < 1.0 {
+            (po - pe) / (1.0 - pe)
+        } else {
+            1.0
+        },
     }
 }
 
@@ -401,7 +405,10 @@ impl Builder {
                     let s = self.range(-self.size, self.size);
                     let t = self.range(-w, w);
                     (
-                        [r.p[0] + s * r.u[0] - t * r.u[1], r.p[1] + s * r.u[1] + t * r.u[0]],
+                        [
+                            r.p[0] + s * r.u[0] - t * r.u[1],
+                            r.p[1] + s * r.u[1] + t * r.u[0],
+                        ],
                         r.u[1].atan2(r.u[0]),
                     )
                 }
@@ -719,7 +726,11 @@ fn scan(mut b: Builder, kind: Kind, seed: u64) -> Tile {
             let t = t0 + k as f64 / prf;
             // Triangle wave in [-1, 1]: the oscillating mirror's zigzag.
             let w = (t * scan_hz + phase).fract();
-            let tri = if w < 0.5 { 4.0 * w - 1.0 } else { 3.0 - 4.0 * w };
+            let tri = if w < 0.5 {
+                4.0 * w - 1.0
+            } else {
+                3.0 - 4.0 * w
+            };
             let ang = tri * half_fov;
             let a = v * t;
             let c = lateral + altitude * ang.tan();

@@ -920,7 +920,7 @@ fn type_words(kind: u8, size: usize) -> String {
 }
 
 /// Parses an ascii value; integers must be integral and in range so the typed column holds them exactly.
-fn parse_value(kind: u8, size: usize, tok: &str) -> Option<f64> {
+pub fn parse_value(kind: u8, size: usize, tok: &str) -> Option<f64> {
     if kind == b'F' {
         let t = tok.trim_start_matches(['-', '+']);
         if t.eq_ignore_ascii_case("nan") {
@@ -1167,7 +1167,7 @@ pub(crate) fn push_text(buf: &mut String, d: &FieldData, i: usize) {
 
 /// LZF-compresses `plain`; data LZF cannot shrink is stored as literal runs, which is still a valid
 /// LZF stream (PCL's reader accepts it), so the writer never fails on incompressible input.
-fn lzf_compress(plain: &[u8]) -> Vec<u8> {
+pub fn lzf_compress(plain: &[u8]) -> Vec<u8> {
     if plain.is_empty() {
         return Vec::new();
     }
@@ -1217,50 +1217,4 @@ pub fn sniff(head: &[u8]) -> bool {
         return key == "VERSION" || key == "FIELDS";
     }
     false
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn read_bytes(b: &[u8]) -> Result<PointCloud, FormatError> {
-        read(
-            b,
-            DecodeLimits {
-                max_points: 1_000_000,
-                body_len: Some(b.len() as u64),
-            },
-        )
-    }
-
-    #[test]
-    fn lzf_literal_fallback_decodes() {
-        let data: Vec<u8> = (0..1000u32)
-            .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
-            .collect();
-        let c = lzf_compress(&data);
-        assert_eq!(lzf::decompress(&c, data.len()).unwrap(), data);
-    }
-
-    #[test]
-    fn parse_value_checks_integer_range() {
-        assert_eq!(parse_value(b'U', 1, "255"), Some(255.0));
-        assert_eq!(parse_value(b'U', 1, "256"), None);
-        assert_eq!(parse_value(b'I', 2, "-32768"), Some(-32768.0));
-        assert_eq!(parse_value(b'I', 2, "32768"), None);
-        assert!(parse_value(b'F', 4, "-nan").is_some_and(f64::is_nan));
-        assert_eq!(parse_value(b'I', 4, "1.5"), None);
-    }
-
-    #[test]
-    fn header_errors_name_the_line() {
-        let e = read_bytes(b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n1 2 3\n")
-            .unwrap_err();
-        match e {
-            FormatError::Malformed { line, message, .. } => {
-                assert_eq!(line, Some(3), "{message}");
-            }
-            other => panic!("{other:?}"),
-        }
-    }
 }

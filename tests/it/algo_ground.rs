@@ -12,8 +12,8 @@
 use std::time::Instant;
 
 use pointd::algo::ground::{GroundResult, SmrfParams, smrf};
-use pointd::bench::ground_suite::{self, KINDS, score};
 use pointd::algo::{AlgoError, FlagProgress, NoProgress};
+use pointd::bench::ground_suite::{self, KINDS, score};
 
 use crate::common::data;
 

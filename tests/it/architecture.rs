@@ -77,3 +77,26 @@ fn every_module_starts_with_a_doc_line() {
         );
     }
 }
+
+/// `[lib] test = false` in Cargo.toml keeps `cargo test` from compiling the library a second time
+/// for unit tests; a `#[cfg(test)]` module in `src/` would then silently never run.
+#[test]
+fn unit_tests_live_in_tests_it_not_in_src() {
+    let files = rust_files(&src(""));
+    assert!(files.len() > 10);
+    for f in files {
+        let text = std::fs::read_to_string(&f).expect("read");
+        assert!(
+            !text.contains("#[cfg(test)]") && !text.contains("#[test]"),
+            "{} holds a unit test; put it in tests/it (the library is built without its tests)",
+            f.display()
+        );
+    }
+    let manifest =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml"))
+            .expect("Cargo.toml");
+    assert!(
+        manifest.contains("[lib]\ntest = false"),
+        "Cargo.toml must keep [lib] test = false"
+    );
+}
