@@ -18,7 +18,7 @@ pub enum GroundMethod {
     Smrf,
 }
 
-/// Parameters of `ground`. The defaults are one principled set for all clouds (see README: ISPRS score).
+/// Parameters of `ground`. The defaults are one principled set for all clouds (see docs/exactness.md: ground on ISPRS).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[schema(as = GroundParams)]
 #[serde(rename_all = "camelCase", default, deny_unknown_fields)]
@@ -58,6 +58,7 @@ impl Params {
             window_max: self.window_max,
             elevation_threshold: self.elevation_threshold,
             elevation_scaler: self.elevation_scaler,
+            ..SmrfParams::default()
         }
     }
 

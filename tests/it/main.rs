@@ -1,5 +1,9 @@
 //! Integration tests: one binary, one module per area.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
+
+#[global_allocator]
+static ALLOCATOR: alloc::Counting = alloc::Counting;
+
 mod algo_change;
 mod algo_depth;
 mod algo_downsample;
@@ -7,25 +11,30 @@ mod algo_features;
 mod algo_filter;
 mod algo_fpfh;
 mod algo_ground;
+mod algo_ground_raster;
 mod algo_mesh;
 mod algo_segment;
 mod algo_simulate;
 mod algo_smooth;
 mod algo_stereo;
 mod algo_utm;
+mod alloc;
 mod api;
 mod architecture;
-mod catalogue_api;
 mod change;
 mod cli_inputs;
+mod cli_jobs;
+mod cli_recovery;
 mod common;
 mod formats;
-mod images;
-mod jobs;
+mod http_catalogue;
+mod http_health;
+mod http_images;
+mod http_jobs;
+mod http_simulate;
+mod io_text;
 mod openapi;
 mod ply;
-mod recovery;
 mod registry;
-mod simulate;
 mod walkthrough;
 mod worker;
