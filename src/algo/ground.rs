@@ -343,9 +343,7 @@ pub fn smrf(
         tun.low_slope,
         None,
         tun.low_radius.max(1),
-        progress,
-        0.0,
-        0.0,
+        (progress, 0.0, 0.0),
     )?;
     out.low_cells = low.iter().filter(|&&l| l).count();
     if out.low_cells > 0 {
@@ -384,9 +382,7 @@ pub fn smrf(
         params.slope,
         regional.as_deref(),
         max_radius,
-        progress,
-        0.25,
-        0.6,
+        (progress, 0.25, 0.6),
     )?;
     out.object_cells = object.iter().filter(|&&o| o).count();
     progress.report(0.85, "dtm");
@@ -787,16 +783,14 @@ fn slope_magnitude(z: &[f64], g: &Grid) -> Vec<f64> {
 /// is at least `z − slope·r·cell`, so the opening (≥ the erosion) cannot drop further and such
 /// terrain is never flagged. Anything dropping more stands out of slope-limited terrain, even a
 /// dome-shaped tree crown that the per-step comparison lets through because it sinks only a
-/// little at each radius. Reports progress in `[base, base + span]`.
+/// little at each radius. Reports progress in `[base, base + span]` of `(progress, base, span)`.
 fn progressive_filter(
     z: &[f64],
     g: &Grid,
     slope: f64,
     extra: Option<&[f64]>,
     max_radius: usize,
-    progress: &dyn Progress,
-    base: f64,
-    span: f64,
+    (progress, base, span): (&dyn Progress, f64, f64),
 ) -> Result<Vec<bool>, AlgoError> {
     let mut flagged = vec![false; z.len()];
     for r in 1..=max_radius {

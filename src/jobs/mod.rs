@@ -357,7 +357,7 @@ kinds! {
         inputs: ONE_CLOUD,
         run: alpha_shape::run,
         example: r#"{"alpha": 0.2}"#,
-        tests: ["algo_mesh", "jobs"],
+        tests: ["algo_mesh", "http_jobs"],
     }
     ChangeDetection = "changeDetection" {
         params: change_detection::Params,
@@ -365,7 +365,7 @@ kinds! {
         inputs: CLOUD_AND_REFERENCE,
         run: change_detection::run,
         example: "{}",
-        tests: ["algo_change", "change"],
+        tests: ["algo_change", "http_change"],
     }
     ChangeSeries = "changeSeries" {
         params: change_series::Params,
@@ -373,7 +373,7 @@ kinds! {
         inputs: EPOCHS,
         run: change_series::run,
         example: "{}",
-        tests: ["algo_change", "change"],
+        tests: ["algo_change", "http_change"],
     }
     DepthToCloud = "depthToCloud" {
         params: depth_to_cloud::Params,
@@ -381,15 +381,15 @@ kinds! {
         inputs: DEPTH_IMAGE,
         run: depth_to_cloud::run,
         example: r#"{"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}"#,
-        tests: ["algo_depth", "images"],
+        tests: ["algo_depth", "http_images"],
     }
     Downsample = "downsample" {
         params: downsample::Params,
         schema: downsample::Params,
         inputs: ONE_CLOUD,
         run: downsample::run,
-        example: "{}",
-        tests: ["algo_downsample", "jobs"],
+        example: r#"{"voxelSize": 0.05}"#,
+        tests: ["algo_downsample", "http_jobs"],
     }
     Features = "features" {
         params: features::Params,
@@ -397,7 +397,7 @@ kinds! {
         inputs: ONE_CLOUD,
         run: features::run,
         example: "{}",
-        tests: ["algo_features", "jobs"],
+        tests: ["algo_features", "http_jobs"],
     }
     Filter = "filter" {
         params: filter::Params,
@@ -405,7 +405,7 @@ kinds! {
         inputs: ONE_CLOUD,
         run: filter::run,
         example: "{}",
-        tests: ["algo_filter", "jobs"],
+        tests: ["algo_filter", "http_jobs"],
     }
     Ground = "ground" {
         params: ground::Params,
@@ -413,23 +413,23 @@ kinds! {
         inputs: ONE_CLOUD,
         run: ground::run,
         example: "{}",
-        tests: ["algo_ground", "jobs"],
+        tests: ["algo_ground", "http_jobs"],
     }
     Pipeline = "pipeline" {
         params: pipeline::Pipeline,
         schema: pipeline::PipelineRequest,
         inputs: ONE_CLOUD,
         run: pipeline::run,
-        example: r#"{"steps": [{"type": "downsample"}]}"#,
-        tests: ["jobs"],
+        example: r#"{"steps": [{"type": "downsample", "params": {"voxelSize": 0.05}}]}"#,
+        tests: ["http_jobs"],
     }
     Segment = "segment" {
         params: segment::Params,
         schema: segment::Params,
         inputs: ONE_CLOUD,
         run: segment::run,
-        example: "{}",
-        tests: ["algo_segment", "jobs"],
+        example: r#"{"distanceThreshold": 0.01}"#,
+        tests: ["algo_segment", "http_jobs"],
     }
     Simulate = "simulate" {
         params: simulate::Params,
@@ -437,7 +437,7 @@ kinds! {
         inputs: NO_INPUTS,
         run: simulate::run,
         example: "{}",
-        tests: ["algo_simulate", "simulate"],
+        tests: ["algo_simulate", "http_simulate"],
     }
     Stereo = "stereo" {
         params: stereo::Params,
@@ -445,7 +445,7 @@ kinds! {
         inputs: STEREO_PAIR,
         run: stereo::run,
         example: r#"{"focalLength": 500.0, "baseline": 0.1}"#,
-        tests: ["algo_stereo", "images"],
+        tests: ["algo_stereo", "http_images"],
     }
 }
 

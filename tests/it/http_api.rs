@@ -212,7 +212,7 @@ async fn bad_bodies_get_clear_errors() {
 /// The server stores an upload's bytes before decoding them, so the rejection comes once the short
 /// body has arrived; that it comes as a 4xx with a code, with nothing stored and the in-process
 /// server still serving, shows no allocation for the claimed 10^12 vertices (24 TB) was tried. The
-/// reader's heap bound itself is `ply::huge_vertex_count_rejected_without_allocating`.
+/// reader's heap bound itself is `io_ply::huge_vertex_count_rejected_without_allocating`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_header_claiming_a_trillion_points_is_rejected_without_allocating_for_it() {
     let srv = TestServer::start().await;
