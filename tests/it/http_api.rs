@@ -16,17 +16,6 @@ fn assert_error_shape(body: &Value, code: &str) {
     );
 }
 
-async fn post_raw(srv: &TestServer, path: &str, body: Vec<u8>) -> (u16, Value) {
-    let r = client()
-        .post(srv.url(path))
-        .body(body)
-        .send()
-        .await
-        .expect("post");
-    let s = r.status().as_u16();
-    (s, r.json().await.unwrap_or(Value::Null))
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn every_fixture_uploads_with_its_metadata() {
     let srv = TestServer::start().await;
@@ -161,10 +150,10 @@ async fn utm_coordinates_survive_upload_voxel_download() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn bad_bodies_get_clear_errors() {
     let srv = TestServer::start().await;
-    let (s, b) = post_raw(&srv, "/v1/clouds", Vec::new()).await;
+    let (s, b) = post_bytes(&srv, "/v1/clouds", Vec::new()).await;
     assert_eq!(s, 422);
     assert_error_shape(&b, "malformed_cloud");
-    let (s, b) = post_raw(
+    let (s, b) = post_bytes(
         &srv,
         "/v1/clouds",
         b"\x00\x01garbage that is not a cloud".to_vec(),
@@ -175,14 +164,14 @@ async fn bad_bodies_get_clear_errors() {
     // Truncated binary: the error names a byte offset.
     let mut street = std::fs::read(data("scenes/street_a.ply")).expect("fixture");
     street.truncate(street.len() / 2);
-    let (s, b) = post_raw(&srv, "/v1/clouds", street).await;
+    let (s, b) = post_bytes(&srv, "/v1/clouds", street).await;
     assert_eq!(s, 422, "{b}");
     assert_error_shape(&b, "malformed_cloud");
     assert!(b["error"]["details"]["byte"].as_u64().is_some(), "{b}");
     // Truncated ascii with a Content-Length: rejected up front, naming the byte where the header ends.
     let cow = std::fs::read_to_string(data("ply/cow.ply")).expect("fixture");
     let cut: String = cow.lines().take(300).collect::<Vec<_>>().join("\n");
-    let (s, b) = post_raw(&srv, "/v1/clouds", cut.clone().into_bytes()).await;
+    let (s, b) = post_bytes(&srv, "/v1/clouds", cut.clone().into_bytes()).await;
     assert_eq!(s, 422, "{b}");
     assert!(b["error"]["details"]["byte"].as_u64().is_some(), "{b}");
     // The same, chunked (length unknown up front): the error names the line where the data ran out.
@@ -200,7 +189,7 @@ async fn bad_bodies_get_clear_errors() {
     assert!(b["error"]["details"]["line"].as_u64().is_some(), "{b}");
     // Garbled ascii value.
     let bad = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 five 6\n";
-    let (s, b) = post_raw(&srv, "/v1/clouds", bad.as_bytes().to_vec()).await;
+    let (s, b) = post_bytes(&srv, "/v1/clouds", bad.as_bytes().to_vec()).await;
     assert_eq!(s, 422, "{b}");
     assert_eq!(b["error"]["details"]["line"], 9, "{b}");
     // Nothing was stored by any of these.
@@ -217,7 +206,7 @@ async fn bad_bodies_get_clear_errors() {
 async fn a_header_claiming_a_trillion_points_is_rejected_without_allocating_for_it() {
     let srv = TestServer::start().await;
     let body = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n\x00\x00\x00\x00".to_vec();
-    let (s, b) = post_raw(&srv, "/v1/clouds", body).await;
+    let (s, b) = post_bytes(&srv, "/v1/clouds", body).await;
     assert!((400..500).contains(&s), "{s} {b}");
     assert!(b["error"]["code"].as_str().is_some(), "{b}");
     let list: Value = get_json(&srv, "/v1/clouds").await;
