@@ -3,13 +3,14 @@
 
 use std::net::SocketAddr;
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use tokio::sync::watch;
 
 use crate::config::Config;
 use crate::http::{AppState, router};
-use crate::store::{Store, StoreError, jobs};
+use crate::store::{SpaceConfig, Store, StoreError, jobs};
 use crate::worker::{MAX_ATTEMPTS, Scheduler, WorkerConfig};
 
 /// Startup failures.
@@ -34,6 +35,7 @@ pub struct Running {
     shutdown: watch::Sender<bool>,
     server: tokio::task::JoinHandle<Result<(), std::io::Error>>,
     scheduler: tokio::task::JoinHandle<()>,
+    housekeeping: tokio::task::JoinHandle<()>,
 }
 
 impl Running {
@@ -41,6 +43,7 @@ impl Running {
     pub async fn stop(self) -> Result<(), AppError> {
         let _ = self.shutdown.send(true);
         let _ = self.scheduler.await;
+        let _ = self.housekeeping.await;
         match self.server.await {
             Ok(r) => r.map_err(AppError::Serve),
             Err(e) => Err(AppError::Serve(std::io::Error::other(e))),
@@ -50,18 +53,41 @@ impl Running {
 
 /// Opens everything and starts serving in the background.
 pub async fn start(cfg: Config) -> Result<Running, AppError> {
-    let store = Store::open(&cfg.data_dir, cfg.database_url.as_deref()).await?;
-    let (requeued, failed) = jobs::recover_interrupted(&store.db, MAX_ATTEMPTS).await?;
-    if requeued + failed > 0 {
-        tracing::warn!(
+    let store = Store::open_with(
+        &cfg.data_dir,
+        cfg.database_url.as_deref(),
+        SpaceConfig {
+            min_free_bytes: cfg.min_free_bytes,
+            reserve_bytes: cfg.reserve_bytes,
+        },
+    )
+    .await?;
+    // The sweep frees space, so it goes first; on a full disk what it cannot delete waits for the next start.
+    match store.sweep_orphans().await {
+        Ok(0) => {}
+        Ok(swept) => tracing::info!(swept, "removed orphaned blobs"),
+        Err(e) if e.is_storage() => {
+            tracing::warn!(error = %e, "no space to sweep orphaned blobs; the next start retries")
+        }
+        Err(e) => return Err(e.into()),
+    }
+    // On a full disk the interrupted jobs stay `running` in the database and the scheduler retries
+    // their recovery before it claims anything (see `Scheduler::run`).
+    match store
+        .critical(|| jobs::recover_interrupted(&store.db, MAX_ATTEMPTS))
+        .await
+    {
+        Ok((requeued, failed)) if requeued + failed > 0 => tracing::warn!(
             requeued,
             failed,
             "recovered jobs interrupted by a previous stop"
-        );
-    }
-    let swept = store.sweep_orphans().await?;
-    if swept > 0 {
-        tracing::info!(swept, "removed orphaned blobs");
+        ),
+        Ok(_) => {}
+        Err(e) if e.is_storage() => {
+            tracing::warn!(error = %e, "no space to recover interrupted jobs; retrying until space returns");
+            store.space.recovery_pending.store(true, Ordering::Relaxed);
+        }
+        Err(e) => return Err(e.into()),
     }
     let mut pool = rayon::ThreadPoolBuilder::new()
         .thread_name(|i| format!("pointd-compute-{i}"))
@@ -81,6 +107,7 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
     );
     let (shutdown, rx) = watch::channel(false);
     let sched_task = tokio::spawn(scheduler.clone().run(rx.clone()));
+    let housekeeping = tokio::spawn(store.clone().housekeeping(rx.clone()));
     let listener = tokio::net::TcpListener::bind(cfg.bind)
         .await
         .map_err(|source| AppError::Bind {
@@ -108,6 +135,7 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
         shutdown,
         server,
         scheduler: sched_task,
+        housekeeping,
     })
 }
 

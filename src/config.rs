@@ -36,6 +36,15 @@ pub struct Config {
     /// Longest `?wait=` a client may ask for, in seconds.
     #[arg(long, env = "POINTD_MAX_WAIT_SECONDS", default_value_t = 300)]
     pub max_wait_seconds: u64,
+    /// Low-space watermark, in bytes: writes that would leave less free space on the data directory's
+    /// filesystem answer 507, and jobs whose estimated output would cross it stay queued
+    /// (default: 5% of the filesystem, at most 256 MiB).
+    #[arg(long, env = "POINTD_MIN_FREE_BYTES")]
+    pub min_free_bytes: Option<u64>,
+    /// Size of the reserve file kept beside each database, released on a full disk so deletes and
+    /// recovery can commit (default: 2% of the filesystem, between 1 and 8 MiB).
+    #[arg(long, env = "POINTD_RESERVE_BYTES")]
+    pub reserve_bytes: Option<u64>,
 }
 
 impl Config {
@@ -52,6 +61,8 @@ impl Config {
             max_queued_jobs: 1000,
             max_job_seconds: 3600,
             max_wait_seconds: 300,
+            min_free_bytes: None,
+            reserve_bytes: None,
         }
     }
 }

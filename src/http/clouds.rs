@@ -48,6 +48,7 @@ pub async fn upload(
 ) -> Result<Response, ApiError> {
     let limit = st.cfg.max_upload_bytes;
     let declared = declared_length(&headers, limit)?;
+    st.store.space.check_write(declared.unwrap_or(0))?;
     let format = match q.format.as_deref() {
         Some(f) => Some(Format::parse(f).ok_or_else(|| {
             ApiError::new(
@@ -151,6 +152,9 @@ fn body_error(e: &axum::Error) -> ApiError {
     )
 }
 
+/// Streamed bytes between two free-space checks of an upload.
+const CHECK_SPACE_EVERY: u64 = 4 << 20;
+
 /// Bytes of the upload kept for sniffing.
 const SNIFF_BYTES: usize = 4096;
 
@@ -247,7 +251,7 @@ async fn ingest(
         Ok::<_, io::FormatError>(cloud)
     });
     let mut writer = st.store.blobs.create().await?;
-    let streamed = stream_into(&mut writer, &tx, first, &mut chunks, limit).await;
+    let streamed = stream_into(st, &mut writer, &tx, first, &mut chunks, limit).await;
     drop(tx);
     let decoded = decoder.await;
     let result = match (streamed, decoded) {
@@ -256,22 +260,32 @@ async fn ingest(
         (Ok(()), Ok(Err(fe))) => Err(ApiError::from(fe)),
         (Ok(()), Ok(Ok(cloud))) => Ok(cloud),
     };
-    let cloud = match result {
-        Ok(c) => c,
+    let blob_id = writer.id().to_string();
+    let stored = match result {
+        Ok(cloud) => match writer.finish().await {
+            Ok(info) => {
+                let row = cloud_row(&cloud, &info, name, stored_format, None);
+                drop(cloud);
+                clouds::insert(&st.store.db, &row).await.map_err(ApiError::from)
+            }
+            Err(e) => Err(e.into()),
+        },
         Err(e) => {
             writer.abort().await;
-            return Err(e);
+            Err(e)
         }
     };
-    let info = writer.finish().await?;
-    let row = cloud_row(&cloud, &info, name, stored_format, None);
-    drop(cloud);
-    Ok(clouds::insert(&st.store.db, &row).await?)
+    if stored.is_err() {
+        // abort() cannot commit on a full disk; this delete may use the reserve.
+        let _ = st.store.delete_blob(&blob_id).await;
+    }
+    stored
 }
 
 /// Copies chunks into the blob and the decoder, enforcing the byte limit as they arrive. When the decoder
 /// stops early (it found an error), stops reading the body: its error is the answer.
 async fn stream_into(
+    st: &AppState,
     writer: &mut Box<dyn BlobWriter>,
     tx: &tokio::sync::mpsc::Sender<Bytes>,
     first: Vec<Bytes>,
@@ -288,9 +302,14 @@ async fn stream_into(
                 None => return Ok(()),
             },
         };
+        let before = total;
         total += chunk.len() as u64;
         if total > limit {
             return Err(ApiError::too_large(limit));
+        }
+        // A body without a declared length is checked against the watermark as it grows.
+        if before / CHECK_SPACE_EVERY != total / CHECK_SPACE_EVERY {
+            st.store.space.check_write(0)?;
         }
         writer.write(&chunk).await?;
         if tx.send(chunk).await.is_err() {
@@ -494,8 +513,11 @@ pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let blob = clouds::delete(&st.store.db, &id).await?;
-    if let Err(e) = st.store.blobs.delete(&blob).await {
+    let blob = st
+        .store
+        .critical(|| clouds::delete(&st.store.db, &id))
+        .await?;
+    if let Err(e) = st.store.delete_blob(&blob).await {
         // The row is gone; the orphaned blob is swept at the next start.
         tracing::warn!(error = %e, blob, "deleting a blob failed");
     }

@@ -57,6 +57,7 @@ pub async fn upload(
 ) -> Result<Response, ApiError> {
     let limit = st.cfg.max_upload_bytes;
     let declared = super::clouds::declared_length(&headers, limit)?;
+    st.store.space.check_write(declared.unwrap_or(0))?;
     // Images are decoded from memory, so the body is gathered first, counting bytes as they arrive.
     // A declared length only sizes the first allocation, capped: the header is the client's word.
     let mut body = Vec::with_capacity(declared.unwrap_or(0).min(64 << 20) as usize);
@@ -94,6 +95,7 @@ pub async fn upload(
     .await
     .map_err(|e| ApiError::internal("image decoder task", &e))?
     .map_err(image_error)?;
+    st.store.space.check_write(body.len() as u64)?;
     let mut writer = st.store.blobs.create().await?;
     if let Err(e) = writer.write(&body).await {
         writer.abort().await;
@@ -116,7 +118,7 @@ pub async fn upload(
     let rec = match images::insert(&st.store.db, &row).await {
         Ok(r) => r,
         Err(e) => {
-            let _ = st.store.blobs.delete(&row.blob_id).await;
+            let _ = st.store.delete_blob(&row.blob_id).await;
             return Err(e.into());
         }
     };
@@ -200,8 +202,11 @@ pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let blob = images::delete(&st.store.db, &id).await?;
-    if let Err(e) = st.store.blobs.delete(&blob).await {
+    let blob = st
+        .store
+        .critical(|| images::delete(&st.store.db, &id))
+        .await?;
+    if let Err(e) = st.store.delete_blob(&blob).await {
         // The row is gone; the orphaned blob is swept at the next start.
         tracing::warn!(error = %e, blob, "deleting a blob failed");
     }

@@ -41,7 +41,8 @@ pub struct CreateJob {
         (status = 202, description = "Queued; Location names the job", body = JobRecord),
         (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
         (status = 404, description = "An input cloud, image or artifact does not exist", body = ErrorBody),
-        (status = 429, description = "The queue is full (queue_full)", body = ErrorBody)))]
+        (status = 429, description = "The queue is full (queue_full)", body = ErrorBody),
+        (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
     let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
         ApiError::new(
@@ -114,6 +115,7 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
         inputs: req.inputs,
         extra_inputs: spec.extra_inputs(),
     };
+    st.store.space.check_write(0)?;
     let rec = jobstore::enqueue(&st.store.db, &job, st.cfg.max_queued_jobs).await?;
     st.scheduler.wake();
     let location = format!("/v1/jobs/{}", rec.id);
@@ -226,7 +228,12 @@ pub async fn cancel(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    match jobstore::request_cancel(&st.store.db, &id).await? {
+    // Cancelling is a way out of a full disk, so it may use the reserve.
+    let outcome = st
+        .store
+        .critical(|| jobstore::request_cancel(&st.store.db, &id))
+        .await?;
+    match outcome {
         CancelOutcome::Canceled => st.scheduler.job_changed(),
         CancelOutcome::Requested => st.scheduler.cancel_running(&id),
         CancelOutcome::AlreadyFinished => {}

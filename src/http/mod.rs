@@ -40,6 +40,8 @@ pub struct Health {
     /// Jobs running in this process now.
     pub running_jobs: usize,
     pub workers: usize,
+    /// Free space, the watermark and the reserve; `status: full` means writes answer 507.
+    pub storage: crate::store::StorageHealth,
 }
 
 #[utoipa::path(get, path = "/v1/health", tag = "service", responses((status = 200, body = Health)))]
@@ -50,6 +52,7 @@ pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
         uptime_seconds: st.started.elapsed().as_secs_f64(),
         running_jobs: st.scheduler.running_count(),
         workers: st.cfg.workers,
+        storage: st.store.space.health(),
     })
 }
 
@@ -68,7 +71,7 @@ async fn not_found() -> ApiError {
         images::upload, images::list, images::get, images::download, images::delete,
     ),
     components(schemas(
-        error::ErrorBody, error::ErrorDetail, Health,
+        error::ErrorBody, error::ErrorDetail, Health, crate::store::StorageHealth,
         crate::store::CloudRecord, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
         crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,

@@ -33,7 +33,16 @@ pub trait BlobStore: Send + Sync {
     async fn sweep_partial(&self) -> Result<u64, StoreError>;
     /// Ids of all complete blobs (for the orphan sweep).
     async fn list_complete(&self) -> Result<Vec<String>, StoreError>;
+    /// One bounded step of giving deleted space back to the filesystem; returns whether more is left.
+    /// Backends whose deletes free space by themselves keep this default.
+    async fn reclaim_step(&self) -> Result<bool, StoreError> {
+        Ok(false)
+    }
 }
+
+/// Pages (4 KiB) one reclaim step gives back: about 1 MiB, so a step holds the blob database's write
+/// lock briefly and needs at most about that much WAL on a full disk.
+pub const RECLAIM_PAGES: u32 = 256;
 
 /// An in-progress blob. Bytes are hashed as they arrive; `finish` commits size and sha256 atomically.
 #[async_trait]
@@ -138,6 +147,29 @@ impl BlobStore for SqliteBlobStore {
                 .fetch_all(&self.db)
                 .await?,
         )
+    }
+
+    async fn reclaim_step(&self) -> Result<bool, StoreError> {
+        let free: i64 = sqlx::query_scalar("pragma freelist_count")
+            .fetch_one(&self.db)
+            .await?;
+        if free == 0 {
+            return Ok(false);
+        }
+        // A no-op on a file created before auto_vacuum was on; the freelist is then reused instead.
+        let sql = format!("pragma incremental_vacuum({RECLAIM_PAGES})");
+        sqlx::query(sqlx::AssertSqlSafe(sql))
+            .execute(&self.db)
+            .await?;
+        // The truncation reaches the file only at a checkpoint; TRUNCATE also gives the WAL's own
+        // space back, so the next step on a full disk starts from an empty WAL.
+        sqlx::query("pragma wal_checkpoint(truncate)")
+            .execute(&self.db)
+            .await?;
+        let left: i64 = sqlx::query_scalar("pragma freelist_count")
+            .fetch_one(&self.db)
+            .await?;
+        Ok(left > 0 && left < free)
     }
 }
 
@@ -276,6 +308,9 @@ impl std::io::Read for BlobReader {
 pub struct BlobSink {
     writer: Option<Box<dyn BlobWriter>>,
     handle: tokio::runtime::Handle,
+    /// A full-disk failure seen by `write`: `io::Write` can only carry it as text, and callers must
+    /// still report `InsufficientStorage` rather than an encoding error.
+    full: Option<String>,
 }
 
 impl BlobSink {
@@ -283,6 +318,20 @@ impl BlobSink {
         BlobSink {
             writer: Some(writer),
             handle,
+            full: None,
+        }
+    }
+
+    /// The id of the blob being written.
+    pub fn blob_id(&self) -> Option<String> {
+        self.writer.as_ref().map(|w| w.id().to_string())
+    }
+
+    /// Turns an I/O error of an encoder writing into this sink back into the store's error.
+    pub fn store_error(&mut self, e: &std::io::Error) -> StoreError {
+        match self.full.take() {
+            Some(m) => StoreError::InsufficientStorage(m),
+            None => StoreError::Corrupt(format!("encoding failed: {e}")),
         }
     }
 
@@ -307,10 +356,14 @@ impl std::io::Write for BlobSink {
             .writer
             .as_mut()
             .ok_or_else(|| std::io::Error::other("blob sink finished"))?;
-        self.handle
-            .block_on(w.write(buf))
-            .map_err(std::io::Error::other)?;
-        Ok(buf.len())
+        match self.handle.block_on(w.write(buf)) {
+            Ok(()) => Ok(buf.len()),
+            Err(StoreError::InsufficientStorage(m)) => {
+                self.full = Some(m.clone());
+                Err(std::io::Error::new(std::io::ErrorKind::StorageFull, m))
+            }
+            Err(e) => Err(std::io::Error::other(e)),
+        }
     }
 
     fn flush(&mut self) -> std::io::Result<()> {

@@ -370,13 +370,27 @@ pub async fn list(
 
 /// Atomically takes the oldest queued job, marking it running and counting the attempt.
 pub async fn claim_next(db: &SqlitePool) -> Result<Option<JobRecord>, StoreError> {
+    claim_next_within(db, u64::MAX).await
+}
+
+/// `claim_next`, skipping jobs whose estimated output is over `budget` bytes: they stay queued until
+/// space returns. The estimate is the total size of the job's input clouds (most kinds write at most
+/// about that much; a job without input clouds estimates 0).
+pub async fn claim_next_within(
+    db: &SqlitePool,
+    budget: u64,
+) -> Result<Option<JobRecord>, StoreError> {
     let sql = format!(
         "update job set status = 'running', started_at = ?, attempts = attempts + 1, progress = 0, stage = 'starting' \
-         where id = (select id from job where status = 'queued' order by created_at, id limit 1) \
+         where id = (select j.id from job j where j.status = 'queued' and \
+           (select coalesce(sum(c.size_bytes), 0) from job_input i join cloud c on c.id = i.cloud_id \
+            where i.job_id = j.id) <= ? \
+         order by j.created_at, j.id limit 1) \
          returning {COLUMNS}"
     );
     let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(now_rfc3339())
+        .bind(i64::try_from(budget).unwrap_or(i64::MAX))
         .fetch_optional(db)
         .await?;
     row.map(Row::into_record).transpose()

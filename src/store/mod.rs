@@ -4,6 +4,7 @@ pub mod blobs;
 pub mod clouds;
 pub mod images;
 pub mod jobs;
+pub mod space;
 
 use std::path::Path;
 use std::str::FromStr;
@@ -11,11 +12,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use sqlx::SqlitePool;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::sqlite::{SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 
 pub use blobs::{BlobInfo, BlobStore, BlobWriter, SqliteBlobStore};
 pub use clouds::{Bounds, CloudRecord, FieldInfo, NewCloud};
 pub use jobs::{JobRecord, JobStatus, NewJob};
+pub use space::{Space, SpaceConfig, StorageHealth};
 
 /// Storage errors. `http/` maps them to responses; the worker maps them to job failures.
 #[derive(Debug, thiserror::Error)]
@@ -29,7 +31,7 @@ pub enum StoreError {
     #[error("insufficient storage: {0}")]
     InsufficientStorage(String),
     #[error("database error: {0}")]
-    Db(#[from] sqlx::Error),
+    Db(sqlx::Error),
     #[error("migration error: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("corrupt data: {0}")]
@@ -48,11 +50,28 @@ impl StoreError {
     fn classify(e: sqlx::Error) -> StoreError {
         if let sqlx::Error::Database(db) = &e {
             let msg = db.message().to_ascii_lowercase();
-            if msg.contains("database or disk is full") || db.code().as_deref() == Some("13") {
+            // 13 is SQLITE_FULL; 4874 (SQLITE_IOERR_SHMSIZE) is the WAL index failing to grow,
+            // which on a full disk is the same condition.
+            let code = db.code();
+            if msg.contains("database or disk is full")
+                || matches!(code.as_deref(), Some("13" | "4874"))
+            {
+                space::note_disk_full();
                 return StoreError::InsufficientStorage(db.message().to_string());
             }
         }
         StoreError::Db(e)
+    }
+
+    pub fn is_storage(&self) -> bool {
+        matches!(self, StoreError::InsufficientStorage(_))
+    }
+}
+
+/// Every `?` on a database call classifies, so no write path can turn a full disk into a 500.
+impl From<sqlx::Error> for StoreError {
+    fn from(e: sqlx::Error) -> StoreError {
+        StoreError::classify(e)
     }
 }
 
@@ -71,6 +90,8 @@ pub async fn open_sqlite(
         .journal_mode(SqliteJournalMode::Wal)
         .synchronous(SqliteSynchronous::Normal)
         .busy_timeout(Duration::from_secs(10))
+        // Takes effect only when the file is created; lets freed pages go back to the filesystem.
+        .auto_vacuum(SqliteAutoVacuum::Incremental)
         .foreign_keys(true);
     Ok(SqlitePoolOptions::new()
         .max_connections(max_connections)
@@ -83,17 +104,30 @@ pub async fn open_sqlite(
 pub struct Store {
     pub db: SqlitePool,
     pub blobs: Arc<dyn BlobStore>,
+    pub space: Arc<Space>,
 }
 
 impl Store {
     /// Opens the embedded default: `meta_url` (or `DIR/pointd.db`) for metadata and `DIR/blobs.db` for payloads.
     pub async fn open(data_dir: &Path, meta_url: Option<&str>) -> Result<Store, StoreError> {
+        Store::open_with(data_dir, meta_url, SpaceConfig::default()).await
+    }
+
+    /// `open` with an explicit watermark and reserve size. When space is short the reserve is released
+    /// first, so the databases can open (WAL and shm files) and recovery can commit.
+    pub async fn open_with(
+        data_dir: &Path,
+        meta_url: Option<&str>,
+        space_cfg: SpaceConfig,
+    ) -> Result<Store, StoreError> {
         std::fs::create_dir_all(data_dir).map_err(|e| {
             StoreError::Corrupt(format!(
                 "cannot create data dir {}: {e}",
                 data_dir.display()
             ))
         })?;
+        let space = Arc::new(Space::new(data_dir, &["pointd.db", "blobs.db"], space_cfg));
+        space.prepare_start();
         let meta_path = data_dir.join("pointd.db");
         let meta = meta_url
             .map(str::to_string)
@@ -105,13 +139,72 @@ impl Store {
         Ok(Store {
             db,
             blobs: Arc::new(blobs),
+            space,
         })
+    }
+
+    /// Runs a write that must succeed on a full disk (deletes, failure updates, recovery): when it
+    /// fails for lack of space, releases the reserve and tries once more.
+    pub async fn critical<T, F, Fut>(&self, mut op: F) -> Result<T, StoreError>
+    where
+        F: FnMut() -> Fut,
+        Fut: std::future::Future<Output = Result<T, StoreError>>,
+    {
+        match op().await {
+            Err(e) if e.is_storage() => {
+                if self.space.release_reserve() {
+                    op().await
+                } else {
+                    Err(e)
+                }
+            }
+            r => r,
+        }
+    }
+
+    /// Deletes a blob on any disk, then wakes the reclaimer so the pages go back to the filesystem.
+    pub async fn delete_blob(&self, id: &str) -> Result<(), StoreError> {
+        let r = self.critical(|| self.blobs.delete(id)).await;
+        self.space.freed.notify_one();
+        r
+    }
+
+    /// Runs until `shutdown` flips: watches free space (leaving the full state and re-creating the reserve
+    /// when space returns) and gives deleted blob pages back to the filesystem in bounded steps.
+    pub async fn housekeeping(self, mut shutdown: tokio::sync::watch::Receiver<bool>) {
+        loop {
+            let space = self.space.clone();
+            let _ = tokio::task::spawn_blocking(move || space.tick()).await;
+            loop {
+                match self.critical(|| self.blobs.reclaim_step()).await {
+                    Ok(true) => {}
+                    Ok(false) => break,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "reclaiming deleted blob space failed; retrying later");
+                        break;
+                    }
+                }
+                // A pause between steps lets blob writes and reads in between.
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+                    _ = shutdown.changed() => return,
+                }
+            }
+            tokio::select! {
+                _ = self.space.freed.notified() => {}
+                _ = tokio::time::sleep(Duration::from_millis(500)) => {}
+                _ = shutdown.changed() => return,
+            }
+            if *shutdown.borrow() {
+                return;
+            }
+        }
     }
 
     /// Startup housekeeping: removes partial blobs and complete blobs that no cloud or artifact references
     /// (left by a crash between writing a result and committing the job). Call before serving.
     pub async fn sweep_orphans(&self) -> Result<u64, StoreError> {
-        let mut removed = self.blobs.sweep_partial().await?;
+        let mut removed = self.critical(|| self.blobs.sweep_partial()).await?;
         let referenced: Vec<String> =
             sqlx::query_scalar("select blob_id from cloud union select blob_id from artifact union select blob_id from image")
                 .fetch_all(&self.db)
@@ -119,7 +212,7 @@ impl Store {
         let referenced: std::collections::HashSet<String> = referenced.into_iter().collect();
         for id in self.blobs.list_complete().await? {
             if !referenced.contains(&id) {
-                self.blobs.delete(&id).await?;
+                self.delete_blob(&id).await?;
                 removed += 1;
             }
         }

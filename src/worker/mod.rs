@@ -147,6 +147,17 @@ impl Scheduler {
     /// The claim loop. Runs until `shutdown` flips; in-flight jobs finish or are re-run after restart.
     pub async fn run(self, mut shutdown: watch::Receiver<bool>) {
         let slots = Arc::new(Semaphore::new(self.cfg.workers.max(1)));
+        // Recovery that found no space at startup runs here first: claiming before it would let it
+        // re-queue a job this process is running.
+        while self.store.space.recovery_pending.load(Ordering::Relaxed) {
+            if self.try_recover().await {
+                break;
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                _ = shutdown.changed() => return,
+            }
+        }
         loop {
             if *shutdown.borrow() {
                 return;
@@ -155,7 +166,15 @@ impl Scheduler {
                 p = slots.clone().acquire_owned() => match p { Ok(p) => p, Err(_) => return },
                 _ = shutdown.changed() => return,
             };
-            match jobstore::claim_next(&self.store.db).await {
+            // On a full disk nothing is claimed; a job whose estimated output would cross the
+            // watermark stays queued while smaller ones run.
+            let budget = self.store.space.budget();
+            let claimed = if self.store.space.is_full() {
+                Ok(None)
+            } else {
+                jobstore::claim_next_within(&self.store.db, budget).await
+            };
+            match claimed {
                 Ok(Some(job)) => {
                     let me = self.clone();
                     tokio::spawn(async move {
@@ -181,6 +200,59 @@ impl Scheduler {
         }
     }
 
+    /// Re-queues jobs a previous stop interrupted; on a full disk marks recovery pending (the jobs stay
+    /// `running` in the database, so none is lost) and returns false.
+    pub async fn try_recover(&self) -> bool {
+        let store = &self.store;
+        match store
+            .critical(|| jobstore::recover_interrupted(&store.db, MAX_ATTEMPTS))
+            .await
+        {
+            Ok((requeued, failed)) => {
+                store.space.recovery_pending.store(false, Ordering::Relaxed);
+                if requeued + failed > 0 {
+                    tracing::warn!(
+                        requeued,
+                        failed,
+                        "recovered jobs interrupted by a previous stop"
+                    );
+                }
+                true
+            }
+            Err(e) => {
+                let first = !store.space.recovery_pending.swap(true, Ordering::Relaxed);
+                if first {
+                    tracing::warn!(error = %e, "recovering interrupted jobs failed; retrying until it commits");
+                }
+                false
+            }
+        }
+    }
+
+    /// Records a job's failure or cancel. On a full disk it releases the reserve and, failing that,
+    /// waits for space: the row stays `running` meanwhile, and a restart re-queues it.
+    async fn record_outcome(&self, id: &str, status: JobStatus, info: &ErrorInfo) {
+        let store = &self.store;
+        for attempt in 0u32.. {
+            match store
+                .critical(|| jobstore::finish_unsuccessfully(&store.db, id, status, info))
+                .await
+            {
+                Ok(()) => return,
+                Err(e) if e.is_storage() && attempt < 600 => {
+                    if attempt == 0 {
+                        tracing::warn!(job = %id, "no space to record the job's outcome; waiting");
+                    }
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                }
+                Err(e) => {
+                    tracing::error!(job = %id, error = %e, "recording the job's outcome failed");
+                    return;
+                }
+            }
+        }
+    }
+
     async fn execute(&self, job: JobRecord) {
         let id = job.id.clone();
         let control = Arc::new(JobControl::new());
@@ -192,9 +264,8 @@ impl Scheduler {
         let outcome = self.execute_inner(&job, control.clone()).await;
         flusher.abort();
         self.lock_running().remove(&id);
-        let db = &self.store.db;
         let res = match outcome {
-            Ok(()) => Ok(()),
+            Ok(()) => None,
             Err(JobError::Canceled) if control.timed_out.load(Ordering::Relaxed) => {
                 let e = ErrorInfo {
                     code: "timeout".into(),
@@ -204,7 +275,7 @@ impl Scheduler {
                     ),
                     details: None,
                 };
-                jobstore::finish_unsuccessfully(db, &id, JobStatus::Failed, &e).await
+                Some((JobStatus::Failed, e))
             }
             Err(JobError::Canceled) => {
                 let e = ErrorInfo {
@@ -212,7 +283,7 @@ impl Scheduler {
                     message: "canceled by request while running".into(),
                     details: None,
                 };
-                jobstore::finish_unsuccessfully(db, &id, JobStatus::Canceled, &e).await
+                Some((JobStatus::Canceled, e))
             }
             Err(e) => {
                 let details = match &e {
@@ -224,11 +295,11 @@ impl Scheduler {
                     message: e.to_string(),
                     details,
                 };
-                jobstore::finish_unsuccessfully(db, &id, JobStatus::Failed, &info).await
+                Some((JobStatus::Failed, info))
             }
         };
-        if let Err(e) = res {
-            tracing::error!(job = %id, error = %e, "recording the job's outcome failed");
+        if let Some((status, info)) = res {
+            self.record_outcome(&id, status, &info).await;
         }
         self.notify_finished();
     }
@@ -356,12 +427,18 @@ impl Scheduler {
         let blobs = self.store.blobs.clone();
         let handle = tokio::runtime::Handle::current();
         let job_id = job.id.clone();
-        let (new_clouds, artifacts) =
-            tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
-                lower_thread_priority();
-                let mut new_clouds = Vec::new();
+        // Every blob this job creates, finished or not, so a failure leaves none of its output behind.
+        let created = Arc::new(Mutex::new(Vec::<String>::new()));
+        let track = created.clone();
+        let written = tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
+            lower_thread_priority();
+            let mut new_clouds = Vec::new();
+            let mut ids = Vec::new();
+            let res = (|| -> Result<Vec<NewArtifact>, StoreError> {
                 for oc in &out.clouds {
-                    let info = write_cloud(&blobs, &handle, &oc.cloud, Format::Ply)?;
+                    let info = write_blob(&blobs, &handle, &mut ids, |w| {
+                        io::encode(Format::Ply, &oc.cloud, w)
+                    })?;
                     new_clouds.push(cloud_row(
                         &oc.cloud,
                         &info,
@@ -372,11 +449,9 @@ impl Scheduler {
                 }
                 let mut arts = Vec::new();
                 for a in &out.artifacts {
-                    let w = handle.block_on(blobs.create())?;
-                    let mut sink = BlobSink::new(w, handle.clone());
-                    std::io::Write::write_all(&mut sink, &a.bytes)
-                        .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-                    let info = sink.finish()?;
+                    let info = write_blob(&blobs, &handle, &mut ids, |w| {
+                        std::io::Write::write_all(w, &a.bytes)
+                    })?;
                     arts.push(NewArtifact {
                         name: a.name.clone(),
                         media_type: a.media_type.clone(),
@@ -385,18 +460,66 @@ impl Scheduler {
                         blob_id: info.id,
                     });
                 }
-                Ok((new_clouds, arts))
-            })
-            .await
-            .map_err(|_| JobError::Failed {
+                Ok(arts)
+            })();
+            match track.lock() {
+                Ok(mut t) => t.extend(ids),
+                Err(mut t) => t.get_mut().extend(ids),
+            }
+            res.map(|arts| (new_clouds, arts))
+        })
+        .await;
+        let committed = match written {
+            Err(_) => Err(JobError::Failed {
                 code: "internal",
                 message: "storing the results failed".into(),
-            })?
-            .map_err(|e| store_failure("storing the results", e))?;
-        jobstore::succeed(&self.store.db, &job.id, summary, &new_clouds, &artifacts)
-            .await
-            .map_err(|e| store_failure("committing the results", e))?;
-        Ok(())
+            }),
+            Ok(Err(e)) => Err(store_failure("storing the results", e)),
+            Ok(Ok((new_clouds, artifacts))) => {
+                jobstore::succeed(&self.store.db, &job.id, summary, &new_clouds, &artifacts)
+                    .await
+                    .map(|_| ())
+                    .map_err(|e| store_failure("committing the results", e))
+            }
+        };
+        if committed.is_err() {
+            let ids = match created.lock() {
+                Ok(mut t) => std::mem::take(&mut *t),
+                Err(mut t) => std::mem::take(t.get_mut()),
+            };
+            for id in ids {
+                if let Err(e) = self.store.delete_blob(&id).await {
+                    // Unreferenced, so the sweep at the next start removes it.
+                    tracing::warn!(job = %job.id, blob = %id, error = %e, "removing a partial result failed");
+                }
+            }
+        }
+        committed
+    }
+}
+
+/// Writes one blob through `fill` on a blocking thread, recording its id in `ids` before the first
+/// byte so the caller can remove it if anything later fails.
+fn write_blob(
+    blobs: &Arc<dyn crate::store::BlobStore>,
+    handle: &tokio::runtime::Handle,
+    ids: &mut Vec<String>,
+    fill: impl FnOnce(&mut dyn std::io::Write) -> std::io::Result<()>,
+) -> Result<crate::store::BlobInfo, StoreError> {
+    let w = handle.block_on(blobs.create())?;
+    ids.push(w.id().to_string());
+    let mut out = BufWriter::with_capacity(1 << 20, BlobSink::new(w, handle.clone()));
+    let res = fill(&mut out).and_then(|_| std::io::Write::flush(&mut out));
+    let (mut sink, res) = match out.into_inner() {
+        Ok(sink) => (sink, res),
+        Err(e) => {
+            let (err, writer) = e.into_parts();
+            (writer.into_parts().0, Err(err))
+        }
+    };
+    match res {
+        Ok(()) => sink.finish(),
+        Err(e) => Err(sink.store_error(&e)),
     }
 }
 
@@ -511,19 +634,14 @@ pub fn write_cloud(
     cloud: &PointCloud,
     format: Format,
 ) -> Result<crate::store::BlobInfo, StoreError> {
-    let w = handle.block_on(blobs.create())?;
-    let mut out = BufWriter::with_capacity(1 << 20, BlobSink::new(w, handle.clone()));
-    let res = io::encode(format, cloud, &mut out).and_then(|_| std::io::Write::flush(&mut out));
-    let sink = out
-        .into_inner()
-        .map_err(|e| StoreError::Corrupt(format!("encoding failed: {}", e.error())))?;
-    match res {
-        Ok(()) => sink.finish(),
-        Err(e) => {
-            sink.abort();
-            Err(StoreError::Corrupt(format!("encoding failed: {e}")))
+    let mut ids = Vec::new();
+    let res = write_blob(blobs, handle, &mut ids, |w| io::encode(format, cloud, w));
+    if res.is_err() {
+        for id in ids {
+            let _ = handle.block_on(blobs.delete(&id));
         }
     }
+    res
 }
 
 /// Metadata row for a cloud held in memory.
