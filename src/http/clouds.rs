@@ -508,7 +508,8 @@ pub fn blob_body(blobs: Arc<dyn crate::store::BlobStore>, blob: String) -> Body 
 
 #[utoipa::path(delete, path = "/v1/clouds/{id}", tag = "clouds", params(("id" = String, Path)),
     responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody),
-        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody)))]
+        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody),
+        (status = 507, description = "Out of storage even after releasing the reserve (insufficient_storage)", body = ErrorBody)))]
 pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,

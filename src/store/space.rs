@@ -266,6 +266,7 @@ fn write_reserve(path: &Path, size: u64) -> std::io::Result<()> {
 
 /// (bytes available to unprivileged users, total bytes) of the filesystem holding `dir`.
 #[cfg(unix)]
+#[allow(clippy::unnecessary_cast)] // the field types differ between platforms
 pub fn statvfs(dir: &Path) -> Option<(u64, u64)> {
     use std::os::unix::ffi::OsStrExt;
     let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;

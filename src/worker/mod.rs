@@ -462,10 +462,7 @@ impl Scheduler {
                 }
                 Ok(arts)
             })();
-            match track.lock() {
-                Ok(mut t) => t.extend(ids),
-                Err(mut t) => t.get_mut().extend(ids),
-            }
+            track.lock().unwrap_or_else(|p| p.into_inner()).extend(ids);
             res.map(|arts| (new_clouds, arts))
         })
         .await;
@@ -483,10 +480,7 @@ impl Scheduler {
             }
         };
         if committed.is_err() {
-            let ids = match created.lock() {
-                Ok(mut t) => std::mem::take(&mut *t),
-                Err(mut t) => std::mem::take(t.get_mut()),
-            };
+            let ids = std::mem::take(&mut *created.lock().unwrap_or_else(|p| p.into_inner()));
             for id in ids {
                 if let Err(e) = self.store.delete_blob(&id).await {
                     // Unreferenced, so the sweep at the next start removes it.
