@@ -266,7 +266,9 @@ async fn ingest(
             Ok(info) => {
                 let row = cloud_row(&cloud, &info, name, stored_format, None);
                 drop(cloud);
-                clouds::insert(&st.store.db, &row).await.map_err(ApiError::from)
+                clouds::insert(&st.store.db, &row)
+                    .await
+                    .map_err(ApiError::from)
             }
             Err(e) => Err(e.into()),
         },

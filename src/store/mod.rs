@@ -12,7 +12,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use sqlx::SqlitePool;
-use sqlx::sqlite::{SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::sqlite::{
+    SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous,
+};
 
 pub use blobs::{BlobInfo, BlobStore, BlobWriter, SqliteBlobStore};
 pub use clouds::{Bounds, CloudRecord, FieldInfo, NewCloud};

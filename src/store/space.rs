@@ -75,7 +75,9 @@ impl Space {
         let (_, total) = statvfs(dir).unwrap_or((u64::MAX, u64::MAX));
         Space {
             dir: dir.to_path_buf(),
-            min_free: cfg.min_free_bytes.unwrap_or_else(|| default_min_free(total)),
+            min_free: cfg
+                .min_free_bytes
+                .unwrap_or_else(|| default_min_free(total)),
             reserve_each: cfg.reserve_bytes.unwrap_or_else(|| default_reserve(total)),
             reserves: databases
                 .iter()
@@ -157,7 +159,9 @@ impl Space {
             match std::fs::remove_file(r) {
                 Ok(()) => released = true,
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-                Err(e) => tracing::warn!(error = %e, path = %r.display(), "releasing a reserve failed"),
+                Err(e) => {
+                    tracing::warn!(error = %e, path = %r.display(), "releasing a reserve failed")
+                }
             }
         }
         if released {

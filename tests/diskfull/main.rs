@@ -87,7 +87,10 @@ impl Drop for Mount {
             .status()
             .is_ok_and(|s| s.success());
         if !ok {
-            let _ = Command::new("umount").arg("-l").arg(self.dir.path()).status();
+            let _ = Command::new("umount")
+                .arg("-l")
+                .arg(self.dir.path())
+                .status();
         }
     }
 }
@@ -321,8 +324,10 @@ async fn assert_writes_refused(srv: &Server, some_cloud: &str) {
     let s = r.status().as_u16();
     assert_507(s, &r.json().await.expect("json"), "image upload");
     let (s, b) = srv
-        .post_job(json!({"type": "downsample", "inputs": {"cloud": some_cloud},
-            "params": {"method": "voxel", "voxelSize": 0.5}}))
+        .post_job(
+            json!({"type": "downsample", "inputs": {"cloud": some_cloud},
+            "params": {"method": "voxel", "voxelSize": 0.5}}),
+        )
         .await;
     assert_507(s, &b, "job creation");
 }
@@ -332,7 +337,9 @@ async fn assert_writes_refused(srv: &Server, some_cloud: &str) {
 async fn declared_upload_status(srv: &Server, len: u64) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let addr = srv.base.trim_start_matches("http://").to_string();
-    let mut s = tokio::net::TcpStream::connect(&addr).await.expect("connect");
+    let mut s = tokio::net::TcpStream::connect(&addr)
+        .await
+        .expect("connect");
     let head = format!(
         "POST /v1/clouds HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/octet-stream\r\n\
          Content-Length: {len}\r\nConnection: close\r\n\r\n"
@@ -375,7 +382,10 @@ async fn fill_then_delete_until_uploads_work_again() {
     // Another process takes the rest: the disk is now really full.
     mnt.fill("filler", 0);
     let h = srv.wait_storage("full").await;
-    assert!(h["storage"]["freeBytes"].as_u64().expect("free") < MIN_FREE, "{h}");
+    assert!(
+        h["storage"]["freeBytes"].as_u64().expect("free") < MIN_FREE,
+        "{h}"
+    );
     assert_writes_refused(&srv, &stored[0].0).await;
 
     // Reads, lists and downloads still work.
@@ -394,9 +404,13 @@ async fn fill_then_delete_until_uploads_work_again() {
         deleted += 1;
         let t = Instant::now();
         while mnt.free() < before + MIB {
-            hang_guard(t, || format!("deleting {id} gave no space back ({} -> {} bytes free)",
-                before,
-                mnt.free()));
+            hang_guard(t, || {
+                format!(
+                    "deleting {id} gave no space back ({} -> {} bytes free)",
+                    before,
+                    mnt.free()
+                )
+            });
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         // Enough once storage is back to ok (reserve re-created) with room for one more upload.
@@ -406,7 +420,11 @@ async fn fill_then_delete_until_uploads_work_again() {
         }
     }
     let h = srv.wait_storage("ok").await;
-    assert_eq!(h["storage"]["reserveBytes"], 2 * RESERVE, "reserve re-created: {h}");
+    assert_eq!(
+        h["storage"]["reserveBytes"],
+        2 * RESERVE,
+        "reserve re-created: {h}"
+    );
     assert!(deleted < stored.len(), "had to delete everything: {h}");
     let (s, b) = srv.upload(cloud_bytes(500), "again").await;
     assert_eq!(s, 201, "upload after digging out: {b}");
@@ -516,7 +534,10 @@ async fn kill_while_full_restarts_degraded_without_losing_jobs() {
     mnt.fill("filler", 0);
     srv.wait_storage("full").await;
     let j = srv.job(&job).await;
-    assert_eq!(j["status"], "running", "the job must still run at the kill: {j}");
+    assert_eq!(
+        j["status"], "running",
+        "the job must still run at the kill: {j}"
+    );
     srv.kill9();
 
     let srv = Server::start(&data).await;
