@@ -6,13 +6,19 @@ pub mod algo;
 pub mod app;
 /// The benchmark harness behind `pointd bench`.
 pub mod bench;
+/// `pointd run`: one job on local files, without a server.
+pub mod cli;
 /// The data model: point clouds and meshes.
 pub mod cloud;
+/// The stable error codes and the `ErrorCode` mapping of domain errors.
+pub mod code;
+/// Clouds between blobs and memory, shared by the worker and the HTTP handlers.
+pub mod codec;
 /// Configuration from flags and `POINTD_*` environment variables.
 pub mod config;
 /// HTTP API (axum), the one error response type, and the OpenAPI document.
 pub mod http;
-/// File formats: PLY today; sniffing, streaming decode and encode.
+/// File formats (PLY, PCD, LAS/LAZ, XYZ/CSV, images): sniffing, streaming decode and encode.
 pub mod io;
 /// Job kinds: params, validation, and running on in-memory inputs.
 pub mod jobs;

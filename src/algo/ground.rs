@@ -1,4 +1,4 @@
-//! Ground classification: an SMRF-class (Pingel et al. 2013) morphological filter on plain slices; pure math, no io/tokio/sqlx/axum/store/http.
+//! Ground classification: an SMRF-class (Pingel et al. 2013) morphological filter on plain slices.
 //!
 //! # Algorithm
 //! 1. **Minimum surface.** Rasterise the finite points into a grid of `cellSize` cells holding
@@ -99,6 +99,53 @@ pub struct SmrfParams {
     pub elevation_threshold: f64,
     /// Extra height tolerance per unit of DTM slope.
     pub elevation_scaler: f64,
+    /// Internal constants, exposed for the suite's sweeps only (not part of the job API).
+    #[doc(hidden)]
+    pub tuning: Tuning,
+}
+
+/// The filter's internal constants. Not a job parameter: they describe LiDAR and the method, and
+/// the defaults were chosen on the synthetic suite (`bench::ground_suite`).
+#[doc(hidden)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "camelCase", default)]
+pub struct Tuning {
+    pub low_slope: f64,
+    pub low_radius: usize,
+    pub slope_adapt: f64,
+    pub refine_threshold: f64,
+    pub refine_scaler: f64,
+    pub second_threshold: f64,
+    pub low_point_depth: f64,
+}
+
+impl Tuning {
+    /// The constants before the suite (issue #3): for before/after comparisons.
+    pub fn previous() -> Tuning {
+        Tuning {
+            low_slope: 5.0,
+            low_radius: 1,
+            slope_adapt: 0.0,
+            refine_threshold: 0.4,
+            refine_scaler: 1.0,
+            second_threshold: 0.4,
+            low_point_depth: 0.0,
+        }
+    }
+}
+
+impl Default for Tuning {
+    fn default() -> Self {
+        Tuning {
+            low_slope: LOW_SLOPE,
+            low_radius: 1,
+            slope_adapt: 0.0,
+            refine_threshold: REFINE_THRESHOLD,
+            refine_scaler: REFINE_SCALER,
+            second_threshold: REFINE_THRESHOLD,
+            low_point_depth: 0.0,
+        }
+    }
 }
 
 impl Default for SmrfParams {
@@ -109,6 +156,7 @@ impl Default for SmrfParams {
             window_max: 20.0,
             elevation_threshold: 0.5,
             elevation_scaler: 1.25,
+            tuning: Tuning::default(),
         }
     }
 }
@@ -116,8 +164,11 @@ impl Default for SmrfParams {
 impl SmrfParams {
     /// Checks every field; the error names the camelCase field.
     pub fn validate(&self) -> Result<(), AlgoError> {
-        fn bad(field: &str, rule: &str, v: f64) -> AlgoError {
-            AlgoError::InvalidInput(format!("{field} must be {rule}, got {v}"))
+        fn bad(field: &'static str, rule: &str, v: f64) -> AlgoError {
+            AlgoError::InvalidParam {
+                field,
+                message: format!("must be {rule}, got {v}"),
+            }
         }
         if let Some(c) = self.cell_size
             && !(c.is_finite() && c >= 0.0)
@@ -180,7 +231,7 @@ const MAX_CELLS: usize = 1 << 26;
 
 /// The finest automatic cell (m). The openings cost cells × (windowMax / cellSize)², i.e. the
 /// inverse fourth power of the cell: a terrestrial or mobile scan at 100 points/m² would get
-/// 0.1 m cells and spend minutes (277 s on the 1M-point bench scene) resolving ground detail
+/// 0.1 m cells and spend minutes resolving ground detail
 /// that object removal at metre scale does not need. Airborne surveys (the ISPRS samples, about
 /// 1 m spacing) are above this floor and unaffected.
 const MIN_AUTO_CELL: f64 = 0.5;
@@ -262,8 +313,22 @@ pub fn smrf(
     out.grid_width = nx;
     out.grid_height = ny;
 
+    let tun = params.tuning;
+    let low_points = if tun.low_point_depth > 0.0 {
+        low_points(&local, tun.low_point_depth, progress)?
+    } else {
+        vec![false; local.len()]
+    };
+
     // 1. Minimum surface.
-    let zmin = cell_minima(local.iter(), &grid);
+    let zmin = cell_minima(
+        local
+            .iter()
+            .zip(&low_points)
+            .filter(|(_, l)| !**l)
+            .map(|(p, _)| p),
+        &grid,
+    );
     let occupied: Vec<bool> = zmin.iter().map(|v| v.is_finite()).collect();
     out.occupied_cells = occupied.iter().filter(|&&o| o).count();
     let mut surface = zmin.clone();
@@ -272,7 +337,16 @@ pub fn smrf(
 
     // 2. Low outliers: pits in the minimum surface (opening of the inverted surface).
     let inverted: Vec<f64> = surface.iter().map(|v| -v).collect();
-    let low = progressive_filter(&inverted, &grid, LOW_SLOPE, 1, progress, 0.0, 0.0)?;
+    let low = progressive_filter(
+        &inverted,
+        &grid,
+        tun.low_slope,
+        None,
+        tun.low_radius.max(1),
+        progress,
+        0.0,
+        0.0,
+    )?;
     out.low_cells = low.iter().filter(|&&l| l).count();
     if out.low_cells > 0 {
         for (c, s) in surface.iter_mut().enumerate() {
@@ -295,10 +369,20 @@ pub fn smrf(
 
     // 3. Objects by progressive opening.
     let max_radius = ((params.window_max / cell).ceil() as usize).max(1);
+    let regional = if tun.slope_adapt > 0.0 {
+        let e = morph(&surface, &grid, max_radius, Extremum::Min, progress)?;
+        let o = morph(&e, &grid, max_radius, Extremum::Max, progress)?;
+        let mut s = slope_magnitude(&o, &grid);
+        s.iter_mut().for_each(|v| *v *= tun.slope_adapt);
+        Some(s)
+    } else {
+        None
+    };
     let object = progressive_filter(
         &surface,
         &grid,
         params.slope,
+        regional.as_deref(),
         max_radius,
         progress,
         0.25,
@@ -338,7 +422,7 @@ pub fn smrf(
     progress.report(0.96, "second dtm");
 
     // 6. Second DTM from the accepted points themselves.
-    let support = refine(&local, &flags, RefineMode::DropOnly, progress)?;
+    let support = refine(&local, &flags, RefineMode::DropOnly, &tun, progress)?;
     let mut dtm2 = cell_minima(
         local
             .iter()
@@ -350,7 +434,7 @@ pub fn smrf(
     let flags = if dtm2.iter().any(|v| v.is_finite()) {
         inpaint(&mut dtm2, &grid, progress)?;
         let gradient2 = slope_magnitude(&dtm2, &grid);
-        let thr2 = params.elevation_threshold.min(REFINE_THRESHOLD);
+        let thr2 = params.elevation_threshold.min(tun.second_threshold);
         classify(&local, &grid, &dtm2, &gradient2, thr2, scaler)
     } else {
         flags
@@ -358,7 +442,12 @@ pub fn smrf(
     progress.report(0.98, "refine");
 
     // 7. Point-level refinement.
-    let flags = refine(&local, &flags, RefineMode::DropAndTakeBack, progress)?;
+    let flags = refine(&local, &flags, RefineMode::DropAndTakeBack, &tun, progress)?;
+    let flags: Vec<bool> = flags
+        .iter()
+        .zip(&low_points)
+        .map(|(&g, &l)| g && !l)
+        .collect();
     for (&i, &g) in finite.iter().zip(&flags) {
         out.ground[i] = g;
     }
@@ -431,6 +520,7 @@ fn refine(
     local: &[[f64; 3]],
     ground: &[bool],
     mode: RefineMode,
+    tun: &Tuning,
     progress: &dyn Progress,
 ) -> Result<Vec<bool>, AlgoError> {
     let idx: Vec<usize> = (0..local.len()).filter(|&i| ground[i]).collect();
@@ -465,14 +555,67 @@ fn refine(
                         .map(|q| local[q]);
                     match local_plane(p, nb) {
                         Some((h, slope)) if ground[i] => {
-                            p[2] - h <= REFINE_THRESHOLD + REFINE_SCALER * slope
+                            p[2] - h <= tun.refine_threshold + tun.refine_scaler * slope
                         }
                         Some((h, _)) if mode == RefineMode::DropAndTakeBack => {
-                            (p[2] - h).abs() <= REFINE_THRESHOLD
+                            (p[2] - h).abs() <= tun.refine_threshold
                         }
                         Some(_) => false,
                         None => ground[i],
                     }
+                })
+                .collect())
+        })
+        .collect();
+    Ok(chunks?.concat())
+}
+
+/// Neighbours of the point-level low-outlier test.
+const LOW_NEIGHBORS: usize = 8;
+/// Slope allowance (rise/run) of that test: a real pit's wall may be this steep.
+const LOW_POINT_SLOPE: f64 = 1.0;
+
+/// Points lying more than `depth` below every one of their [`LOW_NEIGHBORS`] nearest (xy)
+/// neighbours, each allowed [`LOW_POINT_SLOPE`] times its distance: multipath and other returns
+/// from under the surface. Terrain is continuous, so a true ground point has ground neighbours at
+/// its level; a low outlier has nothing near it. Found before the minimum surface, which they
+/// would otherwise pull down (and the openings with it).
+fn low_points(
+    local: &[[f64; 3]],
+    depth: f64,
+    progress: &dyn Progress,
+) -> Result<Vec<bool>, AlgoError> {
+    if local.len() <= LOW_NEIGHBORS || local.len() > u32::MAX as usize {
+        return Ok(vec![false; local.len()]);
+    }
+    let pts: Vec<[f64; 2]> = local.iter().map(|p| [p[0], p[1]]).collect();
+    let tree: ImmutableKdTree<f64, 2> = ImmutableKdTree::new_from_slice(&pts)
+        .map_err(|e| AlgoError::InvalidInput(format!("kd-tree construction failed: {e:?}")))?;
+    let kq = NonZeroUsize::new(LOW_NEIGHBORS + 1).unwrap_or(NonZeroUsize::MIN);
+    let chunks: Result<Vec<Vec<bool>>, AlgoError> = local
+        .par_chunks(REFINE_CHUNK)
+        .enumerate()
+        .map(|(ci, chunk)| {
+            progress.check()?;
+            Ok(chunk
+                .iter()
+                .enumerate()
+                .map(|(j, p)| {
+                    let i = ci * REFINE_CHUNK + j;
+                    let found = tree
+                        .query(&[p[0], p[1]])
+                        .nearest_n::<SquaredEuclidean<f64>>(kq)
+                        .execute();
+                    found
+                        .iter()
+                        .filter(|r| r.item as usize != i)
+                        .map(|r| {
+                            let q = local[r.item as usize];
+                            q[2] - LOW_POINT_SLOPE * r.distance.sqrt()
+                        })
+                        .fold(f64::INFINITY, f64::min)
+                        - p[2]
+                        > depth
                 })
                 .collect())
         })
@@ -490,7 +633,7 @@ enum RefineMode {
 /// Least-squares plane z = a + b·dx + c·dy through `nb`, in coordinates relative to `p` (well
 /// conditioned whatever the cloud's offset): returns the plane's height at `p` and its slope
 /// √(b² + c²), or `None` with fewer than 3 neighbours.
-fn local_plane(p: &[f64; 3], nb: impl Iterator<Item = [f64; 3]>) -> Option<(f64, f64)> {
+pub fn local_plane(p: &[f64; 3], nb: impl Iterator<Item = [f64; 3]>) -> Option<(f64, f64)> {
     let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut sz, mut sxz, mut syz) =
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for q in nb {
@@ -578,10 +721,10 @@ fn auto_cell_size(local: &[[f64; 3]], extent: [f64; 2]) -> f64 {
 
 /// A regular grid over the local (bbox-min-relative) xy plane; row-major, rows along y.
 #[derive(Debug, Clone, Copy)]
-struct Grid {
-    nx: usize,
-    ny: usize,
-    cell: f64,
+pub struct Grid {
+    pub nx: usize,
+    pub ny: usize,
+    pub cell: f64,
 }
 
 impl Grid {
@@ -649,6 +792,7 @@ fn progressive_filter(
     z: &[f64],
     g: &Grid,
     slope: f64,
+    extra: Option<&[f64]>,
     max_radius: usize,
     progress: &dyn Progress,
     base: f64,
@@ -659,15 +803,26 @@ fn progressive_filter(
         progress.check()?;
         let eroded = morph(z, g, r, Extremum::Min, progress)?;
         let opened = morph(&eroded, g, r, Extremum::Max, progress)?;
-        let thr = slope * r as f64 * g.cell;
-        flagged
-            .par_iter_mut()
-            .zip(z.par_iter().zip(opened.par_iter()))
-            .for_each(|(f, (a, b))| {
-                if a - b > thr {
-                    *f = true;
-                }
-            });
+        let step = r as f64 * g.cell;
+        let thr = slope * step;
+        match extra {
+            None => flagged
+                .par_iter_mut()
+                .zip(z.par_iter().zip(opened.par_iter()))
+                .for_each(|(f, (a, b))| {
+                    if a - b > thr {
+                        *f = true;
+                    }
+                }),
+            Some(extra) => flagged
+                .par_iter_mut()
+                .zip(z.par_iter().zip(opened.par_iter()).zip(extra.par_iter()))
+                .for_each(|(f, ((a, b), e))| {
+                    if a - b > thr + e * step {
+                        *f = true;
+                    }
+                }),
+        }
         if span > 0.0 {
             progress.report(base + span * r as f64 / max_radius as f64, "objects");
         }
@@ -676,19 +831,19 @@ fn progressive_filter(
 }
 
 #[derive(Clone, Copy)]
-enum Extremum {
+pub enum Extremum {
     Min,
     Max,
 }
 
 impl Extremum {
-    fn pick(self, a: f64, b: f64) -> f64 {
+    pub fn pick(self, a: f64, b: f64) -> f64 {
         match self {
             Extremum::Min => a.min(b),
             Extremum::Max => a.max(b),
         }
     }
-    fn identity(self) -> f64 {
+    pub fn identity(self) -> f64 {
         match self {
             Extremum::Min => f64::INFINITY,
             Extremum::Max => f64::NEG_INFINITY,
@@ -700,7 +855,7 @@ impl Extremum {
 /// ignored. The disk is a stack of horizontal spans; each span is a 1-D sliding extremum
 /// (van Herk / Gil–Werman, O(1) per cell whatever its width), so the cost is O(cells · r)
 /// rather than O(cells · r²).
-fn morph(
+pub fn morph(
     z: &[f64],
     g: &Grid,
     r: usize,
@@ -732,7 +887,7 @@ fn morph(
 
 /// `acc[x] = ext(acc[x], ext over src[x−w..=x+w])` for a row, in O(len) via block prefix and
 /// suffix extrema over the row padded by `w` identity values on both sides.
-fn sliding(
+pub fn sliding(
     src: &[f64],
     w: usize,
     ext: Extremum,
@@ -783,7 +938,7 @@ fn sliding(
 /// Coarse to fine: the coarser level (2×2 means of the known cells) is solved first, upsampled
 /// bilinearly as the initial guess, then smoothed by red–black Gauss–Seidel on the unknown
 /// cells only, so large holes (buildings, water) converge in O(cells) work.
-fn inpaint(v: &mut [f64], g: &Grid, progress: &dyn Progress) -> Result<(), AlgoError> {
+pub fn inpaint(v: &mut [f64], g: &Grid, progress: &dyn Progress) -> Result<(), AlgoError> {
     progress.check()?;
     let (nx, ny) = (g.nx, g.ny);
     let known: Vec<bool> = v.iter().map(|x| x.is_finite()).collect();
@@ -890,114 +1045,4 @@ fn relax(v: &mut [f64], known: &[bool], nx: usize, ny: usize, colour: usize) {
             }
         }
     });
-}
-
-#[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn sliding_matches_brute_force() {
-        let src: Vec<f64> = (0..37).map(|i| ((i * 7919) % 31) as f64).collect();
-        for w in 0..12 {
-            for ext in [Extremum::Min, Extremum::Max] {
-                let mut acc = vec![ext.identity(); src.len()];
-                let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
-                sliding(&src, w, ext, &mut acc, &mut a, &mut b, &mut c);
-                for (x, &got) in acc.iter().enumerate() {
-                    let lo = x.saturating_sub(w);
-                    let hi = (x + w).min(src.len() - 1);
-                    let want = src[lo..=hi]
-                        .iter()
-                        .copied()
-                        .fold(ext.identity(), |m, v| ext.pick(m, v));
-                    assert_eq!(got, want, "w={w} x={x}");
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn morph_matches_brute_force_disk() {
-        let g = Grid {
-            nx: 13,
-            ny: 9,
-            cell: 1.0,
-        };
-        let z: Vec<f64> = (0..g.nx * g.ny)
-            .map(|i| ((i * 104729) % 53) as f64)
-            .collect();
-        for r in 1..6 {
-            let e = morph(&z, &g, r, Extremum::Min, &crate::algo::NoProgress).unwrap();
-            for y in 0..g.ny as i64 {
-                for x in 0..g.nx as i64 {
-                    let mut m = f64::INFINITY;
-                    for sy in 0..g.ny as i64 {
-                        for sx in 0..g.nx as i64 {
-                            let d2 = (sx - x).pow(2) + (sy - y).pow(2);
-                            if d2 <= (r * r) as i64 {
-                                m = m.min(z[(sy * g.nx as i64 + sx) as usize]);
-                            }
-                        }
-                    }
-                    assert_eq!(e[(y * g.nx as i64 + x) as usize], m, "r={r} ({x},{y})");
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn local_plane_fits_planes_and_survives_degenerate_neighbours() {
-        let p = [10.0, 20.0, 0.0];
-        let plane = |x: f64, y: f64| 3.0 + 0.5 * x - 0.25 * y;
-        let nb: Vec<[f64; 3]> = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.5), (0.3, -1.2), (2.0, 2.0)]
-            .iter()
-            .map(|&(dx, dy)| [p[0] + dx, p[1] + dy, plane(p[0] + dx, p[1] + dy)])
-            .collect();
-        let (h, s) = local_plane(&p, nb.iter().copied()).unwrap();
-        assert!((h - plane(p[0], p[1])).abs() < 1e-6, "{h}");
-        assert!(
-            (s - (0.5f64.powi(2) + 0.25f64.powi(2)).sqrt()).abs() < 1e-6,
-            "{s}"
-        );
-        // Collinear: the slope across the line is 0, the height along it is still exact.
-        let line: Vec<[f64; 3]> = (1..6)
-            .map(|i| [p[0] + i as f64, p[1], 0.1 * i as f64])
-            .collect();
-        let (h, s) = local_plane(&p, line.into_iter()).unwrap();
-        assert!(h.abs() < 1e-6 && (s - 0.1).abs() < 1e-6, "{h} {s}");
-        // Coincident: the mean height, slope 0.
-        let same = vec![[p[0], p[1], 2.0]; 4];
-        let (h, s) = local_plane(&p, same.into_iter()).unwrap();
-        assert!((h - 2.0).abs() < 1e-9 && s.abs() < 1e-9, "{h} {s}");
-        assert_eq!(local_plane(&p, nb[..2].iter().copied()), None);
-    }
-
-    #[test]
-    fn inpaint_reproduces_a_plane() {
-        let g = Grid {
-            nx: 40,
-            ny: 30,
-            cell: 1.0,
-        };
-        let plane = |x: usize, y: usize| 2.0 + 0.1 * x as f64 - 0.05 * y as f64;
-        let mut v: Vec<f64> = (0..g.nx * g.ny)
-            .map(|c| {
-                let (x, y) = (c % g.nx, c / g.nx);
-                // Known: the border and a sparse lattice; a big hole in the middle.
-                let hole = (10..30).contains(&x) && (8..22).contains(&y);
-                if !hole && (x % 3 == 0 || y % 4 == 0) {
-                    plane(x, y)
-                } else {
-                    f64::NAN
-                }
-            })
-            .collect();
-        inpaint(&mut v, &g, &crate::algo::NoProgress).unwrap();
-        for (c, &got) in v.iter().enumerate() {
-            let want = plane(c % g.nx, c / g.nx);
-            assert!((got - want).abs() < 0.05, "cell {c}: {got} vs {want}");
-        }
-    }
 }

@@ -18,7 +18,7 @@ pub enum GroundMethod {
     Smrf,
 }
 
-/// Parameters of `ground`. The defaults are one principled set for all clouds (see README: ISPRS score).
+/// Parameters of `ground`. The defaults are one principled set for all clouds (see docs/exactness.md: ground on ISPRS).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[schema(as = GroundParams)]
 #[serde(rename_all = "camelCase", default, deny_unknown_fields)]
@@ -58,19 +58,12 @@ impl Params {
             window_max: self.window_max,
             elevation_threshold: self.elevation_threshold,
             elevation_scaler: self.elevation_scaler,
+            ..SmrfParams::default()
         }
     }
 
-    pub fn validate(&self) -> Result<(), JobError> {
-        self.smrf().validate().map_err(|e| {
-            let msg = e.to_string();
-            let field = msg
-                .split_whitespace()
-                .next()
-                .unwrap_or("params")
-                .to_string();
-            JobError::invalid(&field, format!("params.{msg}"))
-        })
+    pub fn normalise(&mut self) -> Result<(), JobError> {
+        Ok(self.smrf().validate()?)
     }
 }
 
