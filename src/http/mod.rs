@@ -54,6 +54,8 @@ pub struct Health {
     /// Jobs running in this process now.
     pub running_jobs: usize,
     pub workers: usize,
+    /// Free space, the watermark and the reserve; `status: full` means writes answer 507.
+    pub storage: crate::store::StorageHealth,
 }
 
 #[utoipa::path(get, path = "/v1/health", tag = "service", responses((status = 200, body = Health)))]
@@ -64,6 +66,7 @@ pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
         uptime_seconds: st.started.elapsed().as_secs_f64(),
         running_jobs: st.scheduler.running_count(),
         workers: st.cfg.workers,
+        storage: st.store.space.health(),
     })
 }
 
@@ -83,7 +86,7 @@ async fn not_found() -> ApiError {
     ),
     modifiers(&KindSchemas),
     components(schemas(
-        error::ErrorBody, error::ErrorDetail, crate::code::Code, Health,
+        error::ErrorBody, error::ErrorDetail, crate::code::Code, Health, crate::store::StorageHealth,
         crate::store::CloudRecord, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
         crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
