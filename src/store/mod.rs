@@ -92,11 +92,19 @@ pub async fn open_sqlite(
         .journal_mode(SqliteJournalMode::Wal)
         .synchronous(SqliteSynchronous::Normal)
         .busy_timeout(Duration::from_secs(10))
+        // After a checkpoint the WAL file is cut back to this size; without it a WAL once grown by a
+        // large write keeps its size on disk forever, space a full disk then lacks.
+        .pragma("journal_size_limit", (64u64 << 20).to_string())
         // Takes effect only when the file is created; lets freed pages go back to the filesystem.
         .auto_vacuum(SqliteAutoVacuum::Incremental)
         .foreign_keys(true);
+    // Every connection is opened at start and kept: opening one reads and may extend the WAL index
+    // (`-shm`), which on a full disk fails, and reads must keep working there.
     Ok(SqlitePoolOptions::new()
         .max_connections(max_connections)
+        .min_connections(max_connections)
+        .idle_timeout(None)
+        .max_lifetime(None)
         .connect_with(opts)
         .await?)
 }

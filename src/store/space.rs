@@ -140,13 +140,15 @@ impl Space {
         Ok(())
     }
 
-    /// Bytes a job's output may take without crossing the watermark (0 when full).
+    /// Bytes a job's output may take without crossing the watermark (0 when full). Space a released
+    /// reserve must get back is not available: right after a failed job's partial output is removed,
+    /// free space briefly includes the released reserve, and a held job must not be claimed on it.
     pub fn budget(&self) -> u64 {
         let free = self.measure();
         if self.is_full() {
             0
         } else {
-            free - self.min_free
+            free.saturating_sub(self.min_free.saturating_add(self.missing_reserve()))
         }
     }
 
@@ -231,6 +233,8 @@ impl Space {
     }
 
     pub fn health(&self) -> StorageHealth {
+        // One statvfs, so `freeBytes` is current rather than the last write path's reading.
+        self.measure();
         StorageHealth {
             status: if self.is_full() { "full" } else { "ok" }.into(),
             free_bytes: self.free.load(Ordering::Relaxed),

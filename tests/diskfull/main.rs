@@ -3,6 +3,8 @@
 //! and checks 507s, health, deletes that give space back, degraded restarts and jobs. Own test binary:
 //! mounts and child processes stay out of the main suite.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 #[path = "../it/common.rs"]
 mod common;
 
@@ -47,6 +49,17 @@ impl Mount {
 
     fn path(&self) -> &Path {
         self.dir.path()
+    }
+
+    /// Free bytes plus the reserve files under `data`: what deletes give back shows here even when the
+    /// service re-creates its reserve from the returned space at the same moment.
+    fn free_or_reserved(&self, data: &Path) -> u64 {
+        let reserved: u64 = ["pointd.db.reserve", "blobs.db.reserve"]
+            .iter()
+            .filter_map(|f| std::fs::metadata(data.join(f)).ok())
+            .map(|m| m.len())
+            .sum();
+        self.free() + reserved
     }
 
     fn free(&self) -> u64 {
@@ -104,38 +117,47 @@ struct Server {
 
 impl Server {
     async fn start(data: &Path) -> Server {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .expect("bind")
-            .local_addr()
-            .expect("addr")
-            .port();
-        let child = Command::new(env!("CARGO_BIN_EXE_pointd"))
-            .args(["serve", "--workers", "1", "--threads", "2"])
-            .args(["--bind", &format!("127.0.0.1:{port}")])
-            .args(["--min-free-bytes", &MIN_FREE.to_string()])
-            .args(["--reserve-bytes", &RESERVE.to_string()])
-            .arg("--data-dir")
-            .arg(data)
-            .env("POINTD_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn pointd");
-        let srv = Server {
-            child,
-            base: format!("http://127.0.0.1:{port}"),
-            data: data.to_path_buf(),
-        };
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(60) {
-            if let Ok(r) = client().get(srv.url("/v1/health")).send().await
-                && r.status() == 200
-            {
-                return srv;
+        // The port is picked by binding :0 and released before the child binds it, so another test
+        // can take it in between; a child that exits at once is started again on a new port.
+        for _ in 0..5 {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")
+                .expect("bind")
+                .local_addr()
+                .expect("addr")
+                .port();
+            let child = Command::new(env!("CARGO_BIN_EXE_pointd"))
+                .args(["serve", "--workers", "1", "--threads", "2"])
+                .args(["--bind", &format!("127.0.0.1:{port}")])
+                .args(["--min-free-bytes", &MIN_FREE.to_string()])
+                .args(["--reserve-bytes", &RESERVE.to_string()])
+                .arg("--data-dir")
+                .arg(data)
+                .env("POINTD_LOG", "warn")
+                .stdout(Stdio::null())
+                .stderr(Stdio::inherit())
+                .spawn()
+                .expect("spawn pointd");
+            let mut srv = Server {
+                child,
+                base: format!("http://127.0.0.1:{port}"),
+                data: data.to_path_buf(),
+            };
+            let t = Instant::now();
+            loop {
+                if let Ok(r) = client().get(srv.url("/v1/health")).send().await
+                    && r.status() == 200
+                {
+                    return srv;
+                }
+                if let Some(status) = srv.child.try_wait().expect("try_wait") {
+                    eprintln!("pointd exited at start ({status}); retrying on another port");
+                    break;
+                }
+                hang_guard(t, || format!("pointd did not come up on {}", srv.base));
+                tokio::time::sleep(Duration::from_millis(50)).await;
             }
-            tokio::time::sleep(Duration::from_millis(50)).await;
         }
-        panic!("pointd did not come up on {}", srv.base);
+        panic!("pointd exited at start five times");
     }
 
     fn url(&self, p: &str) -> String {
@@ -221,8 +243,14 @@ impl Server {
             .send()
             .await
             .expect("download");
-        assert_eq!(r.status(), 200, "download of {cloud}");
+        let status = r.status();
         let body = r.bytes().await.expect("bytes");
+        assert_eq!(
+            status,
+            200,
+            "download of {cloud}: {}",
+            String::from_utf8_lossy(&body[..body.len().min(500)])
+        );
         assert_eq!(
             hex::encode(sha2::Sha256::digest(&body)),
             sha,
@@ -290,7 +318,24 @@ async fn upload_until_507(srv: &Server) -> Vec<(String, String)> {
     let mut stored = Vec::new();
     for i in 0..200 {
         let bytes = cloud_bytes(i);
-        let (s, body) = srv.upload(bytes.clone(), &format!("c{i}")).await;
+        let r = client()
+            .post(srv.url(&format!("/v1/clouds?name=c{i}")))
+            .body(bytes.clone())
+            .send()
+            .await;
+        let Ok(r) = r else {
+            // Refused up front by its declared length: the server answered and closed while the
+            // client was still sending the body, so reqwest saw a broken pipe, not the status. The
+            // same declared length over a raw socket shows what was answered.
+            let line = declared_upload_status(srv, bytes.len() as u64).await;
+            assert!(
+                line.contains(" 507 "),
+                "the upload that meets the watermark: {line}"
+            );
+            return stored;
+        };
+        let s = r.status().as_u16();
+        let body: Value = r.json().await.expect("json");
         if s == 507 {
             assert_507(s, &body, "the upload that meets the watermark");
             return stored;
@@ -302,11 +347,19 @@ async fn upload_until_507(srv: &Server) -> Vec<(String, String)> {
     panic!("the disk never filled");
 }
 
+/// A small distinct PLY (~14 KB): a refused upload's whole body fits in the socket buffers, so the
+/// client finishes sending before it reads the 507. A large body would have the server answer and
+/// close while the client is still writing, which reqwest reports as a broken pipe, not a status;
+/// the refusal of a large declared body is checked over a raw socket instead.
+fn small_cloud_bytes(i: usize) -> Vec<u8> {
+    encode_ply(&synthetic_cloud(500, [i as f64 * 100.0, 0.0, 0.0]))
+}
+
 /// Every write path of the API, each expected to answer 507 with the error shape.
 async fn assert_writes_refused(srv: &Server, some_cloud: &str) {
-    let (s, b) = srv.upload(cloud_bytes(999), "late").await;
+    let (s, b) = srv.upload(small_cloud_bytes(999), "late").await;
     assert_507(s, &b, "raw upload");
-    let part = reqwest::multipart::Part::bytes(cloud_bytes(998)).file_name("late.ply");
+    let part = reqwest::multipart::Part::bytes(small_cloud_bytes(998)).file_name("late.ply");
     let r = client()
         .post(srv.url("/v1/clouds"))
         .multipart(reqwest::multipart::Form::new().part("file", part))
@@ -399,16 +452,18 @@ async fn fill_then_delete_until_uploads_work_again() {
     // Dig out through the API: each delete succeeds and its space comes back to the filesystem.
     let mut deleted = 0;
     for (id, _) in &stored {
-        let before = mnt.free();
+        let before = mnt.free_or_reserved(&srv.data);
+        let h_before = srv.health().await;
         assert_eq!(srv.delete(id).await, 204, "delete {id} on a full disk");
         deleted += 1;
         let t = Instant::now();
-        while mnt.free() < before + MIB {
+        while mnt.free_or_reserved(&srv.data) < before + MIB {
             hang_guard(t, || {
                 format!(
-                    "deleting {id} gave no space back ({} -> {} bytes free)",
+                    "deleting {id} (delete {deleted}) gave no space back ({} -> {} bytes free); \
+                     health before {h_before}",
                     before,
-                    mnt.free()
+                    mnt.free_or_reserved(&srv.data)
                 )
             });
             tokio::time::sleep(Duration::from_millis(50)).await;
@@ -463,13 +518,16 @@ async fn jobs_as_the_disk_fills_fail_cleanly_or_wait() {
     let mnt = Mount::new(48);
     let srv = Server::start(&mnt.path().join("data")).await;
     srv.wait_storage("ok").await;
+    // ~7 MB each: the held job's estimate (its input's size) must stay over the budget even when a
+    // checkpoint gives the WAL's few MB back after the fill.
     let mut clouds = Vec::new();
     for i in 0..3 {
-        let (s, b) = srv.upload(cloud_bytes(i), &format!("c{i}")).await;
+        let bytes = encode_ply(&synthetic_cloud(250_000, [i as f64 * 100.0, 0.0, 0.0]));
+        let (s, b) = srv.upload(bytes, &format!("c{i}")).await;
         assert_eq!(s, 201, "{b}");
         clouds.push(b["id"].as_str().expect("id").to_string());
     }
-    // Leave 1 MiB above the watermark: too little for a ~2 MB downsample result or the big output.
+    // Leave 1 MiB above the watermark: too little for a ~7 MB filter result or the big output.
     let t = Instant::now();
     while srv.health().await["storage"]["reserveBytes"] != 2 * RESERVE {
         hang_guard(t, || "no reserve".to_string());
@@ -546,7 +604,7 @@ async fn kill_while_full_restarts_degraded_without_losing_jobs() {
     for (id, sha) in &stored {
         srv.verify(id, sha).await;
     }
-    let (s, b) = srv.upload(cloud_bytes(77), "late").await;
+    let (s, b) = srv.upload(small_cloud_bytes(77), "late").await;
     assert_507(s, &b, "upload after the restart");
     // Not lost: re-queued (recovery used the reserve), or still waiting to be re-queued.
     let j = srv.job(&job).await;
