@@ -1,7 +1,7 @@
 //! Load report (`cargo bench --bench load`): 50 clients upload and run voxel jobs at once while
 //! a prober measures `/v1/health`; prints latency percentiles and throughput. It reports numbers
 //! and asserts only correctness: latency depends on the machine, so it is a benchmark, not a test
-//! (`tests/it/health.rs` proves the property, that health never waits on workers or the database).
+//! (`tests/it/http_health.rs` proves the property, that health never waits on workers or the database).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::{Duration, Instant};
