@@ -825,3 +825,68 @@ async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
     let body: serde_json::Value = r.json().await.unwrap();
     assert!(body.to_string().contains("triangulation"), "{body}");
 }
+
+/// The original file of each reference cloud (ascii PLY/PCD for six of them).
+const SOURCES: [&str; 8] = [
+    "ply/airplane.ply",
+    "ply/cow.ply",
+    "ply/big_porsche.ply",
+    "pcd/lamppost.pcd",
+    "pcd/min_cut_segmentation_tutorial.pcd",
+    "pcd/milk.pcd",
+    "pcd/terrain/samp11-utm.pcd",
+    "scenes/street_a.ply",
+];
+
+/// The readers give the doubles Open3D reads, bit for bit, ascii `float` text included (Open3D
+/// keeps strtod's double; rounding to f32 used to give airplane 2238 triangles, not 2198).
+#[test]
+fn reference_files_read_as_the_doubles_open3d_reads() {
+    for (name, rel) in CLOUDS.iter().zip(SOURCES) {
+        let bytes = std::fs::read(data(rel)).unwrap();
+        let format = pointd::io::sniff(&bytes[..4096.min(bytes.len())]).unwrap();
+        let limits = pointd::io::DecodeLimits {
+            max_points: 1 << 24,
+            body_len: Some(bytes.len() as u64),
+        };
+        let cloud = pointd::io::decode(format, bytes.as_slice(), limits).unwrap();
+        assert_eq!(cloud.positions, read_xyz64(name), "{rel}");
+    }
+}
+
+/// Through the job, on the original files (ascii ones read as doubles; samp11 is the raw UTM
+/// file, centred as Open3D's reference was): the default, `qhull`, gives Open3D's counts and area
+/// on all 8.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn alpha_shape_job_on_the_original_files_equals_open3d() {
+    use crate::common::{TestServer, run_job, upload};
+    let srv = TestServer::start().await;
+    for (name, rel) in CLOUDS.iter().zip(SOURCES) {
+        let bytes = std::fs::read(data(rel)).unwrap();
+        let id = upload(&srv, bytes, "ref").await["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let r = reference(name);
+        let job = run_job(
+            &srv,
+            serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
+                "params": {"alpha": r["params"]["alpha"]}}),
+        )
+        .await;
+        assert_eq!(job["status"], "succeeded", "{name}: {job}");
+        let s = &job["result"]["summary"];
+        assert_eq!(s["triangulation"], "qhull", "{name}: the default: {s}");
+        assert_eq!(
+            (&s["vertices"], &s["triangles"]),
+            (&r["vertices"], &r["triangles"]),
+            "{name}: {s}"
+        );
+        let (a, b) = (
+            s["surfaceArea"].as_f64().unwrap(),
+            r["surface_area"].as_f64().unwrap(),
+        );
+        assert!(((a - b) / b).abs() < 1e-6, "{name}: {a} vs {b}");
+    }
+    srv.stop().await;
+}

@@ -85,10 +85,28 @@ async fn conversions_keep_every_property_and_value() {
         let original = decode_ply(&bytes);
         let rec = upload(&srv, bytes, "c").await;
         let id = rec["id"].as_str().expect("id");
+        // Positions are written as `float` only when every coordinate is f32-exact: cow's ascii
+        // decimals are kept as doubles, so it comes back `double`; street_a stays `float`.
+        let mut expect = original.clone();
+        let exact = original
+            .positions
+            .iter()
+            .flatten()
+            .all(|c| c.is_nan() || (*c as f32) as f64 == *c);
+        if !exact {
+            expect.position_type = pointd::cloud::ScalarType::F64;
+        }
+        assert_eq!(exact, file.starts_with("scenes/"), "{file}");
         for fmt in ["ply", "ply-ascii", "ply-be"] {
             let out = download(&srv, id, Some(fmt)).await;
             let again = decode_ply(&out);
-            assert_eq!(again, original, "{file} via {fmt}");
+            // The stored format comes back as the uploaded bytes.
+            let want = if rec["format"] == fmt {
+                &original
+            } else {
+                &expect
+            };
+            assert_eq!(&again, want, "{file} via {fmt}");
         }
     }
     srv.stop().await;

@@ -6,12 +6,14 @@ use std::io::{self, Write};
 use super::scalar::{Scalar, with_column};
 use super::{Encoding, type_name};
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType, TriMesh, names};
+use crate::io::position_type;
 
 /// Flush threshold of the output buffer.
 const CHUNK: usize = 256 * 1024;
 
 /// Writes a cloud as PLY with every field. Positions are `float` when the cloud was read as f32 and
-/// every coordinate is f32-exact, otherwise `double`, so no precision is ever lost.
+/// every coordinate is f32-exact, otherwise `double`, so no precision is ever lost (an ascii
+/// `float` file keeps its decimals' doubles, so it is re-encoded as `double`).
 pub fn write(cloud: &PointCloud, encoding: Encoding, writer: impl Write) -> io::Result<()> {
     crate::io::check_field_lengths(cloud)?;
     let pos_ty = position_type(cloud.position_type, &cloud.positions);
@@ -63,16 +65,6 @@ pub fn write_mesh(mesh: &TriMesh, encoding: Encoding, writer: impl Write) -> io:
         comments: Vec::new(),
     }
     .write(encoding, writer)
-}
-
-/// `float` only if asked for and lossless (NaN and infinities survive f32 too).
-fn position_type(wanted: ScalarType, positions: &[[f64; 3]]) -> ScalarType {
-    let exact = |c: &f64| c.is_nan() || (*c as f32) as f64 == *c;
-    if wanted != ScalarType::F64 && positions.iter().flatten().all(exact) {
-        ScalarType::F32
-    } else {
-        ScalarType::F64
-    }
 }
 
 struct Body<'a> {
@@ -188,11 +180,10 @@ impl Body<'_> {
                 if k > 0 {
                     buf.push(b' ');
                 }
-                if self.pos_ty == ScalarType::F32 {
-                    (c as f32).format(buf);
-                } else {
-                    c.format(buf);
-                }
+                // The double's shortest decimal even for `float`: positions are written as
+                // `float` only when f32-exact, and an ascii reader keeps a coordinate's double, so
+                // the f32's own shortest decimal would read back as a different value.
+                c.format(buf);
             }
             for f in self.fields {
                 buf.push(b' ');
