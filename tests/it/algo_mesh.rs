@@ -746,12 +746,10 @@ fn bench_alpha() {
 async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
     use crate::common::{TestServer, run_job, upload};
     let srv = TestServer::start().await;
-    // Uploaded as double PLY of the coordinates Open3D read (the ascii PLY/PCD readers round
-    // `float` text to f32, Open3D keeps strtod's double; binary files decode identically).
-    for name in CLOUDS {
-        let mut cloud = pointd::cloud::PointCloud::from_positions(read_xyz64(name));
-        cloud.position_type = pointd::cloud::ScalarType::F64;
-        let bytes = crate::common::encode_ply(&cloud);
+    // The original files, six of them ascii: the readers keep Open3D's doubles (samp11 is the raw
+    // UTM file, centred as Open3D's reference was).
+    for (name, rel) in CLOUDS.iter().zip(SOURCES) {
+        let bytes = std::fs::read(data(rel)).unwrap();
         let id = upload(&srv, bytes, name).await["id"]
             .as_str()
             .unwrap()
@@ -777,27 +775,6 @@ async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
         );
         assert!(((a - b) / b).abs() < 1e-6, "{name}: {a} vs {b}");
     }
-    // samp11's original file (binary PCD, raw UTM) decodes to the same doubles: same figures.
-    let id = upload(
-        &srv,
-        std::fs::read(data("pcd/terrain/samp11-utm.pcd")).unwrap(),
-        "s",
-    )
-    .await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let job = run_job(
-        &srv,
-        serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id}, "params": {"alpha": 5.0}}),
-    )
-    .await;
-    let (s, r) = (&job["result"]["summary"], reference("samp11-utm"));
-    assert_eq!(
-        (&s["vertices"], &s["triangles"]),
-        (&r["vertices"], &r["triangles"]),
-        "{s}"
-    );
     // The exact triangulation on request; an unknown one is rejected naming the field.
     let id = upload(&srv, std::fs::read(data("pcd/lamppost.pcd")).unwrap(), "l").await["id"]
         .as_str()
@@ -852,41 +829,4 @@ fn reference_files_read_as_the_doubles_open3d_reads() {
         let cloud = pointd::io::decode(format, bytes.as_slice(), limits).unwrap();
         assert_eq!(cloud.positions, read_xyz64(name), "{rel}");
     }
-}
-
-/// Through the job, on the original files (ascii ones read as doubles; samp11 is the raw UTM
-/// file, centred as Open3D's reference was): the default, `qhull`, gives Open3D's counts and area
-/// on all 8.
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn alpha_shape_job_on_the_original_files_equals_open3d() {
-    use crate::common::{TestServer, run_job, upload};
-    let srv = TestServer::start().await;
-    for (name, rel) in CLOUDS.iter().zip(SOURCES) {
-        let bytes = std::fs::read(data(rel)).unwrap();
-        let id = upload(&srv, bytes, "ref").await["id"]
-            .as_str()
-            .unwrap()
-            .to_string();
-        let r = reference(name);
-        let job = run_job(
-            &srv,
-            serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
-                "params": {"alpha": r["params"]["alpha"]}}),
-        )
-        .await;
-        assert_eq!(job["status"], "succeeded", "{name}: {job}");
-        let s = &job["result"]["summary"];
-        assert_eq!(s["triangulation"], "qhull", "{name}: the default: {s}");
-        assert_eq!(
-            (&s["vertices"], &s["triangles"]),
-            (&r["vertices"], &r["triangles"]),
-            "{name}: {s}"
-        );
-        let (a, b) = (
-            s["surfaceArea"].as_f64().unwrap(),
-            r["surface_area"].as_f64().unwrap(),
-        );
-        assert!(((a - b) / b).abs() < 1e-6, "{name}: {a} vs {b}");
-    }
-    srv.stop().await;
 }
