@@ -743,11 +743,12 @@ fn bench_alpha() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
+async fn alpha_shape_job_qhull_equals_open3d_exact_is_the_default() {
     use crate::common::{TestServer, run_job, upload};
     let srv = TestServer::start().await;
     // The original files, six of them ascii: the readers keep Open3D's doubles (samp11 is the raw
     // UTM file, centred as Open3D's reference was).
+    let mut table = Vec::new();
     for (name, rel) in CLOUDS.iter().zip(SOURCES) {
         let bytes = std::fs::read(data(rel)).unwrap();
         let id = upload(&srv, bytes, name).await["id"]
@@ -755,10 +756,11 @@ async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
             .unwrap()
             .to_string();
         let r = reference(name);
+        let alpha = &r["params"]["alpha"];
         let job = run_job(
             &srv,
             serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
-                "params": {"alpha": r["params"]["alpha"]}}),
+                "params": {"alpha": alpha, "triangulation": "qhull"}}),
         )
         .await;
         assert_eq!(job["status"], "succeeded", "{name}: {job}");
@@ -774,6 +776,38 @@ async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
             r["surface_area"].as_f64().unwrap(),
         );
         assert!(((a - b) / b).abs() < 1e-6, "{name}: {a} vs {b}");
+        // The default is `exact`: the true alpha shape, close to Open3D's counts.
+        let job = run_job(
+            &srv,
+            serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
+                "params": {"alpha": alpha}}),
+        )
+        .await;
+        assert_eq!(
+            job["params"]["triangulation"], "exact",
+            "{name}: the default"
+        );
+        let s = &job["result"]["summary"];
+        assert_eq!(s["triangulation"], "exact", "{name}: {s}");
+        let dev = |k: &str| {
+            let (x, y) = (s[k].as_f64().unwrap(), r[k].as_f64().unwrap());
+            (x - y) / y
+        };
+        table.push((*name, dev("vertices"), dev("triangles")));
+    }
+    for (name, v, t) in &table {
+        eprintln!(
+            "exact vs Open3D: {name}: vertices {:+.2} %, triangles {:+.2} %",
+            v * 100.0,
+            t * 100.0
+        );
+    }
+    // Within 4 % of Open3D's counts on seven of the eight; airplane.ply (a CAD model with many
+    // exactly cospherical vertices, where Qhull's flat tetrahedra give Open3D extra faces) is
+    // 4.2 % under on triangles (2106 vs 2198), measured: see docs/jobs/alphaShape.md.
+    for (name, v, t) in &table {
+        let bound = if *name == "airplane" { 0.045 } else { 0.04 };
+        assert!(v.abs() <= bound && t.abs() <= bound, "{name}: {v} {t}");
     }
     // The exact triangulation on request; an unknown one is rejected naming the field.
     let id = upload(&srv, std::fs::read(data("pcd/lamppost.pcd")).unwrap(), "l").await["id"]
