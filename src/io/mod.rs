@@ -1,5 +1,6 @@
 //! Cloud file formats: sniffing, streaming decode and encode. May use `cloud`, never store/http/jobs.
 
+mod header_line;
 pub mod image;
 pub mod las;
 pub mod mesh;

@@ -8,6 +8,7 @@
 
 use std::io::{self, Read, Write};
 
+use super::header_line::{HeaderLine, HeaderLines, Wording, keyword_and_rest};
 use super::ply::input::{Input, Line};
 use super::ply::{io_err, malformed};
 use crate::cloud::{FieldData, Organized, PointCloud, ScalarType};
@@ -127,212 +128,300 @@ fn our_name(name: &str) -> &str {
     }
 }
 
+static WORDING: Wording = Wording {
+    max_line: MAX_LINE,
+    max_header: MAX_HEADER,
+    end: "a DATA line",
+    over_header: |line| {
+        format!("PCD header line {line}: header is over {MAX_HEADER} bytes without a DATA line")
+    },
+    ends_early: |line, _| format!("PCD header line {line}: the file ends before the DATA line"),
+    too_long: |line, _| format!("PCD header line {line} is longer than {MAX_LINE} bytes"),
+};
+
 /// Reads and validates the header, leaving `input` at the first body byte.
 pub(crate) fn parse_header<R: Read>(
     input: &mut Input<R>,
     limits: DecodeLimits,
 ) -> Result<Header, FormatError> {
-    let mut version = String::from("0.7");
-    let mut names: Option<(Vec<String>, u64)> = None;
-    let mut sizes: Option<(Vec<usize>, u64)> = None;
-    let mut types: Option<(Vec<u8>, u64)> = None;
-    let mut counts: Option<(Vec<usize>, u64)> = None;
-    let mut width: Option<u64> = None;
-    let mut height: Option<u64> = None;
-    let mut points: Option<(u64, u64, u64)> = None;
-    let mut viewpoint = IDENTITY_VIEWPOINT;
-    let mut line_no = 0u64;
+    let mut declared = Declared::default();
+    let mut lines = HeaderLines::new(&WORDING);
     let data = loop {
-        let start = input.offset();
-        line_no += 1;
-        let err =
-            |msg: String, expected: &str| malformed(msg, Some(line_no), Some(start), expected);
-        if start > MAX_HEADER {
-            return Err(err(
-                format!(
-                    "PCD header line {line_no}: header is over {MAX_HEADER} bytes without a DATA line"
-                ),
-                "a DATA line",
-            ));
-        }
-        let (content, total) = match input.line(MAX_LINE).map_err(io_err)? {
-            Line::Found { content, total } => (content, total),
-            Line::Eof => {
-                return Err(err(
-                    format!("PCD header line {line_no}: the file ends before the DATA line"),
-                    "a DATA line",
-                ));
-            }
-            Line::TooLong => {
-                return Err(err(
-                    format!("PCD header line {line_no} is longer than {MAX_LINE} bytes"),
-                    "a header line",
-                ));
-            }
-        };
-        let text = String::from_utf8_lossy(&input.avail()[..content]).into_owned();
-        input.consume(total);
+        let line = lines.next(input)?;
+        let text = String::from_utf8_lossy(&line.bytes).into_owned();
         let text = text.trim();
         if text.is_empty() || text.starts_with('#') {
             continue;
         }
-        let mut toks = text.split_whitespace();
-        let key = toks.next().unwrap_or("").to_ascii_uppercase();
-        let rest: Vec<&str> = toks.collect();
-        let uint = |s: &str, what: &str| {
-            s.parse::<u64>().map_err(|_| {
-                err(
-                    format!(
-                        "PCD header line {line_no}: {what} `{s}` is not a non-negative integer"
-                    ),
-                    "a non-negative integer",
-                )
-            })
-        };
-        let one = |what: &str| -> Result<u64, FormatError> {
-            match rest.as_slice() {
-                [v] => uint(v, what),
-                _ => Err(err(
-                    format!(
-                        "PCD header line {line_no}: {what} takes one value, found {}",
-                        rest.len()
-                    ),
-                    "one integer",
-                )),
-            }
-        };
-        match key.as_str() {
-            "VERSION" => version = rest.join(" "),
+        let (key, rest) = keyword_and_rest(text.split_whitespace());
+        if let Some(data) = declared.keyword(&line, &key.to_ascii_uppercase(), &rest)? {
+            break data;
+        }
+    };
+    declared.finish(data, input.offset(), lines.count(), limits)
+}
+
+/// Each header keyword's values with the line they stand on, as far as the header has been read.
+#[derive(Default)]
+struct Declared {
+    version: Option<String>,
+    names: Option<(Vec<String>, u64)>,
+    sizes: Option<(Vec<usize>, u64)>,
+    types: Option<(Vec<u8>, u64)>,
+    counts: Option<(Vec<usize>, u64)>,
+    grid: Grid,
+    viewpoint: Option<[f64; 7]>,
+}
+
+/// `WIDTH`, `HEIGHT` and `POINTS` (with its line) as declared; each may be left out.
+#[derive(Default, Clone, Copy)]
+struct Grid {
+    width: Option<u64>,
+    height: Option<u64>,
+    points: Option<(u64, u64)>,
+}
+
+/// `s` as a non-negative integer, else an error naming `what` on `line`.
+fn uint(line: &HeaderLine, s: &str, what: &str) -> Result<u64, FormatError> {
+    s.parse::<u64>().map_err(|_| {
+        line.err(
+            format!(
+                "PCD header line {}: {what} `{s}` is not a non-negative integer",
+                line.no
+            ),
+            "a non-negative integer",
+        )
+    })
+}
+
+/// The single integer a `WIDTH`, `HEIGHT` or `POINTS` line takes.
+fn one(line: &HeaderLine, rest: &[&str], what: &str) -> Result<u64, FormatError> {
+    match rest {
+        [v] => uint(line, v, what),
+        _ => Err(line.err(
+            format!(
+                "PCD header line {}: {what} takes one value, found {}",
+                line.no,
+                rest.len()
+            ),
+            "one integer",
+        )),
+    }
+}
+
+fn uint_list(line: &HeaderLine, rest: &[&str], what: &str) -> Result<Vec<usize>, FormatError> {
+    rest.iter()
+        .map(|s| uint(line, s, what).map(|n| n as usize))
+        .collect()
+}
+
+fn counts(line: &HeaderLine, rest: &[&str]) -> Result<Vec<usize>, FormatError> {
+    let v = uint_list(line, rest, "COUNT")?;
+    if let Some(i) = v.iter().position(|&c| c == 0 || c > 1 << 20) {
+        return Err(line.err(
+            format!(
+                "PCD header line {}: COUNT {} of field {} is out of range",
+                line.no,
+                v[i],
+                i + 1
+            ),
+            "a COUNT between 1 and 1048576",
+        ));
+    }
+    Ok(v)
+}
+
+fn types(line: &HeaderLine, rest: &[&str]) -> Result<Vec<u8>, FormatError> {
+    rest.iter()
+        .map(|s| match s.as_bytes() {
+            [c @ (b'I' | b'U' | b'F' | b'i' | b'u' | b'f')] => Ok(c.to_ascii_uppercase()),
+            _ => Err(line.err(
+                format!("PCD header line {}: TYPE `{s}` is not I, U or F", line.no),
+                "I, U or F",
+            )),
+        })
+        .collect()
+}
+
+fn viewpoint(line: &HeaderLine, rest: &[&str]) -> Result<[f64; 7], FormatError> {
+    let v: Vec<f64> = rest.iter().filter_map(|s| s.parse().ok()).collect();
+    match <[f64; 7]>::try_from(v) {
+        Ok(v) if rest.len() == 7 => Ok(v),
+        _ => Err(line.err(
+            format!(
+                "PCD header line {}: VIEWPOINT needs 7 numbers (tx ty tz qw qx qy qz)",
+                line.no
+            ),
+            "7 numbers",
+        )),
+    }
+}
+
+fn data_mode(line: &HeaderLine, rest: &[&str]) -> Result<DataMode, FormatError> {
+    match rest.first().and_then(|s| DataMode::from_keyword(s)) {
+        Some(m) if rest.len() == 1 => Ok(m),
+        _ => Err(line.err(
+            format!(
+                "PCD header line {}: DATA `{}` is not ascii, binary or binary_compressed",
+                line.no,
+                rest.join(" ")
+            ),
+            "ascii, binary or binary_compressed",
+        )),
+    }
+}
+
+impl Declared {
+    /// Takes in one keyword line (`key` upper-cased); the `DATA` line ends the header.
+    fn keyword(
+        &mut self,
+        line: &HeaderLine,
+        key: &str,
+        rest: &[&str],
+    ) -> Result<Option<DataMode>, FormatError> {
+        let no = line.no;
+        match key {
+            "VERSION" => self.version = Some(rest.join(" ")),
             "FIELDS" | "COLUMNS" => {
-                names = Some((rest.iter().map(|s| s.to_string()).collect(), line_no))
+                self.names = Some((rest.iter().map(|s| s.to_string()).collect(), no))
             }
-            "SIZE" => {
-                let v = rest
-                    .iter()
-                    .map(|s| uint(s, "SIZE").map(|n| n as usize))
-                    .collect::<Result<Vec<_>, _>>()?;
-                sizes = Some((v, line_no));
-            }
-            "COUNT" => {
-                let v = rest
-                    .iter()
-                    .map(|s| uint(s, "COUNT").map(|n| n as usize))
-                    .collect::<Result<Vec<_>, _>>()?;
-                if let Some(i) = v.iter().position(|&c| c == 0 || c > 1 << 20) {
-                    return Err(err(
-                        format!(
-                            "PCD header line {line_no}: COUNT {} of field {} is out of range",
-                            v[i],
-                            i + 1
-                        ),
-                        "a COUNT between 1 and 1048576",
-                    ));
-                }
-                counts = Some((v, line_no));
-            }
-            "TYPE" => {
-                let mut v = Vec::new();
-                for s in &rest {
-                    match s.as_bytes() {
-                        [c @ (b'I' | b'U' | b'F' | b'i' | b'u' | b'f')] => {
-                            v.push(c.to_ascii_uppercase())
-                        }
-                        _ => {
-                            return Err(err(
-                                format!("PCD header line {line_no}: TYPE `{s}` is not I, U or F"),
-                                "I, U or F",
-                            ));
-                        }
-                    }
-                }
-                types = Some((v, line_no));
-            }
-            "WIDTH" => width = Some(one("WIDTH")?),
-            "HEIGHT" => height = Some(one("HEIGHT")?),
-            "POINTS" => points = Some((one("POINTS")?, line_no, start)),
-            "VIEWPOINT" => {
-                let v: Vec<f64> = rest.iter().filter_map(|s| s.parse().ok()).collect();
-                if v.len() != 7 || rest.len() != 7 {
-                    return Err(err(
-                        format!(
-                            "PCD header line {line_no}: VIEWPOINT needs 7 numbers (tx ty tz qw qx qy qz)"
-                        ),
-                        "7 numbers",
-                    ));
-                }
-                viewpoint.copy_from_slice(&v);
-            }
-            "DATA" => match rest.first().and_then(|s| DataMode::from_keyword(s)) {
-                Some(m) if rest.len() == 1 => break m,
-                _ => {
-                    return Err(err(
-                        format!(
-                            "PCD header line {line_no}: DATA `{}` is not ascii, binary or binary_compressed",
-                            rest.join(" ")
-                        ),
-                        "ascii, binary or binary_compressed",
-                    ));
-                }
-            },
+            "SIZE" => self.sizes = Some((uint_list(line, rest, "SIZE")?, no)),
+            "COUNT" => self.counts = Some((counts(line, rest)?, no)),
+            "TYPE" => self.types = Some((types(line, rest)?, no)),
+            "WIDTH" => self.grid.width = Some(one(line, rest, "WIDTH")?),
+            "HEIGHT" => self.grid.height = Some(one(line, rest, "HEIGHT")?),
+            "POINTS" => self.grid.points = Some((one(line, rest, "POINTS")?, no)),
+            "VIEWPOINT" => self.viewpoint = Some(viewpoint(line, rest)?),
+            "DATA" => return data_mode(line, rest).map(Some),
             other => {
-                return Err(err(
-                    format!("PCD header line {line_no}: unknown header keyword `{other}`"),
+                return Err(line.err(
+                    format!("PCD header line {no}: unknown header keyword `{other}`"),
                     "one of VERSION FIELDS SIZE TYPE COUNT WIDTH HEIGHT VIEWPOINT POINTS DATA",
                 ));
             }
         }
-    };
-    let len = input.offset();
-    let lines = line_no;
+        Ok(None)
+    }
+
+    /// Checks the declarations against each other and the limits once the `DATA` line is read;
+    /// `len` is where the body starts, `lines` how many header lines there were.
+    fn finish(
+        self,
+        data: DataMode,
+        len: u64,
+        lines: u64,
+        limits: DecodeLimits,
+    ) -> Result<Header, FormatError> {
+        let at = |line: u64| malformed_at(line, len);
+        let Some((names, names_line)) = self.names else {
+            return Err(at(lines)(
+                "the PCD header has no FIELDS line".into(),
+                "a FIELDS line",
+            ));
+        };
+        let Some((sizes, sizes_line)) = self.sizes else {
+            return Err(at(lines)(
+                "the PCD header has no SIZE line".into(),
+                "a SIZE line",
+            ));
+        };
+        let n = names.len();
+        // PCD 0.6 headers may leave out TYPE (floats) and COUNT (1 each).
+        let (types, types_line) = self.types.unwrap_or_else(|| (vec![b'F'; n], sizes_line));
+        let (counts, counts_line) = self.counts.unwrap_or_else(|| (vec![1; n], sizes_line));
+        for (what, got, line) in [
+            ("SIZE", sizes.len(), sizes_line),
+            ("TYPE", types.len(), types_line),
+            ("COUNT", counts.len(), counts_line),
+        ] {
+            if got != n {
+                return Err(at(line)(
+                    format!(
+                        "PCD header line {line}: {what} has {got} entries but FIELDS (line {names_line}) has {n}"
+                    ),
+                    &format!("{n} {what} entries"),
+                ));
+            }
+        }
+        let mut fields = Vec::with_capacity(n);
+        for (((name, kind), size), count) in names.into_iter().zip(types).zip(sizes).zip(counts) {
+            if scalar_for(kind, size).is_none() {
+                return Err(at(types_line)(
+                    format!(
+                        "PCD header line {types_line}: field `{name}` has TYPE {} with SIZE {size}, which PCD does not define",
+                        kind as char
+                    ),
+                    "I or U with SIZE 1, 2, 4 or 8, or F with SIZE 4 or 8",
+                ));
+            }
+            fields.push(PcdField {
+                name,
+                kind,
+                size,
+                count,
+            });
+        }
+        check_record(&fields, names_line, counts_line, len)?;
+        let (points, width, height) = self.grid.resolve(lines, len, limits)?;
+        Ok(Header {
+            version: self.version.unwrap_or_else(|| String::from("0.7")),
+            fields,
+            width,
+            height,
+            viewpoint: self.viewpoint.unwrap_or(IDENTITY_VIEWPOINT),
+            points,
+            data,
+            len,
+            lines,
+        })
+    }
+}
+
+impl Grid {
+    /// `(POINTS, WIDTH, HEIGHT)`, each filled in from the others when left out.
+    fn resolve(
+        self,
+        lines: u64,
+        len: u64,
+        limits: DecodeLimits,
+    ) -> Result<(u64, u64, u64), FormatError> {
+        let at = |line: u64| malformed_at(line, len);
+        let (points, points_line) = match (self.points, self.width, self.height) {
+            (Some((p, l)), _, _) => (p, l),
+            (None, Some(w), h) => (w.saturating_mul(h.unwrap_or(1)), lines),
+            (None, None, _) => {
+                return Err(at(lines)(
+                    "the PCD header has neither POINTS nor WIDTH".into(),
+                    "a POINTS line",
+                ));
+            }
+        };
+        let width = self.width.unwrap_or(points);
+        let height = self.height.unwrap_or(1);
+        if points > limits.max_points {
+            return Err(FormatError::TooLarge(format!(
+                "PCD header line {points_line} claims {points} points, over the limit of {}",
+                limits.max_points
+            )));
+        }
+        if width as u128 * height as u128 != points as u128 {
+            return Err(at(points_line)(
+                format!("PCD header: WIDTH {width} × HEIGHT {height} is not POINTS {points}"),
+                &format!("POINTS {}", width as u128 * height as u128),
+            ));
+        }
+        Ok((points, width, height))
+    }
+}
+
+/// A point record within the size limits, with single `x`, `y` and `z` values.
+fn check_record(
+    fields: &[PcdField],
+    names_line: u64,
+    counts_line: u64,
+    len: u64,
+) -> Result<(), FormatError> {
     let at = |line: u64| malformed_at(line, len);
-    let Some((names, names_line)) = names else {
-        return Err(at(lines)(
-            "the PCD header has no FIELDS line".into(),
-            "a FIELDS line",
-        ));
-    };
-    let n = names.len();
-    let Some((sizes, sizes_line)) = sizes else {
-        return Err(at(lines)(
-            "the PCD header has no SIZE line".into(),
-            "a SIZE line",
-        ));
-    };
-    // PCD 0.6 headers may leave out TYPE (floats) and COUNT (1 each).
-    let (types, types_line) = types.unwrap_or_else(|| (vec![b'F'; n], sizes_line));
-    let (counts, counts_line) = counts.unwrap_or_else(|| (vec![1; n], sizes_line));
-    for (what, got, line) in [
-        ("SIZE", sizes.len(), sizes_line),
-        ("TYPE", types.len(), types_line),
-        ("COUNT", counts.len(), counts_line),
-    ] {
-        if got != n {
-            return Err(at(line)(
-                format!(
-                    "PCD header line {line}: {what} has {got} entries but FIELDS (line {names_line}) has {n}"
-                ),
-                &format!("{n} {what} entries"),
-            ));
-        }
-    }
-    let mut fields = Vec::with_capacity(n);
-    for i in 0..n {
-        if scalar_for(types[i], sizes[i]).is_none() {
-            return Err(at(types_line)(
-                format!(
-                    "PCD header line {types_line}: field `{}` has TYPE {} with SIZE {}, which PCD does not define",
-                    names[i], types[i] as char, sizes[i]
-                ),
-                "I or U with SIZE 1, 2, 4 or 8, or F with SIZE 4 or 8",
-            ));
-        }
-        fields.push(PcdField {
-            name: names[i].clone(),
-            kind: types[i],
-            size: sizes[i],
-            count: counts[i],
-        });
-    }
     let point_size: usize = fields.iter().map(|f| f.size * f.count).sum();
     let values: usize = fields.iter().map(|f| f.count).sum();
     if point_size > MAX_POINT_SIZE || values > MAX_VALUES {
@@ -362,41 +451,7 @@ pub(crate) fn parse_header<R: Read>(
             }
         }
     }
-    let (points, points_line) = match (points, width, height) {
-        (Some((p, l, _)), _, _) => (p, l),
-        (None, Some(w), h) => (w.saturating_mul(h.unwrap_or(1)), lines),
-        (None, None, _) => {
-            return Err(at(lines)(
-                "the PCD header has neither POINTS nor WIDTH".into(),
-                "a POINTS line",
-            ));
-        }
-    };
-    let width = width.unwrap_or(points);
-    let height = height.unwrap_or(1);
-    if points > limits.max_points {
-        return Err(FormatError::TooLarge(format!(
-            "PCD header line {points_line} claims {points} points, over the limit of {}",
-            limits.max_points
-        )));
-    }
-    if width as u128 * height as u128 != points as u128 {
-        return Err(at(points_line)(
-            format!("PCD header: WIDTH {width} × HEIGHT {height} is not POINTS {points}"),
-            &format!("POINTS {}", width as u128 * height as u128),
-        ));
-    }
-    Ok(Header {
-        version,
-        fields,
-        width,
-        height,
-        viewpoint,
-        points,
-        data,
-        len,
-        lines,
-    })
+    Ok(())
 }
 
 fn malformed_at(line: u64, byte: u64) -> impl Fn(String, &str) -> FormatError {
@@ -964,8 +1019,20 @@ fn pcd_type(ty: ScalarType) -> (char, usize) {
 /// Writes a cloud as PCD v0.7 in the given mode. `red green blue` u8 columns (plus `alpha`) are
 /// packed into `rgb` (F 4, as PCL and Open3D expect) or `rgba` (U 4); every other field keeps its type.
 pub fn write(cloud: &PointCloud, mode: DataMode, mut w: impl Write) -> io::Result<()> {
-    let n = cloud.len();
     crate::io::check_field_lengths(cloud)?;
+    let cols = out_columns(cloud);
+    write_header(cloud, &cols, mode, &mut w)?;
+    match mode {
+        DataMode::Binary => write_binary(cloud, &cols, &mut w)?,
+        DataMode::BinaryCompressed => write_compressed(cloud, &cols, &mut w)?,
+        DataMode::Ascii => write_ascii(cloud, &cols, &mut w)?,
+    }
+    w.flush()
+}
+
+/// The PCD columns for a cloud, named as PCL names them: positions first (f32 when that loses
+/// nothing), colour packed where it stood, then every other field.
+fn out_columns(cloud: &PointCloud) -> Vec<(String, OutCol<'_>)> {
     let pos_ty = if cloud.position_type == ScalarType::F32
         && cloud
             .positions
@@ -1010,6 +1077,16 @@ pub fn write(cloud: &PointCloud, mode: DataMode, mut w: impl Write) -> io::Resul
             .collect();
         cols.push((name, OutCol::Field(&f.data)));
     }
+    cols
+}
+
+fn write_header(
+    cloud: &PointCloud,
+    cols: &[(String, OutCol)],
+    mode: DataMode,
+    w: &mut impl Write,
+) -> io::Result<()> {
+    let n = cloud.len();
     let kinds: Vec<(char, usize)> = cols
         .iter()
         .map(|(_, c)| match c {
@@ -1040,79 +1117,99 @@ pub fn write(cloud: &PointCloud, mode: DataMode, mut w: impl Write) -> io::Resul
         join(&|_| "1".to_string()),
         mode.keyword()
     );
-    w.write_all(header.as_bytes())?;
-    let put = |c: &OutCol, i: usize, out: &mut Vec<u8>| match c {
+    w.write_all(header.as_bytes())
+}
+
+/// Appends point `i`'s value of column `c`, little-endian.
+fn put_value(cloud: &PointCloud, c: &OutCol, i: usize, out: &mut Vec<u8>) {
+    match c {
         OutCol::Pos(k, ScalarType::F32) => {
             out.extend_from_slice(&(cloud.positions[i][*k] as f32).to_le_bytes())
         }
         OutCol::Pos(k, _) => out.extend_from_slice(&cloud.positions[i][*k].to_le_bytes()),
         OutCol::Field(d) => put_le(d, i, out),
         OutCol::Rgb(c, a) => out.extend_from_slice(&packed(c, *a, i).to_le_bytes()),
-    };
-    match mode {
-        DataMode::Binary => {
-            let mut buf = Vec::with_capacity(1 << 20);
-            for i in 0..n {
-                for (_, c) in &cols {
-                    put(c, i, &mut buf);
-                }
-                if buf.len() >= 1 << 20 {
-                    w.write_all(&buf)?;
-                    buf.clear();
-                }
-            }
+    }
+}
+
+/// `DATA binary`: one record after another, written in steps of about 1 MiB.
+fn write_binary(
+    cloud: &PointCloud,
+    cols: &[(String, OutCol)],
+    w: &mut impl Write,
+) -> io::Result<()> {
+    let mut buf = Vec::with_capacity(1 << 20);
+    for i in 0..cloud.len() {
+        for (_, c) in cols {
+            put_value(cloud, c, i, &mut buf);
+        }
+        if buf.len() >= 1 << 20 {
             w.write_all(&buf)?;
-        }
-        DataMode::BinaryCompressed => {
-            let mut plain = Vec::new();
-            for (_, c) in &cols {
-                for i in 0..n {
-                    put(c, i, &mut plain);
-                }
-            }
-            let packed_data = lzf_compress(&plain);
-            let too_big = || {
-                io::Error::new(
-                    io::ErrorKind::InvalidInput,
-                    "cloud too large for one PCD binary_compressed block (4 GiB)",
-                )
-            };
-            let clen = u32::try_from(packed_data.len()).map_err(|_| too_big())?;
-            let rlen = u32::try_from(plain.len()).map_err(|_| too_big())?;
-            w.write_all(&clen.to_le_bytes())?;
-            w.write_all(&rlen.to_le_bytes())?;
-            w.write_all(&packed_data)?;
-        }
-        DataMode::Ascii => {
-            let mut buf = String::with_capacity(1 << 20);
-            for i in 0..n {
-                for (j, (_, c)) in cols.iter().enumerate() {
-                    if j > 0 {
-                        buf.push(' ');
-                    }
-                    match c {
-                        OutCol::Pos(k, ScalarType::F32) => {
-                            push_float(&mut buf, cloud.positions[i][*k] as f32 as f64, true)
-                        }
-                        OutCol::Pos(k, _) => push_float(&mut buf, cloud.positions[i][*k], false),
-                        OutCol::Field(d) => push_text(&mut buf, d, i),
-                        OutCol::Rgb(c, None) => {
-                            use std::fmt::Write as _;
-                            let _ = write!(buf, "{:e}", f32::from_bits(packed(c, None, i)));
-                        }
-                        OutCol::Rgb(c, a) => buf.push_str(&packed(c, *a, i).to_string()),
-                    }
-                }
-                buf.push('\n');
-                if buf.len() >= 1 << 20 {
-                    w.write_all(buf.as_bytes())?;
-                    buf.clear();
-                }
-            }
-            w.write_all(buf.as_bytes())?;
+            buf.clear();
         }
     }
-    w.flush()
+    w.write_all(&buf)
+}
+
+/// `DATA binary_compressed`: column after column, LZF-compressed as one block behind its
+/// compressed and plain lengths.
+fn write_compressed(
+    cloud: &PointCloud,
+    cols: &[(String, OutCol)],
+    w: &mut impl Write,
+) -> io::Result<()> {
+    let mut plain = Vec::new();
+    for (_, c) in cols {
+        for i in 0..cloud.len() {
+            put_value(cloud, c, i, &mut plain);
+        }
+    }
+    let packed_data = lzf_compress(&plain);
+    let too_big = || {
+        io::Error::new(
+            io::ErrorKind::InvalidInput,
+            "cloud too large for one PCD binary_compressed block (4 GiB)",
+        )
+    };
+    let clen = u32::try_from(packed_data.len()).map_err(|_| too_big())?;
+    let rlen = u32::try_from(plain.len()).map_err(|_| too_big())?;
+    w.write_all(&clen.to_le_bytes())?;
+    w.write_all(&rlen.to_le_bytes())?;
+    w.write_all(&packed_data)
+}
+
+/// `DATA ascii`: a line a point, written in steps of about 1 MiB.
+fn write_ascii(
+    cloud: &PointCloud,
+    cols: &[(String, OutCol)],
+    w: &mut impl Write,
+) -> io::Result<()> {
+    let mut buf = String::with_capacity(1 << 20);
+    for i in 0..cloud.len() {
+        for (j, (_, c)) in cols.iter().enumerate() {
+            if j > 0 {
+                buf.push(' ');
+            }
+            match c {
+                OutCol::Pos(k, ScalarType::F32) => {
+                    push_float(&mut buf, cloud.positions[i][*k] as f32 as f64, true)
+                }
+                OutCol::Pos(k, _) => push_float(&mut buf, cloud.positions[i][*k], false),
+                OutCol::Field(d) => push_text(&mut buf, d, i),
+                OutCol::Rgb(c, None) => {
+                    use std::fmt::Write as _;
+                    let _ = write!(buf, "{:e}", f32::from_bits(packed(c, None, i)));
+                }
+                OutCol::Rgb(c, a) => buf.push_str(&packed(c, *a, i).to_string()),
+            }
+        }
+        buf.push('\n');
+        if buf.len() >= 1 << 20 {
+            w.write_all(buf.as_bytes())?;
+            buf.clear();
+        }
+    }
+    w.write_all(buf.as_bytes())
 }
 
 fn packed(c: &[&[u8]; 3], a: Option<&[u8]>, i: usize) -> u32 {

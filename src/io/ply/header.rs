@@ -2,16 +2,30 @@
 
 use std::io::Read;
 
-use super::input::{Input, Line};
+use super::input::Input;
 use super::{
     ElementDef, Encoding, Header, PropertyDef, PropertyKind, io_err, malformed, parse_type,
 };
 use crate::io::FormatError;
+use crate::io::header_line::{HeaderLine, HeaderLines, Wording, keyword_and_rest};
 
-/// Longest header line we accept; real headers have short lines, garbage may have none.
+/// Longest header line we accept.
 const MAX_LINE: usize = 64 * 1024;
-/// Largest header we accept, so a stream of comment lines cannot run forever.
+/// Largest header we accept.
 const MAX_HEADER: u64 = 4 * 1024 * 1024;
+
+static WORDING: Wording = Wording {
+    max_line: MAX_LINE,
+    max_header: MAX_HEADER,
+    end: "end_header",
+    over_header: |line| {
+        format!("header line {line}: header is over {MAX_HEADER} bytes without end_header")
+    },
+    ends_early: |_, byte| {
+        format!("unexpected end of data at byte {byte}: the header has no end_header line")
+    },
+    too_long: |line, byte| format!("header line {line} at byte {byte} is over {MAX_LINE} bytes"),
+};
 
 const TYPES: &str = "one of char uchar short ushort int uint float double \
                      (or int8 uint8 int16 uint16 int32 uint32 float32 float64)";
@@ -19,6 +33,47 @@ const TYPES: &str = "one of char uchar short ushort int uint float double \
 /// Parses the header, leaving `input` at the first body byte. A `vertex` count over `max_points` is
 /// rejected as soon as its line is read.
 pub(super) fn parse<R: Read>(input: &mut Input<R>, max_points: u64) -> Result<Header, FormatError> {
+    check_magic(input)?;
+    let mut declared = Declared {
+        encoding: None,
+        comments: Vec::new(),
+        obj_info: Vec::new(),
+        elements: Vec::new(),
+        max_points,
+    };
+    let mut lines = HeaderLines::new(&WORDING);
+    loop {
+        let line = lines.next(input)?;
+        let text = std::str::from_utf8(&line.bytes)
+            .map_err(|_| {
+                line.err(
+                    format!("header line {} is not text", line.no),
+                    "an ascii header line",
+                )
+            })?
+            .trim_end_matches('\r');
+        let (keyword, rest) = keyword_and_rest(text.split_ascii_whitespace());
+        match keyword {
+            "" => {}
+            "ply" if line.no == 1 => {}
+            "format" => declared.format(&line, text, &rest)?,
+            "comment" => declared.comments.push(after_keyword(text)),
+            "obj_info" => declared.obj_info.push(after_keyword(text)),
+            "element" => declared.element(&line, text, &rest)?,
+            "property" => declared.property(&line, text, &rest)?,
+            "end_header" => return declared.end_header(&line, input.offset()),
+            other => {
+                return Err(line.err(
+                    format!("header line {}: unknown keyword '{other}'", line.no),
+                    "format, comment, obj_info, element, property or end_header",
+                ));
+            }
+        }
+    }
+}
+
+/// The body must start with `ply` and a line break or blank.
+fn check_magic<R: Read>(input: &mut Input<R>) -> Result<(), FormatError> {
     let head = input.fill(5).map_err(io_err)?;
     let magic = &input.avail()[..head.min(4)];
     if magic.is_empty() {
@@ -35,204 +90,165 @@ pub(super) fn parse<R: Read>(input: &mut Input<R>, max_points: u64) -> Result<He
             "not a PLY file: it does not start with 'ply'".into(),
         ));
     }
+    Ok(())
+}
 
-    let mut encoding: Option<(Encoding, String)> = None;
-    let mut comments = Vec::new();
-    let mut obj_info = Vec::new();
-    let mut elements: Vec<ElementDef> = Vec::new();
-    let mut line_no = 0u64;
-    loop {
-        let start = input.offset();
-        line_no += 1;
-        let err =
-            |msg: String, expected: &str| malformed(msg, Some(line_no), Some(start), expected);
-        if start > MAX_HEADER {
-            return Err(err(
-                format!(
-                    "header line {line_no}: header is over {MAX_HEADER} bytes without end_header"
-                ),
-                "end_header",
+/// What the header lines read so far declare.
+struct Declared {
+    encoding: Option<(Encoding, String)>,
+    comments: Vec<String>,
+    obj_info: Vec<String>,
+    elements: Vec<ElementDef>,
+    max_points: u64,
+}
+
+impl Declared {
+    fn format(&mut self, line: &HeaderLine, text: &str, rest: &[&str]) -> Result<(), FormatError> {
+        let no = line.no;
+        if self.encoding.is_some() || !self.elements.is_empty() {
+            return Err(line.err(
+                format!("header line {no}: unexpected second 'format' line: '{text}'"),
+                "one format line, before the elements",
             ));
         }
-        let (content, total) = match input.line(MAX_LINE).map_err(io_err)? {
-            Line::Found { content, total } => (content, total),
-            Line::Eof => {
-                return Err(err(
-                    format!(
-                        "unexpected end of data at byte {start}: the header has no end_header line"
-                    ),
-                    "end_header",
-                ));
+        let [enc, version] = rest[..] else {
+            return Err(line.err(
+                format!("header line {no}: bad format line '{text}'"),
+                "format <ascii|binary_little_endian|binary_big_endian> 1.0",
+            ));
+        };
+        let Some(enc) = Encoding::from_keyword(enc) else {
+            return Err(line.err(
+                format!("header line {no}: unknown PLY format '{enc}'"),
+                "ascii, binary_little_endian or binary_big_endian",
+            ));
+        };
+        if !(version == "1" || version.starts_with("1.")) {
+            return Err(line.err(
+                format!("header line {no}: unsupported PLY version '{version}'"),
+                "version 1.0",
+            ));
+        }
+        self.encoding = Some((enc, version.to_string()));
+        Ok(())
+    }
+
+    fn element(&mut self, line: &HeaderLine, text: &str, rest: &[&str]) -> Result<(), FormatError> {
+        let no = line.no;
+        let [name, count] = rest[..] else {
+            return Err(line.err(
+                format!("header line {no}: bad element line '{text}'"),
+                "element <name> <count>",
+            ));
+        };
+        let Ok(count) = count.parse::<u64>() else {
+            return Err(line.err(
+                format!("header line {no}: element count '{count}' is not a non-negative integer"),
+                "element <name> <count>",
+            ));
+        };
+        if name == "vertex" && count > self.max_points {
+            return Err(FormatError::TooLarge(format!(
+                "header line {no} '{text}' claims {count} points, over the limit of {}",
+                self.max_points
+            )));
+        }
+        if self.elements.iter().any(|e| e.name == name) {
+            return Err(line.err(
+                format!("header line {no}: element '{name}' is declared twice"),
+                "distinct element names",
+            ));
+        }
+        self.elements.push(ElementDef {
+            name: name.to_string(),
+            count,
+            properties: Vec::new(),
+            line: no,
+        });
+        Ok(())
+    }
+
+    fn property(
+        &mut self,
+        line: &HeaderLine,
+        text: &str,
+        rest: &[&str],
+    ) -> Result<(), FormatError> {
+        let no = line.no;
+        let Some(element) = self.elements.last_mut() else {
+            return Err(line.err(
+                format!("header line {no}: property before any element: '{text}'"),
+                "an element line before its properties",
+            ));
+        };
+        let (kind, name) = match rest[..] {
+            ["list", count, item, name] => {
+                let (Some(count), Some(item)) = (parse_type(count), parse_type(item)) else {
+                    return Err(line.err(
+                        format!("header line {no}: unknown type in list property '{text}'"),
+                        TYPES,
+                    ));
+                };
+                (PropertyKind::List { count, item }, name)
             }
-            Line::TooLong => {
-                return Err(err(
-                    format!("header line {line_no} at byte {start} is over {MAX_LINE} bytes"),
-                    "a header line",
+            [ty, name] if ty != "list" => {
+                let Some(ty) = parse_type(ty) else {
+                    return Err(line.err(
+                        format!("header line {no}: unknown property type '{ty}'"),
+                        TYPES,
+                    ));
+                };
+                (PropertyKind::Scalar(ty), name)
+            }
+            _ => {
+                return Err(line.err(
+                    format!("header line {no}: bad property line '{text}'"),
+                    "property <type> <name> or property list <count type> <item type> <name>",
                 ));
             }
         };
-        let text = std::str::from_utf8(&input.avail()[..content])
-            .map_err(|_| {
-                err(
-                    format!("header line {line_no} is not text"),
-                    "an ascii header line",
-                )
-            })?
-            .trim_end_matches('\r')
-            .to_string();
-        let at_eof_without_newline = content == total;
-        input.consume(total);
-
-        let mut words = text.split_ascii_whitespace();
-        let keyword = words.next().unwrap_or("");
-        let rest: Vec<&str> = words.collect();
-        match keyword {
-            "" => {}
-            "ply" if line_no == 1 => {}
-            "format" => {
-                if encoding.is_some() || !elements.is_empty() {
-                    return Err(err(
-                        format!("header line {line_no}: unexpected second 'format' line: '{text}'"),
-                        "one format line, before the elements",
-                    ));
-                }
-                let [enc, version] = rest[..] else {
-                    return Err(err(
-                        format!("header line {line_no}: bad format line '{text}'"),
-                        "format <ascii|binary_little_endian|binary_big_endian> 1.0",
-                    ));
-                };
-                let Some(enc) = Encoding::from_keyword(enc) else {
-                    return Err(err(
-                        format!("header line {line_no}: unknown PLY format '{enc}'"),
-                        "ascii, binary_little_endian or binary_big_endian",
-                    ));
-                };
-                if !(version == "1" || version.starts_with("1.")) {
-                    return Err(err(
-                        format!("header line {line_no}: unsupported PLY version '{version}'"),
-                        "version 1.0",
-                    ));
-                }
-                encoding = Some((enc, version.to_string()));
-            }
-            "comment" => comments.push(after_keyword(&text)),
-            "obj_info" => obj_info.push(after_keyword(&text)),
-            "element" => {
-                let [name, count] = rest[..] else {
-                    return Err(err(
-                        format!("header line {line_no}: bad element line '{text}'"),
-                        "element <name> <count>",
-                    ));
-                };
-                let Ok(count) = count.parse::<u64>() else {
-                    return Err(err(
-                        format!(
-                            "header line {line_no}: element count '{count}' is not a non-negative integer"
-                        ),
-                        "element <name> <count>",
-                    ));
-                };
-                if name == "vertex" && count > max_points {
-                    return Err(FormatError::TooLarge(format!(
-                        "header line {line_no} '{text}' claims {count} points, over the limit of {max_points}"
-                    )));
-                }
-                if elements.iter().any(|e| e.name == name) {
-                    return Err(err(
-                        format!("header line {line_no}: element '{name}' is declared twice"),
-                        "distinct element names",
-                    ));
-                }
-                elements.push(ElementDef {
-                    name: name.to_string(),
-                    count,
-                    properties: Vec::new(),
-                    line: line_no,
-                });
-            }
-            "property" => {
-                let Some(element) = elements.last_mut() else {
-                    return Err(err(
-                        format!("header line {line_no}: property before any element: '{text}'"),
-                        "an element line before its properties",
-                    ));
-                };
-                let (kind, name) = match rest[..] {
-                    ["list", count, item, name] => {
-                        let (Some(count), Some(item)) = (parse_type(count), parse_type(item))
-                        else {
-                            return Err(err(
-                                format!(
-                                    "header line {line_no}: unknown type in list property '{text}'"
-                                ),
-                                TYPES,
-                            ));
-                        };
-                        (PropertyKind::List { count, item }, name)
-                    }
-                    [ty, name] if ty != "list" => {
-                        let Some(ty) = parse_type(ty) else {
-                            return Err(err(
-                                format!("header line {line_no}: unknown property type '{ty}'"),
-                                TYPES,
-                            ));
-                        };
-                        (PropertyKind::Scalar(ty), name)
-                    }
-                    _ => {
-                        return Err(err(
-                            format!("header line {line_no}: bad property line '{text}'"),
-                            "property <type> <name> or property list <count type> <item type> <name>",
-                        ));
-                    }
-                };
-                if element.properties.iter().any(|p| p.name == name) {
-                    return Err(err(
-                        format!(
-                            "header line {line_no}: property '{name}' appears twice in element '{}'",
-                            element.name
-                        ),
-                        "distinct property names",
-                    ));
-                }
-                element.properties.push(PropertyDef {
-                    name: name.to_string(),
-                    kind,
-                });
-            }
-            "end_header" => {
-                let Some((encoding, version)) = encoding else {
-                    return Err(err(
-                        format!("header line {line_no}: end_header before any format line"),
-                        "format <ascii|binary_little_endian|binary_big_endian> 1.0",
-                    ));
-                };
-                if at_eof_without_newline && encoding != Encoding::Ascii {
-                    return Err(err(
-                        format!("header line {line_no}: end_header is not followed by a newline"),
-                        "end_header and a newline",
-                    ));
-                }
-                let header = Header {
-                    encoding,
-                    version,
-                    comments,
-                    obj_info,
-                    elements,
-                    len: input.offset(),
-                    lines: line_no,
-                };
-                check_vertex(&header)?;
-                return Ok(header);
-            }
-            other => {
-                return Err(err(
-                    format!("header line {line_no}: unknown keyword '{other}'"),
-                    "format, comment, obj_info, element, property or end_header",
-                ));
-            }
+        if element.properties.iter().any(|p| p.name == name) {
+            return Err(line.err(
+                format!(
+                    "header line {no}: property '{name}' appears twice in element '{}'",
+                    element.name
+                ),
+                "distinct property names",
+            ));
         }
+        element.properties.push(PropertyDef {
+            name: name.to_string(),
+            kind,
+        });
+        Ok(())
+    }
+
+    /// The finished header; `len` is where the body starts.
+    fn end_header(self, line: &HeaderLine, len: u64) -> Result<Header, FormatError> {
+        let no = line.no;
+        let Some((encoding, version)) = self.encoding else {
+            return Err(line.err(
+                format!("header line {no}: end_header before any format line"),
+                "format <ascii|binary_little_endian|binary_big_endian> 1.0",
+            ));
+        };
+        if line.ends_input && encoding != Encoding::Ascii {
+            return Err(line.err(
+                format!("header line {no}: end_header is not followed by a newline"),
+                "end_header and a newline",
+            ));
+        }
+        let header = Header {
+            encoding,
+            version,
+            comments: self.comments,
+            obj_info: self.obj_info,
+            elements: self.elements,
+            len,
+            lines: no,
+        };
+        check_vertex(&header)?;
+        Ok(header)
     }
 }
 
