@@ -495,7 +495,7 @@ const REFINE_THRESHOLD: f64 = 0.4;
 /// Extra allowance (m per unit slope) above the local plane: on steep terrain a plane through
 /// ~12 points misses the surface's curvature and roughness in proportion to the slope.
 const REFINE_SCALER: f64 = 1.0;
-/// Points per parallel work unit of [`refine`] (well under the cancel-check budget).
+/// Points per parallel work unit of [`each_point`] (well under the cancel-check budget).
 const REFINE_CHUNK: usize = 4096;
 
 /// Point-level second pass. The grid DTM is a cell-minimum surface: on slopes (and on coarse
@@ -525,10 +525,46 @@ fn refine(
         return Ok(ground.to_vec());
     }
     let pts: Vec<[f64; 2]> = idx.iter().map(|&i| [local[i][0], local[i][1]]).collect();
-    let tree: ImmutableKdTree<f64, 2> = ImmutableKdTree::new_from_slice(&pts)
-        .map_err(|e| AlgoError::InvalidInput(format!("kd-tree construction failed: {e:?}")))?;
+    let tree = xy_tree(&pts)?;
     // One extra neighbour because an accepted point finds itself.
     let kq = NonZeroUsize::new((REFINE_NEIGHBORS + 1).min(idx.len())).unwrap_or(NonZeroUsize::MIN);
+    each_point(local, progress, |i, p| {
+        let found = tree
+            .query(&[p[0], p[1]])
+            .nearest_n::<SquaredEuclidean<f64>>(kq)
+            .execute();
+        let nb = found
+            .iter()
+            .map(|r| idx[r.item as usize])
+            .filter(|&q| q != i)
+            .take(REFINE_NEIGHBORS)
+            .map(|q| local[q]);
+        match local_plane(p, nb) {
+            Some((h, slope)) if ground[i] => {
+                p[2] - h <= tun.refine_threshold + tun.refine_scaler * slope
+            }
+            Some((h, _)) if mode == RefineMode::DropAndTakeBack => {
+                (p[2] - h).abs() <= tun.refine_threshold
+            }
+            Some(_) => false,
+            None => ground[i],
+        }
+    })
+}
+
+/// A kd-tree over xy points (callers keep to `u32::MAX` points: kiddo stores u32 items).
+fn xy_tree(pts: &[[f64; 2]]) -> Result<ImmutableKdTree<f64, 2>, AlgoError> {
+    ImmutableKdTree::new_from_slice(pts)
+        .map_err(|e| AlgoError::InvalidInput(format!("kd-tree construction failed: {e:?}")))
+}
+
+/// `test(i, point)` for every point, in parallel chunks of [`REFINE_CHUNK`] so that a cancel is
+/// noticed between chunks.
+fn each_point(
+    local: &[[f64; 3]],
+    progress: &dyn Progress,
+    test: impl Fn(usize, &[f64; 3]) -> bool + Sync,
+) -> Result<Vec<bool>, AlgoError> {
     let chunks: Result<Vec<Vec<bool>>, AlgoError> = local
         .par_chunks(REFINE_CHUNK)
         .enumerate()
@@ -537,29 +573,7 @@ fn refine(
             Ok(chunk
                 .iter()
                 .enumerate()
-                .map(|(j, p)| {
-                    let i = ci * REFINE_CHUNK + j;
-                    let found = tree
-                        .query(&[p[0], p[1]])
-                        .nearest_n::<SquaredEuclidean<f64>>(kq)
-                        .execute();
-                    let nb = found
-                        .iter()
-                        .map(|r| idx[r.item as usize])
-                        .filter(|&q| q != i)
-                        .take(REFINE_NEIGHBORS)
-                        .map(|q| local[q]);
-                    match local_plane(p, nb) {
-                        Some((h, slope)) if ground[i] => {
-                            p[2] - h <= tun.refine_threshold + tun.refine_scaler * slope
-                        }
-                        Some((h, _)) if mode == RefineMode::DropAndTakeBack => {
-                            (p[2] - h).abs() <= tun.refine_threshold
-                        }
-                        Some(_) => false,
-                        None => ground[i],
-                    }
-                })
+                .map(|(j, p)| test(ci * REFINE_CHUNK + j, p))
                 .collect())
         })
         .collect();
@@ -585,38 +599,24 @@ fn low_points(
         return Ok(vec![false; local.len()]);
     }
     let pts: Vec<[f64; 2]> = local.iter().map(|p| [p[0], p[1]]).collect();
-    let tree: ImmutableKdTree<f64, 2> = ImmutableKdTree::new_from_slice(&pts)
-        .map_err(|e| AlgoError::InvalidInput(format!("kd-tree construction failed: {e:?}")))?;
+    let tree = xy_tree(&pts)?;
     let kq = NonZeroUsize::new(LOW_NEIGHBORS + 1).unwrap_or(NonZeroUsize::MIN);
-    let chunks: Result<Vec<Vec<bool>>, AlgoError> = local
-        .par_chunks(REFINE_CHUNK)
-        .enumerate()
-        .map(|(ci, chunk)| {
-            progress.check()?;
-            Ok(chunk
-                .iter()
-                .enumerate()
-                .map(|(j, p)| {
-                    let i = ci * REFINE_CHUNK + j;
-                    let found = tree
-                        .query(&[p[0], p[1]])
-                        .nearest_n::<SquaredEuclidean<f64>>(kq)
-                        .execute();
-                    found
-                        .iter()
-                        .filter(|r| r.item as usize != i)
-                        .map(|r| {
-                            let q = local[r.item as usize];
-                            q[2] - LOW_POINT_SLOPE * r.distance.sqrt()
-                        })
-                        .fold(f64::INFINITY, f64::min)
-                        - p[2]
-                        > depth
-                })
-                .collect())
-        })
-        .collect();
-    Ok(chunks?.concat())
+    each_point(local, progress, |i, p| {
+        let found = tree
+            .query(&[p[0], p[1]])
+            .nearest_n::<SquaredEuclidean<f64>>(kq)
+            .execute();
+        found
+            .iter()
+            .filter(|r| r.item as usize != i)
+            .map(|r| {
+                let q = local[r.item as usize];
+                q[2] - LOW_POINT_SLOPE * r.distance.sqrt()
+            })
+            .fold(f64::INFINITY, f64::min)
+            - p[2]
+            > depth
+    })
 }
 
 /// What [`refine`] may change: drop accepted points only, or also take rejected ones back.
