@@ -1,7 +1,5 @@
 //! Cloud routes: upload (raw or multipart, streamed with the size limit), list, get, download, delete.
 
-use std::sync::Arc;
-
 use axum::body::{Body, Bytes};
 use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
@@ -12,6 +10,7 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
+use super::shared::{blob_response, body_error, delete_with_blob, located, upload_budget};
 use crate::code::Code;
 use crate::codec::{self, cloud_row, lower_thread_priority};
 use crate::io::{self, DecodeLimits, Format};
@@ -47,9 +46,7 @@ pub async fn upload(
     headers: HeaderMap,
     req: Request,
 ) -> Result<Response, ApiError> {
-    let limit = st.cfg.max_upload_bytes;
-    let declared = declared_length(&headers, limit)?;
-    st.store.space.check_write(declared.unwrap_or(0))?;
+    let (limit, declared) = upload_budget(&st, &headers)?;
     let format = match q.format.as_deref() {
         Some(f) => Some(parse_format(f)?),
         None => None,
@@ -96,24 +93,7 @@ pub async fn upload(
         ingest(&st, Box::pin(chunks), name, format, declared).await?
     };
     let location = format!("/v1/clouds/{}", rec.id);
-    Ok((
-        StatusCode::CREATED,
-        [(header::LOCATION, location)],
-        axum::Json(rec),
-    )
-        .into_response())
-}
-
-/// The body's Content-Length, when given; 413 up front when it is over `limit`.
-pub(super) fn declared_length(headers: &HeaderMap, limit: u64) -> Result<Option<u64>, ApiError> {
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit) {
-        return Err(ApiError::too_large(limit));
-    }
-    Ok(declared)
+    Ok(located(StatusCode::CREATED, location, rec))
 }
 
 /// A `?format=` value, or 415 naming the formats there are.
@@ -146,10 +126,6 @@ fn multipart_error(limit: u64) -> impl Fn(axum::extract::multipart::MultipartErr
             )
         }
     }
-}
-
-pub(super) fn body_error(e: &axum::Error) -> ApiError {
-    ApiError::new(Code::InvalidParams, format!("reading the body failed: {e}"))
 }
 
 /// Streamed bytes between two free-space checks of an upload.
@@ -384,15 +360,13 @@ pub async fn download(
         ),
     ];
     if Some(wanted) == stored {
-        let body = blob_body(st.store.blobs.clone(), rec.blob_id.clone());
-        let mut resp = (headers, body).into_response();
-        if let Ok(v) = rec.size_bytes.to_string().parse() {
-            resp.headers_mut().insert(header::CONTENT_LENGTH, v);
-        }
-        if let Ok(v) = format!("\"{}\"", rec.sha256).parse() {
-            resp.headers_mut().insert(header::ETAG, v);
-        }
-        return Ok(resp);
+        return Ok(blob_response(
+            &st,
+            headers,
+            rec.blob_id.clone(),
+            rec.size_bytes,
+            Some(&rec.sha256),
+        ));
     }
     let mut headers = (headers, axum::http::HeaderMap::new());
     if !dropped.is_empty()
@@ -422,20 +396,6 @@ const DROPPED_FIELDS: &str = "x-pointd-dropped-fields";
 /// Response header counting the points a download format could not hold (NaN/inf coordinates in LAS).
 const DROPPED_POINTS: &str = "x-pointd-dropped-points";
 
-/// Streams a blob chunk by chunk; memory stays at one chunk whatever the blob's size.
-pub fn blob_body(blobs: Arc<dyn crate::store::BlobStore>, blob: String) -> Body {
-    let stream = futures_util::stream::unfold(Some((blobs, blob, 0u64)), |state| async move {
-        let (blobs, blob, seq) = state?;
-        match blobs.read_chunk(&blob, seq).await {
-            Ok(Some(c)) => Some((Ok::<Bytes, std::io::Error>(c), Some((blobs, blob, seq + 1)))),
-            Ok(None) => None,
-            // Ends the stream after the error, so the client sees a truncated body, never a wrong one.
-            Err(e) => Some((Err(std::io::Error::other(e.to_string())), None)),
-        }
-    });
-    Body::from_stream(stream)
-}
-
 #[utoipa::path(delete, path = "/v1/clouds/{id}", tag = "clouds", params(("id" = String, Path)),
     responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody),
         (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody),
@@ -444,13 +404,5 @@ pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let blob = st
-        .store
-        .critical(|| clouds::delete(&st.store.db, &id))
-        .await?;
-    if let Err(e) = st.store.delete_blob(&blob).await {
-        // The row is gone; the orphaned blob is swept at the next start.
-        tracing::warn!(error = %e, blob, "deleting a blob failed");
-    }
-    Ok(StatusCode::NO_CONTENT)
+    delete_with_blob(&st, || clouds::delete(&st.store.db, &id)).await
 }

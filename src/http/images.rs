@@ -4,13 +4,14 @@
 use axum::body::Bytes;
 use axum::extract::{Path, Query, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
+use super::shared::{blob_response, body_error, delete_with_blob, located, upload_budget};
 use crate::code::Code;
 use crate::io::image as imageio;
 use crate::store::images::{self, ImageRecord};
@@ -42,15 +43,13 @@ pub async fn upload(
     headers: HeaderMap,
     req: Request,
 ) -> Result<Response, ApiError> {
-    let limit = st.cfg.max_upload_bytes;
-    let declared = super::clouds::declared_length(&headers, limit)?;
-    st.store.space.check_write(declared.unwrap_or(0))?;
+    let (limit, declared) = upload_budget(&st, &headers)?;
     // Images are decoded from memory, so the body is gathered first, counting bytes as they arrive.
     // A declared length only sizes the first allocation, capped: the header is the client's word.
     let mut body = Vec::with_capacity(declared.unwrap_or(0).min(64 << 20) as usize);
     let mut chunks = req.into_body().into_data_stream();
     while let Some(chunk) = chunks.next().await {
-        let chunk = chunk.map_err(|e| super::clouds::body_error(&e))?;
+        let chunk = chunk.map_err(|e| body_error(&e))?;
         if (body.len() + chunk.len()) as u64 > limit {
             return Err(ApiError::too_large(limit));
         }
@@ -102,12 +101,7 @@ pub async fn upload(
         }
     };
     let location = format!("/v1/images/{}", rec.id);
-    Ok((
-        StatusCode::CREATED,
-        [(header::LOCATION, location)],
-        axum::Json(rec),
-    )
-        .into_response())
+    Ok(located(StatusCode::CREATED, location, rec))
 }
 
 /// Listing options.
@@ -163,15 +157,13 @@ pub async fn download(
         "tiff" => imageio::ImageFormat::Tiff.media_type(),
         _ => imageio::ImageFormat::Pfm.media_type(),
     };
-    let body = super::clouds::blob_body(st.store.blobs.clone(), rec.blob_id.clone());
-    let mut resp = ([(header::CONTENT_TYPE, media)], body).into_response();
-    if let Ok(v) = rec.size_bytes.to_string().parse() {
-        resp.headers_mut().insert(header::CONTENT_LENGTH, v);
-    }
-    if let Ok(v) = format!("\"{}\"", rec.sha256).parse() {
-        resp.headers_mut().insert(header::ETAG, v);
-    }
-    Ok(resp)
+    Ok(blob_response(
+        &st,
+        [(header::CONTENT_TYPE, media)],
+        rec.blob_id.clone(),
+        rec.size_bytes,
+        Some(&rec.sha256),
+    ))
 }
 
 #[utoipa::path(delete, path = "/v1/images/{id}", tag = "images", params(("id" = String, Path)),
@@ -182,13 +174,5 @@ pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let blob = st
-        .store
-        .critical(|| images::delete(&st.store.db, &id))
-        .await?;
-    if let Err(e) = st.store.delete_blob(&blob).await {
-        // The row is gone; the orphaned blob is swept at the next start.
-        tracing::warn!(error = %e, blob, "deleting a blob failed");
-    }
-    Ok(StatusCode::NO_CONTENT)
+    delete_with_blob(&st, || images::delete(&st.store.db, &id)).await
 }

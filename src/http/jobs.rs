@@ -12,6 +12,7 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
+use super::shared::{blob_response, located};
 use crate::code::Code;
 use crate::jobs::{GivenInputs, JobSpec};
 use crate::store::jobs::{
@@ -82,12 +83,7 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
     let rec = jobstore::enqueue(&st.store.db, &job, st.cfg.max_queued_jobs).await?;
     st.scheduler.wake();
     let location = format!("/v1/jobs/{}", rec.id);
-    Ok((
-        StatusCode::ACCEPTED,
-        [(header::LOCATION, location)],
-        axum::Json(rec),
-    )
-        .into_response())
+    Ok(located(StatusCode::ACCEPTED, location, rec))
 }
 
 /// Listing filters.
@@ -214,10 +210,11 @@ pub async fn artifact(
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let a = jobstore::artifact(&st.store.db, &id, &name).await?;
-    let body = super::clouds::blob_body(st.store.blobs.clone(), a.blob_id);
-    let mut resp = ([(header::CONTENT_TYPE, a.media_type)], body).into_response();
-    if let Ok(v) = a.size_bytes.to_string().parse() {
-        resp.headers_mut().insert(header::CONTENT_LENGTH, v);
-    }
-    Ok(resp)
+    Ok(blob_response(
+        &st,
+        [(header::CONTENT_TYPE, a.media_type)],
+        a.blob_id,
+        a.size_bytes,
+        None,
+    ))
 }

@@ -5,6 +5,7 @@ pub mod clouds;
 pub mod error;
 pub mod images;
 pub mod jobs;
+mod shared;
 
 use std::sync::Arc;
 

@@ -1,0 +1,101 @@
+//! What the cloud, image and job handlers share: the upload budget, `Location` answers, blob
+//! downloads and row-then-blob deletes, so that the three resources behave alike.
+
+use std::fmt::Display;
+use std::future::Future;
+use std::sync::Arc;
+
+use axum::body::{Body, Bytes};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, IntoResponseParts, Response};
+use serde::Serialize;
+
+use super::AppState;
+use super::error::ApiError;
+use crate::code::Code;
+use crate::store::StoreError;
+
+/// The upload byte limit and the body's declared length; 413 or 507 before a byte is read.
+pub(super) fn upload_budget(
+    st: &AppState,
+    headers: &HeaderMap,
+) -> Result<(u64, Option<u64>), ApiError> {
+    let limit = st.cfg.max_upload_bytes;
+    let declared = declared_length(headers, limit)?;
+    st.store.space.check_write(declared.unwrap_or(0))?;
+    Ok((limit, declared))
+}
+
+/// The body's Content-Length, when given; 413 up front when it is over `limit`.
+fn declared_length(headers: &HeaderMap, limit: u64) -> Result<Option<u64>, ApiError> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return Err(ApiError::too_large(limit));
+    }
+    Ok(declared)
+}
+
+pub(super) fn body_error(e: &axum::Error) -> ApiError {
+    ApiError::new(Code::InvalidParams, format!("reading the body failed: {e}"))
+}
+
+/// `status` with a `Location` header and the record as JSON.
+pub(super) fn located(status: StatusCode, location: String, record: impl Serialize) -> Response {
+    (status, [(header::LOCATION, location)], axum::Json(record)).into_response()
+}
+
+/// A stored blob streamed under `parts`, with its length (and, given its SHA-256, an ETag) so
+/// that clients can check what they got.
+pub(super) fn blob_response(
+    st: &AppState,
+    parts: impl IntoResponseParts,
+    blob_id: String,
+    size_bytes: impl Display,
+    sha256: Option<&str>,
+) -> Response {
+    let body = blob_body(st.store.blobs.clone(), blob_id);
+    let mut resp = (parts, body).into_response();
+    if let Ok(v) = size_bytes.to_string().parse() {
+        resp.headers_mut().insert(header::CONTENT_LENGTH, v);
+    }
+    if let Some(sha) = sha256
+        && let Ok(v) = format!("\"{sha}\"").parse()
+    {
+        resp.headers_mut().insert(header::ETAG, v);
+    }
+    resp
+}
+
+/// Streams a blob chunk by chunk; memory stays at one chunk whatever the blob's size.
+fn blob_body(blobs: Arc<dyn crate::store::BlobStore>, blob: String) -> Body {
+    let stream = futures_util::stream::unfold(Some((blobs, blob, 0u64)), |state| async move {
+        let (blobs, blob, seq) = state?;
+        match blobs.read_chunk(&blob, seq).await {
+            Ok(Some(c)) => Some((Ok::<Bytes, std::io::Error>(c), Some((blobs, blob, seq + 1)))),
+            Ok(None) => None,
+            // Ends the stream after the error, so the client sees a truncated body, never a wrong one.
+            Err(e) => Some((Err(std::io::Error::other(e.to_string())), None)),
+        }
+    });
+    Body::from_stream(stream)
+}
+
+/// Deletes a row with `delete`, which answers the row's blob, then the blob; 204.
+pub(super) async fn delete_with_blob<F, Fut>(
+    st: &AppState,
+    delete: F,
+) -> Result<StatusCode, ApiError>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<String, StoreError>>,
+{
+    let blob = st.store.critical(delete).await?;
+    if let Err(e) = st.store.delete_blob(&blob).await {
+        // The row is gone; the orphaned blob is swept at the next start.
+        tracing::warn!(error = %e, blob, "deleting a blob failed");
+    }
+    Ok(StatusCode::NO_CONTENT)
+}
