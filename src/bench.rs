@@ -195,20 +195,17 @@ pub const CASES: &[Case] = &[
         name: "voxel",
         group: "downsample",
         prepare: |f| {
-            Ok(Prepared {
-                input: format!("lidar scene, voxelSize {VOXEL_SIZE}"),
-                bytes: None,
-                run: Box::new(move || {
-                    let out = crate::jobs::downsample::voxel_cloud(
+            Ok(timed(
+                format!("lidar scene, voxelSize {VOXEL_SIZE}"),
+                None,
+                move || {
+                    crate::jobs::downsample::voxel_cloud(
                         &f.cloud,
                         VOXEL_SIZE,
                         &crate::algo::NoProgress,
                     )
-                    .map_err(|e| e.to_string())?;
-                    black_box(out);
-                    Ok(())
-                }),
-            })
+                },
+            ))
         },
     },
     Case {
@@ -321,21 +318,18 @@ pub const CASES: &[Case] = &[
         group: "change",
         prepare: |f| {
             let later = second_epoch(&f.cloud.positions);
-            Ok(Prepared {
-                input: "lidar scene vs its second epoch (see `second_epoch`)".into(),
-                bytes: None,
-                run: Box::new(move || {
-                    let d = crate::algo::change::c2c(
+            Ok(timed(
+                "lidar scene vs its second epoch (see `second_epoch`)".into(),
+                None,
+                move || {
+                    crate::algo::change::c2c(
                         &f.cloud.positions,
                         &later,
                         None,
                         &crate::algo::NoProgress,
                     )
-                    .map_err(|e| e.to_string())?;
-                    black_box(d);
-                    Ok(())
-                }),
-            })
+                },
+            ))
         },
     },
     Case {
@@ -343,12 +337,12 @@ pub const CASES: &[Case] = &[
         group: "change",
         prepare: |f| {
             let later = second_epoch(&f.cloud.positions);
-            Ok(Prepared {
-                input: format!(
+            Ok(timed(
+                format!(
                     "lidar scene vs its second epoch, core every {M3C2_EVERY}th point, normal r {M3C2_NORMAL}, cylinder r {M3C2_CYLINDER}, half-length {M3C2_MAX}"
                 ),
-                bytes: None,
-                run: Box::new(move || {
+                None,
+                move || {
                     let p = crate::jobs::change_detection::Params {
                         method: crate::jobs::change_detection::Method::M3c2,
                         normal_radius: Some(M3C2_NORMAL),
@@ -363,18 +357,15 @@ pub const CASES: &[Case] = &[
                         .step_by(M3C2_EVERY)
                         .copied()
                         .collect();
-                    let r = crate::jobs::change_detection::run_m3c2(
+                    crate::jobs::change_detection::run_m3c2(
                         &p,
                         &f.cloud.positions,
                         &later,
                         &core,
                         &crate::algo::NoProgress,
                     )
-                    .map_err(|e| e.to_string())?;
-                    black_box(r);
-                    Ok(())
-                }),
-            })
+                },
+            ))
         },
     },
     Case {
@@ -393,14 +384,14 @@ pub const CASES: &[Case] = &[
         prepare: |_| {
             let pair = stereo_fixture();
             let cells = STEREO_W * STEREO_H * STEREO_D;
-            Ok(Prepared {
-                input: format!(
+            Ok(timed(
+                format!(
                     "rendered {STEREO_W}x{STEREO_H} pair, {STEREO_D} disp = {:.1} M px*disp",
                     cells as f64 / 1e6
                 ),
-                bytes: None,
-                run: Box::new(move || {
-                    let d = crate::algo::stereo::sgm(
+                None,
+                move || {
+                    crate::algo::stereo::sgm(
                         &pair.left,
                         &pair.right,
                         STEREO_W,
@@ -408,11 +399,8 @@ pub const CASES: &[Case] = &[
                         &stereo_params(),
                         &crate::algo::NoProgress,
                     )
-                    .map_err(|e| e.to_string())?;
-                    black_box(d);
-                    Ok(())
-                }),
-            })
+                },
+            ))
         },
     },
     Case {
@@ -443,22 +431,19 @@ pub const CASES: &[Case] = &[
                 stride: 1,
                 extrinsic: None,
             };
-            Ok(Prepared {
-                input: format!("rendered {STEREO_W}x{STEREO_H} 16-bit depth"),
-                bytes: None,
-                run: Box::new(move || {
-                    let pts = crate::algo::depth::depth_to_points(
+            Ok(timed(
+                format!("rendered {STEREO_W}x{STEREO_H} 16-bit depth"),
+                None,
+                move || {
+                    crate::algo::depth::depth_to_points(
                         &depth,
                         STEREO_W,
                         STEREO_H,
                         &params,
                         &crate::algo::NoProgress,
                     )
-                    .map_err(|e| e.to_string())?;
-                    black_box(pts);
-                    Ok(())
-                }),
-            })
+                },
+            ))
         },
     },
 ];
@@ -600,6 +585,22 @@ fn params_json() -> serde_json::Value {
 }
 
 /// A case timing one algorithm on the fixture's positions.
+/// A case whose run yields a value, kept from the optimiser by `black_box`, or an error.
+fn timed<'a, T, E: std::fmt::Display>(
+    input: String,
+    bytes: Option<u64>,
+    mut run: impl FnMut() -> Result<T, E> + 'a,
+) -> Prepared<'a> {
+    Prepared {
+        input,
+        bytes,
+        run: Box::new(move || {
+            black_box(run().map_err(|e| e.to_string())?);
+            Ok(())
+        }),
+    }
+}
+
 fn algo_case<'a>(
     f: &'a Fixture,
     what: &str,
@@ -633,30 +634,26 @@ fn ply_read(f: &Fixture, encoding: Encoding) -> Result<Prepared<'_>, String> {
         max_points: u64::MAX,
         body_len: Some(bytes.len() as u64),
     };
-    Ok(Prepared {
-        input: describe(encoding_name(encoding), bytes.len()),
-        bytes: Some(bytes.len() as u64),
-        run: Box::new(move || {
-            let cloud = ply::read(bytes, limits).map_err(|e| e.to_string())?;
-            black_box(cloud);
-            Ok(())
-        }),
-    })
+    Ok(timed(
+        describe(encoding_name(encoding), bytes.len()),
+        Some(bytes.len() as u64),
+        move || ply::read(bytes, limits),
+    ))
 }
 
 fn ply_write(f: &Fixture, encoding: Encoding) -> Result<Prepared<'_>, String> {
     let size = f.ply(encoding)?.len();
     let mut out = Vec::with_capacity(size);
-    Ok(Prepared {
-        input: describe(encoding_name(encoding), size),
-        bytes: Some(size as u64),
-        run: Box::new(move || {
+    Ok(timed(
+        describe(encoding_name(encoding), size),
+        Some(size as u64),
+        move || {
             out.clear();
-            ply::write(&f.cloud, encoding, &mut out).map_err(|e| e.to_string())?;
+            ply::write(&f.cloud, encoding, &mut out)?;
             black_box(&out);
-            Ok(())
-        }),
-    })
+            Ok::<_, std::io::Error>(())
+        },
+    ))
 }
 
 /// Decoding `f.cloud` as encoded in `format` (PCD, LAS, LAZ...).
@@ -667,31 +664,27 @@ fn format_read(f: &Fixture, format: Format) -> Result<Prepared<'_>, String> {
         max_points: u64::MAX,
         body_len: Some(bytes.len() as u64),
     };
-    Ok(Prepared {
-        input: describe(format.as_str(), bytes.len()),
-        bytes: Some(bytes.len() as u64),
-        run: Box::new(move || {
-            let cloud = crate::io::decode(format, &bytes[..], limits).map_err(|e| e.to_string())?;
-            black_box(cloud);
-            Ok(())
-        }),
-    })
+    Ok(timed(
+        describe(format.as_str(), bytes.len()),
+        Some(bytes.len() as u64),
+        move || crate::io::decode(format, &bytes[..], limits),
+    ))
 }
 
 fn format_write(f: &Fixture, format: Format) -> Result<Prepared<'_>, String> {
     let mut out = Vec::new();
     crate::io::encode(format, &f.cloud, &mut out).map_err(|e| e.to_string())?;
     let size = out.len();
-    Ok(Prepared {
-        input: describe(format.as_str(), size),
-        bytes: Some(size as u64),
-        run: Box::new(move || {
+    Ok(timed(
+        describe(format.as_str(), size),
+        Some(size as u64),
+        move || {
             out.clear();
-            crate::io::encode(format, &f.cloud, &mut out).map_err(|e| e.to_string())?;
+            crate::io::encode(format, &f.cloud, &mut out)?;
             black_box(&out);
-            Ok(())
-        }),
-    })
+            Ok::<_, std::io::Error>(())
+        },
+    ))
 }
 
 /// A street-like scan: ground with noise, a few box "buildings", intensity in [0, 1); all f32.
