@@ -141,311 +141,225 @@ pub struct Case {
     pub prepare: for<'a> fn(&'a Fixture) -> Result<Prepared<'a>, String>,
 }
 
+/// A `CASES` entry.
+const fn case(
+    name: &'static str,
+    group: &'static str,
+    prepare: for<'a> fn(&'a Fixture) -> Result<Prepared<'a>, String>,
+) -> Case {
+    Case {
+        name,
+        group,
+        prepare,
+    }
+}
+
 pub mod ground_suite;
 mod raycast;
 
 /// Every benchmark, in the order they run.
 pub const CASES: &[Case] = &[
-    Case {
-        name: "ply-read-binary",
-        group: "ply",
-        prepare: |f| ply_read(f, Encoding::BinaryLittleEndian),
-    },
-    Case {
-        name: "ply-read-ascii",
-        group: "ply",
-        prepare: |f| ply_read(f, Encoding::Ascii),
-    },
-    Case {
-        name: "ply-write-binary",
-        group: "ply",
-        prepare: |f| ply_write(f, Encoding::BinaryLittleEndian),
-    },
-    Case {
-        name: "ply-write-ascii",
-        group: "ply",
-        prepare: |f| ply_write(f, Encoding::Ascii),
-    },
-    Case {
-        name: "pcd-read-compressed",
-        group: "formats",
-        prepare: |f| format_read(f, Format::PcdCompressed),
-    },
-    Case {
-        name: "pcd-write-compressed",
-        group: "formats",
-        prepare: |f| format_write(f, Format::PcdCompressed),
-    },
-    Case {
-        name: "las-read",
-        group: "formats",
-        prepare: |f| format_read(f, Format::Las),
-    },
-    Case {
-        name: "laz-read",
-        group: "formats",
-        prepare: |f| format_read(f, Format::Laz),
-    },
-    Case {
-        name: "laz-write",
-        group: "formats",
-        prepare: |f| format_write(f, Format::Laz),
-    },
-    Case {
-        name: "voxel",
-        group: "downsample",
-        prepare: |f| {
-            Ok(timed(
-                format!("lidar scene, voxelSize {VOXEL_SIZE}"),
-                None,
-                move || {
-                    crate::jobs::downsample::voxel_cloud(
-                        &f.cloud,
-                        VOXEL_SIZE,
-                        &crate::algo::NoProgress,
-                    )
-                },
-            ))
-        },
-    },
-    Case {
-        name: "sor",
-        group: "filter",
-        prepare: |f| {
-            algo_case(f, "statisticalOutlier 20 / 2.0", |p| {
-                let params = crate::algo::filter::StatisticalParams::default();
-                crate::algo::filter::statistical_outlier(p, params, &crate::algo::NoProgress)
-                    .map(drop)
-            })
-        },
-    },
-    Case {
-        name: "ror",
-        group: "filter",
-        prepare: |f| {
-            algo_case(f, "radiusOutlier 8 / 0.3", |p| {
-                let params = crate::algo::filter::RadiusParams {
-                    nb_points: ROR_POINTS,
-                    radius: ROR_RADIUS,
-                };
-                crate::algo::filter::radius_outlier(p, params, &crate::algo::NoProgress).map(drop)
-            })
-        },
-    },
-    Case {
-        name: "plane",
-        group: "segment",
-        prepare: |f| {
-            algo_case(f, "segment_plane t 0.05, 1000 iterations", |p| {
-                let params = crate::algo::segment::PlaneParams {
-                    distance_threshold: PLANE_DISTANCE,
-                    ..Default::default()
-                };
-                crate::algo::segment::segment_plane(p, params, &crate::algo::NoProgress).map(drop)
-            })
-        },
-    },
-    Case {
-        name: "ground",
-        group: "segment",
-        prepare: |f| {
-            algo_case(f, "ground SMRF, default params", |p| {
-                let params = crate::algo::ground::SmrfParams::default();
-                crate::algo::ground::smrf(p, &params, &crate::algo::NoProgress).map(drop)
-            })
-        },
-    },
-    Case {
-        name: "dbscan",
-        group: "segment",
-        prepare: |f| {
-            algo_case(f, "dbscan eps 0.4, minPoints 10", |p| {
-                let params = crate::algo::segment::DbscanParams {
-                    eps: DBSCAN_EPS,
-                    min_points: DBSCAN_MIN_POINTS,
-                };
-                crate::algo::segment::dbscan(p, params, &crate::algo::NoProgress).map(drop)
-            })
-        },
-    },
-    Case {
-        name: "normals",
-        group: "features",
-        prepare: |f| {
-            algo_case(f, "normals+curvature radius 0.3, maxNn 30", |p| {
-                let params = crate::algo::features::NormalParams {
-                    search: crate::algo::features::SearchParams {
-                        radius: Some(NORMALS_RADIUS),
-                        max_nn: NORMALS_MAX_NN,
-                    },
-                    ..Default::default()
-                };
-                crate::algo::features::normals(p, params, &crate::algo::NoProgress).map(drop)
-            })
-        },
-    },
-    Case {
-        name: "smooth-mls",
-        group: "filter",
-        prepare: |f| {
-            algo_case(f, "smooth mls order 2, radius 0.3", |p| {
-                let params = crate::algo::smooth::SmoothParams {
-                    radius: NORMALS_RADIUS,
-                    ..Default::default()
-                };
-                crate::algo::smooth::smooth(p, params, &crate::algo::NoProgress).map(drop)
-            })
-        },
-    },
-    Case {
-        name: "fpfh",
-        group: "features",
-        prepare: |f| {
-            algo_case(f, "fpfh radius 0.3, maxNn 30 (+ normals)", |p| {
-                let search = crate::algo::features::SearchParams {
+    case("ply-read-binary", "ply", |f| {
+        ply_read(f, Encoding::BinaryLittleEndian)
+    }),
+    case("ply-read-ascii", "ply", |f| ply_read(f, Encoding::Ascii)),
+    case("ply-write-binary", "ply", |f| {
+        ply_write(f, Encoding::BinaryLittleEndian)
+    }),
+    case("ply-write-ascii", "ply", |f| ply_write(f, Encoding::Ascii)),
+    case("pcd-read-compressed", "formats", |f| {
+        format_read(f, Format::PcdCompressed)
+    }),
+    case("pcd-write-compressed", "formats", |f| {
+        format_write(f, Format::PcdCompressed)
+    }),
+    case("las-read", "formats", |f| format_read(f, Format::Las)),
+    case("laz-read", "formats", |f| format_read(f, Format::Laz)),
+    case("laz-write", "formats", |f| format_write(f, Format::Laz)),
+    case("voxel", "downsample", |f| {
+        Ok(timed(
+            format!("lidar scene, voxelSize {VOXEL_SIZE}"),
+            None,
+            move || {
+                crate::jobs::downsample::voxel_cloud(&f.cloud, VOXEL_SIZE, &crate::algo::NoProgress)
+            },
+        ))
+    }),
+    case("sor", "filter", |f| {
+        algo_case(f, "statisticalOutlier 20 / 2.0", |p| {
+            let params = crate::algo::filter::StatisticalParams::default();
+            crate::algo::filter::statistical_outlier(p, params, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("ror", "filter", |f| {
+        algo_case(f, "radiusOutlier 8 / 0.3", |p| {
+            let params = crate::algo::filter::RadiusParams {
+                nb_points: ROR_POINTS,
+                radius: ROR_RADIUS,
+            };
+            crate::algo::filter::radius_outlier(p, params, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("plane", "segment", |f| {
+        algo_case(f, "segment_plane t 0.05, 1000 iterations", |p| {
+            let params = crate::algo::segment::PlaneParams {
+                distance_threshold: PLANE_DISTANCE,
+                ..Default::default()
+            };
+            crate::algo::segment::segment_plane(p, params, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("ground", "segment", |f| {
+        algo_case(f, "ground SMRF, default params", |p| {
+            let params = crate::algo::ground::SmrfParams::default();
+            crate::algo::ground::smrf(p, &params, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("dbscan", "segment", |f| {
+        algo_case(f, "dbscan eps 0.4, minPoints 10", |p| {
+            let params = crate::algo::segment::DbscanParams {
+                eps: DBSCAN_EPS,
+                min_points: DBSCAN_MIN_POINTS,
+            };
+            crate::algo::segment::dbscan(p, params, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("normals", "features", |f| {
+        algo_case(f, "normals+curvature radius 0.3, maxNn 30", |p| {
+            let params = crate::algo::features::NormalParams {
+                search: crate::algo::features::SearchParams {
                     radius: Some(NORMALS_RADIUS),
                     max_nn: NORMALS_MAX_NN,
-                };
-                let shapes =
-                    crate::algo::features::local_shapes(p, search, &crate::algo::NoProgress)?;
-                let n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
-                crate::algo::fpfh::fpfh(p, &n, search, &crate::algo::NoProgress).map(drop)
-            })
-        },
-    },
-    Case {
-        name: "c2c",
-        group: "change",
-        prepare: |f| {
-            let later = second_epoch(&f.cloud.positions);
-            Ok(timed(
-                "lidar scene vs its second epoch (see `second_epoch`)".into(),
-                None,
-                move || {
-                    crate::algo::change::c2c(
-                        &f.cloud.positions,
-                        &later,
-                        None,
-                        &crate::algo::NoProgress,
-                    )
                 },
-            ))
-        },
-    },
-    Case {
-        name: "m3c2",
-        group: "change",
-        prepare: |f| {
-            let later = second_epoch(&f.cloud.positions);
-            Ok(timed(
-                format!(
-                    "lidar scene vs its second epoch, core every {M3C2_EVERY}th point, normal r {M3C2_NORMAL}, cylinder r {M3C2_CYLINDER}, half-length {M3C2_MAX}"
-                ),
-                None,
-                move || {
-                    let p = crate::jobs::change_detection::Params {
-                        method: crate::jobs::change_detection::Method::M3c2,
-                        normal_radius: Some(M3C2_NORMAL),
-                        cylinder_radius: Some(M3C2_CYLINDER),
-                        max_distance: Some(M3C2_MAX),
-                        ..Default::default()
-                    };
-                    let core: Vec<[f64; 3]> = f
-                        .cloud
-                        .positions
-                        .iter()
-                        .step_by(M3C2_EVERY)
-                        .copied()
-                        .collect();
-                    crate::jobs::change_detection::run_m3c2(
-                        &p,
-                        &f.cloud.positions,
-                        &later,
-                        &core,
-                        &crate::algo::NoProgress,
-                    )
-                },
-            ))
-        },
-    },
-    Case {
-        name: "raycast-primitives",
-        group: "raycast",
-        prepare: |f| raycast::case(f, false),
-    },
-    Case {
-        name: "raycast-mesh",
-        group: "raycast",
-        prepare: |f| raycast::case(f, true),
-    },
-    Case {
-        name: "stereo-sgm",
-        group: "stereo",
-        prepare: |_| {
-            let pair = stereo_fixture();
-            let cells = STEREO_W * STEREO_H * STEREO_D;
-            Ok(timed(
-                format!(
-                    "rendered {STEREO_W}x{STEREO_H} pair, {STEREO_D} disp = {:.1} M px*disp",
-                    cells as f64 / 1e6
-                ),
-                None,
-                move || {
-                    crate::algo::stereo::sgm(
-                        &pair.left,
-                        &pair.right,
-                        STEREO_W,
-                        STEREO_H,
-                        &stereo_params(),
-                        &crate::algo::NoProgress,
-                    )
-                },
-            ))
-        },
-    },
-    Case {
-        name: "depth-to-cloud",
-        group: "stereo",
-        prepare: |_| {
-            let cam = stereo_camera();
-            let depth: Vec<f32> = crate::algo::render::scenes::boxes(STEREO_SEED)
-                .render_depth(&cam)
-                .iter()
-                .map(|&z| {
-                    if z.is_finite() {
-                        (z * 1000.0).round() as f32
-                    } else {
-                        0.0
-                    }
-                })
-                .collect();
-            let params = crate::algo::depth::DepthParams {
-                intrinsics: crate::algo::depth::Intrinsics {
-                    fx: cam.f,
-                    fy: cam.f,
-                    cx: cam.cx,
-                    cy: cam.cy,
-                },
-                depth_scale: 1000.0,
-                depth_trunc: 10.0,
-                stride: 1,
-                extrinsic: None,
+                ..Default::default()
             };
-            Ok(timed(
-                format!("rendered {STEREO_W}x{STEREO_H} 16-bit depth"),
-                None,
-                move || {
-                    crate::algo::depth::depth_to_points(
-                        &depth,
-                        STEREO_W,
-                        STEREO_H,
-                        &params,
-                        &crate::algo::NoProgress,
-                    )
-                },
-            ))
-        },
-    },
+            crate::algo::features::normals(p, params, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("smooth-mls", "filter", |f| {
+        algo_case(f, "smooth mls order 2, radius 0.3", |p| {
+            let params = crate::algo::smooth::SmoothParams {
+                radius: NORMALS_RADIUS,
+                ..Default::default()
+            };
+            crate::algo::smooth::smooth(p, params, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("fpfh", "features", |f| {
+        algo_case(f, "fpfh radius 0.3, maxNn 30 (+ normals)", |p| {
+            let search = crate::algo::features::SearchParams {
+                radius: Some(NORMALS_RADIUS),
+                max_nn: NORMALS_MAX_NN,
+            };
+            let shapes = crate::algo::features::local_shapes(p, search, &crate::algo::NoProgress)?;
+            let n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
+            crate::algo::fpfh::fpfh(p, &n, search, &crate::algo::NoProgress).map(drop)
+        })
+    }),
+    case("c2c", "change", |f| {
+        let later = second_epoch(&f.cloud.positions);
+        Ok(timed(
+            "lidar scene vs its second epoch (see `second_epoch`)".into(),
+            None,
+            move || {
+                crate::algo::change::c2c(&f.cloud.positions, &later, None, &crate::algo::NoProgress)
+            },
+        ))
+    }),
+    case("m3c2", "change", |f| {
+        let later = second_epoch(&f.cloud.positions);
+        Ok(timed(
+            format!(
+                "lidar scene vs its second epoch, core every {M3C2_EVERY}th point, normal r {M3C2_NORMAL}, cylinder r {M3C2_CYLINDER}, half-length {M3C2_MAX}"
+            ),
+            None,
+            move || {
+                let p = crate::jobs::change_detection::Params {
+                    method: crate::jobs::change_detection::Method::M3c2,
+                    normal_radius: Some(M3C2_NORMAL),
+                    cylinder_radius: Some(M3C2_CYLINDER),
+                    max_distance: Some(M3C2_MAX),
+                    ..Default::default()
+                };
+                let core: Vec<[f64; 3]> = f
+                    .cloud
+                    .positions
+                    .iter()
+                    .step_by(M3C2_EVERY)
+                    .copied()
+                    .collect();
+                crate::jobs::change_detection::run_m3c2(
+                    &p,
+                    &f.cloud.positions,
+                    &later,
+                    &core,
+                    &crate::algo::NoProgress,
+                )
+            },
+        ))
+    }),
+    case("raycast-primitives", "raycast", |f| raycast::case(f, false)),
+    case("raycast-mesh", "raycast", |f| raycast::case(f, true)),
+    case("stereo-sgm", "stereo", |_| {
+        let pair = stereo_fixture();
+        let cells = STEREO_W * STEREO_H * STEREO_D;
+        Ok(timed(
+            format!(
+                "rendered {STEREO_W}x{STEREO_H} pair, {STEREO_D} disp = {:.1} M px*disp",
+                cells as f64 / 1e6
+            ),
+            None,
+            move || {
+                crate::algo::stereo::sgm(
+                    &pair.left,
+                    &pair.right,
+                    STEREO_W,
+                    STEREO_H,
+                    &stereo_params(),
+                    &crate::algo::NoProgress,
+                )
+            },
+        ))
+    }),
+    case("depth-to-cloud", "stereo", |_| {
+        let cam = stereo_camera();
+        let depth: Vec<f32> = crate::algo::render::scenes::boxes(STEREO_SEED)
+            .render_depth(&cam)
+            .iter()
+            .map(|&z| {
+                if z.is_finite() {
+                    (z * 1000.0).round() as f32
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let params = crate::algo::depth::DepthParams {
+            intrinsics: crate::algo::depth::Intrinsics {
+                fx: cam.f,
+                fy: cam.f,
+                cx: cam.cx,
+                cy: cam.cy,
+            },
+            depth_scale: 1000.0,
+            depth_trunc: 10.0,
+            stride: 1,
+            extrinsic: None,
+        };
+        Ok(timed(
+            format!("rendered {STEREO_W}x{STEREO_H} 16-bit depth"),
+            None,
+            move || {
+                crate::algo::depth::depth_to_points(
+                    &depth,
+                    STEREO_W,
+                    STEREO_H,
+                    &params,
+                    &crate::algo::NoProgress,
+                )
+            },
+        ))
+    }),
 ];
 
 const M3C2_EVERY: usize = 10;
