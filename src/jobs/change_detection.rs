@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, positive, required};
+use super::{JobError, JobOutput, LoadedInputs, OutputCloud, at_least_one, positive, required};
 use crate::algo::change::{
     ChangeRegion, DistanceStats, M3c2Params, M3c2Result, Orientation as AlgoOrientation,
     RegionParams, c2c, centred, change_regions, distance_stats, m3c2, shared_origin,
@@ -158,12 +158,7 @@ impl Params {
     pub fn normalise(&mut self) -> Result<(), JobError> {
         if let Some(a) = &self.align {
             positive("align.maxCorrespondence", a.max_correspondence)?;
-            if a.max_iterations == 0 {
-                return Err(JobError::invalid(
-                    "align.maxIterations",
-                    "params.align.maxIterations must be >= 1",
-                ));
-            }
+            at_least_one("align.maxIterations", a.max_iterations)?;
         }
         match self.method {
             Method::C2c => {
@@ -236,12 +231,7 @@ impl Params {
                     min_points: None,
                 });
                 positive("regions.eps", *reg.eps.get_or_insert(2.0 * r))?;
-                if *reg.min_points.get_or_insert(5) == 0 {
-                    return Err(JobError::invalid(
-                        "regions.minPoints",
-                        "params.regions.minPoints must be >= 1",
-                    ));
-                }
+                at_least_one("regions.minPoints", *reg.min_points.get_or_insert(5))?;
             }
         }
         Ok(())

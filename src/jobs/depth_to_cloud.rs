@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, positive};
+use super::{JobError, JobOutput, LoadedInputs, OutputCloud, at_least_one, positive};
 use crate::algo::Progress;
 use crate::algo::depth::{DepthParams, Intrinsics, depth_to_points};
 use crate::cloud::{FieldData, PointCloud, names};
@@ -69,9 +69,7 @@ impl Params {
                 ));
             }
         }
-        if self.stride == 0 {
-            return Err(JobError::invalid("stride", "params.stride must be >= 1"));
-        }
+        at_least_one("stride", self.stride)?;
         if let Some(m) = self.extrinsic_matrix()
             && (m.iter().any(|v| !v.is_finite()) || m.try_inverse().is_none())
         {

@@ -6,7 +6,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, positive};
+use super::{
+    JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, at_least_one, positive,
+};
 use crate::algo::Progress;
 use crate::algo::features::{self as fx, SearchParams};
 use crate::algo::fpfh::{FPFH_LEN, fpfh};
@@ -86,9 +88,7 @@ impl Params {
         if let Some(r) = self.radius {
             positive("radius", r)?;
         }
-        if self.max_nn == 0 {
-            return Err(JobError::invalid("maxNn", "params.maxNn must be >= 1"));
-        }
+        at_least_one("maxNn", self.max_nn)?;
         let edges = self.features.contains(&Feature::Edges);
         for (name, v) in [
             ("edgeAngleDeg", self.edge_angle_deg),

@@ -632,6 +632,17 @@ pub(crate) fn required<T: Copy>(name: &str, v: Option<T>) -> Result<T, JobError>
     v.ok_or_else(|| JobError::invalid(name, format!("params.{name} is required")))
 }
 
+/// Checks a count of at least 1.
+pub(crate) fn at_least_one(name: &str, v: usize) -> Result<(), JobError> {
+    if v == 0 {
+        return Err(JobError::invalid(
+            name,
+            format!("params.{name} must be >= 1"),
+        ));
+    }
+    Ok(())
+}
+
 /// Checks a finite, strictly positive number.
 pub(crate) fn positive(name: &str, v: f64) -> Result<(), JobError> {
     if v.is_finite() && v > 0.0 {

@@ -5,7 +5,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, only_fields, positive, required};
+use super::{
+    JobError, JobOutput, LoadedInputs, OutputCloud, at_least_one, only_fields, positive, required,
+};
 use crate::algo::Progress;
 use crate::algo::features::{SearchParams, local_shapes};
 use crate::algo::segment as s;
@@ -111,12 +113,7 @@ impl Params {
                 if *self.ransac_n.get_or_insert(3) < 3 {
                     return Err(JobError::invalid("ransacN", "params.ransacN must be >= 3"));
                 }
-                if *self.num_iterations.get_or_insert(1000) == 0 {
-                    return Err(JobError::invalid(
-                        "numIterations",
-                        "params.numIterations must be >= 1",
-                    ));
-                }
+                at_least_one("numIterations", *self.num_iterations.get_or_insert(1000))?;
                 let p = *self.probability.get_or_insert(0.999_999_99);
                 if !(p > 0.0 && p <= 1.0) {
                     return Err(JobError::invalid(
@@ -124,12 +121,7 @@ impl Params {
                         format!("params.probability must be in (0, 1], got {p}"),
                     ));
                 }
-                if *self.max_planes.get_or_insert(1) == 0 {
-                    return Err(JobError::invalid(
-                        "maxPlanes",
-                        "params.maxPlanes must be >= 1",
-                    ));
-                }
+                at_least_one("maxPlanes", *self.max_planes.get_or_insert(1))?;
                 self.min_inliers.get_or_insert(1);
                 self.seed.get_or_insert(0);
             }
@@ -155,9 +147,7 @@ impl Params {
                     ],
                     &given,
                 )?;
-                if *self.knn.get_or_insert(30) == 0 {
-                    return Err(JobError::invalid("knn", "params.knn must be >= 1"));
-                }
+                at_least_one("knn", *self.knn.get_or_insert(30))?;
                 positive(
                     "angleThresholdDeg",
                     *self.angle_threshold_deg.get_or_insert(30.0),
