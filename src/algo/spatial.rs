@@ -654,14 +654,13 @@ impl KdIndex {
         R: Fn(&[[f64; 3]; 2]) -> f64 + Sync,
         F: Fn(&LeafNear, &[LeafNear], &mut Vec<T>) + Sync,
     {
-        use std::sync::atomic::{AtomicUsize, Ordering};
         let m = self.pts.len();
         if m == 0 {
             return Ok(Vec::new());
         }
         let leaves = 1usize << self.depth;
         let first_leaf = leaves - 1;
-        let done = AtomicUsize::new(0);
+        let done = Done::new(m, stage, progress);
         let batches: Vec<Vec<T>> = (0..leaves.div_ceil(LEAF_BATCH))
             .into_par_iter()
             .map(|c| {
@@ -694,15 +693,11 @@ impl KdIndex {
                     );
                     count += hi - lo;
                 }
-                let d = done.fetch_add(count, Ordering::Relaxed) + count;
-                progress.report(d as f64 / m as f64, stage);
+                done.add(count);
                 Ok(out)
             })
             .collect::<Result<_, AlgoError>>()?;
-        let mut out = Vec::with_capacity(m);
-        for b in batches {
-            out.extend(b);
-        }
+        let out = in_order(batches, m);
         if out.len() != m {
             return Err(AlgoError::InvalidInput(format!(
                 "internal: {} leaf results for {m} points",
@@ -948,8 +943,7 @@ where
     T: Send,
     F: Fn(usize) -> T + Sync,
 {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    let done = AtomicUsize::new(0);
+    let done = Done::new(n, stage, progress);
     let chunks: Vec<Vec<T>> = (0..n.div_ceil(CHUNK))
         .into_par_iter()
         .map(|c| {
@@ -957,16 +951,48 @@ where
             let lo = c * CHUNK;
             let hi = (lo + CHUNK).min(n);
             let v: Vec<T> = (lo..hi).map(&f).collect();
-            let d = done.fetch_add(hi - lo, Ordering::Relaxed) + (hi - lo);
-            progress.report(d as f64 / n as f64, stage);
+            done.add(hi - lo);
             Ok(v)
         })
         .collect::<Result<_, AlgoError>>()?;
-    let mut out = Vec::with_capacity(n);
+    Ok(in_order(chunks, n))
+}
+
+/// Work done so far across parallel chunks, reported as a fraction of `total` under `stage`.
+struct Done<'a> {
+    count: std::sync::atomic::AtomicUsize,
+    total: usize,
+    stage: &'a str,
+    progress: &'a dyn Progress,
+}
+
+impl<'a> Done<'a> {
+    fn new(total: usize, stage: &'a str, progress: &'a dyn Progress) -> Self {
+        Done {
+            count: std::sync::atomic::AtomicUsize::new(0),
+            total,
+            stage,
+            progress,
+        }
+    }
+
+    fn add(&self, n: usize) {
+        let d = self
+            .count
+            .fetch_add(n, std::sync::atomic::Ordering::Relaxed)
+            + n;
+        self.progress
+            .report(d as f64 / self.total as f64, self.stage);
+    }
+}
+
+/// The chunks' results joined in chunk order, allocated once for the `len` expected.
+fn in_order<T>(chunks: Vec<Vec<T>>, len: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(len);
     for c in chunks {
         out.extend(c);
     }
-    Ok(out)
+    out
 }
 
 /// Voxel grid geometry: Open3D's `origin = min_bound − voxel/2` and `key = floor((p − origin) / voxel)`.
