@@ -823,18 +823,13 @@ async fn alpha_shape_job_qhull_equals_open3d_exact_is_the_default() {
     let s = &job["result"]["summary"];
     assert_eq!(s["triangulation"], "exact", "{s}");
     assert!(s["triangles"].as_u64().unwrap() < 2098, "{s}");
-    let r = crate::common::client()
-        .post(srv.url("/v1/jobs"))
-        .json(
-            &serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
+    crate::common::assert_invalid(
+        &srv,
+        &serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
             "params": {"alpha": 0.1, "triangulation": "delaunator"}}),
-        )
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 400);
-    let body: serde_json::Value = r.json().await.unwrap();
-    assert!(body.to_string().contains("triangulation"), "{body}");
+        "triangulation",
+    )
+    .await;
 }
 
 /// The original file of each reference cloud (ascii PLY/PCD for six of them).

@@ -407,14 +407,8 @@ async fn bad_jobs_get_400_naming_the_field() {
         ),
     ];
     for (job, field) in cases {
-        let r = client()
-            .post(srv.url("/v1/jobs"))
-            .json(&job)
-            .send()
-            .await
-            .expect("post");
-        assert_eq!(r.status(), 400, "{job}");
-        let b: Value = r.json().await.expect("json");
+        let (status, b) = post_json(&srv, "/v1/jobs", &job).await;
+        assert_eq!(status, 400, "{job}");
         assert_error_shape(&b, "invalid_params");
         let text = b.to_string();
         assert!(
@@ -431,8 +425,14 @@ async fn bad_jobs_get_400_naming_the_field() {
         .expect("post");
     assert_eq!(r.status(), 400);
     assert_error_shape(&r.json().await.expect("json"), "invalid_json");
-    let r = client().post(srv.url("/v1/jobs")).json(&json!({"type": "downsample", "inputs": {"cloud": "cld_nope"}, "params": {"method": "voxel", "voxelSize": 1}})).send().await.expect("post");
-    assert_eq!(r.status(), 404);
+    let (status, b) = post_json(
+        &srv,
+        "/v1/jobs",
+        &json!({"type": "downsample", "inputs": {"cloud": "cld_nope"}, "params": {"method": "voxel", "voxelSize": 1}}),
+    )
+    .await;
+    assert_eq!(status, 404);
+    assert_error_shape(&b, "not_found");
     for path in [
         "/v1/clouds/cld_nope",
         "/v1/jobs/job_nope",
@@ -461,14 +461,8 @@ async fn queue_full_answers_429_and_delete_in_use_409() {
     let mut statuses = Vec::new();
     let mut ids = Vec::new();
     for _ in 0..6 {
-        let r = client()
-            .post(srv.url("/v1/jobs"))
-            .json(&job)
-            .send()
-            .await
-            .expect("post");
-        statuses.push(r.status().as_u16());
-        let b: Value = r.json().await.expect("json");
+        let (status, b) = post_json(&srv, "/v1/jobs", &job).await;
+        statuses.push(status);
         if r_is_429(&b) {
             assert_error_shape(&b, "queue_full");
         } else {
@@ -484,11 +478,7 @@ async fn queue_full_answers_429_and_delete_in_use_409() {
     assert_eq!(r.status(), 409);
     assert_error_shape(&r.json().await.expect("json"), "conflict");
     for j in &ids {
-        client()
-            .post(srv.url(&format!("/v1/jobs/{j}/cancel")))
-            .send()
-            .await
-            .expect("cancel");
+        cancel_job(&srv, j).await;
     }
     for j in &ids {
         let done = wait_job(&srv, j).await;
@@ -522,37 +512,10 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
     let id = rec["id"].as_str().expect("id");
     let job = json!({"type": "downsample", "inputs": {"cloud": id}, "params": {"method": "voxel", "voxelSize": 0.01}});
     let c = client();
-    let first: Value = c
-        .post(srv.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .expect("post")
-        .json()
-        .await
-        .expect("json");
-    let second: Value = c
-        .post(srv.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .expect("post")
-        .json()
-        .await
-        .expect("json");
-    let (a, b) = (
-        first["id"].as_str().expect("id"),
-        second["id"].as_str().expect("id"),
-    );
+    let a = submit_job(&srv, &job).await;
+    let b = submit_job(&srv, &job).await;
     // The second waits behind the first (one worker): cancel it while queued.
-    let r: Value = c
-        .post(srv.url(&format!("/v1/jobs/{b}/cancel")))
-        .send()
-        .await
-        .expect("cancel")
-        .json()
-        .await
-        .expect("json");
+    let (_, r) = cancel_job(&srv, &b).await;
     assert_eq!(r["status"], "canceled", "{r}");
     // Wait for the first to be running, then cancel it.
     for _ in 0..500 {
@@ -564,12 +527,7 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
     }
     // A running job stops at its next cancel check: `?wait=60` answering `canceled` (not
     // `succeeded`, not still `running`) is the proof; no clock is read.
-    let r = c
-        .post(srv.url(&format!("/v1/jobs/{a}/cancel")))
-        .send()
-        .await
-        .expect("cancel");
-    assert_eq!(r.status(), 202);
+    assert_eq!(cancel_job(&srv, &a).await.0, 202);
     let done: Value = get_json(&srv, &format!("/v1/jobs/{a}?wait=60")).await;
     assert_eq!(done["status"], "canceled", "{done}");
     assert_eq!(done["error"]["code"], "canceled");
@@ -580,24 +538,15 @@ async fn cancel_stops_queued_and_running_jobs_and_wait_returns_at_once() {
         "a",
     )
     .await;
-    let j: Value = c
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "downsample", "inputs": {"cloud": small["id"]}, "params": {"method": "voxel", "voxelSize": 20}}))
-        .send()
-        .await
-        .expect("post")
-        .json()
-        .await
-        .expect("json");
+    let j = submit_job(
+        &srv,
+        &json!({"type": "downsample", "inputs": {"cloud": small["id"]}, "params": {"method": "voxel", "voxelSize": 20}}),
+    )
+    .await;
     // Asked to wait the server's whole maximum (300 s), the long-poll must answer when the job
     // ends; the 100 s guard is far above any run of this job and only turns a long-poll that sat
     // out its wait into a failure instead of a pass.
-    let long_poll = c
-        .get(srv.url(&format!(
-            "/v1/jobs/{}?wait=300",
-            j["id"].as_str().unwrap_or("")
-        )))
-        .send();
+    let long_poll = c.get(srv.url(&format!("/v1/jobs/{j}?wait=300"))).send();
     let done: Value = tokio::time::timeout(Duration::from_secs(100), long_poll)
         .await
         .expect("?wait=300 did not return when the job finished")

@@ -6,8 +6,8 @@ use std::time::Duration;
 use serde_json::{Value, json};
 
 use crate::common::{
-    TestServer, client, data, decode_ply, download, encode_ply, get_json, reference, run_job,
-    synthetic_cloud, upload,
+    TestServer, assert_invalid, cancel_job, client, data, decode_ply, download, encode_ply,
+    get_json, post_json, reference, run_job, submit_job, synthetic_cloud, upload,
 };
 
 async fn upload_file(srv: &TestServer, rel: &str, name: &str) -> String {
@@ -146,13 +146,13 @@ async fn change_core_points_from_a_cloud_id() {
     assert_eq!(listed["items"][0]["id"], job["id"], "{listed}");
     // An unknown core-point cloud is refused at create time.
     params["corePoints"] = json!("cld_doesnotexist");
-    let r = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "changeDetection", "inputs": {"cloud": b, "reference": a}, "params": params}))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 404);
+    let (status, _) = post_json(
+        &srv,
+        "/v1/jobs",
+        &json!({"type": "changeDetection", "inputs": {"cloud": b, "reference": a}, "params": params}),
+    )
+    .await;
+    assert_eq!(status, 404);
     srv.stop().await;
 }
 
@@ -224,15 +224,7 @@ async fn change_validation_names_the_field() {
         ),
     ];
     for (job, field) in cases {
-        let r = client()
-            .post(srv.url("/v1/jobs"))
-            .json(&job)
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 400, "{job}");
-        let body: Value = r.json().await.unwrap();
-        assert_eq!(body["error"]["details"]["field"], field, "{body}");
+        assert_invalid(&srv, &job, field).await;
     }
     srv.stop().await;
 }
@@ -368,17 +360,12 @@ async fn change_series_cancel_stops_a_running_series() {
         let c = synthetic_cloud(400_000, [0.0, 0.0, 0.01 * k as f64]);
         ids.push(upload(&srv, encode_ply(&c), &format!("e{k}")).await["id"].clone());
     }
-    let r: Value = client()
-        .post(srv.url("/v1/jobs"))
-        .json(&json!({"type": "changeSeries", "inputs": {"epochs": ids},
-            "params": {"method": "m3c2", "normalRadius": 1.0, "cylinderRadius": 1.0, "maxDistance": 3.0}}))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = r["id"].as_str().unwrap().to_string();
+    let id = submit_job(
+        &srv,
+        &json!({"type": "changeSeries", "inputs": {"epochs": ids},
+            "params": {"method": "m3c2", "normalRadius": 1.0, "cylinderRadius": 1.0, "maxDistance": 3.0}}),
+    )
+    .await;
     // Cancel once it is inside a pair.
     let mut stage = String::new();
     for _ in 0..2000 {
@@ -392,12 +379,7 @@ async fn change_series_cancel_stops_a_running_series() {
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     assert!(stage.starts_with("pair 1-2"), "stage {stage}");
-    let r = client()
-        .post(srv.url(&format!("/v1/jobs/{id}/cancel")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 202);
+    assert_eq!(cancel_job(&srv, &id).await.0, 202);
     let done = get_json(&srv, &format!("/v1/jobs/{id}?wait=60")).await;
     assert_eq!(done["status"], "canceled", "{done}");
     srv.stop().await;
