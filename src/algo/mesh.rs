@@ -4,14 +4,15 @@
 //! Semantics, as in Open3D 0.20: take the 3D Delaunay tetrahedralisation, keep the tetrahedra
 //! whose circumradius is <= alpha, and emit the faces that belong to exactly one kept
 //! tetrahedron. Two triangulations:
-//! - [`Triangulation::Qhull`] (default) reproduces Open3D's numbers: Qhull with Open3D's options
+//! - [`Triangulation::Exact`] (default): our exact Delaunay (`delaunay.rs`) and an accurate,
+//!   translation-free circumradius. Mathematically exact (empty spheres, no flat tetrahedra),
+//!   deterministic and 7–9× faster than Qhull; on exactly cospherical cells and tiny cells it
+//!   differs from Open3D's artefacts (see docs/incoming/fidelity.md);
+//! - [`Triangulation::Qhull`], the Open3D-parity mode, reproduces Open3D's numbers: Qhull with Open3D's options
 //!   (`qhull_delaunay.rs`), Open3D's circumradius formula (4x4 determinants, Eigen's evaluation
 //!   order) and its skip of tetrahedra whose determinant is exactly 0 ("invalid tetra"). On
 //!   clouds far from the origin (UTM), where Open3D's determinants are noise and it returns an
-//!   empty mesh, the points are first translated by minus their centroid ([`open3d_offset`]);
-//! - [`Triangulation::Exact`]: our exact Delaunay (`delaunay.rs`) and an accurate, translation-free
-//!   circumradius. Mathematically exact (empty spheres, no flat tetrahedra), but on exactly
-//!   cospherical cells and tiny cells it differs from Open3D's artefacts (see the README).
+//!   empty mesh, the points are first translated by minus their centroid ([`open3d_offset`]).
 //!
 //! Both: triangles are oriented outward (away from their kept tetrahedron) instead of Open3D's
 //! sorted indices, so vertex normals are meaningful; vertices are the points the triangles use, in
@@ -33,9 +34,9 @@ use crate::cloud::TriMesh;
 #[serde(rename_all = "lowercase")]
 pub enum Triangulation {
     /// Qhull as Open3D runs it: Open3D's vertex and triangle counts.
-    #[default]
     Qhull,
     /// Our exact incremental Delaunay: no flat tetrahedra, accurate radii.
+    #[default]
     Exact,
 }
 
@@ -76,8 +77,8 @@ impl AlphaShapeParams {
 /// that its normal points away from vertex `i`.
 const FACES: [[usize; 3]; 4] = [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]];
 
-/// The alpha shape of `positions` with the default triangulation (Open3D's numbers), outward
-/// triangles and vertex normals.
+/// The alpha shape of `positions` with the default (exact) triangulation, outward triangles and
+/// vertex normals.
 pub fn alpha_shape(
     positions: &[[f64; 3]],
     alpha: f64,
@@ -87,7 +88,7 @@ pub fn alpha_shape(
         positions,
         &AlphaShapeParams {
             alpha,
-            triangulation: Triangulation::Qhull,
+            triangulation: Triangulation::Exact,
         },
         progress,
     )

@@ -9,7 +9,7 @@ pub mod xyz;
 
 use std::io::{Read, Write};
 
-use crate::cloud::PointCloud;
+use crate::cloud::{PointCloud, ScalarType};
 
 /// A file format the service reads or writes.
 #[derive(
@@ -153,6 +153,19 @@ pub(crate) fn check_field_lengths(cloud: &PointCloud) -> std::io::Result<()> {
             ),
         )),
         None => Ok(()),
+    }
+}
+
+/// The type the positions are written in: f32 only when the cloud's positions are f32 and every
+/// coordinate is f32-exact (NaN and infinities are), f64 otherwise. So an ascii `float` file, whose
+/// decimals are kept as doubles, is re-encoded as `double`; one type for all three axes keeps a
+/// read-back cloud rewriting to the same bytes.
+pub(crate) fn position_type(wanted: ScalarType, positions: &[[f64; 3]]) -> ScalarType {
+    let exact = |c: &f64| c.is_nan() || (*c as f32) as f64 == *c;
+    if wanted != ScalarType::F64 && positions.iter().flatten().all(exact) {
+        ScalarType::F32
+    } else {
+        ScalarType::F64
     }
 }
 

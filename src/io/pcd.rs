@@ -919,15 +919,16 @@ fn type_words(kind: u8, size: usize) -> String {
     }
 }
 
-/// Parses an ascii value; integers must be integral and in range so the typed column holds them exactly.
+/// Parses an ascii value; integers must be integral and in range so the typed column holds them
+/// exactly. Floats keep the decimal's double value whatever their SIZE: positions stay double (as
+/// Open3D and PCL's own double fields read them), and an `F 4` attribute column rounds on push.
 fn parse_value(kind: u8, size: usize, tok: &str) -> Option<f64> {
     if kind == b'F' {
         let t = tok.trim_start_matches(['-', '+']);
         if t.eq_ignore_ascii_case("nan") {
             return Some(f64::NAN);
         }
-        let v: f64 = tok.parse().ok()?;
-        return Some(if size == 4 { v as f32 as f64 } else { v });
+        return tok.parse().ok();
     }
     if kind == b'I' {
         let v: i64 = tok.parse().ok()?;
@@ -966,17 +967,7 @@ fn pcd_type(ty: ScalarType) -> (char, usize) {
 pub fn write(cloud: &PointCloud, mode: DataMode, mut w: impl Write) -> io::Result<()> {
     let n = cloud.len();
     crate::io::check_field_lengths(cloud)?;
-    let pos_ty = if cloud.position_type == ScalarType::F32
-        && cloud
-            .positions
-            .iter()
-            .flatten()
-            .all(|c| c.is_nan() || (*c as f32) as f64 == *c)
-    {
-        ScalarType::F32
-    } else {
-        ScalarType::F64
-    };
+    let pos_ty = crate::io::position_type(cloud.position_type, &cloud.positions);
     let u8col = |name: &str| match cloud.field(name).map(|f| &f.data) {
         Some(FieldData::U8(v)) => Some(v.as_slice()),
         _ => None,

@@ -1,5 +1,5 @@
-//! `alphaShape` job: Open3D `create_from_point_cloud_alpha_shape`, on Qhull's tetrahedra as Open3D
-//! runs it (default, Open3D's counts) or on our exact Delaunay; the mesh is an artifact in PLY
+//! `alphaShape` job: Open3D `create_from_point_cloud_alpha_shape`, on our exact Delaunay (default)
+//! or on Qhull's tetrahedra as Open3D runs it (Open3D's counts); the mesh is an artifact in PLY
 //! (binary, with faces), OBJ and GLB.
 
 use serde::{Deserialize, Serialize};
@@ -18,10 +18,12 @@ use crate::io::ply::{Encoding, write_mesh};
 pub struct Params {
     /// Keep the tetrahedra whose circumradius is <= alpha (in the cloud's units; required).
     pub alpha: f64,
-    /// `qhull` (default): Qhull with Open3D's options and Open3D's circumradius, so the counts
-    /// are Open3D's (clouds far from the origin are centred first, where Open3D itself fails).
-    /// `exact`: our exact Delaunay and an accurate radius; no flat tetrahedra on cospherical
-    /// points, so it can differ from Open3D on CAD-like or quantised clouds.
+    /// `exact` (default): our exact Delaunay and an accurate radius: robust, deterministic, 7–9×
+    /// faster than `qhull`, and the true alpha shape on cospherical points, where Qhull and Open3D
+    /// leave extra faces (so within 4 % of Open3D's counts on CAD-like or quantised clouds).
+    /// `qhull`: the Open3D-parity mode, the same counts as Open3D 0.20 at Open3D's speed (Qhull
+    /// with Open3D's options and circumradius; clouds far from the origin are centred first,
+    /// where Open3D itself fails).
     #[serde(default)]
     pub triangulation: TriangulationParam,
 }
@@ -31,10 +33,11 @@ pub struct Params {
 #[schema(as = AlphaTriangulation)]
 #[serde(rename_all = "lowercase")]
 pub enum TriangulationParam {
-    /// Qhull `d Qbb Qt` and Open3D's circumradius: Open3D's vertex and triangle counts.
-    #[default]
+    /// Qhull `d Qbb Qt` and Open3D's circumradius: the same counts as Open3D 0.20, at Open3D's
+    /// speed.
     Qhull,
-    /// Exact incremental Delaunay (robust predicates) and an accurate circumradius.
+    /// Exact incremental Delaunay (robust predicates) and an accurate circumradius (default).
+    #[default]
     Exact,
 }
 

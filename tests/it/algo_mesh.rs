@@ -86,6 +86,9 @@ fn check_reference(name: &str, triangulation: Triangulation) {
     );
 }
 
+/// How far the default (`exact`) counts may be from Open3D's (issue 12: within 4 %).
+const EXACT_TOLERANCE: f64 = 0.04;
+
 /// The exact triangulation against Open3D. It differs by two Open3D artefacts (checked by
 /// recounting Open3D's own tetrahedra in Python with an accurate circumradius):
 /// - Qhull ("d Qbb Qt") triangulates exactly cospherical cells (CAD vertices, quantised scans) as
@@ -99,11 +102,11 @@ fn check_exact_close(name: &str) {
     let (ours, o3d) = run_reference(name, Triangulation::Exact);
     let rel = |a: f64, b: f64| ((a - b) / b).abs();
     assert!(
-        rel(ours.0 as f64, o3d.0 as f64) < 0.03,
+        rel(ours.0 as f64, o3d.0 as f64) <= EXACT_TOLERANCE,
         "{name}: {ours:?} vs {o3d:?}"
     );
     assert!(
-        rel(ours.1 as f64, o3d.1 as f64) < 0.05,
+        rel(ours.1 as f64, o3d.1 as f64) <= EXACT_TOLERANCE,
         "{name}: {ours:?} vs {o3d:?}"
     );
     assert!(rel(ours.2, o3d.2) < 0.01, "{name}: {ours:?} vs {o3d:?}");
@@ -113,7 +116,7 @@ fn check_exact_close(name: &str) {
     );
 }
 
-// The default (Qhull) triangulation equals Open3D on all 8 clouds. samp11 is raw UTM: Open3D
+// The Open3D-parity (`qhull`) triangulation equals Open3D on all 8 clouds. samp11 is raw UTM: Open3D
 // itself returns an empty mesh there, the reference is Open3D on the centred cloud, and the
 // service centres such far-from-origin clouds the same way (`open3d_offset`).
 #[test]
@@ -394,10 +397,14 @@ fn check_delaunay_local(pts: &[[f64; 3]], dt: &Tetrahedralization) {
 }
 
 #[test]
-fn delaunay_street_a_is_locally_delaunay() {
-    let pts = read_xyz64("street_a");
-    let dt = tetrahedralize(&pts, &NoProgress).unwrap();
-    check_delaunay_local(&pts, &dt);
+fn delaunay_of_every_reference_cloud_is_locally_delaunay() {
+    // The default (`exact`) alpha shape filters this tetrahedralisation: empty spheres on all 8
+    // reference clouds (airplane and lamppost are also checked by brute force above).
+    for name in CLOUDS {
+        let pts = read_xyz64(name);
+        let dt = tetrahedralize(&pts, &NoProgress).unwrap();
+        check_delaunay_local(&pts, &dt);
+    }
 }
 
 /// Convex-hull volume by brute force (points in general position only): facets are the
@@ -742,25 +749,57 @@ fn bench_alpha() {
     }
 }
 
+/// The original file of each reference cloud (ascii PLY/PCD for six of them).
+const SOURCES: [&str; 8] = [
+    "ply/airplane.ply",
+    "ply/cow.ply",
+    "ply/big_porsche.ply",
+    "pcd/lamppost.pcd",
+    "pcd/min_cut_segmentation_tutorial.pcd",
+    "pcd/milk.pcd",
+    "pcd/terrain/samp11-utm.pcd",
+    "scenes/street_a.ply",
+];
+
+/// The readers give the doubles Open3D reads, bit for bit, ascii `float` text included (Open3D
+/// keeps strtod's double; rounding to f32 used to give airplane 2238 triangles, not 2198).
+#[test]
+fn reference_files_read_as_the_doubles_open3d_reads() {
+    for (name, rel) in CLOUDS.iter().zip(SOURCES) {
+        let bytes = std::fs::read(data(rel)).unwrap();
+        let format = pointd::io::sniff(&bytes[..4096.min(bytes.len())]).unwrap();
+        let limits = pointd::io::DecodeLimits {
+            max_points: 1 << 24,
+            body_len: Some(bytes.len() as u64),
+        };
+        let cloud = pointd::io::decode(format, bytes.as_slice(), limits).unwrap();
+        assert_eq!(cloud.positions, read_xyz64(name), "{rel}");
+    }
+}
+
+async fn upload_file(srv: &crate::common::TestServer, rel: &str) -> String {
+    let bytes = std::fs::read(data(rel)).unwrap();
+    crate::common::upload(srv, bytes, rel).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// Through the job, on the original files: `qhull` gives Open3D's counts and area on all 8
+/// (ascii ones read as doubles; samp11 is the raw UTM file, centred as Open3D's reference was);
+/// the default is `exact`, within 4 % of them.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
-    use crate::common::{TestServer, run_job, upload};
+async fn alpha_shape_job_on_the_reference_files_qhull_equals_open3d_exact_is_default() {
+    use crate::common::{TestServer, run_job};
     let srv = TestServer::start().await;
-    // Uploaded as double PLY of the coordinates Open3D read (the ascii PLY/PCD readers round
-    // `float` text to f32, Open3D keeps strtod's double; binary files decode identically).
-    for name in CLOUDS {
-        let mut cloud = pointd::cloud::PointCloud::from_positions(read_xyz64(name));
-        cloud.position_type = pointd::cloud::ScalarType::F64;
-        let bytes = crate::common::encode_ply(&cloud);
-        let id = upload(&srv, bytes, name).await["id"]
-            .as_str()
-            .unwrap()
-            .to_string();
+    for (name, rel) in CLOUDS.iter().zip(SOURCES) {
+        let id = upload_file(&srv, rel).await;
         let r = reference(name);
+        let alpha = &r["params"]["alpha"];
         let job = run_job(
             &srv,
             serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
-                "params": {"alpha": r["params"]["alpha"]}}),
+                "params": {"alpha": alpha, "triangulation": "qhull"}}),
         )
         .await;
         assert_eq!(job["status"], "succeeded", "{name}: {job}");
@@ -776,42 +815,22 @@ async fn alpha_shape_job_equals_open3d_on_all_reference_files_by_default() {
             r["surface_area"].as_f64().unwrap(),
         );
         assert!(((a - b) / b).abs() < 1e-6, "{name}: {a} vs {b}");
+        let job = run_job(
+            &srv,
+            serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
+                "params": {"alpha": alpha}}),
+        )
+        .await;
+        let s = &job["result"]["summary"];
+        assert_eq!(job["params"]["triangulation"], "exact", "{name}: the default");
+        assert_eq!(s["triangulation"], "exact", "{name}: {s}");
+        for (ours, theirs) in [("vertices", "vertices"), ("triangles", "triangles")] {
+            let (x, y) = (s[ours].as_f64().unwrap(), r[theirs].as_f64().unwrap());
+            assert!(((x - y) / y).abs() <= EXACT_TOLERANCE, "{name} {ours}: {x} vs {y}");
+        }
     }
-    // samp11's original file (binary PCD, raw UTM) decodes to the same doubles: same figures.
-    let id = upload(
-        &srv,
-        std::fs::read(data("pcd/terrain/samp11-utm.pcd")).unwrap(),
-        "s",
-    )
-    .await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let job = run_job(
-        &srv,
-        serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id}, "params": {"alpha": 5.0}}),
-    )
-    .await;
-    let (s, r) = (&job["result"]["summary"], reference("samp11-utm"));
-    assert_eq!(
-        (&s["vertices"], &s["triangles"]),
-        (&r["vertices"], &r["triangles"]),
-        "{s}"
-    );
-    // The exact triangulation on request; an unknown one is rejected naming the field.
-    let id = upload(&srv, std::fs::read(data("pcd/lamppost.pcd")).unwrap(), "l").await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let job = run_job(
-        &srv,
-        serde_json::json!({"type": "alphaShape", "inputs": {"cloud": id},
-            "params": {"alpha": 0.1, "triangulation": "exact"}}),
-    )
-    .await;
-    let s = &job["result"]["summary"];
-    assert_eq!(s["triangulation"], "exact", "{s}");
-    assert!(s["triangles"].as_u64().unwrap() < 2098, "{s}");
+    let id = upload_file(&srv, "pcd/lamppost.pcd").await;
+    // An unknown triangulation is rejected naming the field.
     let r = crate::common::client()
         .post(srv.url("/v1/jobs"))
         .json(

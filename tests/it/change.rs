@@ -104,6 +104,7 @@ async fn change_m3c2_over_http_matches_py4dgeo_and_finds_the_box() {
         "spread2",
         "n1",
         "n2",
+        "normalScale",
     ] {
         assert!(cloud.field(f).is_some(), "field {f}");
     }
@@ -119,6 +120,61 @@ async fn change_m3c2_over_http_matches_py4dgeo_and_finds_the_box() {
     }
     let meta = get_json(&srv, &format!("/v1/clouds/{cloud_id}")).await;
     assert_eq!(meta["sourceJob"], job["id"]);
+    srv.stop().await;
+}
+
+/// `normalRadius` as a list: multi-scale normals as py4dgeo's `normal_radii`, the chosen radius
+/// per core point as `normalScale` (fixture: tests/data/fixtures/m3c2/make_py4dgeo.py).
+#[tokio::test]
+async fn change_m3c2_multiscale_normals_over_http_match_py4dgeo() {
+    let srv = TestServer::start().await;
+    let a = upload_file(&srv, "scenes/street_a.ply", "street_a").await;
+    let b = upload_file(&srv, "scenes/street_b.ply", "street_b").await;
+    let text = std::fs::read_to_string(data("fixtures/m3c2/multiscale.json")).unwrap();
+    let r: Value = serde_json::from_str(&text).unwrap();
+    let p = &r["params"];
+    let params = json!({"method": "m3c2", "normalRadius": p["normal_radii"],
+        "cylinderRadius": p["cyl_radius"], "maxDistance": p["max_distance"],
+        "registrationError": p["registration_error"], "corePoints": {"everyN": p["stride"]}});
+    let job = run_job(
+        &srv,
+        json!({"type": "changeDetection", "inputs": {"cloud": b, "reference": a}, "params": params}),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["params"]["normalRadius"], p["normal_radii"], "the list is kept");
+    let id = job["result"]["clouds"][0].as_str().unwrap();
+    let cloud = decode_ply(&download(&srv, id, None).await);
+    let num = |k: &str| -> Vec<f64> {
+        r[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap_or(f64::NAN))
+            .collect()
+    };
+    assert_eq!(field(&cloud, "normalScale"), num("normal_scale"));
+    for (ours, theirs) in [("distance", "distances"), ("lod", "lodetection")] {
+        for (i, (x, y)) in field(&cloud, ours).iter().zip(num(theirs)).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-5 || (x.is_nan() && y.is_nan()),
+                "{ours}[{i}]: {x} vs {y}"
+            );
+        }
+    }
+    // A list must hold 1 to 16 radii, each > 0.
+    for bad in [json!([]), json!([0.5, -1.0]), json!(vec![0.1; 17])] {
+        let mut params = params.clone();
+        params["normalRadius"] = bad.clone();
+        let r = client()
+            .post(srv.url("/v1/jobs"))
+            .json(&json!({"type": "changeDetection", "inputs": {"cloud": b, "reference": a}, "params": params}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "{bad}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["error"]["details"]["field"], "normalRadius", "{body}");
+    }
     srv.stop().await;
 }
 

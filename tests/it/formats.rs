@@ -92,10 +92,10 @@ fn every_pcd_loads_with_the_right_count() {
 }
 
 /// Independent oracle: Open3D's own conversions of the same PCDs to PLY (binary f32 widened; ascii
-/// parsed as double, which our F 4 column rounds to f32).
+/// parsed as double, as ours is: bit-identical either way).
 #[test]
 fn pcd_positions_equal_open3d_ply_fixtures() {
-    for (pcd, ply, ascii) in [
+    for (pcd, ply, _ascii) in [
         ("pcd/lamppost.pcd", "fixtures/lamppost.ply", true),
         (
             "pcd/min_cut_segmentation_tutorial.pcd",
@@ -138,14 +138,121 @@ fn pcd_positions_equal_open3d_ply_fixtures() {
         let b = load_ply(ply);
         assert_eq!(a.len(), b.len(), "{pcd}");
         for (i, (p, q)) in a.positions.iter().zip(&b.positions).enumerate() {
-            let q = if ascii {
-                q.map(|c| c as f32 as f64)
-            } else {
-                *q
-            };
-            assert_eq!(*p, q, "{pcd} point {i}");
+            assert_eq!(p, q, "{pcd} point {i}");
         }
     }
+}
+
+/// UTM-scale ascii text, 3 decimals: x ≈ 5.1e5, y ≈ 5.4e6 (where f32's spacing is 0.5 m).
+fn utm_decimals(n: usize) -> Vec<[String; 3]> {
+    (0..n)
+        .map(|i| {
+            [
+                format!("{}.{:03}", 512_345 + i * 3, (i * 137) % 1000),
+                format!("{}.{:03}", 5_403_210 + i, (i * 911 + 1) % 1000),
+                format!("{}.{:03}", 356 + i % 7, (i * 53 + 7) % 1000),
+            ]
+        })
+        .collect()
+}
+
+/// An ascii file declared `float` (as export tools write them) keeps each coordinate's decimal
+/// double; every re-encoding round-trips it to 1 mm (exactly but for LAS quantisation), binary
+/// PLY/PCD declare the positions `double`, and attributes keep their declared `float` type.
+#[test]
+fn utm_ascii_declared_float_round_trips_to_1mm() {
+    let pts = utm_decimals(200);
+    let rows: Vec<String> = pts
+        .iter()
+        .enumerate()
+        .map(|(i, p)| format!("{} {} {} {}", p[0], p[1], p[2], i as f64 * 0.25))
+        .collect();
+    let ply = format!(
+        "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float intensity\nend_header\n{}\n",
+        pts.len(),
+        rows.join("\n")
+    );
+    let pcd = format!(
+        "VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA ascii\n{}\n",
+        rows.join("\n"),
+        n = pts.len()
+    );
+    let xyz = format!("x y z intensity\n{}\n", rows.join("\n"));
+    let want: Vec<[f64; 3]> = pts
+        .iter()
+        .map(|p| p.clone().map(|c| c.parse::<f64>().unwrap()))
+        .collect();
+    // f32 would have moved these points by up to 0.25 m.
+    let f32_error = want
+        .iter()
+        .flatten()
+        .map(|c| (*c as f32 as f64 - c).abs())
+        .fold(0.0, f64::max);
+    assert!(f32_error > 0.1, "{f32_error}");
+    for (name, text) in [("ply", ply), ("pcd", pcd), ("xyz", xyz)] {
+        let c = decode_bytes(text.as_bytes()).unwrap_or_else(|e| panic!("{name}: {e:?}"));
+        assert_eq!(c.positions, want, "{name}: the decimals' doubles");
+        // Text formats carry values, not types: xyz columns are f64.
+        let intensity = &c.field("intensity").unwrap().data;
+        let declared = if name == "xyz" {
+            ScalarType::F64
+        } else {
+            ScalarType::F32
+        };
+        assert_eq!(intensity.scalar_type(), declared, "{name}");
+        let (ply_ty, pcd_size) = if name == "xyz" { ("double", 8) } else { ("float", 4) };
+        for out in [
+            Format::Ply,
+            Format::PlyAscii,
+            Format::PlyBe,
+            Format::Pcd,
+            Format::PcdAscii,
+            Format::PcdCompressed,
+            Format::Las,
+            Format::Xyz,
+            Format::Csv,
+        ] {
+            let what = format!("{name} -> {}", out.as_str());
+            let bytes = encode(out, &c);
+            let head = String::from_utf8_lossy(&bytes[..bytes.len().min(400)]).to_string();
+            match out {
+                Format::Ply | Format::PlyAscii | Format::PlyBe => {
+                    for axis in ["x", "y", "z"] {
+                        assert!(head.contains(&format!("property double {axis}\n")), "{what}: {head}");
+                    }
+                    let prop = format!("property {ply_ty} intensity\n");
+                    assert!(head.contains(&prop), "{what}: {head}");
+                }
+                Format::Pcd | Format::PcdAscii | Format::PcdCompressed => {
+                    let line = |k: &str| head.lines().find(|l| l.starts_with(k)).unwrap().to_string();
+                    assert_eq!(line("FIELDS"), "FIELDS x y z intensity", "{what}");
+                    assert_eq!(line("SIZE"), format!("SIZE 8 8 8 {pcd_size}"), "{what}");
+                    assert_eq!(line("TYPE"), "TYPE F F F F", "{what}");
+                }
+                _ => {}
+            }
+            let back = decode_as(out, &bytes).unwrap_or_else(|e| panic!("{what}: {e:?}"));
+            assert_eq!(back.len(), want.len(), "{what}");
+            for (i, (p, q)) in back.positions.iter().zip(&want).enumerate() {
+                for k in 0..3 {
+                    assert!((p[k] - q[k]).abs() <= 1e-3, "{what}: point {i}: {p:?} vs {q:?}");
+                    if out != Format::Las {
+                        assert_eq!(p[k], q[k], "{what}: point {i}");
+                    }
+                }
+            }
+            // LAS intensity is a u16 by definition.
+            if out != Format::Las {
+                let vals = back.field("intensity").unwrap().data.to_f64_vec();
+                assert_eq!(vals, intensity.to_f64_vec(), "{what}: intensity");
+            }
+        }
+    }
+    // Coordinates f32 holds exactly (quarter metres) stay `float` in binary output.
+    let exact = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1.5 -2.25 0.125\n1024.75 3 -0.5\n";
+    let c = decode_bytes(exact).unwrap();
+    let head = String::from_utf8_lossy(&encode(Format::Ply, &c)[..120]).to_string();
+    assert!(head.contains("property float x"), "{head}");
 }
 
 fn cloud_of_every_type(n: usize) -> PointCloud {

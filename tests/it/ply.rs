@@ -133,7 +133,8 @@ fn fixtures_read_with_counts_fields_and_types() {
 #[test]
 fn fixture_bounds_and_first_points() {
     // Bounds computed independently (Python) from the files.
-    type Case = (&'static str, [f64; 3], [f64; 3], [f32; 3]);
+    // First points: ascii decimals keep their double value; street_a is binary float.
+    type Case = (&'static str, [f64; 3], [f64; 3], [f64; 3]);
     let cases: &[Case] = &[
         (
             "ply/airplane.ply",
@@ -163,7 +164,7 @@ fn fixture_bounds_and_first_points() {
             "scenes/street_a.ply",
             [-30.4927, -30.5003, -0.0154],
             [29.0834, 30.4334, 2.2443],
-            [3.8783278, 0.0, -0.00025989077],
+            [3.8783278f32 as f64, 0.0, -0.00025989077f32 as f64],
         ),
     ];
     for &(file, lo, hi, first) in cases {
@@ -182,7 +183,7 @@ fn fixture_bounds_and_first_points() {
                 bhi[k],
                 hi[k]
             );
-            assert_eq!(c.positions[0][k], first[k] as f64, "{file} first point");
+            assert_eq!(c.positions[0][k], first[k], "{file} first point");
         }
     }
     let c = read_ok(&bytes_of("scenes/street_a.ply"));
@@ -196,10 +197,18 @@ fn fixture_bounds_and_first_points() {
 fn fixtures_round_trip_in_every_encoding() {
     for &(file, _, _) in FIXTURES {
         let orig = read_ok(&bytes_of(file));
+        // The ascii models' `float` decimals are kept as doubles, which f32 cannot hold, so the
+        // writer re-encodes them as `double`; street_a is binary float and stays float.
+        let mut expect = orig.clone();
+        expect.position_type = if file.starts_with("scenes/") {
+            ScalarType::F32
+        } else {
+            ScalarType::F64
+        };
         for enc in ENCODINGS {
             let out = write(&orig, enc);
             let back = read_ok(&out);
-            assert_same(&orig, &back, &format!("{file} via {enc:?}"));
+            assert_same(&expect, &back, &format!("{file} via {enc:?}"));
             // Writing what we read back gives the same bytes: the writer is deterministic.
             assert_eq!(
                 write(&back, enc),

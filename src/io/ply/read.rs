@@ -5,7 +5,9 @@
 use std::io::Read;
 
 use super::input::{Input, Line};
-use super::scalar::{Scalar, parse_f64, push_bytes, push_token, read_f64, with_column, with_type};
+use super::scalar::{
+    Scalar, parse_f64, parse_position, push_bytes, push_token, read_f64, with_column, with_type,
+};
 use super::{ElementDef, Encoding, Header, PropertyKind, header, io_err, malformed, type_name};
 use crate::cloud::{FieldData, PointCloud, ScalarType};
 use crate::io::{DecodeLimits, FormatError};
@@ -458,7 +460,7 @@ fn ascii_record(
         let tok = toks.next().ok_or_else(missing)?;
         match p.kind {
             PropertyKind::Scalar(ty) => match *slot {
-                Slot::Pos(k) => pos[k] = parse_f64(ty, tok).ok_or_else(|| bad(tok, ty))?,
+                Slot::Pos(k) => pos[k] = parse_position(ty, tok).ok_or_else(|| bad(tok, ty))?,
                 Slot::Field(i) => {
                     if !push_token(&mut sink.fields[i], tok) {
                         return Err(bad(tok, ty));

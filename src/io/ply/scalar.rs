@@ -119,6 +119,17 @@ pub(super) fn parse_f64(ty: ScalarType, tok: &str) -> Option<f64> {
     with_type!(ty, T => T::parse_token(tok).map(Scalar::to_f64))
 }
 
+/// Parses an ascii coordinate: a `float` or `double` token keeps the decimal's double value, as
+/// Open3D and most readers do (rounding `512345.678` to f32 would move it by up to 3 cm, and
+/// UTM northings by up to 0.25 m); integer types are parsed, and range-checked, as declared.
+pub(super) fn parse_position(ty: ScalarType, tok: &str) -> Option<f64> {
+    if ty.is_float() {
+        f64::parse_token(tok)
+    } else {
+        parse_f64(ty, tok)
+    }
+}
+
 /// Appends one value decoded from the front of `b` to a column, in the column's own type.
 pub(super) fn push_bytes<const BE: bool>(col: &mut FieldData, b: &[u8]) {
     with_column!(col, v => v.push(Scalar::read::<BE>(b)))

@@ -5,13 +5,15 @@ use std::io::{self, Write};
 
 use super::scalar::{Scalar, with_column};
 use super::{Encoding, type_name};
+use crate::io::position_type;
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType, TriMesh, names};
 
 /// Flush threshold of the output buffer.
 const CHUNK: usize = 256 * 1024;
 
 /// Writes a cloud as PLY with every field. Positions are `float` when the cloud was read as f32 and
-/// every coordinate is f32-exact, otherwise `double`, so no precision is ever lost.
+/// every coordinate is f32-exact, otherwise `double`, so no precision is ever lost (an ascii
+/// `float` file keeps its decimals' doubles, so it is re-encoded as `double`).
 pub fn write(cloud: &PointCloud, encoding: Encoding, writer: impl Write) -> io::Result<()> {
     crate::io::check_field_lengths(cloud)?;
     let pos_ty = position_type(cloud.position_type, &cloud.positions);
@@ -65,15 +67,6 @@ pub fn write_mesh(mesh: &TriMesh, encoding: Encoding, writer: impl Write) -> io:
     .write(encoding, writer)
 }
 
-/// `float` only if asked for and lossless (NaN and infinities survive f32 too).
-fn position_type(wanted: ScalarType, positions: &[[f64; 3]]) -> ScalarType {
-    let exact = |c: &f64| c.is_nan() || (*c as f32) as f64 == *c;
-    if wanted != ScalarType::F64 && positions.iter().flatten().all(exact) {
-        ScalarType::F32
-    } else {
-        ScalarType::F64
-    }
-}
 
 struct Body<'a> {
     positions: &'a [[f64; 3]],
