@@ -355,9 +355,10 @@ pub fn m3c2(
     params.validate()?;
     // One visiting order serves both passes over the core points.
     let order = leaf_order(core)?;
-    let (normals, normal_scale) = core_normals(epoch1, core, &order, params, progress)?
-        .into_iter()
-        .unzip();
+    let (normals, normal_scale): (Vec<[f64; 3]>, Vec<f64>) =
+        core_normals(epoch1, core, &order, params, progress)?
+            .into_iter()
+            .unzip();
     let per_core = par_map_in_order(
         &order,
         core.len(),

@@ -8,8 +8,9 @@ use utoipa::ToSchema;
 
 use super::{JobError, JobOutput, LoadedInputs, OutputCloud, positive, required};
 use crate::algo::change::{
-    ChangeRegion, DistanceStats, M3c2Params, M3c2Result, MAX_NORMAL_SCALES, NormalRadii, Orientation as AlgoOrientation,
-    RegionParams, c2c, centred, change_regions, distance_stats, m3c2, shared_origin,
+    ChangeRegion, DistanceStats, M3c2Params, M3c2Result, MAX_NORMAL_SCALES, NormalRadii,
+    Orientation as AlgoOrientation, RegionParams, c2c, centred, change_regions, distance_stats,
+    m3c2, shared_origin,
 };
 use crate::algo::downsample::{uniform, voxel_nearest};
 use crate::algo::register::{IcpParams, IcpResult, apply, icp};

@@ -212,7 +212,11 @@ fn m3c2_cylinders_are_exact_where_py4dgeo_misses_points() {
             assert_eq!(res.n2[i] as usize, t2.len(), "{what}: epoch 2");
             let mean = |t: &[f64]| t.iter().sum::<f64>() / t.len() as f64;
             let d = mean(&t2) - mean(&t1);
-            assert!((res.distance[i] - d).abs() < 1e-9, "{what}: {} vs {d}", res.distance[i]);
+            assert!(
+                (res.distance[i] - d).abs() < 1e-9,
+                "{what}: {} vs {d}",
+                res.distance[i]
+            );
             assert_eq!(py2[i], t2.len() as f64, "{what}: py4dgeo epoch 2");
             let diff = (py1[i] - t1.len() as f64).abs();
             if diff > 0.0 {
@@ -230,7 +234,10 @@ fn m3c2_cylinders_are_exact_where_py4dgeo_misses_points() {
     }
     eprintln!("py4dgeo epoch-1 counts off (r, half, stride, cores off, cores): {py4dgeo_off:?}");
     // The even sets really show the difference (so this test sees what the docs describe).
-    assert!(py4dgeo_off.iter().filter(|s| s.3 > 0).count() >= 3, "{py4dgeo_off:?}");
+    assert!(
+        py4dgeo_off.iter().filter(|s| s.3 > 0).count() >= 3,
+        "{py4dgeo_off:?}"
+    );
 }
 
 #[test]

@@ -822,11 +822,17 @@ async fn alpha_shape_job_on_the_reference_files_qhull_equals_open3d_exact_is_def
         )
         .await;
         let s = &job["result"]["summary"];
-        assert_eq!(job["params"]["triangulation"], "exact", "{name}: the default");
+        assert_eq!(
+            job["params"]["triangulation"], "exact",
+            "{name}: the default"
+        );
         assert_eq!(s["triangulation"], "exact", "{name}: {s}");
         for (ours, theirs) in [("vertices", "vertices"), ("triangles", "triangles")] {
             let (x, y) = (s[ours].as_f64().unwrap(), r[theirs].as_f64().unwrap());
-            assert!(((x - y) / y).abs() <= EXACT_TOLERANCE, "{name} {ours}: {x} vs {y}");
+            assert!(
+                ((x - y) / y).abs() <= EXACT_TOLERANCE,
+                "{name} {ours}: {x} vs {y}"
+            );
         }
     }
     let id = upload_file(&srv, "pcd/lamppost.pcd").await;

@@ -142,7 +142,10 @@ async fn change_m3c2_multiscale_normals_over_http_match_py4dgeo() {
     )
     .await;
     assert_eq!(job["status"], "succeeded", "{job}");
-    assert_eq!(job["params"]["normalRadius"], p["normal_radii"], "the list is kept");
+    assert_eq!(
+        job["params"]["normalRadius"], p["normal_radii"],
+        "the list is kept"
+    );
     let id = job["result"]["clouds"][0].as_str().unwrap();
     let cloud = decode_ply(&download(&srv, id, None).await);
     let num = |k: &str| -> Vec<f64> {

@@ -200,7 +200,11 @@ fn utm_ascii_declared_float_round_trips_to_1mm() {
             ScalarType::F32
         };
         assert_eq!(intensity.scalar_type(), declared, "{name}");
-        let (ply_ty, pcd_size) = if name == "xyz" { ("double", 8) } else { ("float", 4) };
+        let (ply_ty, pcd_size) = if name == "xyz" {
+            ("double", 8)
+        } else {
+            ("float", 4)
+        };
         for out in [
             Format::Ply,
             Format::PlyAscii,
@@ -218,13 +222,17 @@ fn utm_ascii_declared_float_round_trips_to_1mm() {
             match out {
                 Format::Ply | Format::PlyAscii | Format::PlyBe => {
                     for axis in ["x", "y", "z"] {
-                        assert!(head.contains(&format!("property double {axis}\n")), "{what}: {head}");
+                        assert!(
+                            head.contains(&format!("property double {axis}\n")),
+                            "{what}: {head}"
+                        );
                     }
                     let prop = format!("property {ply_ty} intensity\n");
                     assert!(head.contains(&prop), "{what}: {head}");
                 }
                 Format::Pcd | Format::PcdAscii | Format::PcdCompressed => {
-                    let line = |k: &str| head.lines().find(|l| l.starts_with(k)).unwrap().to_string();
+                    let line =
+                        |k: &str| head.lines().find(|l| l.starts_with(k)).unwrap().to_string();
                     assert_eq!(line("FIELDS"), "FIELDS x y z intensity", "{what}");
                     assert_eq!(line("SIZE"), format!("SIZE 8 8 8 {pcd_size}"), "{what}");
                     assert_eq!(line("TYPE"), "TYPE F F F F", "{what}");
@@ -235,7 +243,10 @@ fn utm_ascii_declared_float_round_trips_to_1mm() {
             assert_eq!(back.len(), want.len(), "{what}");
             for (i, (p, q)) in back.positions.iter().zip(&want).enumerate() {
                 for k in 0..3 {
-                    assert!((p[k] - q[k]).abs() <= 1e-3, "{what}: point {i}: {p:?} vs {q:?}");
+                    assert!(
+                        (p[k] - q[k]).abs() <= 1e-3,
+                        "{what}: point {i}: {p:?} vs {q:?}"
+                    );
                     if out != Format::Las {
                         assert_eq!(p[k], q[k], "{what}: point {i}");
                     }

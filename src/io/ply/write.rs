@@ -5,8 +5,8 @@ use std::io::{self, Write};
 
 use super::scalar::{Scalar, with_column};
 use super::{Encoding, type_name};
-use crate::io::position_type;
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType, TriMesh, names};
+use crate::io::position_type;
 
 /// Flush threshold of the output buffer.
 const CHUNK: usize = 256 * 1024;
@@ -66,7 +66,6 @@ pub fn write_mesh(mesh: &TriMesh, encoding: Encoding, writer: impl Write) -> io:
     }
     .write(encoding, writer)
 }
-
 
 struct Body<'a> {
     positions: &'a [[f64; 3]],
