@@ -1,5 +1,5 @@
 //! Alpha-shape surface reconstruction (Open3D `create_from_point_cloud_alpha_shape` semantics)
-//! and triangle-mesh measures / checks. Pure math: no io, tokio, sqlx or axum.
+//! and triangle-mesh measures / checks.
 //!
 //! Semantics, as in Open3D 0.20: take the 3D Delaunay tetrahedralisation, keep the tetrahedra
 //! whose circumradius is <= alpha, and emit the faces that belong to exactly one kept
@@ -7,7 +7,7 @@
 //! - [`Triangulation::Exact`] (default): our exact Delaunay (`delaunay.rs`) and an accurate,
 //!   translation-free circumradius. Mathematically exact (empty spheres, no flat tetrahedra),
 //!   deterministic and 7–9× faster than Qhull; on exactly cospherical cells and tiny cells it
-//!   differs from Open3D's artefacts (see docs/incoming/fidelity.md);
+//!   differs from Open3D's artefacts (see docs/jobs/alphaShape.md);
 //! - [`Triangulation::Qhull`], the Open3D-parity mode, reproduces Open3D's numbers: Qhull with Open3D's options
 //!   (`qhull_delaunay.rs`), Open3D's circumradius formula (4x4 determinants, Eigen's evaluation
 //!   order) and its skip of tetrahedra whose determinant is exactly 0 ("invalid tetra"). On

@@ -11,7 +11,8 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use crate::io::image::{self as imageio, ImageError};
+use crate::code::Code;
+use crate::io::image as imageio;
 use crate::store::images::{self, ImageRecord};
 use crate::store::new_id;
 
@@ -21,20 +22,6 @@ use crate::store::new_id;
 pub struct ImageUploadQuery {
     /// Name of the image (default `image`).
     pub name: Option<String>,
-}
-
-fn image_error(e: ImageError) -> ApiError {
-    match e {
-        ImageError::Unsupported(m) => {
-            ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_format", m)
-        }
-        ImageError::Malformed(m) => {
-            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "malformed_image", m)
-        }
-        ImageError::TooLarge(m) => {
-            ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", m)
-        }
-    }
 }
 
 #[utoipa::path(
@@ -57,18 +44,13 @@ pub async fn upload(
 ) -> Result<Response, ApiError> {
     let limit = st.cfg.max_upload_bytes;
     let declared = super::clouds::declared_length(&headers, limit)?;
+    st.store.space.check_write(declared.unwrap_or(0))?;
     // Images are decoded from memory, so the body is gathered first, counting bytes as they arrive.
     // A declared length only sizes the first allocation, capped: the header is the client's word.
     let mut body = Vec::with_capacity(declared.unwrap_or(0).min(64 << 20) as usize);
     let mut chunks = req.into_body().into_data_stream();
     while let Some(chunk) = chunks.next().await {
-        let chunk = chunk.map_err(|e| {
-            ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "invalid_params",
-                format!("reading the body failed: {e}"),
-            )
-        })?;
+        let chunk = chunk.map_err(|e| super::clouds::body_error(&e))?;
         if (body.len() + chunk.len()) as u64 > limit {
             return Err(ApiError::too_large(limit));
         }
@@ -76,8 +58,7 @@ pub async fn upload(
     }
     if body.is_empty() {
         return Err(ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "malformed_image",
+            Code::MalformedImage,
             format!(
                 "the body is empty; expected an image file: {}",
                 imageio::SUPPORTED
@@ -88,12 +69,12 @@ pub async fn upload(
     let body = Bytes::from(body);
     let decoded = body.clone();
     let (format, img) = tokio::task::spawn_blocking(move || {
-        crate::worker::lower_thread_priority();
+        crate::codec::lower_thread_priority();
         imageio::decode(&decoded, max_pixels)
     })
     .await
-    .map_err(|e| ApiError::internal("image decoder task", &e))?
-    .map_err(image_error)?;
+    .map_err(|e| ApiError::internal("image decoder task", &e))??;
+    st.store.space.check_write(body.len() as u64)?;
     let mut writer = st.store.blobs.create().await?;
     if let Err(e) = writer.write(&body).await {
         writer.abort().await;
@@ -116,7 +97,7 @@ pub async fn upload(
     let rec = match images::insert(&st.store.db, &row).await {
         Ok(r) => r,
         Err(e) => {
-            let _ = st.store.blobs.delete(&row.blob_id).await;
+            let _ = st.store.delete_blob(&row.blob_id).await;
             return Err(e.into());
         }
     };
@@ -195,13 +176,17 @@ pub async fn download(
 
 #[utoipa::path(delete, path = "/v1/images/{id}", tag = "images", params(("id" = String, Path)),
     responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody),
-        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody)))]
+        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody),
+        (status = 507, description = "Out of storage even after releasing the reserve (insufficient_storage)", body = ErrorBody)))]
 pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let blob = images::delete(&st.store.db, &id).await?;
-    if let Err(e) = st.store.blobs.delete(&blob).await {
+    let blob = st
+        .store
+        .critical(|| images::delete(&st.store.db, &id))
+        .await?;
+    if let Err(e) = st.store.delete_blob(&blob).await {
         // The row is gone; the orphaned blob is swept at the next start.
         tracing::warn!(error = %e, blob, "deleting a blob failed");
     }

@@ -12,7 +12,8 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use crate::jobs::JobSpec;
+use crate::code::Code;
+use crate::jobs::{GivenInputs, JobSpec};
 use crate::store::jobs::{
     self as jobstore, CancelOutcome, JobFilter, JobInputs, JobRecord, JobStatus, NewJob,
 };
@@ -41,12 +42,12 @@ pub struct CreateJob {
         (status = 202, description = "Queued; Location names the job", body = JobRecord),
         (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
         (status = 404, description = "An input cloud, image or artifact does not exist", body = ErrorBody),
-        (status = 429, description = "The queue is full (queue_full)", body = ErrorBody)))]
+        (status = 429, description = "The queue is full (queue_full)", body = ErrorBody),
+        (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
     let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
         ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "invalid_json",
+            Code::InvalidJson,
             format!("the body is not a valid job request: {e}"),
         )
         .with_details(json!({"line": e.line(), "column": e.column()}))
@@ -56,56 +57,19 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
     for r in spec.artifact_inputs() {
         jobstore::artifact(&st.store.db, &r.job, &r.name).await?;
     }
-    let need = spec.inputs();
-    if need.cloud && req.inputs.cloud.is_none() {
-        return Err(ApiError::invalid_params(
-            format!("job type {} needs inputs.cloud", req.kind),
-            "inputs.cloud",
-        ));
-    }
-    if !need.cloud && req.inputs.cloud.is_some() {
-        return Err(ApiError::invalid_params(
-            format!("job type {} takes no inputs.cloud", req.kind),
-            "inputs.cloud",
-        ));
-    }
-    if need.reference != req.inputs.reference.is_some() {
-        let msg = if need.reference { "needs" } else { "takes no" };
-        return Err(ApiError::invalid_params(
-            format!("job type {} {msg} inputs.reference", req.kind),
-            "inputs.reference",
-        ));
-    }
-    if req.inputs.epochs.len() < need.min_epochs
-        || (need.min_epochs == 0 && !req.inputs.epochs.is_empty())
-    {
-        return Err(ApiError::invalid_params(
-            format!(
-                "job type {} needs at least {} inputs.epochs, got {}",
-                req.kind,
-                need.min_epochs,
-                req.inputs.epochs.len()
-            ),
-            "inputs.epochs",
-        ));
-    }
-    let given = req.inputs.image_roles();
-    for (role, required) in need.images {
-        if *required && !given.iter().any(|(r, _)| r == role) {
-            return Err(ApiError::invalid_params(
-                format!("job type {} needs inputs.{role} (an image id)", req.kind),
-                &format!("inputs.{role}"),
-            ));
-        }
-    }
-    for (role, _) in &given {
-        if !need.images.iter().any(|(r, _)| r == role) {
-            return Err(ApiError::invalid_params(
-                format!("job type {} takes no inputs.{role}", req.kind),
-                &format!("inputs.{role}"),
-            ));
-        }
-    }
+    let given = GivenInputs {
+        cloud: req.inputs.cloud.is_some(),
+        reference: req.inputs.reference.is_some(),
+        epochs: req.inputs.epochs.len(),
+        images: req
+            .inputs
+            .image_roles()
+            .into_iter()
+            .map(|(r, _)| r)
+            .collect(),
+    };
+    spec.inputs()
+        .check(&req.kind, &given, |role| format!("inputs.{role}"))?;
     let job = NewJob {
         id: new_id("job"),
         kind: spec.kind().to_string(),
@@ -114,6 +78,7 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
         inputs: req.inputs,
         extra_inputs: spec.extra_inputs(),
     };
+    st.store.space.check_write(0)?;
     let rec = jobstore::enqueue(&st.store.db, &job, st.cfg.max_queued_jobs).await?;
     st.scheduler.wake();
     let location = format!("/v1/jobs/{}", rec.id);
@@ -226,7 +191,12 @@ pub async fn cancel(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    match jobstore::request_cancel(&st.store.db, &id).await? {
+    // Cancelling is a way out of a full disk, so it may use the reserve.
+    let outcome = st
+        .store
+        .critical(|| jobstore::request_cancel(&st.store.db, &id))
+        .await?;
+    match outcome {
         CancelOutcome::Canceled => st.scheduler.job_changed(),
         CancelOutcome::Requested => st.scheduler.cancel_running(&id),
         CancelOutcome::AlreadyFinished => {}

@@ -1,6 +1,6 @@
 //! The scheduler: claims queued jobs atomically, runs them on the shared rayon pool from
 //! `spawn_blocking` (the tokio runtime never computes), reports progress, honours cancel and wall-time
-//! limits, isolates panics, and stores results. No axum here.
+//! limits, isolates panics, and stores results.
 
 use std::collections::HashMap;
 use std::io::BufWriter;
@@ -9,17 +9,20 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use serde_json::json;
 use tokio::sync::{Notify, Semaphore, watch};
 
 use crate::algo::Progress;
 use crate::cloud::PointCloud;
-use crate::io::{self, DecodeLimits, Format};
+use crate::code::{Code, ErrorCode};
+use crate::io::{self, Format};
 use crate::jobs::{JobError, JobOutput, JobSpec, LoadedInputs};
 use crate::store::blobs::{BlobReader, BlobSink};
 use crate::store::images::{self, ImageRecord};
 use crate::store::jobs::{self as jobstore, ErrorInfo, JobRecord, JobStatus, NewArtifact};
-use crate::store::{CloudRecord, NewCloud, Store, StoreError, clouds, new_id};
+use crate::store::{Store, StoreError, clouds};
+
+pub use crate::codec::lower_thread_priority;
+use crate::codec::{cloud_row, load_cloud};
 
 /// How many times a job may be started before an interruption fails it.
 pub const MAX_ATTEMPTS: u32 = 3;
@@ -147,6 +150,17 @@ impl Scheduler {
     /// The claim loop. Runs until `shutdown` flips; in-flight jobs finish or are re-run after restart.
     pub async fn run(self, mut shutdown: watch::Receiver<bool>) {
         let slots = Arc::new(Semaphore::new(self.cfg.workers.max(1)));
+        // Recovery that found no space at startup runs here first: claiming before it would let it
+        // re-queue a job this process is running.
+        while self.store.space.recovery_pending.load(Ordering::Relaxed) {
+            if self.try_recover().await {
+                break;
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                _ = shutdown.changed() => return,
+            }
+        }
         loop {
             if *shutdown.borrow() {
                 return;
@@ -155,7 +169,15 @@ impl Scheduler {
                 p = slots.clone().acquire_owned() => match p { Ok(p) => p, Err(_) => return },
                 _ = shutdown.changed() => return,
             };
-            match jobstore::claim_next(&self.store.db).await {
+            // On a full disk nothing is claimed; a job whose estimated output would cross the
+            // watermark stays queued while smaller ones run.
+            let budget = self.store.space.budget();
+            let claimed = if self.store.space.is_full() {
+                Ok(None)
+            } else {
+                jobstore::claim_next_within(&self.store.db, budget).await
+            };
+            match claimed {
                 Ok(Some(job)) => {
                     let me = self.clone();
                     tokio::spawn(async move {
@@ -181,6 +203,59 @@ impl Scheduler {
         }
     }
 
+    /// Re-queues jobs a previous stop interrupted; on a full disk marks recovery pending (the jobs stay
+    /// `running` in the database, so none is lost) and returns false.
+    pub async fn try_recover(&self) -> bool {
+        let store = &self.store;
+        match store
+            .critical(|| jobstore::recover_interrupted(&store.db, MAX_ATTEMPTS))
+            .await
+        {
+            Ok((requeued, failed)) => {
+                store.space.recovery_pending.store(false, Ordering::Relaxed);
+                if requeued + failed > 0 {
+                    tracing::warn!(
+                        requeued,
+                        failed,
+                        "recovered jobs interrupted by a previous stop"
+                    );
+                }
+                true
+            }
+            Err(e) => {
+                let first = !store.space.recovery_pending.swap(true, Ordering::Relaxed);
+                if first {
+                    tracing::warn!(error = %e, "recovering interrupted jobs failed; retrying until it commits");
+                }
+                false
+            }
+        }
+    }
+
+    /// Records a job's failure or cancel. On a full disk it releases the reserve and, failing that,
+    /// waits for space: the row stays `running` meanwhile, and a restart re-queues it.
+    async fn record_outcome(&self, id: &str, status: JobStatus, info: &ErrorInfo) {
+        let store = &self.store;
+        for attempt in 0u32.. {
+            match store
+                .critical(|| jobstore::finish_unsuccessfully(&store.db, id, status, info))
+                .await
+            {
+                Ok(()) => return,
+                Err(e) if e.is_storage() && attempt < 600 => {
+                    if attempt == 0 {
+                        tracing::warn!(job = %id, "no space to record the job's outcome; waiting");
+                    }
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                }
+                Err(e) => {
+                    tracing::error!(job = %id, error = %e, "recording the job's outcome failed");
+                    return;
+                }
+            }
+        }
+    }
+
     async fn execute(&self, job: JobRecord) {
         let id = job.id.clone();
         let control = Arc::new(JobControl::new());
@@ -192,43 +267,38 @@ impl Scheduler {
         let outcome = self.execute_inner(&job, control.clone()).await;
         flusher.abort();
         self.lock_running().remove(&id);
-        let db = &self.store.db;
         let res = match outcome {
-            Ok(()) => Ok(()),
+            Ok(()) => None,
             Err(JobError::Canceled) if control.timed_out.load(Ordering::Relaxed) => {
                 let e = ErrorInfo {
-                    code: "timeout".into(),
+                    code: Code::Timeout.name().into(),
                     message: format!(
                         "the job ran longer than the limit of {} s",
                         self.cfg.max_job_wall.as_secs()
                     ),
                     details: None,
                 };
-                jobstore::finish_unsuccessfully(db, &id, JobStatus::Failed, &e).await
+                Some((JobStatus::Failed, e))
             }
             Err(JobError::Canceled) => {
                 let e = ErrorInfo {
-                    code: "canceled".into(),
+                    code: Code::Canceled.name().into(),
                     message: "canceled by request while running".into(),
                     details: None,
                 };
-                jobstore::finish_unsuccessfully(db, &id, JobStatus::Canceled, &e).await
+                Some((JobStatus::Canceled, e))
             }
             Err(e) => {
-                let details = match &e {
-                    JobError::InvalidParams { field: Some(f), .. } => Some(json!({"field": f})),
-                    _ => None,
-                };
                 let info = ErrorInfo {
-                    code: e.code().into(),
+                    code: e.code().name().into(),
                     message: e.to_string(),
-                    details,
+                    details: e.details(),
                 };
-                jobstore::finish_unsuccessfully(db, &id, JobStatus::Failed, &info).await
+                Some((JobStatus::Failed, info))
             }
         };
-        if let Err(e) = res {
-            tracing::error!(job = %id, error = %e, "recording the job's outcome failed");
+        if let Some((status, info)) = res {
+            self.record_outcome(&id, status, &info).await;
         }
         self.notify_finished();
     }
@@ -322,7 +392,7 @@ impl Scheduler {
         })
         .await
         .map_err(|_| JobError::Failed {
-            code: "internal",
+            code: Code::Internal,
             message: "the job failed with an internal error".into(),
         })??;
         control.check()?;
@@ -356,12 +426,18 @@ impl Scheduler {
         let blobs = self.store.blobs.clone();
         let handle = tokio::runtime::Handle::current();
         let job_id = job.id.clone();
-        let (new_clouds, artifacts) =
-            tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
-                lower_thread_priority();
-                let mut new_clouds = Vec::new();
+        // Every blob this job creates, finished or not, so a failure leaves none of its output behind.
+        let created = Arc::new(Mutex::new(Vec::<String>::new()));
+        let track = created.clone();
+        let written = tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
+            lower_thread_priority();
+            let mut new_clouds = Vec::new();
+            let mut ids = Vec::new();
+            let res = (|| -> Result<Vec<NewArtifact>, StoreError> {
                 for oc in &out.clouds {
-                    let info = write_cloud(&blobs, &handle, &oc.cloud, Format::Ply)?;
+                    let info = write_blob(&blobs, &handle, &mut ids, |w| {
+                        io::encode(Format::Ply, &oc.cloud, w)
+                    })?;
                     new_clouds.push(cloud_row(
                         &oc.cloud,
                         &info,
@@ -372,11 +448,9 @@ impl Scheduler {
                 }
                 let mut arts = Vec::new();
                 for a in &out.artifacts {
-                    let w = handle.block_on(blobs.create())?;
-                    let mut sink = BlobSink::new(w, handle.clone());
-                    std::io::Write::write_all(&mut sink, &a.bytes)
-                        .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-                    let info = sink.finish()?;
+                    let info = write_blob(&blobs, &handle, &mut ids, |w| {
+                        std::io::Write::write_all(w, &a.bytes)
+                    })?;
                     arts.push(NewArtifact {
                         name: a.name.clone(),
                         media_type: a.media_type.clone(),
@@ -385,18 +459,60 @@ impl Scheduler {
                         blob_id: info.id,
                     });
                 }
-                Ok((new_clouds, arts))
-            })
-            .await
-            .map_err(|_| JobError::Failed {
-                code: "internal",
+                Ok(arts)
+            })();
+            track.lock().unwrap_or_else(|p| p.into_inner()).extend(ids);
+            res.map(|arts| (new_clouds, arts))
+        })
+        .await;
+        let committed = match written {
+            Err(_) => Err(JobError::Failed {
+                code: Code::Internal,
                 message: "storing the results failed".into(),
-            })?
-            .map_err(|e| store_failure("storing the results", e))?;
-        jobstore::succeed(&self.store.db, &job.id, summary, &new_clouds, &artifacts)
-            .await
-            .map_err(|e| store_failure("committing the results", e))?;
-        Ok(())
+            }),
+            Ok(Err(e)) => Err(store_failure("storing the results", e)),
+            Ok(Ok((new_clouds, artifacts))) => {
+                jobstore::succeed(&self.store.db, &job.id, summary, &new_clouds, &artifacts)
+                    .await
+                    .map(|_| ())
+                    .map_err(|e| store_failure("committing the results", e))
+            }
+        };
+        if committed.is_err() {
+            let ids = std::mem::take(&mut *created.lock().unwrap_or_else(|p| p.into_inner()));
+            for id in ids {
+                if let Err(e) = self.store.delete_blob(&id).await {
+                    // Unreferenced, so the sweep at the next start removes it.
+                    tracing::warn!(job = %job.id, blob = %id, error = %e, "removing a partial result failed");
+                }
+            }
+        }
+        committed
+    }
+}
+
+/// Writes one blob through `fill` on a blocking thread, recording its id in `ids` before the first
+/// byte so the caller can remove it if anything later fails.
+fn write_blob(
+    blobs: &Arc<dyn crate::store::BlobStore>,
+    handle: &tokio::runtime::Handle,
+    ids: &mut Vec<String>,
+    fill: impl FnOnce(&mut dyn std::io::Write) -> std::io::Result<()>,
+) -> Result<crate::store::BlobInfo, StoreError> {
+    let w = handle.block_on(blobs.create())?;
+    ids.push(w.id().to_string());
+    let mut out = BufWriter::with_capacity(1 << 20, BlobSink::new(w, handle.clone()));
+    let res = fill(&mut out).and_then(|_| std::io::Write::flush(&mut out));
+    let (mut sink, res) = match out.into_inner() {
+        Ok(sink) => (sink, res),
+        Err(e) => {
+            let (err, writer) = e.into_parts();
+            (writer.into_parts().0, Err(err))
+        }
+    };
+    match res {
+        Ok(()) => sink.finish(),
+        Err(e) => Err(sink.store_error(&e)),
     }
 }
 
@@ -406,28 +522,16 @@ fn store_failure(what: &str, e: StoreError) -> JobError {
             JobError::InvalidInput(format!("{w} {id} no longer exists"))
         }
         StoreError::InsufficientStorage(m) => JobError::Failed {
-            code: "insufficient_storage",
+            code: Code::InsufficientStorage,
             message: format!("{what}: {m}"),
         },
         other => {
             tracing::error!(error = %other, "{what} failed");
             JobError::Failed {
-                code: "internal",
+                code: Code::Internal,
                 message: format!("{what} failed with an internal error"),
             }
         }
-    }
-}
-
-/// Lowers the calling thread's scheduling priority (Linux nice +10). Compute threads call it so that
-/// when the cores are saturated, the async runtime's threads (health checks, polls, status updates)
-/// still get the CPU first. Elsewhere it does nothing.
-pub fn lower_thread_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: setpriority takes plain integers; on Linux, PRIO_PROCESS with id 0 targets the calling
-    // thread only. Failure (e.g. a seccomp policy) just leaves the priority as it was.
-    unsafe {
-        libc::setpriority(libc::PRIO_PROCESS, 0, 10);
     }
 }
 
@@ -446,40 +550,11 @@ pub fn run_guarded<T: Send>(
                 .unwrap_or_else(|| "unknown panic".into());
             tracing::error!(panic = %what, "a job panicked");
             Err(JobError::Failed {
-                code: "internal",
+                code: Code::Internal,
                 message: "the job failed with an internal error".into(),
             })
         }
     }
-}
-
-/// Decodes a stored cloud from its blob. Runs on a blocking thread.
-pub fn load_cloud(
-    blobs: &Arc<dyn crate::store::BlobStore>,
-    handle: &tokio::runtime::Handle,
-    rec: &CloudRecord,
-    max_points: u64,
-) -> Result<PointCloud, JobError> {
-    let format = Format::parse(&rec.format).ok_or_else(|| JobError::Failed {
-        code: "internal",
-        message: format!(
-            "cloud {} has an unknown stored format {}",
-            rec.id, rec.format
-        ),
-    })?;
-    let reader = std::io::BufReader::with_capacity(
-        1 << 20,
-        BlobReader::new(blobs.clone(), handle.clone(), &rec.blob_id),
-    );
-    io::decode(
-        format,
-        reader,
-        DecodeLimits {
-            max_points,
-            body_len: Some(rec.size_bytes),
-        },
-    )
-    .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
 }
 
 /// Decodes a stored image from its blob (read whole: images are decoded from memory). Runs on a
@@ -496,7 +571,7 @@ pub fn load_image(
         &mut bytes,
     )
     .map_err(|e| JobError::Failed {
-        code: "internal",
+        code: Code::Internal,
         message: format!("reading image {} failed: {e}", rec.id),
     })?;
     io::image::decode(&bytes, max_pixels)
@@ -511,49 +586,12 @@ pub fn write_cloud(
     cloud: &PointCloud,
     format: Format,
 ) -> Result<crate::store::BlobInfo, StoreError> {
-    let w = handle.block_on(blobs.create())?;
-    let mut out = BufWriter::with_capacity(1 << 20, BlobSink::new(w, handle.clone()));
-    let res = io::encode(format, cloud, &mut out).and_then(|_| std::io::Write::flush(&mut out));
-    let sink = out
-        .into_inner()
-        .map_err(|e| StoreError::Corrupt(format!("encoding failed: {}", e.error())))?;
-    match res {
-        Ok(()) => sink.finish(),
-        Err(e) => {
-            sink.abort();
-            Err(StoreError::Corrupt(format!("encoding failed: {e}")))
+    let mut ids = Vec::new();
+    let res = write_blob(blobs, handle, &mut ids, |w| io::encode(format, cloud, w));
+    if res.is_err() {
+        for id in ids {
+            let _ = handle.block_on(blobs.delete(&id));
         }
     }
-}
-
-/// Metadata row for a cloud held in memory.
-pub fn cloud_row(
-    cloud: &PointCloud,
-    blob: &crate::store::BlobInfo,
-    name: String,
-    format: Format,
-    source_job: Option<String>,
-) -> NewCloud {
-    NewCloud {
-        id: new_id("cld"),
-        name,
-        format: format.as_str().to_string(),
-        point_count: cloud.len() as u64,
-        nan_count: cloud.nan_count() as u64,
-        bounds: cloud
-            .bounds()
-            .map(|(min, max)| crate::store::Bounds { min, max }),
-        fields: cloud
-            .fields
-            .iter()
-            .map(|f| crate::store::FieldInfo {
-                name: f.name.clone(),
-                ty: f.data.scalar_type().name().to_string(),
-            })
-            .collect(),
-        size_bytes: blob.size_bytes,
-        sha256: blob.sha256.clone(),
-        blob_id: blob.id.clone(),
-        source_job,
-    }
+    res
 }
