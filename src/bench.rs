@@ -276,7 +276,7 @@ pub const CASES: &[Case] = &[
             move || {
                 let p = crate::jobs::change_detection::Params {
                     method: crate::jobs::change_detection::Method::M3c2,
-                    normal_radius: Some(M3C2_NORMAL),
+                    normal_radius: Some(M3C2_NORMAL.into()),
                     cylinder_radius: Some(M3C2_CYLINDER),
                     max_distance: Some(M3C2_MAX),
                     ..Default::default()

@@ -177,11 +177,67 @@ pub enum Orientation {
     None,
 }
 
+/// Most candidate scales a multi-scale normal may be chosen from (py4dgeo's examples use 3–5).
+pub const MAX_NORMAL_SCALES: usize = 16;
+
+/// The candidate normal radii of M3C2, in the order given: one radius, or several for the
+/// multi-scale normal of Lague et al. 2013 (py4dgeo's `normal_radii`). Inline, so params stay Copy.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormalRadii {
+    len: usize,
+    radii: [f64; MAX_NORMAL_SCALES],
+}
+
+impl NormalRadii {
+    /// The radii of `list`, which must hold 1..=[`MAX_NORMAL_SCALES`] values, each finite and > 0.
+    pub fn new(list: &[f64]) -> Result<NormalRadii, AlgoError> {
+        if list.is_empty() || list.len() > MAX_NORMAL_SCALES {
+            return Err(AlgoError::InvalidInput(format!(
+                "normalRadius must hold 1 to {MAX_NORMAL_SCALES} radii, got {}",
+                list.len()
+            )));
+        }
+        if let Some(bad) = list.iter().find(|r| !(r.is_finite() && **r > 0.0)) {
+            return Err(AlgoError::InvalidInput(format!(
+                "normalRadius must be > 0, got {bad}"
+            )));
+        }
+        let mut radii = [0.0; MAX_NORMAL_SCALES];
+        radii[..list.len()].copy_from_slice(list);
+        Ok(NormalRadii {
+            len: list.len(),
+            radii,
+        })
+    }
+
+    /// A single radius (not validated: [`M3c2Params::validate`] checks it).
+    pub fn one(r: f64) -> NormalRadii {
+        let mut radii = [0.0; MAX_NORMAL_SCALES];
+        radii[0] = r;
+        NormalRadii { len: 1, radii }
+    }
+
+    pub fn as_slice(&self) -> &[f64] {
+        &self.radii[..self.len]
+    }
+
+    fn largest(&self) -> f64 {
+        self.as_slice().iter().copied().fold(0.0, f64::max)
+    }
+}
+
+impl From<f64> for NormalRadii {
+    fn from(r: f64) -> NormalRadii {
+        NormalRadii::one(r)
+    }
+}
+
 /// Parameters of [`m3c2`] (all lengths are radii / half-lengths, as in py4dgeo).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct M3c2Params {
-    /// Neighbourhood radius (strict d < r) in epoch 1 around each core point for its normal.
-    pub normal_radius: f64,
+    /// Neighbourhood radii (strict d < r) in epoch 1 around each core point for its normal; with
+    /// several, each core point uses the most planar one (see [`m3c2`]).
+    pub normal_radii: NormalRadii,
     /// Cylinder radius (d_axis ≤ r).
     pub cylinder_radius: f64,
     /// Cylinder half-length along the normal; py4dgeo raises it to `cylinder_radius` when smaller.
@@ -194,7 +250,7 @@ pub struct M3c2Params {
 impl Default for M3c2Params {
     fn default() -> Self {
         M3c2Params {
-            normal_radius: 1.0,
+            normal_radii: NormalRadii::one(1.0),
             cylinder_radius: 0.5,
             max_distance: 2.0,
             registration_error: 0.0,
@@ -205,8 +261,8 @@ impl Default for M3c2Params {
 
 impl M3c2Params {
     pub fn validate(&self) -> Result<(), AlgoError> {
+        NormalRadii::new(self.normal_radii.as_slice())?;
         for (name, v) in [
-            ("normalRadius", self.normal_radius),
             ("cylinderRadius", self.cylinder_radius),
             ("maxDistance", self.max_distance),
         ] {
@@ -238,8 +294,10 @@ pub struct M3c2Result {
     pub spread2: Vec<f64>,
     pub n1: Vec<u32>,
     pub n2: Vec<u32>,
-    /// Unit normal per core point (NaN when the neighbourhood is not planar enough to define one).
+    /// Unit normal per core point (NaN when no neighbourhood is planar enough to define one).
     pub normals: Vec<[f64; 3]>,
+    /// The normal radius chosen per core point (NaN where the normal is undefined).
+    pub normal_scale: Vec<f64>,
 }
 
 impl M3c2Result {
@@ -279,8 +337,10 @@ pub fn centred(points: &[[f64; 3]], origin: [f64; 3]) -> Vec<[f64; 3]> {
 /// M3C2 (Lague et al. 2013) with py4dgeo 1.2's conventions, on the ALREADY CENTRED epochs and core
 /// points (see [`shared_origin`]):
 /// - the normal of a core point is the smallest eigenvector of the sample covariance of the epoch-1
-///   points with d < normalRadius, kept only when its planarity (λ1−λ0)/λ2 is > 0, oriented by
-///   `orientation`;
+///   points with d < r, for the radius r of `normal_radii` whose neighbourhood is the most planar:
+///   the highest planarity (λ1−λ0)/λ2 (eigenvalues ascending), the first radius in the given
+///   order on ties, and none at all unless the planarity is > 0 (py4dgeo's
+///   `compute_multiscale_directions`); oriented by `orientation`, and its radius is reported;
 /// - a cylinder holds the points with distance to the axis ≤ cylinderRadius and |projection| ≤
 ///   the half-length max(maxDistance, cylinderRadius);
 /// - distance = mean projection in epoch 2 − mean projection in epoch 1, spread = sample standard
@@ -295,7 +355,10 @@ pub fn m3c2(
     params.validate()?;
     // One visiting order serves both passes over the core points.
     let order = leaf_order(core)?;
-    let normals = core_normals(epoch1, core, &order, params, progress)?;
+    let (normals, normal_scale): (Vec<[f64; 3]>, Vec<f64>) =
+        core_normals(epoch1, core, &order, params, progress)?
+            .into_iter()
+            .unzip();
     let per_core = par_map_in_order(
         &order,
         core.len(),
@@ -315,6 +378,7 @@ pub fn m3c2(
     )?;
     let mut out = M3c2Result {
         normals,
+        normal_scale,
         ..Default::default()
     };
     for [a, b] in per_core {
@@ -330,41 +394,51 @@ pub fn m3c2(
     Ok(out)
 }
 
-/// py4dgeo's `compute_multiscale_directions` with one radius.
+/// py4dgeo's `compute_multiscale_directions`: per core point, (normal, chosen radius), NaN when no
+/// scale defines one. One ball query at the largest radius serves every scale.
 fn core_normals(
     epoch1: &KdIndex,
     core: &[[f64; 3]],
     order: &[u32],
     params: &M3c2Params,
     progress: &dyn Progress,
-) -> Result<Vec<[f64; 3]>, AlgoError> {
-    const NAN3: [f64; 3] = [f64::NAN; 3];
+) -> Result<Vec<([f64; 3], f64)>, AlgoError> {
+    const NONE: ([f64; 3], f64) = ([f64::NAN; 3], f64::NAN);
     let pts = epoch1.points();
-    par_map_in_order(order, core.len(), NAN3, progress, "m3c2: normals", |i| {
+    let radii = params.normal_radii.as_slice();
+    let largest = params.normal_radii.largest();
+    par_map_in_order(order, core.len(), NONE, progress, "m3c2: normals", |i| {
         let q = &core[i];
         let mut hood = Vec::new();
-        epoch1.radius_visit_slots(q, params.normal_radius * params.normal_radius, |s, _| {
-            hood.push(pts[s as usize])
+        epoch1.radius_visit_slots(q, largest * largest, |s, d2| {
+            hood.push((pts[s as usize], d2))
         });
-        // The population covariance has the sample covariance's eigenvectors and planarity.
-        let Some((vals, vecs)) = covariance_eigen(hood.iter().copied()) else {
-            return NAN3;
-        };
-        let planarity = (vals[1] - vals[0]) / vals[2];
-        // NaN planarity (a degenerate neighbourhood) defines no normal either.
-        if planarity.is_nan() || planarity <= 0.0 {
-            return NAN3;
+        let mut best: Option<(f64, [f64; 3], f64)> = None;
+        for &r in radii {
+            let r2 = r * r;
+            let within = hood.iter().filter(|h| h.1 < r2).map(|h| h.0);
+            // The population covariance has the sample covariance's eigenvectors and planarity.
+            let Some((vals, vecs)) = covariance_eigen(within) else {
+                continue;
+            };
+            let planarity = (vals[1] - vals[0]) / vals[2];
+            // NaN planarity (a degenerate neighbourhood) defines no normal; ties keep the first.
+            if planarity > best.map_or(0.0, |b| b.0) {
+                best = Some((planarity, vecs[0], r));
+            }
         }
-        let n = vecs[0];
+        let Some((_, n, r)) = best else {
+            return NONE;
+        };
         let towards = match params.orientation {
             Orientation::Up => [0.0, 0.0, 1.0],
             Orientation::Viewpoint(v) => [v[0] - q[0], v[1] - q[1], v[2] - q[2]],
-            Orientation::None => return n,
+            Orientation::None => return (n, r),
         };
         if dot(&n, &towards) < 0.0 {
-            [-n[0], -n[1], -n[2]]
+            ([-n[0], -n[1], -n[2]], r)
         } else {
-            n
+            (n, r)
         }
     })
 }

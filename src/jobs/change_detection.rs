@@ -8,8 +8,9 @@ use utoipa::ToSchema;
 
 use super::{JobError, JobOutput, LoadedInputs, OutputCloud, at_least_one, positive, required};
 use crate::algo::change::{
-    ChangeRegion, DistanceStats, M3c2Params, M3c2Result, Orientation as AlgoOrientation,
-    RegionParams, c2c, centred, change_regions, distance_stats, m3c2, shared_origin,
+    ChangeRegion, DistanceStats, M3c2Params, M3c2Result, MAX_NORMAL_SCALES, NormalRadii,
+    Orientation as AlgoOrientation, RegionParams, c2c, centred, change_regions, distance_stats,
+    m3c2, shared_origin,
 };
 use crate::algo::downsample::{uniform, voxel_nearest};
 use crate::algo::register::{IcpParams, IcpResult, apply, icp};
@@ -44,6 +45,33 @@ pub enum Orientation {
     Viewpoint,
     /// As the eigen-solver returns them.
     None,
+}
+
+/// M3C2's normal radius: one, or a list of scales (py4dgeo's `normal_radii`, CloudCompare's
+/// multi-scale mode), of which each core point uses its most planar neighbourhood.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(as = NormalRadius)]
+#[serde(untagged)]
+pub enum NormalRadius {
+    /// One radius.
+    One(f64),
+    /// Candidate radii (1 to 16), tried in this order; the first wins a tie in planarity.
+    Scales(Vec<f64>),
+}
+
+impl NormalRadius {
+    fn radii(&self) -> &[f64] {
+        match self {
+            NormalRadius::One(r) => std::slice::from_ref(r),
+            NormalRadius::Scales(v) => v,
+        }
+    }
+}
+
+impl From<f64> for NormalRadius {
+    fn from(r: f64) -> NormalRadius {
+        NormalRadius::One(r)
+    }
 }
 
 /// Which points of the reference M3C2 is computed at.
@@ -127,9 +155,11 @@ pub struct Params {
     /// half-length (required; py4dgeo raises it to cylinderRadius when smaller).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_distance: Option<f64>,
-    /// m3c2: radius of the epoch-1 neighbourhood for the normals (required).
+    /// m3c2: radius of the epoch-1 neighbourhood for the normals (required), or a list of radii:
+    /// then each core point uses the one whose neighbourhood is most planar (highest
+    /// (λ1−λ0)/λ2, as py4dgeo) and reports it as `normalScale`.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub normal_radius: Option<f64>,
+    pub normal_radius: Option<NormalRadius>,
     /// m3c2: cylinder radius (required).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cylinder_radius: Option<f64>,
@@ -169,10 +199,21 @@ impl Params {
                 }
             }
             Method::M3c2 => {
-                positive(
-                    "normalRadius",
-                    required("normalRadius", self.normal_radius)?,
-                )?;
+                let radii = required("normalRadius", self.normal_radius.as_ref())?;
+                if let NormalRadius::Scales(v) = radii
+                    && (v.is_empty() || v.len() > MAX_NORMAL_SCALES)
+                {
+                    return Err(JobError::invalid(
+                        "normalRadius",
+                        format!(
+                            "params.normalRadius must be a number or a list of 1 to {MAX_NORMAL_SCALES} radii, got {} radii",
+                            v.len()
+                        ),
+                    ));
+                }
+                for &r in radii.radii() {
+                    positive("normalRadius", r)?;
+                }
                 let r = required("cylinderRadius", self.cylinder_radius)?;
                 positive("cylinderRadius", r)?;
                 positive("maxDistance", required("maxDistance", self.max_distance)?)?;
@@ -248,7 +289,11 @@ impl Params {
     /// The algorithm's M3C2 parameters (after `normalise`).
     pub(crate) fn m3c2_params(&self) -> M3c2Params {
         M3c2Params {
-            normal_radius: self.normal_radius.unwrap_or(1.0),
+            normal_radii: self
+                .normal_radius
+                .as_ref()
+                .and_then(|r| NormalRadii::new(r.radii()).ok())
+                .unwrap_or(NormalRadii::one(1.0)),
             cylinder_radius: self.cylinder_radius.unwrap_or(0.5),
             max_distance: self.max_distance.unwrap_or(2.0),
             registration_error: self.registration_error.unwrap_or(0.0),
@@ -519,7 +564,7 @@ pub fn run(
     }
 }
 
-/// Writes distance, lod, significant, spread1, spread2, n1, n2 (each name + `suffix`).
+/// Writes distance, lod, significant, spread1, spread2, n1, n2, normalScale (each name + `suffix`).
 pub(crate) fn put_m3c2_fields(
     cloud: &mut PointCloud,
     res: &M3c2Result,
@@ -543,4 +588,8 @@ pub(crate) fn put_m3c2_fields(
     );
     cloud.set_field(&format!("n1{suffix}"), FieldData::U32(res.n1.clone()));
     cloud.set_field(&format!("n2{suffix}"), FieldData::U32(res.n2.clone()));
+    cloud.set_field(
+        &format!("normalScale{suffix}"),
+        FieldData::F64(res.normal_scale.clone()),
+    );
 }

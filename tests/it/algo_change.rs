@@ -3,14 +3,14 @@
 
 use pointd::algo::NoProgress;
 use pointd::algo::change::{
-    M3c2Params, M3c2Result, Orientation, RegionParams, c2c, centred, change_regions,
+    M3c2Params, M3c2Result, NormalRadii, Orientation, RegionParams, c2c, centred, change_regions,
     distance_stats, m3c2, shared_origin,
 };
 use pointd::algo::register::{IcpParams, apply, icp, transform_difference};
 use pointd::algo::spatial::KdIndex;
 use proptest::prelude::*;
 
-use crate::common::{load_positions, reference};
+use crate::common::{data, load_positions, reference};
 
 fn floats(v: &serde_json::Value, key: &str) -> Vec<f64> {
     v[key]
@@ -77,7 +77,7 @@ fn street_m3c2() -> (Vec<[f64; 3]>, M3c2Result) {
         KdIndex::new(&centred(&b, o)).unwrap(),
     );
     let params = M3c2Params {
-        normal_radius: 0.5,
+        normal_radii: 0.5.into(),
         cylinder_radius: 0.3,
         max_distance: 2.0,
         registration_error: 0.01,
@@ -99,6 +99,258 @@ fn m3c2_matches_py4dgeo_on_street_a() {
     let n2: Vec<f64> = res.n2.iter().map(|&n| n as f64).collect();
     assert_close("num_samples1", &n1, &floats(&r, "num_samples1"), 0.0);
     assert_close("num_samples2", &n2, &floats(&r, "num_samples2"), 0.0);
+}
+
+fn fixture(name: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(data(&format!("fixtures/m3c2/{name}.json"))).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+/// M3C2 on raw coordinates, centred on a shared origin as the job does.
+fn run_street(
+    a: &[[f64; 3]],
+    b: &[[f64; 3]],
+    core: &[[f64; 3]],
+    params: &M3c2Params,
+) -> M3c2Result {
+    let o = shared_origin(&[a, b]);
+    let (ia, ib) = (
+        KdIndex::new(&centred(a, o)).unwrap(),
+        KdIndex::new(&centred(b, o)).unwrap(),
+    );
+    m3c2(&ia, &ib, &centred(core, o), params, &NoProgress).unwrap()
+}
+
+/// The normal radius py4dgeo's criterion picks at `q`, recomputed over every point: for each radius
+/// in order, the sample covariance of the points at d < r, planarity (λ1 − λ0) / λ2 of its
+/// ascending eigenvalues, and the first radius with the highest planarity > 0. Returns (radius,
+/// planarity, normal oriented to n·z ≥ 0), NaN when no radius defines one.
+fn brute_normal(e: &[[f64; 3]], q: [f64; 3], radii: &[f64]) -> (f64, f64, [f64; 3]) {
+    let mut best = (f64::NAN, 0.0, [f64::NAN; 3]);
+    for &r in radii {
+        let hood: Vec<[f64; 3]> = e
+            .iter()
+            .filter(|p| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>() < r * r)
+            .copied()
+            .collect();
+        if hood.len() < 2 {
+            continue;
+        }
+        let n = hood.len() as f64;
+        let mean: Vec<f64> = (0..3)
+            .map(|k| hood.iter().map(|p| p[k]).sum::<f64>() / n)
+            .collect();
+        let mut c = nalgebra::Matrix3::<f64>::zeros();
+        for p in &hood {
+            let d = nalgebra::Vector3::new(p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]);
+            c += d * d.transpose();
+        }
+        c /= n - 1.0;
+        let eig = c.symmetric_eigen();
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|&x, &y| eig.eigenvalues[x].total_cmp(&eig.eigenvalues[y]));
+        let w = order.map(|k| eig.eigenvalues[k]);
+        let planarity = (w[1] - w[0]) / w[2];
+        if planarity > best.1 {
+            let v = eig.eigenvectors.column(order[0]);
+            let s = if v[2] < 0.0 { -1.0 } else { 1.0 };
+            best = (r, planarity, [s * v[0], s * v[1], s * v[2]]);
+        }
+    }
+    best
+}
+
+/// Multi-scale normals (py4dgeo `normal_radii` [0.15, 0.3, 0.6, 1.0]) on street_a against a
+/// brute-force recomputation of py4dgeo's own criterion, and against py4dgeo 1.2.0.
+///
+/// pointd equals the brute force at every core point: the same radius, the same normal. py4dgeo's
+/// multi-radius mode does not: measured with numpy on 2026-12-17, its chosen radius differs from the
+/// brute force at 57 of the 1104 core points (planarity gaps up to 0.06, not ties), reversing the
+/// order of its radii changes its choice at hundreds of points, and where it chooses the same
+/// radius its normal can still differ from its own single-radius normal at that radius (which
+/// equals the brute force exactly). Its multi-radius neighbourhoods are not the balls of the
+/// radii. Where py4dgeo's radius and normal agree with pointd, distances, LoD, spreads and counts
+/// equal its figures.
+#[test]
+fn m3c2_multiscale_normals_match_py4dgeo_on_street_a() {
+    let r = fixture("multiscale");
+    let p = &r["params"];
+    let radii: Vec<f64> = floats(p, "normal_radii");
+    let params = M3c2Params {
+        normal_radii: NormalRadii::new(&radii).unwrap(),
+        cylinder_radius: p["cyl_radius"].as_f64().unwrap(),
+        max_distance: p["max_distance"].as_f64().unwrap(),
+        registration_error: p["registration_error"].as_f64().unwrap(),
+        orientation: Orientation::Up,
+    };
+    let a = load_positions("scenes/street_a.ply");
+    let b = load_positions("scenes/street_b.ply");
+    let stride = p["stride"].as_u64().unwrap() as usize;
+    let core: Vec<[f64; 3]> = a.iter().step_by(stride).copied().collect();
+    let res = run_street(&a, &b, &core, &params);
+    let same = |x: f64, y: f64| x == y || (x.is_nan() && y.is_nan());
+    let off = |n: &[f64], t: &[f64]| (0..3).map(|k| (n[k] - t[k]).abs()).fold(0.0, f64::max);
+    for (i, q) in core.iter().enumerate() {
+        let (want, _, normal) = brute_normal(&a, *q, &radii);
+        assert!(
+            same(res.normal_scale[i], want),
+            "core {i}: ours {} vs brute force {want}",
+            res.normal_scale[i]
+        );
+        if want.is_finite() {
+            assert!(
+                off(&res.normals[i], &normal) < 1e-9,
+                "core {i}: normal {:?} vs brute force {normal:?}",
+                res.normals[i]
+            );
+        }
+    }
+    // Every scale is chosen somewhere, so the choice is really exercised.
+    for s in &radii {
+        assert!(res.normal_scale.contains(s), "radius {s} never chosen");
+    }
+    let theirs = floats(&r, "normal_scale");
+    let fixture_normals = floats(&r, "normals");
+    let same_radius: Vec<usize> = (0..core.len())
+        .filter(|&i| same(res.normal_scale[i], theirs[i]))
+        .collect();
+    let agree: Vec<usize> = same_radius
+        .iter()
+        .copied()
+        .filter(|&i| {
+            let t = &fixture_normals[i * 3..i * 3 + 3];
+            !res.normals[i][0].is_finite() || off(&res.normals[i], t) <= 1e-6
+        })
+        .collect();
+    eprintln!(
+        "py4dgeo multi-scale: same radius at {} of {}, same normal at {}",
+        same_radius.len(),
+        core.len(),
+        agree.len()
+    );
+    assert_eq!(
+        (core.len(), same_radius.len(), agree.len()),
+        (1104, 1047, AGREE_NORMALS),
+        "py4dgeo's agreement changed"
+    );
+    let pick = |v: &[f64]| -> Vec<f64> { agree.iter().map(|&i| v[i]).collect() };
+    for (name, ours) in [
+        ("distances", &res.distance),
+        ("lodetection", &res.lod),
+        ("spread1", &res.spread1),
+        ("spread2", &res.spread2),
+    ] {
+        // py4dgeo's spread of a cylinder whose points share one projection can come out NaN (a
+        // variance that cancels to slightly below 0 under the square root); pointd's is ~0.
+        let mut theirs = pick(&floats(&r, name));
+        let ours = pick(ours);
+        for (t, o) in theirs.iter_mut().zip(&ours) {
+            if t.is_nan() && o.abs() < 1e-12 {
+                *t = *o;
+            }
+        }
+        assert_close(name, &ours, &theirs, 1e-5);
+    }
+    let n1: Vec<f64> = res.n1.iter().map(|&n| n as f64).collect();
+    let n2: Vec<f64> = res.n2.iter().map(|&n| n as f64).collect();
+    assert_close(
+        "num_samples1",
+        &pick(&n1),
+        &pick(&floats(&r, "num_samples1")),
+        0.0,
+    );
+    assert_close(
+        "num_samples2",
+        &pick(&n2),
+        &pick(&floats(&r, "num_samples2")),
+        0.0,
+    );
+}
+
+/// Core points where py4dgeo 1.2.0's multi-scale normal equals pointd's within 1e-6 (measured).
+const AGREE_NORMALS: usize = 81;
+
+/// Points of `e` in the cylinder around `c` along unit `n`: projections, exactly as defined
+/// (axis distance ≤ r, |projection| ≤ half), over every point.
+fn brute_projections(e: &[[f64; 3]], c: [f64; 3], n: [f64; 3], r: f64, half: f64) -> Vec<f64> {
+    e.iter()
+        .filter_map(|q| {
+            let d = [q[0] - c[0], q[1] - c[1], q[2] - c[2]];
+            let t = d[0] * n[0] + d[1] * n[1] + d[2] * n[2];
+            let axis2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - t * t;
+            (t.abs() <= half && axis2 <= r * r).then_some(t)
+        })
+        .collect()
+}
+
+/// pointd's cylinder counts equal an exact brute-force cylinder on every core point of seven
+/// parameter sets (radius 0.25–0.5, half-length 1.5–2, core strides 19–43). py4dgeo 1.2's counts
+/// (fixture) equal them when the cylinder splits into an odd number N = ⌈L/r⌉ of slabs; with N
+/// even, a slab boundary passes through the core point, and py4dgeo (slab midpoints computed in
+/// f32) counts a point lying on it twice or not at all: its epoch-1 counts are then off, by at
+/// most the number of points within 1e-9 of that plane (the core point itself), never elsewhere.
+#[test]
+fn m3c2_cylinders_are_exact_where_py4dgeo_misses_points() {
+    let r = fixture("cylinders");
+    let a = load_positions("scenes/street_a.ply");
+    let b = load_positions("scenes/street_b.ply");
+    let mut py4dgeo_off = Vec::new();
+    for set in r["sets"].as_array().unwrap() {
+        let (cr, half) = (
+            set["cyl_radius"].as_f64().unwrap(),
+            set["max_distance"].as_f64().unwrap(),
+        );
+        let stride = set["stride"].as_u64().unwrap() as usize;
+        let params = M3c2Params {
+            normal_radii: NormalRadii::one(r["normal_radius"].as_f64().unwrap()),
+            cylinder_radius: cr,
+            max_distance: half,
+            registration_error: 0.0,
+            orientation: Orientation::Up,
+        };
+        let core: Vec<[f64; 3]> = a.iter().step_by(stride).copied().collect();
+        let res = run_street(&a, &b, &core, &params);
+        let (py1, py2) = (floats(set, "num_samples1"), floats(set, "num_samples2"));
+        let even = ((half / cr).ceil() as u64).is_multiple_of(2);
+        let mut off = 0;
+        for (i, &c) in core.iter().enumerate() {
+            let n = res.normals[i];
+            assert!(n[0].is_finite(), "set {set}: core {i} has no normal");
+            let (t1, t2) = (
+                brute_projections(&a, c, n, cr, half),
+                brute_projections(&b, c, n, cr, half),
+            );
+            let what = format!("r {cr} half {half} stride {stride} core {i}");
+            assert_eq!(res.n1[i] as usize, t1.len(), "{what}: epoch 1");
+            assert_eq!(res.n2[i] as usize, t2.len(), "{what}: epoch 2");
+            let mean = |t: &[f64]| t.iter().sum::<f64>() / t.len() as f64;
+            let d = mean(&t2) - mean(&t1);
+            assert!(
+                (res.distance[i] - d).abs() < 1e-9,
+                "{what}: {} vs {d}",
+                res.distance[i]
+            );
+            assert_eq!(py2[i], t2.len() as f64, "{what}: py4dgeo epoch 2");
+            let diff = (py1[i] - t1.len() as f64).abs();
+            if diff > 0.0 {
+                off += 1;
+                let on_plane = t1.iter().filter(|t| t.abs() < 1e-9).count() as f64;
+                assert!(
+                    even && diff <= on_plane,
+                    "{what}: py4dgeo {} vs exact {} ({on_plane} points on the mid plane)",
+                    py1[i],
+                    t1.len()
+                );
+            }
+        }
+        py4dgeo_off.push((cr, half, stride, off, core.len()));
+    }
+    eprintln!("py4dgeo epoch-1 counts off (r, half, stride, cores off, cores): {py4dgeo_off:?}");
+    // The even sets really show the difference (so this test sees what the docs describe).
+    assert!(
+        py4dgeo_off.iter().filter(|s| s.3 > 0).count() >= 3,
+        "{py4dgeo_off:?}"
+    );
 }
 
 #[test]
@@ -182,7 +434,7 @@ fn c2c_edge_cases() {
 
 fn params(orientation: Orientation) -> M3c2Params {
     M3c2Params {
-        normal_radius: 0.6,
+        normal_radii: 0.6.into(),
         cylinder_radius: 0.3,
         max_distance: 0.8,
         registration_error: 0.005,
@@ -309,16 +561,7 @@ fn brute_cylinder(
     p: &M3c2Params,
 ) -> (f64, f64, f64, f64, usize, usize) {
     let half = p.max_distance.max(p.cylinder_radius);
-    let proj = |e: &[[f64; 3]]| -> Vec<f64> {
-        e.iter()
-            .filter_map(|q| {
-                let d = [q[0] - c[0], q[1] - c[1], q[2] - c[2]];
-                let t = d[0] * n[0] + d[1] * n[1] + d[2] * n[2];
-                let axis2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - t * t;
-                (t.abs() <= half && axis2 <= p.cylinder_radius.powi(2)).then_some(t)
-            })
-            .collect()
-    };
+    let proj = |e: &[[f64; 3]]| brute_projections(e, c, n, p.cylinder_radius, half);
     let stats = |t: &[f64]| {
         let m = t.iter().sum::<f64>() / t.len() as f64;
         if t.len() < 2 {
@@ -364,15 +607,19 @@ proptest! {
         }
     }
 
+    /// Multi-scale normals and cylinders against brute force: per core point, every radius's
+    /// neighbourhood (d < r over all points), its planarity, the first highest one > 0, its
+    /// smallest eigenvector pointing up; then every cylinder point by point.
     #[test]
     fn m3c2_equals_brute_force_cylinders(
         a in small_cloud(150),
         b in small_cloud(150),
+        radii in prop::collection::vec(0.3..1.6f64, 1..4),
         r in 0.2..1.0f64,
         half in 0.1..1.5f64,
     ) {
         let p = M3c2Params {
-            normal_radius: 1.2,
+            normal_radii: NormalRadii::new(&radii).unwrap(),
             cylinder_radius: r,
             max_distance: half,
             registration_error: 0.01,
@@ -383,19 +630,25 @@ proptest! {
         let res = m3c2(&ia, &ib, &core, &p, &NoProgress).unwrap();
         for (i, &c) in core.iter().enumerate() {
             let n = res.normals[i];
-            // Normal: the brute-force neighbourhood's smallest eigenvector, pointing up.
-            let hood: Vec<[f64; 3]> = a.iter().copied().filter(|q| {
-                (q[0]-c[0]).powi(2) + (q[1]-c[1]).powi(2) + (q[2]-c[2]).powi(2) < 1.44
-            }).collect();
-            let eig = pointd::algo::features::covariance_eigen(hood.iter().copied());
-            let defined = eig.is_some_and(|(v, _)| (v[1] - v[0]) / v[2] > 0.0);
-            prop_assert_eq!(defined, n[0].is_finite());
-            if !defined {
-                prop_assert!(res.distance[i].is_nan());
-                continue;
+            let mut best: Option<(f64, [f64; 3], f64)> = None;
+            for &nr in &radii {
+                let hood: Vec<[f64; 3]> = a.iter().copied().filter(|q| {
+                    (q[0]-c[0]).powi(2) + (q[1]-c[1]).powi(2) + (q[2]-c[2]).powi(2) < nr * nr
+                }).collect();
+                if let Some((v, vecs)) = pointd::algo::features::covariance_eigen(hood.iter().copied()) {
+                    let planarity = (v[1] - v[0]) / v[2];
+                    if planarity > best.map_or(0.0, |b| b.0) {
+                        best = Some((planarity, vecs[0], nr));
+                    }
+                }
             }
-            let (_, vecs) = eig.unwrap();
-            let dot = vecs[0][0]*n[0] + vecs[0][1]*n[1] + vecs[0][2]*n[2];
+            prop_assert_eq!(best.is_some(), n[0].is_finite());
+            let Some((_, v, scale)) = best else {
+                prop_assert!(res.distance[i].is_nan() && res.normal_scale[i].is_nan());
+                continue;
+            };
+            prop_assert_eq!(res.normal_scale[i], scale);
+            let dot = v[0]*n[0] + v[1]*n[1] + v[2]*n[2];
             prop_assert!((dot.abs() - 1.0).abs() < 1e-9 && n[2] >= 0.0);
             let (d, lod, s1, s2, n1, n2) = brute_cylinder(&a, &b, c, n, &p);
             prop_assert_eq!((res.n1[i] as usize, res.n2[i] as usize), (n1, n2));

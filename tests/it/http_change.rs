@@ -104,6 +104,7 @@ async fn change_m3c2_over_http_matches_py4dgeo_and_finds_the_box() {
         "spread2",
         "n1",
         "n2",
+        "normalScale",
     ] {
         assert!(cloud.field(f).is_some(), "field {f}");
     }
@@ -121,6 +122,80 @@ async fn change_m3c2_over_http_matches_py4dgeo_and_finds_the_box() {
     assert_eq!(meta["sourceJob"], job["id"]);
     srv.stop().await;
 }
+
+/// `normalRadius` as a list: multi-scale normals as py4dgeo's `normal_radii`, the chosen radius
+/// per core point as `normalScale` (fixture: tests/data/fixtures/m3c2/make_py4dgeo.py).
+#[tokio::test]
+async fn change_m3c2_multiscale_normals_over_http_match_py4dgeo() {
+    let srv = TestServer::start().await;
+    let a = upload_file(&srv, "scenes/street_a.ply", "street_a").await;
+    let b = upload_file(&srv, "scenes/street_b.ply", "street_b").await;
+    let text = std::fs::read_to_string(data("fixtures/m3c2/multiscale.json")).unwrap();
+    let r: Value = serde_json::from_str(&text).unwrap();
+    let p = &r["params"];
+    let params = json!({"method": "m3c2", "normalRadius": p["normal_radii"],
+        "cylinderRadius": p["cyl_radius"], "maxDistance": p["max_distance"],
+        "registrationError": p["registration_error"], "corePoints": {"everyN": p["stride"]}});
+    let job = run_job(
+        &srv,
+        json!({"type": "changeDetection", "inputs": {"cloud": b, "reference": a}, "params": params}),
+    )
+    .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(
+        job["params"]["normalRadius"], p["normal_radii"],
+        "the list is kept"
+    );
+    let id = job["result"]["clouds"][0].as_str().unwrap();
+    let cloud = decode_ply(&download(&srv, id, None).await);
+    let num = |k: &str| -> Vec<f64> {
+        r[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap_or(f64::NAN))
+            .collect()
+    };
+    // py4dgeo 1.2.0's multi-radius choice is not the most planar scale at 57 of the 1104 core
+    // points (algo_change::m3c2_multiscale_normals_match_py4dgeo_on_street_a proves pointd's
+    // choice by brute force and explains py4dgeo's); through the API the same counts hold.
+    let scale = field(&cloud, "normalScale");
+    let theirs = num("normal_scale");
+    let same = |x: f64, y: f64| x == y || (x.is_nan() && y.is_nan());
+    let same_radius: Vec<usize> = (0..scale.len())
+        .filter(|&i| same(scale[i], theirs[i]))
+        .collect();
+    assert_eq!((scale.len(), same_radius.len()), (1104, 1047));
+    let close = |ours: &str, theirs: &str| {
+        let (x, y) = (field(&cloud, ours), num(theirs));
+        same_radius
+            .iter()
+            .filter(|&&i| (x[i] - y[i]).abs() <= 1e-5 || (x[i].is_nan() && y[i].is_nan()))
+            .count()
+    };
+    let counts = (close("distance", "distances"), close("lod", "lodetection"));
+    eprintln!("distance and lod within 1e-5 of py4dgeo's where the radius agrees: {counts:?}");
+    assert_eq!(counts, MULTISCALE_CLOSE, "measured 2026-12-17");
+    // A list must hold 1 to 16 radii, each > 0.
+    for bad in [json!([]), json!([0.5, -1.0]), json!(vec![0.1; 17])] {
+        let mut params = params.clone();
+        params["normalRadius"] = bad.clone();
+        let r = client()
+            .post(srv.url("/v1/jobs"))
+            .json(&json!({"type": "changeDetection", "inputs": {"cloud": b, "reference": a}, "params": params}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "{bad}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["error"]["details"]["field"], "normalRadius", "{body}");
+    }
+    srv.stop().await;
+}
+
+/// Of the 1047 core points where py4dgeo's multi-scale radius agrees, those whose distance and LoD
+/// are within 1e-5 of py4dgeo's (measured; py4dgeo's multi-scale normals differ from its own
+/// single-radius normals at the same radius by a median 2.7e-4, so its distances drift too).
+const MULTISCALE_CLOSE: (usize, usize) = (881, 783);
 
 #[tokio::test]
 async fn change_core_points_from_a_cloud_id() {
