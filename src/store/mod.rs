@@ -98,6 +98,16 @@ pub async fn open_sqlite(
         // Takes effect only when the file is created; lets freed pages go back to the filesystem.
         .auto_vacuum(SqliteAutoVacuum::Incremental)
         .foreign_keys(true);
+    // One connection alone creates the file and switches it to WAL: eight connections opening a
+    // new database at once race for the lock that change needs, and one fails with "database is
+    // locked" (3 of 300 stores opened 30 at a time failed so, none with this first connection).
+    {
+        use sqlx::Connection;
+        sqlx::SqliteConnection::connect_with(&opts)
+            .await?
+            .close()
+            .await?;
+    }
     // Every connection is opened at start and kept: opening one reads and may extend the WAL index
     // (`-shm`), which on a full disk fails, and reads must keep working there.
     Ok(SqlitePoolOptions::new()
