@@ -100,23 +100,22 @@ pub async fn open_sqlite(
         .foreign_keys(true);
     // One connection alone creates the file and switches it to WAL: eight connections opening a
     // new database at once race for the lock that change needs, and one fails with "database is
-    // locked" (3 of 300 stores opened 30 at a time failed so, none with this first connection).
-    {
-        use sqlx::Connection;
-        sqlx::SqliteConnection::connect_with(&opts)
-            .await?
-            .close()
-            .await?;
-    }
+    // locked" (3 of 300 stores opened 30 at a time failed so, none with this first connection). It
+    // stays open until the pool has its own: closing the only connection would checkpoint and
+    // delete the WAL, which changes what a restart on a full disk finds.
+    use sqlx::Connection;
+    let first = sqlx::SqliteConnection::connect_with(&opts).await?;
     // Every connection is opened at start and kept: opening one reads and may extend the WAL index
     // (`-shm`), which on a full disk fails, and reads must keep working there.
-    Ok(SqlitePoolOptions::new()
+    let pool = SqlitePoolOptions::new()
         .max_connections(max_connections)
         .min_connections(max_connections)
         .idle_timeout(None)
         .max_lifetime(None)
         .connect_with(opts)
-        .await?)
+        .await?;
+    first.close().await?;
+    Ok(pool)
 }
 
 /// The metadata database plus the blob store behind its trait.
