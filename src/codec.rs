@@ -11,7 +11,7 @@ use crate::cloud::PointCloud;
 use crate::io::{self, DecodeLimits, Format, FormatError};
 use crate::jobs::JobError;
 use crate::store::blobs::BlobReader;
-use crate::store::{BlobInfo, BlobStore, Bounds, CloudRecord, FieldInfo, NewCloud, new_id};
+use crate::store::{BlobInfo, BlobStore, Bounds, CloudRecord, FieldInfo, new_id};
 
 /// Lowers the calling thread's scheduling priority (Linux nice +10). Compute threads call it so that
 /// when the cores are saturated, the async runtime's threads (health checks, polls, status updates)
@@ -136,15 +136,15 @@ pub fn transcode_to_channel(
     }
 }
 
-/// Metadata row for a cloud held in memory.
+/// Metadata row for a cloud held in memory, to insert (`store::clouds::insert` dates it).
 pub fn cloud_row(
     cloud: &PointCloud,
     blob: &BlobInfo,
     name: String,
     format: Format,
     source_job: Option<String>,
-) -> NewCloud {
-    NewCloud {
+) -> CloudRecord {
+    CloudRecord {
         id: new_id("cld"),
         name,
         format: format.as_str().to_string(),
@@ -163,5 +163,6 @@ pub fn cloud_row(
         sha256: blob.sha256.clone(),
         blob_id: blob.id.clone(),
         source_job,
+        created_at: String::new(), // set by the insert
     }
 }

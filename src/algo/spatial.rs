@@ -933,16 +933,12 @@ fn leaf_range(n: usize, depth: u32, l: usize) -> (usize, usize) {
 
 /// Runs `f(i)` for every `i` in `0..n` in parallel chunks of [`CHUNK`], collecting the results in
 /// order. Checks `progress` once per chunk and reports the fraction done under `stage`.
-pub fn par_map_indexed<T, F>(
+pub fn par_map_indexed<T: Send, F: Fn(usize) -> T + Sync>(
     n: usize,
     progress: &dyn Progress,
     stage: &str,
     f: F,
-) -> Result<Vec<T>, AlgoError>
-where
-    T: Send,
-    F: Fn(usize) -> T + Sync,
-{
+) -> Result<Vec<T>, AlgoError> {
     let done = Done::new(n, stage, progress);
     let chunks: Vec<Vec<T>> = (0..n.div_ceil(CHUNK))
         .into_par_iter()

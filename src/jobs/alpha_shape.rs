@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, positive};
+use super::{JobError, JobOutput, JobResult, LoadedInputs, OutputArtifact, positive};
 use crate::algo::Progress;
 use crate::algo::mesh::{AlphaShapeParams, Triangulation, alpha_shape_used, mesh_stats};
 use crate::io::mesh::{write_glb, write_obj};
@@ -47,11 +47,7 @@ impl Params {
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let cloud = inputs.take_cloud()?;
     progress.report(0.0, "tetrahedralising");
     let params = AlphaShapeParams {

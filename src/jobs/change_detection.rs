@@ -6,7 +6,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, at_least_one, positive, required};
+use super::{
+    JobError, JobOutput, JobResult, LoadedInputs, OutputCloud, at_least_one, positive, required,
+};
 use crate::algo::change::{
     ChangeRegion, DistanceStats, M3c2Params, M3c2Result, MAX_NORMAL_SCALES, NormalRadii,
     Orientation as AlgoOrientation, RegionParams, c2c, centred, change_regions, distance_stats,
@@ -484,11 +486,7 @@ pub(crate) fn run_m3c2(
     m3c2(&i1, &i2, &centred(core, o), &params, progress)
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
     let reference = inputs
         .reference

@@ -11,7 +11,9 @@ use super::change_detection::{
     stats_json,
 };
 use super::pipeline::StepProgress;
-use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, parse_params};
+use super::{
+    JobError, JobOutput, JobResult, LoadedInputs, OutputArtifact, OutputCloud, parse_params,
+};
 use crate::algo::change::{c2c, change_regions, distance_stats};
 use crate::algo::spatial::{KdIndex, is_finite3, par_map_indexed};
 use crate::algo::{AlgoError, Progress};
@@ -78,11 +80,7 @@ struct PairResult {
     summary: Value,
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut epochs = std::mem::take(&mut inputs.epochs);
     if epochs.len() < 2 {
         return Err(JobError::InvalidInput(format!(

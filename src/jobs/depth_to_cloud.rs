@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, at_least_one, positive};
+use super::{JobError, JobOutput, JobResult, LoadedInputs, OutputCloud, at_least_one, positive};
 use crate::algo::Progress;
 use crate::algo::depth::{DepthParams, Intrinsics, depth_to_points};
 use crate::cloud::{FieldData, PointCloud, names};
@@ -102,11 +102,7 @@ impl Params {
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let depth = inputs.require_image("depth")?;
     if depth.channels != 1 {
         return Err(JobError::InvalidInput(format!(

@@ -5,7 +5,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, only_fields, positive, required};
+use super::{
+    JobError, JobOutput, JobResult, LoadedInputs, OutputCloud, only_fields, positive, required,
+};
 use crate::algo::Progress;
 use crate::algo::downsample as ds;
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType, names};
@@ -99,11 +101,7 @@ impl Params {
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let cloud = inputs.take_cloud()?;
     progress.report(0.0, "downsampling");
     let (out, suffix) = match p.method {

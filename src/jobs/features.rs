@@ -7,7 +7,8 @@ use serde_json::json;
 use utoipa::ToSchema;
 
 use super::{
-    JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, at_least_one, positive,
+    JobError, JobOutput, JobResult, LoadedInputs, OutputArtifact, OutputCloud, at_least_one,
+    positive,
 };
 use crate::algo::Progress;
 use crate::algo::features::{self as fx, SearchParams};
@@ -125,11 +126,7 @@ impl Params {
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
     progress.report(0.0, "neighbourhoods");
     let search = SearchParams {

@@ -6,7 +6,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud, only_fields, positive, required};
+use super::{
+    JobError, JobOutput, JobResult, LoadedInputs, OutputCloud, only_fields, positive, required,
+};
 use crate::algo::Progress;
 use crate::algo::filter as f;
 use crate::algo::smooth as sm;
@@ -212,11 +214,7 @@ impl Params {
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let cloud = inputs.take_cloud()?;
     progress.report(0.0, "filtering");
     if p.method == Method::Smooth {
@@ -320,7 +318,7 @@ fn run_smooth(
     p: &Params,
     mut cloud: crate::cloud::PointCloud,
     progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+) -> JobResult {
     let method = p.smooth_method.unwrap_or_default();
     let params = sm::SmoothParams {
         radius: p.radius.unwrap_or(1.0),

@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputCloud};
+use super::{JobError, JobOutput, JobResult, LoadedInputs, OutputCloud};
 use crate::algo::Progress;
 use crate::algo::ground::{SmrfParams, smrf};
 use crate::cloud::FieldData;
@@ -67,11 +67,7 @@ impl Params {
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
     let r = smrf(&cloud.positions, &p.smrf(), progress)?;
     let class: Vec<u8> = r.ground.iter().map(|&g| if g { 2 } else { 1 }).collect();

@@ -266,19 +266,23 @@ fn schema_name<T: utoipa::ToSchema>() -> String {
     T::name().into_owned()
 }
 
+/// The params schema of a `kinds!` row: the module's `Params`, unless the row names another.
+macro_rules! schema_of {
+    ($module:ident) => {
+        $module::Params
+    };
+    ($module:ident $schema:ident) => {
+        $module::$schema
+    };
+}
+
 /// Declares every job kind, one row each; `KINDS`, `REGISTRY`, `JobSpec` and its parse and
 /// dispatch, and the OpenAPI params schemas all come from these rows. Adding a kind is one row
 /// here plus its module (see CONTRIBUTING.md).
 macro_rules! kinds {
     ($(
-        $variant:ident = $name:literal {
-            params: $params:ty,
-            schema: $schema:ty,
-            inputs: $inputs:expr,
-            run: $run:path,
-            example: $example:literal,
-            tests: [$($test:literal),+ $(,)?] $(,)?
-        }
+        $variant:ident = $name:literal in $module:ident $(as $schema:ident)?:
+            $inputs:expr, $example:literal, [$($test:literal),+ $(,)?];
     )*) => {
         /// Every job type, as written in `type`.
         pub const KINDS: &[&str] = &[$($name),*];
@@ -287,7 +291,7 @@ macro_rules! kinds {
         pub const REGISTRY: &[KindInfo] = &[$(KindInfo {
             kind: $name,
             inputs: $inputs,
-            schema: schema_name::<$schema>,
+            schema: schema_name::<schema_of!($module $($schema)?)>,
             example: $example,
             tests: &[$($test),+],
         }),*];
@@ -295,7 +299,7 @@ macro_rules! kinds {
         /// A job's parameters, parsed and validated. One variant per kind.
         #[derive(Debug, Clone, PartialEq)]
         pub enum JobSpec {
-            $($variant($params)),*
+            $($variant($module::Params)),*
         }
 
         /// Adds every kind's params schema, and the schemas they use, to the OpenAPI document.
@@ -303,8 +307,11 @@ macro_rules! kinds {
             out: &mut Vec<(String, utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>)>,
         ) {
             $(
-                out.push((schema_name::<$schema>(), <$schema as utoipa::PartialSchema>::schema()));
-                <$schema as utoipa::ToSchema>::schemas(out);
+                out.push((
+                    schema_name::<schema_of!($module $($schema)?)>(),
+                    <schema_of!($module $($schema)?) as utoipa::PartialSchema>::schema(),
+                ));
+                <schema_of!($module $($schema)?) as utoipa::ToSchema>::schemas(out);
             )*
         }
 
@@ -312,7 +319,7 @@ macro_rules! kinds {
             /// Parses and validates `params` for `kind`, filling defaults.
             pub fn parse(kind: &str, params: &Value) -> Result<JobSpec, JobError> {
                 Ok(match kind {
-                    $($name => JobSpec::$variant(<$params as KindParams>::parse(params)?),)*
+                    $($name => JobSpec::$variant(<$module::Params as KindParams>::parse(params)?),)*
                     other => return Err(JobError::UnknownType(other.to_string())),
                 })
             }
@@ -337,13 +344,9 @@ macro_rules! kinds {
             }
 
             /// Runs the job on loaded inputs. Called on the rayon pool; never panics on user input.
-            pub fn run(
-                &self,
-                inputs: LoadedInputs,
-                progress: &dyn Progress,
-            ) -> Result<JobOutput, JobError> {
+            pub fn run(&self, inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
                 match self {
-                    $(JobSpec::$variant(p) => $run(p, inputs, progress),)*
+                    $(JobSpec::$variant(p) => $module::run(p, inputs, progress),)*
                 }
             }
         }
@@ -351,102 +354,19 @@ macro_rules! kinds {
 }
 
 kinds! {
-    AlphaShape = "alphaShape" {
-        params: alpha_shape::Params,
-        schema: alpha_shape::Params,
-        inputs: ONE_CLOUD,
-        run: alpha_shape::run,
-        example: r#"{"alpha": 0.2}"#,
-        tests: ["algo_mesh", "http_jobs"],
-    }
-    ChangeDetection = "changeDetection" {
-        params: change_detection::Params,
-        schema: change_detection::Params,
-        inputs: CLOUD_AND_REFERENCE,
-        run: change_detection::run,
-        example: "{}",
-        tests: ["algo_change", "http_change"],
-    }
-    ChangeSeries = "changeSeries" {
-        params: change_series::Params,
-        schema: change_series::Params,
-        inputs: EPOCHS,
-        run: change_series::run,
-        example: "{}",
-        tests: ["algo_change", "http_change"],
-    }
-    DepthToCloud = "depthToCloud" {
-        params: depth_to_cloud::Params,
-        schema: depth_to_cloud::Params,
-        inputs: DEPTH_IMAGE,
-        run: depth_to_cloud::run,
-        example: r#"{"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}"#,
-        tests: ["algo_depth", "http_images"],
-    }
-    Downsample = "downsample" {
-        params: downsample::Params,
-        schema: downsample::Params,
-        inputs: ONE_CLOUD,
-        run: downsample::run,
-        example: r#"{"voxelSize": 0.05}"#,
-        tests: ["algo_downsample", "http_jobs"],
-    }
-    Features = "features" {
-        params: features::Params,
-        schema: features::Params,
-        inputs: ONE_CLOUD,
-        run: features::run,
-        example: "{}",
-        tests: ["algo_features", "http_jobs"],
-    }
-    Filter = "filter" {
-        params: filter::Params,
-        schema: filter::Params,
-        inputs: ONE_CLOUD,
-        run: filter::run,
-        example: "{}",
-        tests: ["algo_filter", "http_jobs"],
-    }
-    Ground = "ground" {
-        params: ground::Params,
-        schema: ground::Params,
-        inputs: ONE_CLOUD,
-        run: ground::run,
-        example: "{}",
-        tests: ["algo_ground", "http_jobs"],
-    }
-    Pipeline = "pipeline" {
-        params: pipeline::Pipeline,
-        schema: pipeline::PipelineRequest,
-        inputs: ONE_CLOUD,
-        run: pipeline::run,
-        example: r#"{"steps": [{"type": "downsample", "params": {"voxelSize": 0.05}}]}"#,
-        tests: ["http_jobs"],
-    }
-    Segment = "segment" {
-        params: segment::Params,
-        schema: segment::Params,
-        inputs: ONE_CLOUD,
-        run: segment::run,
-        example: r#"{"distanceThreshold": 0.01}"#,
-        tests: ["algo_segment", "http_jobs"],
-    }
-    Simulate = "simulate" {
-        params: simulate::Params,
-        schema: simulate::Params,
-        inputs: NO_INPUTS,
-        run: simulate::run,
-        example: "{}",
-        tests: ["algo_simulate", "http_simulate"],
-    }
-    Stereo = "stereo" {
-        params: stereo::Params,
-        schema: stereo::Params,
-        inputs: STEREO_PAIR,
-        run: stereo::run,
-        example: r#"{"focalLength": 500.0, "baseline": 0.1}"#,
-        tests: ["algo_stereo", "http_images"],
-    }
+    // variant = type in module [as schema]: inputs, params example, test modules;
+    AlphaShape = "alphaShape" in alpha_shape: ONE_CLOUD, r#"{"alpha": 0.2}"#, ["algo_mesh", "http_jobs"];
+    ChangeDetection = "changeDetection" in change_detection: CLOUD_AND_REFERENCE, "{}", ["algo_change", "http_change"];
+    ChangeSeries = "changeSeries" in change_series: EPOCHS, "{}", ["algo_change", "http_change"];
+    DepthToCloud = "depthToCloud" in depth_to_cloud: DEPTH_IMAGE, r#"{"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}"#, ["algo_depth", "http_images"];
+    Downsample = "downsample" in downsample: ONE_CLOUD, r#"{"voxelSize": 0.05}"#, ["algo_downsample", "http_jobs"];
+    Features = "features" in features: ONE_CLOUD, "{}", ["algo_features", "http_jobs"];
+    Filter = "filter" in filter: ONE_CLOUD, "{}", ["algo_filter", "http_jobs"];
+    Ground = "ground" in ground: ONE_CLOUD, "{}", ["algo_ground", "http_jobs"];
+    Pipeline = "pipeline" in pipeline as PipelineRequest: ONE_CLOUD, r#"{"steps": [{"type": "downsample", "params": {"voxelSize": 0.05}}]}"#, ["http_jobs"];
+    Segment = "segment" in segment: ONE_CLOUD, r#"{"distanceThreshold": 0.01}"#, ["algo_segment", "http_jobs"];
+    Simulate = "simulate" in simulate: NO_INPUTS, "{}", ["algo_simulate", "http_simulate"];
+    Stereo = "stereo" in stereo: STEREO_PAIR, r#"{"focalLength": 500.0, "baseline": 0.1}"#, ["algo_stereo", "http_images"];
 }
 
 /// Inputs loaded in memory, by role.
@@ -525,6 +445,9 @@ pub struct JobOutput {
     pub clouds: Vec<OutputCloud>,
     pub artifacts: Vec<OutputArtifact>,
 }
+
+/// What every kind's `run` returns.
+pub type JobResult = Result<JobOutput, JobError>;
 
 /// Parses a params object strictly: unknown fields are errors, and messages name the field path.
 pub fn parse_params<T: DeserializeOwned>(params: &Value) -> Result<T, JobError> {

@@ -5,7 +5,7 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, JobSpec, LoadedInputs, OutputCloud};
+use super::{JobError, JobOutput, JobResult, JobSpec, LoadedInputs, OutputCloud};
 use crate::algo::Progress;
 
 /// One step as posted.
@@ -33,12 +33,12 @@ pub struct PipelineRequest {
 
 /// A validated pipeline.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Pipeline {
+pub struct Params {
     pub steps: Vec<(JobSpec, bool)>,
 }
 
-impl super::KindParams for Pipeline {
-    fn parse(params: &Value) -> Result<Pipeline, JobError> {
+impl super::KindParams for Params {
+    fn parse(params: &Value) -> Result<Params, JobError> {
         let req: PipelineRequest = super::parse_params(params)?;
         if req.steps.is_empty() || req.steps.len() > 32 {
             return Err(JobError::invalid(
@@ -81,7 +81,7 @@ impl super::KindParams for Pipeline {
             }
             steps.push((spec, step.keep));
         }
-        Ok(Pipeline { steps })
+        Ok(Params { steps })
     }
 
     fn to_json(&self) -> Value {
@@ -112,11 +112,7 @@ impl Progress for StepProgress<'_> {
     }
 }
 
-pub fn run(
-    p: &Pipeline,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
     let mut kept = Vec::new();
     let mut summaries = Vec::new();

@@ -6,7 +6,8 @@ use serde_json::{Value, json};
 use utoipa::ToSchema;
 
 use super::{
-    JobError, JobOutput, LoadedInputs, OutputCloud, at_least_one, only_fields, positive, required,
+    JobError, JobOutput, JobResult, LoadedInputs, OutputCloud, at_least_one, only_fields, positive,
+    required,
 };
 use crate::algo::Progress;
 use crate::algo::features::{SearchParams, local_shapes};
@@ -168,11 +169,7 @@ impl Params {
     }
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
     let pos = &cloud.positions;
     progress.report(0.0, "segmenting");

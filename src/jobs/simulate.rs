@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{ArtifactRef, JobError, JobOutput, LoadedInputs, OutputCloud, positive};
+use super::{ArtifactRef, JobError, JobOutput, JobResult, LoadedInputs, OutputCloud, positive};
 use crate::algo::Progress;
 use crate::algo::raycast::{Ground, Scene, Shape, Terrain};
 use crate::algo::simulate::{Materials, Pose, Sensor, lidar, random_cube, sensor_model};
@@ -662,11 +662,7 @@ fn bounds_json(cloud: &PointCloud) -> serde_json::Value {
     }
 }
 
-pub fn run(
-    p: &Params,
-    inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     match p.method {
         SimulateMethod::Random => {
             let count = usize::try_from(p.count.unwrap_or(1000))

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::{JobError, JobOutput, LoadedInputs, OutputArtifact, OutputCloud, positive};
+use super::{JobError, JobOutput, JobResult, LoadedInputs, OutputArtifact, OutputCloud, positive};
 use crate::algo::Progress;
 use crate::algo::stereo::{SgmParams, disparity_to_points, sgm};
 use crate::cloud::image::{Image, Pixels};
@@ -206,11 +206,7 @@ pub fn disparity_png(values: &[f32], width: usize, height: usize) -> std::io::Re
     Ok(out)
 }
 
-pub fn run(
-    p: &Params,
-    mut inputs: LoadedInputs,
-    progress: &dyn Progress,
-) -> Result<JobOutput, JobError> {
+pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let left = inputs.require_image("left")?;
     let right = inputs.require_image("right")?;
     if (left.width, left.height) != (right.width, right.height) {

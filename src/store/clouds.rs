@@ -46,22 +46,6 @@ pub struct CloudRecord {
     pub blob_id: String,
 }
 
-/// What is needed to insert a cloud row.
-#[derive(Debug, Clone)]
-pub struct NewCloud {
-    pub id: String,
-    pub name: String,
-    pub format: String,
-    pub point_count: u64,
-    pub nan_count: u64,
-    pub bounds: Option<Bounds>,
-    pub fields: Vec<FieldInfo>,
-    pub size_bytes: u64,
-    pub sha256: String,
-    pub blob_id: String,
-    pub source_job: Option<String>,
-}
-
 #[derive(sqlx::FromRow)]
 struct Row {
     id: String,
@@ -106,8 +90,9 @@ impl Row {
 
 const COLUMNS: &str = "id, name, format, point_count, nan_count, bounds, fields, size_bytes, sha256, blob_id, source_job, created_at";
 
-/// Inserts a cloud row inside an open transaction or on the pool.
-pub async fn insert<'e, E>(exec: E, c: &NewCloud) -> Result<CloudRecord, StoreError>
+/// Inserts a cloud row inside an open transaction or on the pool. The row's `created_at` is the
+/// time of the insert, whatever `c` holds.
+pub async fn insert<'e, E>(exec: E, c: &CloudRecord) -> Result<CloudRecord, StoreError>
 where
     E: sqlx::Executor<'e, Database = sqlx::Sqlite>,
 {
@@ -134,18 +119,8 @@ where
     .await
     .map_err(StoreError::classify)?;
     Ok(CloudRecord {
-        id: c.id.clone(),
-        name: c.name.clone(),
-        format: c.format.clone(),
-        point_count: c.point_count,
-        nan_count: c.nan_count,
-        bounds: c.bounds.clone(),
-        fields: c.fields.clone(),
-        size_bytes: c.size_bytes,
-        sha256: c.sha256.clone(),
-        source_job: c.source_job.clone(),
         created_at,
-        blob_id: c.blob_id.clone(),
+        ..c.clone()
     })
 }
 

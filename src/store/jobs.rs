@@ -5,7 +5,7 @@ use serde_json::Value;
 use sqlx::SqlitePool;
 use utoipa::ToSchema;
 
-use super::clouds::{self, CloudRecord, NewCloud};
+use super::clouds::{self, CloudRecord};
 use super::{StoreError, now_rfc3339};
 
 /// Where a job is in its life.
@@ -426,7 +426,7 @@ pub async fn succeed(
     db: &SqlitePool,
     id: &str,
     summary: Value,
-    new_clouds: &[NewCloud],
+    new_clouds: &[CloudRecord],
     artifacts: &[NewArtifact],
 ) -> Result<Vec<CloudRecord>, StoreError> {
     let mut tx = super::write_tx(db).await?;

@@ -17,7 +17,7 @@ use sqlx::sqlite::{
 };
 
 pub use blobs::{BlobInfo, BlobStore, BlobWriter, SqliteBlobStore};
-pub use clouds::{Bounds, CloudRecord, FieldInfo, NewCloud};
+pub use clouds::{Bounds, CloudRecord, FieldInfo};
 pub use jobs::{JobRecord, JobStatus, NewJob};
 pub use space::{Space, SpaceConfig, StorageHealth};
 
