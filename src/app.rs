@@ -101,7 +101,7 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
         pool,
         WorkerConfig {
             workers: cfg.workers,
-            max_points: cfg.max_points,
+            max_points: cfg.max_job_points,
             max_job_wall: Duration::from_secs(cfg.max_job_seconds),
         },
     );

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use bytes::Bytes;
 
 use crate::cloud::PointCloud;
+use crate::cloud::stats::CloudStats;
 use crate::io::{self, DecodeLimits, Format, FormatError};
 use crate::jobs::JobError;
 use crate::store::blobs::BlobReader;
@@ -38,19 +39,9 @@ pub fn load_cloud(
             rec.id, rec.format
         ))
     })?;
-    let reader = std::io::BufReader::with_capacity(
-        1 << 20,
-        BlobReader::new(blobs.clone(), handle.clone(), &rec.blob_id),
-    );
-    io::decode(
-        format,
-        reader,
-        DecodeLimits {
-            max_points,
-            body_len: Some(rec.size_bytes),
-        },
-    )
-    .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
+    let (reader, limits) = stored(blobs, handle, &rec.blob_id, rec.size_bytes, max_points);
+    io::decode_seekable(format, reader, limits)
+        .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
 }
 
 /// A blocking `Read` fed by an upload stream, so the decoder runs on a blocking thread while bytes arrive.
@@ -74,12 +65,14 @@ impl Read for ChannelReader {
     }
 }
 
-/// Decodes the chunks arriving on `rx` until the sender closes.
-pub fn decode_stream(
+/// Checks the chunks arriving on `rx` until the sender closes, holding none of the points: the
+/// statistics of the cloud, or `None` for LAS/LAZ, whose header and length are checked here and
+/// whose points are read from the stored blob afterwards (`scan_blob`: the crate needs `Seek`).
+pub fn scan_stream(
     rx: tokio::sync::mpsc::Receiver<Bytes>,
     format: Format,
     limits: DecodeLimits,
-) -> Result<PointCloud, FormatError> {
+) -> Result<Option<CloudStats>, FormatError> {
     let mut reader = std::io::BufReader::with_capacity(
         1 << 20,
         ChannelReader {
@@ -87,11 +80,53 @@ pub fn decode_stream(
             cur: Bytes::new(),
         },
     );
-    let cloud = io::decode(format, &mut reader, limits)?;
+    let stats = match format.family() {
+        "las" => {
+            io::las::check_stream(&mut reader, limits)?;
+            None
+        }
+        _ => Some(io::scan_stream(
+            format,
+            &mut reader,
+            limits,
+            io::RUN_POINTS,
+        )?),
+    };
     // Keep consuming whatever follows the last element, so the stored blob holds every uploaded
     // byte (downloads in the upload's format are byte-exact) rather than stopping short.
     std::io::copy(&mut reader, &mut std::io::sink()).map_err(|e| FormatError::Io(e.to_string()))?;
-    Ok(cloud)
+    Ok(stats)
+}
+
+/// The statistics of a stored cloud, decoded from its blob run by run.
+pub fn scan_blob(
+    blobs: &Arc<dyn BlobStore>,
+    handle: &tokio::runtime::Handle,
+    blob: &BlobInfo,
+    format: Format,
+    max_points: u64,
+) -> Result<CloudStats, FormatError> {
+    let (reader, limits) = stored(blobs, handle, &blob.id, blob.size_bytes, max_points);
+    io::scan(format, reader, limits, io::RUN_POINTS)
+}
+
+/// A reader over a stored blob and the limits its decode runs under.
+fn stored(
+    blobs: &Arc<dyn BlobStore>,
+    handle: &tokio::runtime::Handle,
+    blob_id: &str,
+    size: u64,
+    max_points: u64,
+) -> (BlobReader, DecodeLimits) {
+    let reader = BlobReader::new(blobs.clone(), handle.clone(), blob_id);
+    let body_len = Some(size);
+    (
+        reader,
+        DecodeLimits {
+            max_points,
+            body_len,
+        },
+    )
 }
 
 /// A blocking `Write` that forwards chunks to a streaming response.
@@ -136,9 +171,9 @@ pub fn transcode_to_channel(
     }
 }
 
-/// Metadata row for a cloud held in memory, to insert (`store::clouds::insert` dates it).
+/// The metadata row of a stored cloud, to insert (`store::clouds::insert` dates it).
 pub fn cloud_row(
-    cloud: &PointCloud,
+    stats: &CloudStats,
     blob: &BlobInfo,
     name: String,
     format: Format,
@@ -148,15 +183,17 @@ pub fn cloud_row(
         id: new_id("cld"),
         name,
         format: format.as_str().to_string(),
-        point_count: cloud.len() as u64,
-        nan_count: cloud.nan_count() as u64,
-        bounds: cloud.bounds().map(|(min, max)| Bounds { min, max }),
-        fields: cloud
+        point_count: stats.points,
+        nan_count: stats.non_finite,
+        bounds: stats.bounds.map(|(min, max)| Bounds { min, max }),
+        fields: stats
             .fields
             .iter()
             .map(|f| FieldInfo {
                 name: f.name.clone(),
-                ty: f.data.scalar_type().name().to_string(),
+                ty: f.ty.name().to_string(),
+                min: f.range.map(|r| r.0),
+                max: f.range.map(|r| r.1),
             })
             .collect(),
         size_bytes: blob.size_bytes,

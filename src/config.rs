@@ -21,12 +21,19 @@ pub struct Config {
     /// Threads of the shared rayon pool (0 = one per core).
     #[arg(long, env = "POINTD_THREADS", default_value_t = 0)]
     pub threads: usize,
-    /// Largest accepted upload body, in bytes (larger gets 413 while streaming).
-    #[arg(long, env = "POINTD_MAX_UPLOAD_BYTES", default_value_t = 4 << 30)]
+    /// Largest accepted upload body, in bytes (larger gets 413 while streaming). Cloud uploads are
+    /// streamed to the store, so this bounds disk, not memory.
+    #[arg(long, env = "POINTD_MAX_UPLOAD_BYTES", default_value_t = DEFAULT_MAX_UPLOAD_BYTES)]
     pub max_upload_bytes: u64,
-    /// Most points a cloud may hold (checked against the header before anything is allocated).
-    #[arg(long, env = "POINTD_MAX_POINTS", default_value_t = 200_000_000)]
+    /// Most points an uploaded cloud may hold (checked against the header before anything is
+    /// allocated; uploads are described in a streaming pass, so this bounds disk, not memory).
+    #[arg(long, env = "POINTD_MAX_POINTS", default_value_t = DEFAULT_MAX_POINTS)]
     pub max_points: u64,
+    /// Most points held in memory at once: a job's input cloud (a larger one fails with
+    /// payload_too_large), a simulation's output, an image's pixels. The default, at today's
+    /// ~95 B/point peak, fits a 24 GiB machine.
+    #[arg(long, env = "POINTD_MAX_JOB_POINTS", default_value_t = DEFAULT_MAX_JOB_POINTS)]
+    pub max_job_points: u64,
     /// Most jobs waiting in the queue; more get 429 queue_full.
     #[arg(long, env = "POINTD_MAX_QUEUED_JOBS", default_value_t = 1000)]
     pub max_queued_jobs: u64,
@@ -47,6 +54,13 @@ pub struct Config {
     pub reserve_bytes: Option<u64>,
 }
 
+/// 20 GiB: a survey capture of 10⁹ points as LAZ is about 8–15 GB.
+pub const DEFAULT_MAX_UPLOAD_BYTES: u64 = 20 << 30;
+/// 10⁹ points, with room for a header that rounds up.
+pub const DEFAULT_MAX_POINTS: u64 = 1_000_000_000;
+/// 2·10⁸ points.
+pub const DEFAULT_MAX_JOB_POINTS: u64 = 200_000_000;
+
 impl Config {
     /// A config for tests and embedding: everything default, data in `dir`, an ephemeral port.
     pub fn for_dir(dir: impl Into<PathBuf>) -> Config {
@@ -56,8 +70,9 @@ impl Config {
             database_url: None,
             workers: 2,
             threads: 0,
-            max_upload_bytes: 4 << 30,
-            max_points: 200_000_000,
+            max_upload_bytes: DEFAULT_MAX_UPLOAD_BYTES,
+            max_points: DEFAULT_MAX_POINTS,
+            max_job_points: DEFAULT_MAX_JOB_POINTS,
             max_queued_jobs: 1000,
             max_job_seconds: 3600,
             max_wait_seconds: 300,

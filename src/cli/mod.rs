@@ -153,7 +153,7 @@ fn read_cloud(path: &Path) -> Result<PointCloud, RunError> {
         max_points: u64::MAX,
         body_len: len,
     };
-    io::decode(format, reader, limits)
+    io::decode_seekable(format, reader, limits)
         .map_err(|e| RunError::input(e.code(), format!("{}: {e}", path.display())))
 }
 

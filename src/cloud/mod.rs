@@ -76,6 +76,8 @@ macro_rules! each_variant {
     };
 }
 
+pub mod stats;
+
 impl FieldData {
     /// An empty column of the given type with room for `cap` values.
     pub fn with_capacity(ty: ScalarType, cap: usize) -> FieldData {
@@ -136,6 +138,28 @@ impl FieldData {
             FieldData::F32(v) => v.push(x as f32),
             FieldData::F64(v) => v.push(x),
         }
+    }
+
+    /// True when every value is zero (or there is none).
+    #[allow(clippy::unnecessary_cast)]
+    pub fn all_zero(&self) -> bool {
+        each_variant!(self, v => v.iter().all(|&x| x as f64 == 0.0))
+    }
+
+    /// Appends `other`'s values; `false` (and nothing appended) when its type differs.
+    pub fn append(&mut self, other: FieldData) -> bool {
+        match (self, other) {
+            (FieldData::I8(a), FieldData::I8(b)) => a.extend(b),
+            (FieldData::U8(a), FieldData::U8(b)) => a.extend(b),
+            (FieldData::I16(a), FieldData::I16(b)) => a.extend(b),
+            (FieldData::U16(a), FieldData::U16(b)) => a.extend(b),
+            (FieldData::I32(a), FieldData::I32(b)) => a.extend(b),
+            (FieldData::U32(a), FieldData::U32(b)) => a.extend(b),
+            (FieldData::F32(a), FieldData::F32(b)) => a.extend(b),
+            (FieldData::F64(a), FieldData::F64(b)) => a.extend(b),
+            _ => return false,
+        }
+        true
     }
 
     /// A new column holding the values at `indices`, in that order.
@@ -340,19 +364,9 @@ impl PointCloud {
 
     /// Axis-aligned bounds of the finite points, or `None` if there are none.
     pub fn bounds(&self) -> Option<([f64; 3], [f64; 3])> {
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        let mut any = false;
-        for p in &self.positions {
-            if p.iter().all(|c| c.is_finite()) {
-                any = true;
-                for k in 0..3 {
-                    lo[k] = lo[k].min(p[k]);
-                    hi[k] = hi[k].max(p[k]);
-                }
-            }
-        }
-        any.then_some((lo, hi))
+        let mut bounds = None;
+        stats::extend_bounds(&mut bounds, &self.positions);
+        bounds
     }
 }
 

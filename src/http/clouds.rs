@@ -11,9 +11,11 @@ use utoipa::{IntoParams, ToSchema};
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
 use super::shared::{blob_response, body_error, delete_with_blob, located, upload_budget};
+use crate::cloud::stats::CloudStats;
 use crate::code::Code;
 use crate::codec::{self, cloud_row, lower_thread_priority};
 use crate::io::{self, DecodeLimits, Format};
+use crate::store::BlobInfo;
 use crate::store::clouds::{self, CloudFilter};
 use crate::store::{BlobWriter, CloudRecord};
 
@@ -188,7 +190,7 @@ async fn ingest(
     };
     let decoder = tokio::task::spawn_blocking(move || {
         lower_thread_priority();
-        codec::decode_stream(rx, format, limits)
+        codec::scan_stream(rx, format, limits)
     });
     let mut writer = st.store.blobs.create().await?;
     let streamed = stream_into(st, &mut writer, &tx, first, &mut chunks, limit).await;
@@ -198,18 +200,15 @@ async fn ingest(
         (Err(e), _) => Err(e),
         (Ok(()), Err(join)) => Err(ApiError::internal("decoder task", &join)),
         (Ok(()), Ok(Err(fe))) => Err(ApiError::from(fe)),
-        (Ok(()), Ok(Ok(cloud))) => Ok(cloud),
+        (Ok(()), Ok(Ok(stats))) => Ok(stats),
     };
     let blob_id = writer.id().to_string();
     let stored = match result {
-        Ok(cloud) => match writer.finish().await {
-            Ok(info) => {
-                let row = cloud_row(&cloud, &info, name, stored_format, None);
-                drop(cloud);
-                clouds::insert(&st.store.db, &row)
-                    .await
-                    .map_err(ApiError::from)
-            }
+        Ok(stats) => match writer.finish().await {
+            Ok(info) => match stats {
+                Some(stats) => Ok((stats, info)),
+                None => scan_stored(st, &info, format).await.map(|s| (s, info)),
+            },
             Err(e) => Err(e.into()),
         },
         Err(e) => {
@@ -217,11 +216,39 @@ async fn ingest(
             Err(e)
         }
     };
+    let stored = match stored {
+        Ok((stats, info)) => {
+            let row = cloud_row(&stats, &info, name, stored_format, None);
+            clouds::insert(&st.store.db, &row)
+                .await
+                .map_err(ApiError::from)
+        }
+        Err(e) => Err(e),
+    };
     if stored.is_err() {
         // abort() cannot commit on a full disk; this delete may use the reserve.
         let _ = st.store.delete_blob(&blob_id).await;
     }
     stored
+}
+
+/// The statistics of a stored upload read back from its blob (LAS/LAZ: the crate needs `Seek`).
+async fn scan_stored(
+    st: &AppState,
+    info: &BlobInfo,
+    format: Format,
+) -> Result<CloudStats, ApiError> {
+    let blobs = st.store.blobs.clone();
+    let handle = tokio::runtime::Handle::current();
+    let info = info.clone();
+    let max_points = st.cfg.max_points;
+    tokio::task::spawn_blocking(move || {
+        lower_thread_priority();
+        codec::scan_blob(&blobs, &handle, &info, format, max_points)
+    })
+    .await
+    .map_err(|e| ApiError::internal("decoder task", &e))?
+    .map_err(ApiError::from)
 }
 
 /// Copies chunks into the blob and the decoder, enforcing the byte limit as they arrive. When the decoder
@@ -334,7 +361,9 @@ pub struct DownloadQuery {
         (status = 200, description = "The cloud file, streamed", content_type = "application/octet-stream", body = Vec<u8>,
             headers(("X-Pointd-Dropped-Fields" = String, description = "Comma-separated fields the requested format cannot carry (absent when none)"),
                 ("X-Pointd-Dropped-Points" = u64, description = "Points left out because the format cannot hold their non-finite coordinates (LAS/LAZ; absent when none)"))),
-        (status = 404, body = ErrorBody), (status = 415, body = ErrorBody)))]
+        (status = 404, body = ErrorBody),
+        (status = 413, description = "A conversion of a cloud over POINTD_MAX_JOB_POINTS (payload_too_large); the stored format always streams", body = ErrorBody),
+        (status = 415, body = ErrorBody)))]
 pub async fn download(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -368,6 +397,19 @@ pub async fn download(
             Some(&rec.sha256),
         ));
     }
+    // A conversion decodes the whole cloud; refuse it before the 200 goes out.
+    if rec.point_count > st.cfg.max_job_points {
+        return Err(ApiError::new(
+            Code::PayloadTooLarge,
+            format!(
+                "converting cloud {id} ({} points) to {} needs it in memory, over POINTD_MAX_JOB_POINTS ({}); download it in its stored format ({}), which streams",
+                rec.point_count,
+                wanted.as_str(),
+                st.cfg.max_job_points,
+                rec.format
+            ),
+        ));
+    }
     let mut headers = (headers, axum::http::HeaderMap::new());
     if !dropped.is_empty()
         && let Ok(v) = dropped.join(",").parse()
@@ -380,7 +422,7 @@ pub async fn download(
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
     let blobs = st.store.blobs.clone();
     let handle = tokio::runtime::Handle::current();
-    let max_points = st.cfg.max_points;
+    let max_points = st.cfg.max_job_points;
     tokio::task::spawn_blocking(move || {
         lower_thread_priority();
         codec::transcode_to_channel(&blobs, &handle, &rec, max_points, wanted, tx);

@@ -17,6 +17,9 @@ use crate::io::image as imageio;
 use crate::store::images::{self, ImageRecord};
 use crate::store::new_id;
 
+/// Images are decoded from memory, so their bodies have a cap of their own below the cloud limit.
+pub const MAX_IMAGE_BYTES: u64 = 1 << 30;
+
 /// Upload options.
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
@@ -31,7 +34,7 @@ pub struct ImageUploadQuery {
     request_body(content = Vec<u8>, description = "The image file as a raw body: PNG (8/16-bit grey, grey+alpha, RGB, RGBA), TIFF (8/16-bit or 32-bit float greyscale) or PFM", content_type = "application/octet-stream"),
     responses(
         (status = 201, description = "Stored", body = ImageRecord),
-        (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES, or more pixels than POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody),
+        (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody),
         (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody),
         (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody),
         (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody),
@@ -44,6 +47,10 @@ pub async fn upload(
     req: Request,
 ) -> Result<Response, ApiError> {
     let (limit, declared) = upload_budget(&st, &headers)?;
+    let limit = limit.min(MAX_IMAGE_BYTES);
+    if declared.is_some_and(|n| n > limit) {
+        return Err(ApiError::too_large(limit));
+    }
     // Images are decoded from memory, so the body is gathered first, counting bytes as they arrive.
     // A declared length only sizes the first allocation, capped: the header is the client's word.
     let mut body = Vec::with_capacity(declared.unwrap_or(0).min(64 << 20) as usize);
@@ -64,7 +71,7 @@ pub async fn upload(
             ),
         ));
     }
-    let max_pixels = st.cfg.max_points;
+    let max_pixels = st.cfg.max_job_points;
     let body = Bytes::from(body);
     let decoded = body.clone();
     let (format, img) = tokio::task::spawn_blocking(move || {

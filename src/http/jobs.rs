@@ -54,7 +54,7 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
         .with_details(json!({"line": e.line(), "column": e.column()}))
     })?;
     let spec = JobSpec::parse(&req.kind, &req.params)?;
-    spec.check_limits(st.cfg.max_points)?;
+    spec.check_limits(st.cfg.max_job_points)?;
     for r in spec.artifact_inputs() {
         jobstore::artifact(&st.store.db, &r.job, &r.name).await?;
     }

@@ -1,21 +1,23 @@
 //! LAS / LAZ 1.2–1.4 through the `las` crate (LAZ via its pure-Rust `laz` feature).
 //!
-//! The crate needs `Read + Seek`, so the decoder reads the public header from the stream first
-//! (rejecting a point count over the limit, or one the body cannot hold, before anything else),
-//! then buffers the rest of the file in memory — at most the upload limit — and decodes from that.
+//! The crate needs `Read + Seek`. From a seekable reader (a stored blob, a file) the points are
+//! decoded in place, run by run, never holding the file. An upload stream is only checked as it
+//! arrives (`check_stream`: the public header's limits, then the length); its points are read from
+//! the store afterwards. `read_buffered_into` serves the one caller left with a plain stream (a
+//! pipe into the CLI): it buffers the file in memory, at most the upload limit.
 //! Scale, offset, point format and version go into `CloudMeta::las` so a LAS download re-encodes
 //! the same integers. Kept as fields: `intensity`, `return_number`, `number_of_returns`,
 //! `classification`, `scan_angle`, `user_data`, `point_source_id`, `gps_time`, `red green blue`
 //! (u16, as LAS stores them) and `nir`, plus the flags `scan_direction`, `edge_of_flight_line`,
 //! `synthetic`, `key_point`, `withheld`, `overlap`, `scanner_channel` (u8) when any point sets one.
 
-use std::io::{self, Cursor, Read, Write};
+use std::io::{self, BufReader, Cursor, Read, Seek, SeekFrom, Write};
 
 use las::point::Classification;
 use las::{Point, Transform, Vector};
 
 use crate::cloud::{Field, FieldData, LasMeta, PointCloud, ScalarType};
-use crate::io::{DecodeLimits, FormatError};
+use crate::io::{DecodeLimits, Decoded, Decoding, FormatError, PointSink};
 
 /// The 1.4 public header is the longest (375 bytes).
 const MAX_PUBLIC_HEADER: u64 = 375;
@@ -152,37 +154,40 @@ impl Columns {
         }
     }
 
-    /// The cloud: the format's dimensions as fields, and the flag columns that are not all zero.
-    fn into_cloud(self) -> PointCloud {
+    /// The points gathered since the last run, with the format's dimensions and every flag column
+    /// as fields (the sink leaves out the flags no point sets: `Decoded::drop_if_zero`).
+    /// `next`: the points to make room for in the following run.
+    fn take_run(&mut self, next: usize) -> PointCloud {
         let format = self.format;
+        let mut fresh = Columns::new(next, format);
+        std::mem::swap(self, &mut fresh);
+        let c = fresh;
         let mut fields = vec![
-            ("intensity", FieldData::U16(self.intensity)),
-            ("return_number", FieldData::U8(self.return_number)),
-            ("number_of_returns", FieldData::U8(self.number_of_returns)),
-            ("classification", FieldData::U8(self.classification)),
-            ("scan_angle", FieldData::F32(self.scan_angle)),
-            ("user_data", FieldData::U8(self.user_data)),
-            ("point_source_id", FieldData::U16(self.point_source_id)),
+            ("intensity", FieldData::U16(c.intensity)),
+            ("return_number", FieldData::U8(c.return_number)),
+            ("number_of_returns", FieldData::U8(c.number_of_returns)),
+            ("classification", FieldData::U8(c.classification)),
+            ("scan_angle", FieldData::F32(c.scan_angle)),
+            ("user_data", FieldData::U8(c.user_data)),
+            ("point_source_id", FieldData::U16(c.point_source_id)),
         ];
         if format.has_gps_time {
-            fields.push(("gps_time", FieldData::F64(self.gps_time)));
+            fields.push(("gps_time", FieldData::F64(c.gps_time)));
         }
         if format.has_color {
-            let [r, g, b] = self.rgb;
+            let [r, g, b] = c.rgb;
             fields.push(("red", FieldData::U16(r)));
             fields.push(("green", FieldData::U16(g)));
             fields.push(("blue", FieldData::U16(b)));
         }
         if format.has_nir {
-            fields.push(("nir", FieldData::U16(self.nir)));
+            fields.push(("nir", FieldData::U16(c.nir)));
         }
-        for (name, values) in FLAGS.iter().zip(self.flags) {
-            if values.iter().any(|&v| v != 0) {
-                fields.push((name, FieldData::U8(values)));
-            }
+        for (name, values) in FLAGS.iter().zip(c.flags) {
+            fields.push((name, FieldData::U8(values)));
         }
         PointCloud {
-            positions: self.positions,
+            positions: c.positions,
             position_type: ScalarType::F64,
             fields: fields
                 .into_iter()
@@ -196,12 +201,25 @@ impl Columns {
     }
 }
 
-/// Reads a LAS or LAZ file.
-pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
-    let mut buf = Vec::new();
-    (&mut reader)
+/// What the public header says, checked against the limits and the body length.
+struct Claim {
+    points: u64,
+    compressed: bool,
+    /// Bytes an uncompressed file needs for the points it claims.
+    need: u128,
+}
+
+/// Reads and checks the public header from the first bytes of `reader` (into `buf`): a point
+/// count over the limit, or more points than `limits.body_len` bytes can hold, is refused before
+/// anything else is read.
+fn read_claim(
+    reader: &mut impl Read,
+    buf: &mut Vec<u8>,
+    limits: DecodeLimits,
+) -> Result<Claim, FormatError> {
+    reader
         .take(MAX_PUBLIC_HEADER)
-        .read_to_end(&mut buf)
+        .read_to_end(buf)
         .map_err(|e| FormatError::Io(e.to_string()))?;
     if !buf.starts_with(b"LASF") {
         return Err(malformed(
@@ -246,29 +264,86 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
             &format!("{need} bytes"),
         ));
     }
+    Ok(Claim {
+        points,
+        compressed,
+        need,
+    })
+}
+
+/// Refuses an uncompressed file that ends before the points its header claims.
+fn check_length(claim: &Claim, file_len: u64) -> Result<(), FormatError> {
+    if !claim.compressed && claim.need > file_len as u128 {
+        return Err(malformed(
+            format!(
+                "the LAS point data ends at byte {file_len}, before the {} points the header claims",
+                claim.points
+            ),
+            Some(file_len),
+            &format!("{} bytes", claim.need),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks an upload stream as it arrives, holding only the header: the limits up front, then the
+/// length. The points are decoded from the stored file afterwards (`read_into`).
+pub fn check_stream(mut reader: impl Read, limits: DecodeLimits) -> Result<(), FormatError> {
+    let mut buf = Vec::new();
+    let claim = read_claim(&mut reader, &mut buf, limits)?;
+    let rest =
+        io::copy(&mut reader, &mut io::sink()).map_err(|e| FormatError::Io(e.to_string()))?;
+    check_length(&claim, buf.len() as u64 + rest)
+}
+
+/// Reads a LAS or LAZ file from a stream that cannot seek, buffering it in memory.
+pub fn read_buffered_into(
+    mut reader: impl Read,
+    limits: DecodeLimits,
+    out: &mut dyn PointSink,
+) -> Decoding {
+    let mut buf = Vec::new();
+    let claim = read_claim(&mut reader, &mut buf, limits)?;
     reader
         .read_to_end(&mut buf)
         .map_err(|e| FormatError::Io(e.to_string()))?;
-    let file_len = buf.len() as u64;
-    if !compressed && need > file_len as u128 {
-        return Err(malformed(
-            format!(
-                "the LAS point data ends at byte {file_len}, before the {points} points the header claims"
-            ),
-            Some(file_len),
-            &format!("{need} bytes"),
-        ));
-    }
-    let mut r = las::Reader::new(Cursor::new(buf)).map_err(crate_err)?;
+    check_length(&claim, buf.len() as u64)?;
+    read_into(Cursor::new(buf), limits, out)
+}
+
+/// Reads a LAS or LAZ file.
+pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+    crate::io::collect(|sink| read_buffered_into(reader, limits, sink))
+}
+
+/// Reads a LAS or LAZ file in place, run by run.
+pub fn read_into<R: Read + Seek + Send + Sync + 'static>(
+    mut reader: R,
+    limits: DecodeLimits,
+    out: &mut dyn PointSink,
+) -> Decoding {
+    let io_err = |e: io::Error| FormatError::Io(e.to_string());
+    let file_len = reader.seek(SeekFrom::End(0)).map_err(io_err)?;
+    reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
+    let mut buf = Vec::new();
+    let claim = read_claim(&mut reader, &mut buf, limits)?;
+    check_length(&claim, file_len)?;
+    let points = claim.points;
+    reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
+    let mut r = las::Reader::new(BufReader::with_capacity(1 << 20, reader)).map_err(crate_err)?;
     let header = r.header().clone();
     let format = *header.point_format();
     let t = header.transforms();
     let version = header.version();
-    // LAZ has no minimum size per point, so reserve by what arrived; vectors grow past it if needed.
-    let mut columns = Columns::new(usize::try_from(points.min(file_len)).unwrap_or(0), format);
+    let run = out.run_points().max(1) as u64;
+    // LAZ has no minimum size per point, so reserve by the file's size; vectors grow past it if needed.
+    let reserve = points.min(file_len).min(run);
+    let mut columns = Columns::new(usize::try_from(reserve).unwrap_or(0), format);
     let mut done = 0u64;
     while done < points {
-        let data = r.read_points(CHUNK.min(points - done)).map_err(crate_err)?;
+        let data = r
+            .read_points(CHUNK.min(points - done).min(run))
+            .map_err(crate_err)?;
         if data.is_empty() {
             return Err(malformed(
                 format!("the LAS data ends after {done} of {points} points"),
@@ -280,17 +355,27 @@ pub fn read(mut reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, F
             columns.push(&p.map_err(crate_err)?);
         }
         done += data.len() as u64;
+        if columns.positions.len() as u64 >= run && done < points {
+            let next = (points - done).min(run);
+            out.run(columns.take_run(usize::try_from(next).unwrap_or(0)))?;
+        }
     }
-    let mut cloud = columns.into_cloud();
+    out.run(columns.take_run(0))?;
     let mut plain_format = format;
     plain_format.is_compressed = false;
-    cloud.meta.las = Some(LasMeta {
-        scale: [t.x.scale, t.y.scale, t.z.scale],
-        offset: [t.x.offset, t.y.offset, t.z.offset],
-        point_format: plain_format.to_u8().map_err(crate_err)?,
-        version: (version.major, version.minor),
-    });
-    Ok(cloud)
+    Ok(Decoded {
+        meta: crate::cloud::CloudMeta {
+            las: Some(LasMeta {
+                scale: [t.x.scale, t.y.scale, t.z.scale],
+                offset: [t.x.offset, t.y.offset, t.z.offset],
+                point_format: plain_format.to_u8().map_err(crate_err)?,
+                version: (version.major, version.minor),
+            }),
+            ..Default::default()
+        },
+        drop_if_zero: &FLAGS,
+        ..Default::default()
+    })
 }
 
 /// The point format to write: the one read when it still fits the fields, else the smallest that

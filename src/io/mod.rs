@@ -8,9 +8,10 @@ pub mod pcd;
 pub mod ply;
 pub mod xyz;
 
-use std::io::{Read, Write};
+use std::io::{Read, Seek, Write};
 
-use crate::cloud::{PointCloud, ScalarType};
+use crate::cloud::stats::CloudStats;
+use crate::cloud::{CloudMeta, FieldData, PointCloud, ScalarType};
 
 /// A file format the service reads or writes.
 #[derive(
@@ -45,6 +46,20 @@ pub const FORMAT_NAMES: &str =
     "ply, ply-ascii, ply-be, pcd, pcd-ascii, pcd-compressed, las, laz, xyz, csv";
 
 impl Format {
+    /// Every format, each encoding once.
+    pub const ALL: [Format; 10] = [
+        Format::Ply,
+        Format::PlyAscii,
+        Format::PlyBe,
+        Format::Pcd,
+        Format::PcdAscii,
+        Format::PcdCompressed,
+        Format::Las,
+        Format::Laz,
+        Format::Xyz,
+        Format::Csv,
+    ];
+
     /// The canonical name used in metadata and `?format=`.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -296,18 +311,238 @@ fn sniff_ply_encoding(head: &[u8]) -> Option<Format> {
     }
 }
 
+/// A reader LAS/LAZ can be decoded from in place (the `las` crate's bounds).
+pub trait SeekRead: Read + Seek + Send + Sync + 'static {}
+impl<T: Read + Seek + Send + Sync + 'static> SeekRead for T {}
+
+/// Points per run when a decode streams (`scan`, tiles): a few MiB at most, and per-run costs vanish.
+pub const RUN_POINTS: usize = 1 << 16;
+
+/// Where a decoder delivers its points: runs of consecutive points, in file order.
+pub trait PointSink {
+    /// Points a run holds before the decoder passes it on (`usize::MAX`: the whole cloud in one).
+    fn run_points(&self) -> usize;
+    /// The next run. Every run of a decode has the same fields in the same order and types, and
+    /// there is at least one run (maybe empty: it still names the fields). `meta` is left empty;
+    /// the decode's `Decoded` carries it.
+    fn run(&mut self, run: PointCloud) -> Result<(), FormatError>;
+}
+
+/// What a decode reports after its last run.
+#[derive(Debug, Clone, Default)]
+pub struct Decoded {
+    pub meta: CloudMeta,
+    /// Fields that are not part of the cloud when every value is zero (LAS flags no point sets):
+    /// a streaming decoder cannot know it before the end, so the sink leaves them out.
+    pub drop_if_zero: &'static [&'static str],
+    /// f64 fields that become u8 when every value is a whole number in 0..=255, else f32 (text
+    /// colours, whose type shows only once every line is read).
+    pub bytes_if_whole: &'static [&'static str],
+}
+
+/// What a streaming decode returns.
+pub type Decoding = Result<Decoded, FormatError>;
+
+/// Moves the points gathered since the last run into a new run, leaving room for `cap` more.
+pub(crate) fn take_run(
+    positions: &mut Vec<[f64; 3]>,
+    position_type: ScalarType,
+    names: &[String],
+    fields: &mut [FieldData],
+    cap: usize,
+) -> PointCloud {
+    let fields = fields
+        .iter_mut()
+        .map(|f| std::mem::replace(f, FieldData::with_capacity(f.scalar_type(), cap)));
+    PointCloud {
+        positions: std::mem::replace(positions, Vec::with_capacity(cap)),
+        position_type,
+        fields: named_fields(names.to_vec(), fields.collect()),
+        meta: Default::default(),
+    }
+}
+
+/// Gathers every run into one cloud (a single run is taken as it is, without a copy).
+struct Collect {
+    cloud: Option<PointCloud>,
+    run: usize,
+}
+
+impl PointSink for Collect {
+    fn run_points(&self) -> usize {
+        self.run
+    }
+
+    fn run(&mut self, run: PointCloud) -> Result<(), FormatError> {
+        match &mut self.cloud {
+            None => self.cloud = Some(run),
+            Some(c) => {
+                c.positions.extend_from_slice(&run.positions);
+                for (f, g) in c.fields.iter_mut().zip(run.fields) {
+                    if f.name != g.name || !f.data.append(g.data) {
+                        return Err(FormatError::Io(format!(
+                            "internal: a run's field `{}` differs from the first run's",
+                            g.name
+                        )));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs `decode` with a sink that gathers the whole cloud in one run.
+pub(crate) fn collect(
+    decode: impl FnOnce(&mut dyn PointSink) -> Decoding,
+) -> Result<PointCloud, FormatError> {
+    collect_runs(usize::MAX, decode)
+}
+
+/// `decode_seekable`, with the decoder passing its points on in runs of `run` (the same cloud
+/// whatever `run` is: what a streaming consumer sees, gathered).
+pub fn decode_runs(
+    format: Format,
+    reader: impl SeekRead,
+    limits: DecodeLimits,
+    run: usize,
+) -> Result<PointCloud, FormatError> {
+    collect_runs(run, |sink| {
+        decode_seekable_into(format, reader, limits, sink)
+    })
+}
+
+fn collect_runs(
+    run: usize,
+    decode: impl FnOnce(&mut dyn PointSink) -> Decoding,
+) -> Result<PointCloud, FormatError> {
+    let mut sink = Collect { cloud: None, run };
+    let d = decode(&mut sink)?;
+    let mut cloud = sink.cloud.unwrap_or_default();
+    cloud
+        .fields
+        .retain(|f| !(d.drop_if_zero.contains(&f.name.as_str()) && f.data.all_zero()));
+    for f in &mut cloud.fields {
+        if d.bytes_if_whole.contains(&f.name.as_str())
+            && let FieldData::F64(v) = &f.data
+        {
+            f.data = if v
+                .iter()
+                .all(|x| x.fract() == 0.0 && (0.0..=255.0).contains(x))
+            {
+                FieldData::U8(v.iter().map(|&x| x as u8).collect())
+            } else {
+                FieldData::F32(v.iter().map(|&x| x as f32).collect())
+            };
+        }
+    }
+    cloud.meta = d.meta;
+    Ok(cloud)
+}
+
+/// Folds every run into a `CloudStats` and drops the points.
+struct Scan {
+    stats: CloudStats,
+    run: usize,
+}
+
+impl PointSink for Scan {
+    fn run_points(&self) -> usize {
+        self.run
+    }
+
+    fn run(&mut self, run: PointCloud) -> Result<(), FormatError> {
+        self.stats.add(&run);
+        Ok(())
+    }
+}
+
+/// Runs `decode` with a sink that keeps only the statistics, in runs of `run` points.
+fn scan_with(
+    run: usize,
+    decode: impl FnOnce(&mut dyn PointSink) -> Decoding,
+) -> Result<CloudStats, FormatError> {
+    let mut sink = Scan {
+        stats: CloudStats::default(),
+        run,
+    };
+    let d = decode(&mut sink)?;
+    sink.stats.drop_if_zero(d.drop_if_zero);
+    sink.stats.bytes_if_whole(d.bytes_if_whole);
+    Ok(sink.stats)
+}
+
 /// Decodes a whole cloud from a reader, streaming. `format` comes from `sniff` or a `?format=`
-/// override; every variant of a family reads every encoding of it.
+/// override; every variant of a family reads every encoding of it. LAS/LAZ are buffered in memory
+/// here (the crate needs `Seek`); `decode_seekable` reads them without that.
 pub fn decode(
     format: Format,
     reader: impl Read,
     limits: DecodeLimits,
 ) -> Result<PointCloud, FormatError> {
+    collect(|sink| decode_into(format, reader, limits, sink))
+}
+
+/// `decode` from a seekable reader: LAS/LAZ stream from it too, never holding the file.
+pub fn decode_seekable(
+    format: Format,
+    reader: impl SeekRead,
+    limits: DecodeLimits,
+) -> Result<PointCloud, FormatError> {
+    collect(|sink| decode_seekable_into(format, reader, limits, sink))
+}
+
+/// The statistics of a cloud file, decoded run by run without holding its points. Fails with the
+/// same errors as `decode`. `run` is the points per run (`RUN_POINTS` unless a test says otherwise).
+pub fn scan(
+    format: Format,
+    reader: impl SeekRead,
+    limits: DecodeLimits,
+    run: usize,
+) -> Result<CloudStats, FormatError> {
+    scan_with(run, |sink| {
+        decode_seekable_into(format, reader, limits, sink)
+    })
+}
+
+/// `scan` of a stream that cannot seek: every format but LAS/LAZ (whose statistics come from the
+/// stored file afterwards: see `las::check_stream`).
+pub fn scan_stream(
+    format: Format,
+    reader: impl Read,
+    limits: DecodeLimits,
+    run: usize,
+) -> Result<CloudStats, FormatError> {
+    scan_with(run, |sink| decode_into(format, reader, limits, sink))
+}
+
+/// Decodes into `sink`, run by run.
+pub fn decode_into(
+    format: Format,
+    reader: impl Read,
+    limits: DecodeLimits,
+    sink: &mut dyn PointSink,
+) -> Decoding {
     match format {
-        Format::Ply | Format::PlyAscii | Format::PlyBe => ply::read(reader, limits),
-        Format::Pcd | Format::PcdAscii | Format::PcdCompressed => pcd::read(reader, limits),
-        Format::Las | Format::Laz => las::read(reader, limits),
-        Format::Xyz | Format::Csv => xyz::read(reader, limits),
+        Format::Ply | Format::PlyAscii | Format::PlyBe => ply::read_into(reader, limits, sink),
+        Format::Pcd | Format::PcdAscii | Format::PcdCompressed => {
+            pcd::read_into(reader, limits, sink)
+        }
+        Format::Las | Format::Laz => las::read_buffered_into(reader, limits, sink),
+        Format::Xyz | Format::Csv => xyz::read_into(reader, limits, sink),
+    }
+}
+
+/// `decode_into` from a seekable reader (LAS/LAZ read in place).
+pub fn decode_seekable_into(
+    format: Format,
+    reader: impl SeekRead,
+    limits: DecodeLimits,
+    sink: &mut dyn PointSink,
+) -> Decoding {
+    match format {
+        Format::Las | Format::Laz => las::read_into(reader, limits, sink),
+        other => decode_into(other, reader, limits, sink),
     }
 }
 

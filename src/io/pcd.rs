@@ -11,8 +11,8 @@ use std::io::{self, Read, Write};
 use super::header_line::{HeaderLine, HeaderLines, Wording, keyword_and_rest};
 use super::ply::input::{Input, Line};
 use super::ply::{io_err, malformed};
-use crate::cloud::{FieldData, Organized, PointCloud, ScalarType};
-use crate::io::{DecodeLimits, FormatError};
+use crate::cloud::{CloudMeta, FieldData, Organized, PointCloud, ScalarType};
+use crate::io::{DecodeLimits, Decoded, Decoding, FormatError, PointSink};
 
 const MAX_LINE: usize = 64 * 1024;
 const MAX_HEADER: u64 = 1024 * 1024;
@@ -487,16 +487,22 @@ struct Col {
 }
 
 /// Decoded points, column by column.
-struct Sink {
+struct Sink<'a> {
     cols: Vec<Col>,
     positions: Vec<[f64; 3]>,
     names: Vec<String>,
     fields: Vec<FieldData>,
     has_rgb: Option<usize>,
+    position_type: ScalarType,
+    out: &'a mut dyn PointSink,
+    /// Points per run.
+    run: usize,
 }
 
-impl Sink {
-    fn new(header: &Header, reserve: usize) -> Sink {
+impl<'a> Sink<'a> {
+    fn new(header: &Header, reserve: usize, out: &'a mut dyn PointSink) -> Sink<'a> {
+        let run = out.run_points().max(1);
+        let reserve = reserve.min(run);
         let mut cols = Vec::new();
         let mut names = Vec::new();
         let mut fields = Vec::new();
@@ -549,13 +555,36 @@ impl Sink {
             offset += f.size * f.count;
             soa_base = soa_base.saturating_add((f.size * f.count).saturating_mul(n));
         }
+        let position_type = match header.fields.iter().find(|f| f.name == "x") {
+            Some(f) if f.kind == b'F' && f.size == 4 => ScalarType::F32,
+            _ => ScalarType::F64,
+        };
         Sink {
             cols,
             positions: Vec::with_capacity(reserve),
             names,
             fields,
             has_rgb,
+            position_type,
+            out,
+            run,
         }
+    }
+
+    /// Passes the run on once it is full.
+    fn flush_if_full(&mut self) -> Result<(), FormatError> {
+        if self.positions.len() >= self.run {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Passes on the points since the last run as the next run (an empty one names the fields).
+    fn flush(&mut self) -> Result<(), FormatError> {
+        let cap = self.run.min(crate::io::RUN_POINTS);
+        let (pos, ty) = (&mut self.positions, self.position_type);
+        let run = crate::io::take_run(pos, ty, &self.names, &mut self.fields, cap);
+        self.out.run(run)
     }
 
     fn push_rgb(&mut self, bits: u32, alpha: bool) {
@@ -594,27 +623,23 @@ impl Sink {
         self.positions.push(p);
     }
 
-    fn into_cloud(self, header: &Header) -> PointCloud {
-        let pos_ty = match header.fields.iter().find(|f| f.name == "x") {
-            Some(f) if f.kind == b'F' && f.size == 4 => ScalarType::F32,
-            _ => ScalarType::F64,
-        };
-        let mut cloud = PointCloud {
-            positions: self.positions,
-            position_type: pos_ty,
-            fields: crate::io::named_fields(self.names, self.fields),
-            meta: Default::default(),
-        };
+    /// Passes on the last run; the header's grid and viewpoint are the cloud's metadata.
+    fn finish(mut self, header: &Header) -> Result<Decoded, FormatError> {
+        self.flush()?;
+        let mut meta = CloudMeta::default();
         if header.viewpoint != IDENTITY_VIEWPOINT {
-            cloud.meta.viewpoint = Some(header.viewpoint);
+            meta.viewpoint = Some(header.viewpoint);
         }
         if header.height > 1
             && let (Ok(width), Ok(height)) =
                 (u32::try_from(header.width), u32::try_from(header.height))
         {
-            cloud.meta.organized = Some(Organized { width, height });
+            meta.organized = Some(Organized { width, height });
         }
-        cloud
+        Ok(Decoded {
+            meta,
+            ..Default::default()
+        })
     }
 }
 
@@ -655,16 +680,23 @@ fn push_le(col: &mut FieldData, kind: u8, size: usize, b: &[u8]) {
 
 /// Reads a PCD file into a cloud.
 pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+    crate::io::collect(|sink| read_into(reader, limits, sink))
+}
+
+/// Reads a PCD file into `out`, run by run. A `binary_compressed` body is one LZF block of
+/// column-major data, so it is decompressed whole (its size is checked against the limits first).
+pub fn read_into(reader: impl Read, limits: DecodeLimits, out: &mut dyn PointSink) -> Decoding {
     let mut input = Input::new(reader);
     let header = parse_header(&mut input, limits)?;
-    read_body(&mut input, &header, limits)
+    read_body(&mut input, &header, limits, out)
 }
 
 fn read_body<R: Read>(
     input: &mut Input<R>,
     header: &Header,
     limits: DecodeLimits,
-) -> Result<PointCloud, FormatError> {
+    out: &mut dyn PointSink,
+) -> Result<Decoded, FormatError> {
     let body = limits.body_len.map(|n| n.saturating_sub(header.len));
     let point_size = header.point_size() as u64;
     let values: u64 = header.fields.iter().map(|f| f.count as u64).sum();
@@ -716,19 +748,19 @@ fn read_body<R: Read>(
         .min(fits.unwrap_or(UNKNOWN_BODY_RESERVE))
         .min(limits.max_points)
         .min((MAX_RESERVE_BYTES / header.point_size().max(1)) as u64);
-    let mut sink = Sink::new(header, usize::try_from(reserve).unwrap_or(0));
+    let mut sink = Sink::new(header, usize::try_from(reserve).unwrap_or(0), out);
     match header.data {
         DataMode::Ascii => ascii_body(input, header, &mut sink)?,
         DataMode::Binary => binary_body(input, header, &mut sink)?,
         DataMode::BinaryCompressed => compressed_body(input, header, &mut sink)?,
     }
-    Ok(sink.into_cloud(header))
+    sink.finish(header)
 }
 
 fn binary_body<R: Read>(
     input: &mut Input<R>,
     header: &Header,
-    sink: &mut Sink,
+    sink: &mut Sink<'_>,
 ) -> Result<(), FormatError> {
     let size = header.point_size();
     let mut done = 0u64;
@@ -758,6 +790,7 @@ fn binary_body<R: Read>(
         for r in 0..whole {
             let rec = &bytes[r * size..(r + 1) * size];
             sink.push_binary(rec, |c| c.offset);
+            sink.flush_if_full()?;
         }
         input.consume(whole * size);
         done += whole as u64;
@@ -768,7 +801,7 @@ fn binary_body<R: Read>(
 fn compressed_body<R: Read>(
     input: &mut Input<R>,
     header: &Header,
-    sink: &mut Sink,
+    sink: &mut Sink<'_>,
 ) -> Result<(), FormatError> {
     let start = input.offset();
     let have = input.fill(8).map_err(io_err)?;
@@ -853,6 +886,7 @@ fn compressed_body<R: Read>(
     }
     for i in 0..header.points as usize {
         sink.push_binary(&plain, |c| c.soa_base + i * c.soa_stride);
+        sink.flush_if_full()?;
     }
     Ok(())
 }
@@ -873,7 +907,7 @@ impl<R: Read> Read for InputRead<'_, R> {
 fn ascii_body<R: Read>(
     input: &mut Input<R>,
     header: &Header,
-    sink: &mut Sink,
+    sink: &mut Sink<'_>,
 ) -> Result<(), FormatError> {
     let mut line_no = header.lines;
     let mut done = 0u64;
@@ -961,6 +995,7 @@ fn ascii_body<R: Read>(
             }
         }
         sink.positions.push(p);
+        sink.flush_if_full()?;
         done += 1;
     }
     Ok(())

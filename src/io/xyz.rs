@@ -9,7 +9,7 @@ use std::io::{self, Read, Write};
 
 use super::ply::input::{Input, Line};
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
-use crate::io::{DecodeLimits, FormatError};
+use crate::io::{DecodeLimits, Decoded, Decoding, FormatError, PointSink};
 
 const MAX_LINE: usize = 1024 * 1024;
 /// Points reserved up front; a text format has no count to trust, vectors grow as lines arrive.
@@ -97,10 +97,19 @@ fn malformed(message: String, line: u64, byte: u64, expected: impl Into<String>)
 
 /// Reads a point list.
 pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+    crate::io::collect(|sink| read_into(reader, limits, sink))
+}
+
+/// Reads a text cloud into `out`, run by run. Colour columns are passed on as f64: whether they
+/// are bytes is known only at the end (`Decoded::bytes_if_whole`).
+pub fn read_into(reader: impl Read, limits: DecodeLimits, out: &mut dyn PointSink) -> Decoding {
+    let run = out.run_points().max(1);
+    let reserve = RESERVE.min(run);
+    let mut count = 0u64;
     let mut input = Input::new(reader);
     let mut line_no = 0u64;
     let mut layout: Option<(Delimiter, Vec<Role>, Vec<String>)> = None;
-    let mut positions: Vec<[f64; 3]> = Vec::with_capacity(RESERVE);
+    let mut positions: Vec<[f64; 3]> = Vec::with_capacity(reserve);
     let mut columns: Vec<Vec<f64>> = Vec::new();
     loop {
         let start = input.offset();
@@ -189,7 +198,7 @@ pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, Forma
                         ));
                     }
                 }
-                columns = vec![Vec::with_capacity(RESERVE); fields.len()];
+                columns = vec![Vec::with_capacity(reserve); fields.len()];
                 layout = Some((delim, roles, fields));
                 if is_header {
                     continue;
@@ -212,7 +221,7 @@ pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, Forma
                 format!("{} columns", roles.len()),
             ));
         }
-        if positions.len() as u64 >= limits.max_points {
+        if count >= limits.max_points {
             return Err(FormatError::TooLarge(format!(
                 "line {line_no}: more than the limit of {} points",
                 limits.max_points
@@ -241,40 +250,49 @@ pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, Forma
             }
         }
         positions.push(p);
+        count += 1;
+        if positions.len() >= run {
+            out.run(text_run(&mut positions, &mut columns, names, reserve))?;
+        }
     }
-    let Some((_, _, names)) = layout else {
-        return Ok(PointCloud::from_positions(Vec::new()));
-    };
-    let fields = names
-        .into_iter()
-        .zip(columns)
-        .map(|(name, values)| {
-            let data = typed(&name, values);
-            Field { name, data }
-        })
-        .collect();
-    Ok(PointCloud {
-        positions,
-        position_type: ScalarType::F64,
-        fields,
-        meta: Default::default(),
+    let names = layout.map(|(_, _, names)| names).unwrap_or_default();
+    out.run(text_run(&mut positions, &mut columns, &names, 0))?;
+    Ok(Decoded {
+        bytes_if_whole: &COLOURS,
+        ..Default::default()
     })
 }
 
-/// The column type a text column gets: u8 for 0..=255 integer colours, f32 for normals and other
-/// colours, f64 for everything else (text carries no type, and f64 holds any decimal we wrote).
+/// Colour columns: bytes when every value is a whole number in 0..=255, else f32.
+const COLOURS: [&str; 4] = ["red", "green", "blue", "alpha"];
+
+/// The points gathered since the last run; `next` is the room made for the following one.
+fn text_run(
+    positions: &mut Vec<[f64; 3]>,
+    columns: &mut [Vec<f64>],
+    names: &[String],
+    next: usize,
+) -> PointCloud {
+    let fields = names
+        .iter()
+        .zip(columns.iter_mut())
+        .map(|(name, values)| Field {
+            name: name.clone(),
+            data: typed(name, std::mem::replace(values, Vec::with_capacity(next))),
+        })
+        .collect();
+    PointCloud {
+        positions: std::mem::replace(positions, Vec::with_capacity(next)),
+        position_type: ScalarType::F64,
+        fields,
+        meta: Default::default(),
+    }
+}
+
+/// The column type a text column gets within a run: f32 for normals, f64 for everything else
+/// (text carries no type, and f64 holds any decimal we wrote). Colours are narrowed at the end.
 fn typed(name: &str, values: Vec<f64>) -> FieldData {
     match name {
-        "red" | "green" | "blue" | "alpha" => {
-            if values
-                .iter()
-                .all(|v| v.fract() == 0.0 && (0.0..=255.0).contains(v))
-            {
-                FieldData::U8(values.iter().map(|&v| v as u8).collect())
-            } else {
-                FieldData::F32(values.iter().map(|&v| v as f32).collect())
-            }
-        }
         "nx" | "ny" | "nz" => FieldData::F32(values.iter().map(|&v| v as f32).collect()),
         _ => FieldData::F64(values),
     }

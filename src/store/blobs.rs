@@ -250,15 +250,23 @@ impl BlobWriter for SqliteBlobWriter {
     }
 }
 
-/// A blocking `Read` over a complete blob, for decoders running on blocking threads. It fetches one
-/// chunk at a time through the runtime handle, so memory stays at one chunk.
+/// A blocking `Read + Seek` over a complete blob, for decoders running on blocking threads. It
+/// fetches one chunk at a time through the runtime handle, so memory stays at one chunk; a seek
+/// outside the chunk in hand fetches the chunk that holds the target (chunks are `CHUNK_BYTES`
+/// long, all but the last).
 pub struct BlobReader {
     blobs: std::sync::Arc<dyn BlobStore>,
     handle: tokio::runtime::Handle,
     id: String,
+    /// The next chunk to fetch.
     seq: u64,
+    /// The unread rest of the chunk in hand.
     chunk: Bytes,
+    /// Offset of `chunk`'s first byte in the blob.
+    pos: u64,
     done: bool,
+    /// The blob's size, once a seek from the end asked for it.
+    size: Option<u64>,
 }
 
 impl BlobReader {
@@ -274,8 +282,25 @@ impl BlobReader {
             id: id.to_string(),
             seq: 0,
             chunk: Bytes::new(),
+            pos: 0,
             done: false,
+            size: None,
         }
+    }
+
+    fn fetch(&mut self) -> std::io::Result<()> {
+        let next = self
+            .handle
+            .block_on(self.blobs.read_chunk(&self.id, self.seq))
+            .map_err(std::io::Error::other)?;
+        match next {
+            Some(c) => {
+                self.seq += 1;
+                self.chunk = c;
+            }
+            None => self.done = true,
+        }
+        Ok(())
     }
 }
 
@@ -285,22 +310,56 @@ impl std::io::Read for BlobReader {
             if self.done {
                 return Ok(0);
             }
-            let next = self
-                .handle
-                .block_on(self.blobs.read_chunk(&self.id, self.seq))
-                .map_err(std::io::Error::other)?;
-            match next {
-                Some(c) => {
-                    self.seq += 1;
-                    self.chunk = c;
-                }
-                None => self.done = true,
-            }
+            self.fetch()?;
         }
         let n = out.len().min(self.chunk.len());
         out[..n].copy_from_slice(&self.chunk[..n]);
         let _ = self.chunk.split_to(n);
+        self.pos += n as u64;
         Ok(n)
+    }
+}
+
+impl std::io::Seek for BlobReader {
+    fn seek(&mut self, to: std::io::SeekFrom) -> std::io::Result<u64> {
+        use std::io::SeekFrom;
+        let target = match to {
+            SeekFrom::Start(n) => Some(n),
+            SeekFrom::Current(d) => self.pos.checked_add_signed(d),
+            SeekFrom::End(d) => {
+                let size = match self.size {
+                    Some(s) => s,
+                    None => {
+                        let info = self
+                            .handle
+                            .block_on(self.blobs.info(&self.id))
+                            .map_err(std::io::Error::other)?;
+                        *self.size.insert(info.size_bytes)
+                    }
+                };
+                size.checked_add_signed(d)
+            }
+        };
+        let target = target.ok_or_else(|| {
+            std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "seek before the blob's start",
+            )
+        })?;
+        let in_hand = target >= self.pos && target - self.pos < self.chunk.len() as u64;
+        if in_hand {
+            let _ = self.chunk.split_to((target - self.pos) as usize);
+        } else {
+            let cb = CHUNK_BYTES as u64;
+            self.seq = target / cb;
+            self.chunk = Bytes::new();
+            self.done = false;
+            self.fetch()?;
+            let skip = ((target % cb) as usize).min(self.chunk.len());
+            let _ = self.chunk.split_to(skip);
+        }
+        self.pos = target;
+        Ok(target)
     }
 }
 

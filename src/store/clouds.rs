@@ -20,6 +20,12 @@ pub struct FieldInfo {
     /// Scalar type: i8 u8 i16 u16 i32 u32 f32 f64.
     #[serde(rename = "type")]
     pub ty: String,
+    /// The smallest finite value (null when there is none, and on clouds stored before it was kept).
+    #[serde(default)]
+    pub min: Option<f64>,
+    /// The largest finite value (null when there is none).
+    #[serde(default)]
+    pub max: Option<f64>,
 }
 
 /// Cloud metadata as the API returns it.

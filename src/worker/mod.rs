@@ -21,6 +21,7 @@ use crate::store::images::{self, ImageRecord};
 use crate::store::jobs::{self as jobstore, ErrorInfo, JobRecord, JobStatus, NewArtifact};
 use crate::store::{Store, StoreError, clouds};
 
+use crate::cloud::stats::CloudStats;
 pub use crate::codec::lower_thread_priority;
 use crate::codec::{cloud_row, load_cloud};
 
@@ -31,6 +32,7 @@ pub const MAX_ATTEMPTS: u32 = 3;
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
     pub workers: usize,
+    /// Most points a job loads into memory (`POINTD_MAX_JOB_POINTS`).
     pub max_points: u64,
     pub max_job_wall: Duration,
 }
@@ -374,6 +376,15 @@ impl Scheduler {
             };
             for (role, rec) in &sources {
                 ctl.report(0.0, "loading inputs");
+                if rec.point_count > max_points {
+                    return Err(JobError::Failed {
+                        code: Code::PayloadTooLarge,
+                        message: format!(
+                            "input {role} (cloud {}) has {} points, over the {max_points} a job holds in memory (POINTD_MAX_JOB_POINTS); tiled execution of large clouds is not built yet",
+                            rec.id, rec.point_count
+                        ),
+                    });
+                }
                 let cloud = load_cloud(&blobs, &handle, rec, max_points)?;
                 match role.as_str() {
                     "cloud" => inputs.cloud = Some(cloud),
@@ -439,7 +450,7 @@ impl Scheduler {
                         io::encode(Format::Ply, &oc.cloud, w)
                     })?;
                     new_clouds.push(cloud_row(
-                        &oc.cloud,
+                        &CloudStats::of(&oc.cloud),
                         &info,
                         format!("{base}-{}", oc.suffix),
                         Format::Ply,

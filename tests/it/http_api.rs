@@ -49,8 +49,34 @@ async fn every_fixture_uploads_with_its_metadata() {
             .collect();
         let local_names: Vec<&str> = local.fields.iter().map(|f| f.name.as_str()).collect();
         assert_eq!(names, local_names, "{file}");
+        // Every field's range is the one of its finite values, read in a streaming pass.
+        for (f, lf) in rec["fields"]
+            .as_array()
+            .expect("fields")
+            .iter()
+            .zip(&local.fields)
+        {
+            let values: Vec<f64> = lf
+                .data
+                .to_f64_vec()
+                .into_iter()
+                .filter(|v| v.is_finite())
+                .collect();
+            let lo = values.iter().copied().reduce(f64::min);
+            let hi = values.iter().copied().reduce(f64::max);
+            assert_eq!(f["min"].as_f64(), lo, "{file} {}", lf.name);
+            assert_eq!(f["max"].as_f64(), hi, "{file} {}", lf.name);
+            assert_eq!(
+                f["type"],
+                lf.data.scalar_type().name(),
+                "{file} {}",
+                lf.name
+            );
+        }
         if file.starts_with("scenes/") {
-            assert_eq!(rec["fields"], json!([{"name": "intensity", "type": "f32"}]));
+            assert_eq!(rec["fields"][0]["name"], "intensity");
+            assert_eq!(rec["fields"][0]["type"], "f32");
+            assert_eq!(rec["fields"].as_array().map(Vec::len), Some(1));
             assert_eq!(rec["format"], "ply");
         } else {
             assert_eq!(rec["format"], "ply-ascii");
@@ -598,6 +624,49 @@ async fn bytes_after_the_last_element_are_stored_too() {
     assert_eq!(
         download(&srv, rec["id"].as_str().expect("id"), None).await,
         bytes
+    );
+    srv.stop().await;
+}
+
+/// Uploads are limited by POINTD_MAX_POINTS and streamed; what needs the cloud in memory (a job, a
+/// format conversion) is limited by POINTD_MAX_JOB_POINTS and says so, while the stored bytes still
+/// download.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn clouds_over_the_memory_limit_upload_and_download_but_do_not_load() {
+    let srv = TestServer::start_with(|c| c.max_job_points = 1000).await;
+    let bytes = encode_ply(&synthetic_cloud(5000, [0.0; 3]));
+    let rec = upload(&srv, bytes.clone(), "big").await;
+    assert_eq!(rec["pointCount"], 5000);
+    let id = rec["id"].as_str().expect("id");
+    assert_eq!(download(&srv, id, None).await, bytes);
+    let r = client()
+        .get(srv.url(&format!("/v1/clouds/{id}/data?format=laz")))
+        .send()
+        .await
+        .expect("get");
+    assert_eq!(r.status(), 413);
+    let b: Value = r.json().await.expect("json");
+    assert_error_shape(&b, "payload_too_large");
+    assert!(
+        b["error"]["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains("POINTD_MAX_JOB_POINTS"),
+        "{b}"
+    );
+    let job = run_job(
+        &srv,
+        json!({"type": "downsample", "params": {"voxelSize": 0.1}, "inputs": {"cloud": id}}),
+    )
+    .await;
+    assert_eq!(job["status"], "failed", "{job}");
+    assert_eq!(job["error"]["code"], "payload_too_large", "{job}");
+    assert!(
+        job["error"]["message"]
+            .as_str()
+            .unwrap_or("")
+            .contains("5000 points"),
+        "{job}"
     );
     srv.stop().await;
 }

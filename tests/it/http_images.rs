@@ -132,7 +132,7 @@ async fn float_tiff_and_pfm_are_read() {
 async fn bad_uploads_get_clear_errors() {
     let srv = TestServer::start_with(|c| {
         c.max_upload_bytes = 20_000;
-        c.max_points = 5000;
+        c.max_job_points = 5000;
     })
     .await;
     let (s, b) = post_bytes(&srv, "/v1/images?name=x", b"hello, not an image".to_vec()).await;

@@ -77,7 +77,7 @@ async fn simulate_makes_a_downloadable_reproducible_scan_without_inputs() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn simulate_validation_names_the_field() {
-    let srv = TestServer::start_with(|c| c.max_points = 100_000).await;
+    let srv = TestServer::start_with(|c| c.max_job_points = 100_000).await;
     let cases = [
         (
             json!({"method": "lidar", "sensor": {"dropout": 1.5}}),

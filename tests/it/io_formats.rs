@@ -205,17 +205,7 @@ fn utm_ascii_declared_float_round_trips_to_1mm() {
         } else {
             ("float", 4)
         };
-        for out in [
-            Format::Ply,
-            Format::PlyAscii,
-            Format::PlyBe,
-            Format::Pcd,
-            Format::PcdAscii,
-            Format::PcdCompressed,
-            Format::Las,
-            Format::Xyz,
-            Format::Csv,
-        ] {
+        for out in Format::ALL.into_iter().filter(|f| *f != Format::Laz) {
             let what = format!("{name} -> {}", out.as_str());
             let bytes = encode(out, &c);
             let head = String::from_utf8_lossy(&bytes[..bytes.len().min(400)]).to_string();
@@ -815,18 +805,7 @@ fn ply_to_las_to_ply_keeps_the_las_fields() {
 #[test]
 fn sniffing_recognises_each_format() {
     let c = cloud_of_every_type(5);
-    for f in [
-        Format::Ply,
-        Format::PlyAscii,
-        Format::PlyBe,
-        Format::Pcd,
-        Format::PcdAscii,
-        Format::PcdCompressed,
-        Format::Las,
-        Format::Laz,
-        Format::Xyz,
-        Format::Csv,
-    ] {
+    for f in Format::ALL {
         let bytes = encode(f, &c);
         assert_eq!(
             io::sniff_encoding(&bytes[..bytes.len().min(4096)]),

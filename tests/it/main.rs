@@ -33,6 +33,7 @@ mod http_jobs;
 mod http_simulate;
 mod io_formats;
 mod io_ply;
+mod io_stream;
 mod io_text;
 mod openapi;
 mod registry;

@@ -16,7 +16,7 @@ use std::io::Read;
 use crate::cloud::{CloudMeta, LasMeta, Organized, ScalarType};
 use crate::io::FormatError;
 
-pub use read::read;
+pub use read::{read, read_into};
 pub use read_mesh::read_mesh;
 pub use write::{write, write_mesh};
 

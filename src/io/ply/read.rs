@@ -10,7 +10,7 @@ use super::scalar::{
 };
 use super::{ElementDef, Encoding, Header, PropertyKind, header, io_err, malformed, type_name};
 use crate::cloud::{FieldData, PointCloud, ScalarType};
-use crate::io::{DecodeLimits, FormatError};
+use crate::io::{DecodeLimits, Decoded, Decoding, FormatError, PointSink};
 
 /// Records reserved up front when the body length is unknown; vectors grow past it as data arrives.
 const UNKNOWN_BODY_RESERVE: u64 = 1 << 16;
@@ -19,19 +19,27 @@ const MAX_ASCII_LINE: usize = 16 * 1024 * 1024;
 
 /// Reads the vertex element of a PLY file into a cloud; every other element is parsed and skipped.
 pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
+    crate::io::collect(|sink| read_into(reader, limits, sink))
+}
+
+/// Reads the vertex element into `out`, run by run; every other element is parsed and skipped.
+pub fn read_into(reader: impl Read, limits: DecodeLimits, out: &mut dyn PointSink) -> Decoding {
     let mut input = Input::new(reader);
     let header = header::parse(&mut input, limits.max_points)?;
     let body = limits.body_len.map(|n| n.saturating_sub(header.len));
     check_body(&header, body)?;
 
     let mut line = header.lines;
-    let mut cloud = None;
+    let mut meta = None;
+    let mut out = Some(out);
     for el in &header.elements {
         let is_vertex = el.name == "vertex";
-        let mut sink = if is_vertex {
-            VertexSink::for_vertex(el, reserve(el, header.encoding, body))
-        } else {
-            VertexSink::skipping(el)
+        let mut sink = match (is_vertex, out.take()) {
+            (true, Some(o)) => VertexSink::for_vertex(el, reserve(el, header.encoding, body), o),
+            (_, o) => {
+                out = o;
+                VertexSink::skipping(el)
+            }
         };
         match header.encoding {
             Encoding::Ascii => ascii_element(&mut input, el, &mut line, &mut sink)?,
@@ -39,13 +47,17 @@ pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, Forma
             Encoding::BinaryBigEndian => binary_element::<_, true>(&mut input, el, &mut sink)?,
         }
         if is_vertex {
-            let mut c = sink.into_cloud();
-            c.meta = super::parse_meta(&header.comments, c.len());
-            cloud = Some(c);
+            sink.flush()?;
+            meta = Some(super::parse_meta(&header.comments, el.count as usize));
         }
     }
     // The header parser guarantees a vertex element, so this only guards against future changes.
-    cloud.ok_or_else(|| FormatError::Unsupported("PLY file without a vertex element".into()))
+    let meta =
+        meta.ok_or_else(|| FormatError::Unsupported("PLY file without a vertex element".into()))?;
+    Ok(Decoded {
+        meta,
+        ..Default::default()
+    })
 }
 
 /// Rejects, before reading the body, a header whose records cannot fit in the bytes that follow it.
@@ -112,18 +124,22 @@ enum Slot {
     Skip,
 }
 
-/// Receives decoded records. For non-vertex elements every slot is `Skip` and nothing is kept.
-struct VertexSink {
+/// Receives decoded records and passes them on to the decode's `PointSink` a run at a time. For
+/// non-vertex elements every slot is `Skip` and nothing is kept.
+struct VertexSink<'a> {
     slots: Vec<Slot>,
     keep: bool,
     position_type: ScalarType,
     positions: Vec<[f64; 3]>,
     names: Vec<String>,
     fields: Vec<FieldData>,
+    out: Option<&'a mut dyn PointSink>,
+    /// Points per run.
+    run: usize,
 }
 
-impl VertexSink {
-    fn skipping(el: &ElementDef) -> VertexSink {
+impl<'a> VertexSink<'a> {
+    fn skipping(el: &ElementDef) -> VertexSink<'a> {
         VertexSink {
             slots: vec![Slot::Skip; el.properties.len()],
             keep: false,
@@ -131,11 +147,15 @@ impl VertexSink {
             positions: Vec::new(),
             names: Vec::new(),
             fields: Vec::new(),
+            out: None,
+            run: usize::MAX,
         }
     }
 
-    fn for_vertex(el: &ElementDef, reserve: usize) -> VertexSink {
+    fn for_vertex(el: &ElementDef, reserve: usize, out: &'a mut dyn PointSink) -> VertexSink<'a> {
         let has = |n: &str| el.properties.iter().any(|p| p.name == n);
+        let run = out.run_points().max(1);
+        let reserve = reserve.min(run);
         let mut sink = VertexSink {
             slots: Vec::with_capacity(el.properties.len()),
             keep: true,
@@ -143,6 +163,8 @@ impl VertexSink {
             positions: Vec::with_capacity(reserve),
             names: Vec::new(),
             fields: Vec::new(),
+            out: Some(out),
+            run,
         };
         for p in &el.properties {
             let slot = match (p.name.as_str(), p.kind) {
@@ -173,13 +195,34 @@ impl VertexSink {
         sink
     }
 
-    fn into_cloud(self) -> PointCloud {
-        PointCloud {
-            positions: self.positions,
-            position_type: self.position_type,
-            fields: crate::io::named_fields(self.names, self.fields),
-            meta: Default::default(),
+    /// Records the current run still has room for (at least 1).
+    fn room(&self) -> usize {
+        self.run.saturating_sub(self.positions.len()).max(1)
+    }
+
+    /// Passes the run on once it is full.
+    fn flush_if_full(&mut self) -> Result<(), FormatError> {
+        if self.keep && self.positions.len() >= self.run {
+            self.flush()?;
         }
+        Ok(())
+    }
+
+    /// Passes on what was gathered since the last run, as the next run (an empty one too: it still
+    /// names the fields).
+    fn flush(&mut self) -> Result<(), FormatError> {
+        let Some(out) = self.out.as_deref_mut() else {
+            return Ok(());
+        };
+        let cap = self.run.min(crate::io::RUN_POINTS);
+        let (pos, ty) = (&mut self.positions, self.position_type);
+        out.run(crate::io::take_run(
+            pos,
+            ty,
+            &self.names,
+            &mut self.fields,
+            cap,
+        ))
     }
 }
 
@@ -202,7 +245,7 @@ fn binary_eof(at: u64, el: &ElementDef, done: u64) -> FormatError {
 fn binary_element<R: Read, const BE: bool>(
     input: &mut Input<R>,
     el: &ElementDef,
-    sink: &mut VertexSink,
+    sink: &mut VertexSink<'_>,
 ) -> Result<(), FormatError> {
     match el.fixed_size() {
         Some(rs) if sink.keep => binary_fixed::<R, BE>(input, el, rs, sink),
@@ -224,7 +267,7 @@ fn binary_fixed<R: Read, const BE: bool>(
     input: &mut Input<R>,
     el: &ElementDef,
     rs: usize,
-    sink: &mut VertexSink,
+    sink: &mut VertexSink<'_>,
 ) -> Result<(), FormatError> {
     let mut axes = [(ScalarType::F32, 0usize); 3];
     let mut columns = Vec::new();
@@ -245,7 +288,9 @@ fn binary_fixed<R: Read, const BE: bool>(
         if have < rs {
             return Err(binary_eof(input.offset() + have as u64, el, done));
         }
-        let n = (have / rs).min(usize::try_from(el.count - done).unwrap_or(usize::MAX));
+        let n = (have / rs)
+            .min(usize::try_from(el.count - done).unwrap_or(usize::MAX))
+            .min(sink.room());
         let chunk = &input.avail()[..n * rs];
         decode_positions::<BE>(axes, chunk, rs, &mut sink.positions);
         for &(i, off) in &columns {
@@ -253,6 +298,7 @@ fn binary_fixed<R: Read, const BE: bool>(
         }
         input.consume(n * rs);
         done += n as u64;
+        sink.flush_if_full()?;
     }
     Ok(())
 }
@@ -314,7 +360,7 @@ fn decode_column<T: Scalar, const BE: bool>(chunk: &[u8], rs: usize, off: usize,
 fn binary_records<R: Read, const BE: bool>(
     input: &mut Input<R>,
     el: &ElementDef,
-    sink: &mut VertexSink,
+    sink: &mut VertexSink<'_>,
 ) -> Result<(), FormatError> {
     for done in 0..el.count {
         let mut pos = [0.0; 3];
@@ -361,6 +407,7 @@ fn binary_records<R: Read, const BE: bool>(
         }
         if sink.keep {
             sink.positions.push(pos);
+            sink.flush_if_full()?;
         }
     }
     Ok(())
@@ -376,7 +423,7 @@ fn ascii_element<R: Read>(
     input: &mut Input<R>,
     el: &ElementDef,
     line_no: &mut u64,
-    sink: &mut VertexSink,
+    sink: &mut VertexSink<'_>,
 ) -> Result<(), FormatError> {
     if el.properties.is_empty() {
         return Ok(());
@@ -428,7 +475,7 @@ fn ascii_record(
     text: &str,
     n: u64,
     el: &ElementDef,
-    sink: &mut VertexSink,
+    sink: &mut VertexSink<'_>,
 ) -> Result<(), FormatError> {
     let mut toks = text.split_ascii_whitespace();
     let mut pos = [0.0; 3];
@@ -494,6 +541,7 @@ fn ascii_record(
     }
     if sink.keep {
         sink.positions.push(pos);
+        sink.flush_if_full()?;
     }
     Ok(())
 }
