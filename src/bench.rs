@@ -34,6 +34,10 @@ pub struct BenchArgs {
     /// `benches/compare_open3d.py`.
     #[arg(long)]
     pub out_dir: Option<std::path::PathBuf>,
+    /// Instead of timing, write a survey-like LAZ of the first `--sizes` points to this path,
+    /// streaming (no cloud in memory), for the large-upload measurements (`benches/ingest_rss.sh`).
+    #[arg(long)]
+    pub write_laz: Option<std::path::PathBuf>,
 }
 
 impl Default for BenchArgs {
@@ -44,6 +48,7 @@ impl Default for BenchArgs {
             repeat: 3,
             seed: 42,
             out_dir: None,
+            write_laz: None,
         }
     }
 }
@@ -636,9 +641,78 @@ fn selected(case: &Case, only: &[String]) -> bool {
             .any(|w| case.name.contains(w.as_str()) || case.group.contains(w.as_str()))
 }
 
-/// Runs the selected cases on every size and prints the table to stdout.
+/// Runs the selected cases on every size and prints the table to stdout (or writes the LAZ that
+/// `--write-laz` asks for).
 pub fn run(args: BenchArgs) -> Result<Vec<Row>, BenchError> {
+    if let Some(path) = &args.write_laz {
+        let points = args.sizes.first().copied().unwrap_or(1_000_000) as u64;
+        let bytes =
+            write_survey_laz(path, points, args.seed).map_err(|message| BenchError::Case {
+                case: "write-laz",
+                message,
+            })?;
+        println!(
+            "wrote {points} points, {bytes} bytes, to {}",
+            path.display()
+        );
+        return Ok(Vec::new());
+    }
     run_to(&args, &mut std::io::stdout().lock())
+}
+
+/// Streams an airborne-strip-like LAZ of `points` points to `path`, one point at a time: zigzag
+/// scan lines 100 m wide, 0.25 m apart, over sloping, rolling ground with box buildings, UTM
+/// coordinates at 1 mm, GPS time, intensity and class. Returns the file's size.
+pub fn write_survey_laz(path: &std::path::Path, points: u64, seed: u64) -> Result<u64, String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let mut builder = las::Builder::from((1, 2));
+    let mut format = las::point::Format::new(1).map_err(|e| err(&e))?;
+    format.is_compressed = true;
+    builder.point_format = format;
+    let t = |offset: f64| las::Transform {
+        scale: 0.001,
+        offset,
+    };
+    builder.transforms = las::Vector {
+        x: t(500_000.0),
+        y: t(4_000_000.0),
+        z: t(0.0),
+    };
+    builder.generating_software = "pointd bench".into();
+    let header = builder.into_header().map_err(|e| err(&e))?;
+    let file = std::fs::File::create(path).map_err(|e| err(&e))?;
+    let out = std::io::BufWriter::with_capacity(1 << 20, file);
+    let mut w = las::Writer::new(out, header).map_err(|e| err(&e))?;
+    let mut rng = SmallRng::seed_from_u64(seed);
+    const PER_LINE: u64 = 2000;
+    for i in 0..points {
+        let line = i / PER_LINE;
+        let k = i % PER_LINE;
+        let across = if line.is_multiple_of(2) { k } else { PER_LINE - 1 - k };
+        let x = line as f64 * 0.25 + rng.random_range(-0.02..0.02);
+        let y = across as f64 * 0.05 + rng.random_range(-0.02..0.02);
+        let ground = 0.02 * x + 2.0 * (y / 30.0).sin() + rng.random_range(-0.03..0.03);
+        let building = x.rem_euclid(40.0) < 12.0 && y.rem_euclid(50.0) < 15.0;
+        let z = if building { ground + 8.0 } else { ground };
+        let point = las::Point {
+            x: 500_000.0 + x,
+            y: 4_000_000.0 + y,
+            z,
+            intensity: rng.random_range(0..4096),
+            classification: if building {
+                las::point::Classification::Building
+            } else {
+                las::point::Classification::Ground
+            },
+            gps_time: Some(i as f64 * 1e-5),
+            ..Default::default()
+        };
+        w.write_point(point).map_err(|e| err(&e))?;
+    }
+    w.close().map_err(|e| err(&e))?;
+    std::fs::metadata(path)
+        .map(|m| m.len())
+        .map_err(|e| err(&e))
 }
 
 /// Like `run`, printing to `out` (one line per case as it finishes).

@@ -1,8 +1,8 @@
 //! Cloud routes: upload (raw or multipart, streamed with the size limit), list, get, download, delete.
 
 use axum::body::{Body, Bytes};
-use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::extract::{FromRequest, Multipart, Path, Query, State};
+use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use futures_util::{Stream, StreamExt};
 use serde::{Deserialize, Serialize};
@@ -10,7 +10,7 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use super::shared::{blob_response, body_error, delete_with_blob, located, upload_budget};
+use super::shared::{Upload, blob_response, body_error, delete_with_blob, located};
 use crate::cloud::stats::CloudStats;
 use crate::code::Code;
 use crate::codec::{self, cloud_row, lower_thread_priority};
@@ -45,15 +45,15 @@ pub struct UploadQuery {
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<UploadQuery>,
-    headers: HeaderMap,
-    req: Request,
+    body: Upload,
 ) -> Result<Response, ApiError> {
-    let (limit, declared) = upload_budget(&st, &headers)?;
+    let (limit, declared, req) = body.into_parts();
     let format = match q.format.as_deref() {
         Some(f) => Some(parse_format(f)?),
         None => None,
     };
-    let is_multipart = headers
+    let is_multipart = req
+        .headers()
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v.starts_with("multipart/form-data"));

@@ -2,8 +2,8 @@
 //! Images are job inputs (depth maps, colour, stereo views), kept apart from clouds.
 
 use axum::body::Bytes;
-use axum::extract::{Path, Query, Request, State};
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::extract::{Path, Query, State};
+use axum::http::{StatusCode, header};
 use axum::response::Response;
 use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
@@ -11,7 +11,7 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use super::shared::{blob_response, body_error, delete_with_blob, located, upload_budget};
+use super::shared::{Upload, blob_response, body_error, delete_with_blob, located};
 use crate::code::Code;
 use crate::io::image as imageio;
 use crate::store::images::{self, ImageRecord};
@@ -43,10 +43,9 @@ pub struct ImageUploadQuery {
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<ImageUploadQuery>,
-    headers: HeaderMap,
-    req: Request,
+    body: Upload,
 ) -> Result<Response, ApiError> {
-    let (limit, declared) = upload_budget(&st, &headers)?;
+    let (limit, declared, req) = body.into_parts();
     let limit = limit.min(MAX_IMAGE_BYTES);
     if declared.is_some_and(|n| n > limit) {
         return Err(ApiError::too_large(limit));

@@ -15,11 +15,36 @@ use super::error::ApiError;
 use crate::code::Code;
 use crate::store::StoreError;
 
+/// An upload request whose budget was checked before a byte of it was read: the byte limit and
+/// the declared length (413 or 507 otherwise).
+pub struct Upload {
+    limit: u64,
+    declared: Option<u64>,
+    req: axum::extract::Request,
+}
+
+impl Upload {
+    /// The byte limit, the declared length and the request.
+    pub fn into_parts(self) -> (u64, Option<u64>, axum::extract::Request) {
+        (self.limit, self.declared, self.req)
+    }
+}
+
+impl axum::extract::FromRequest<AppState> for Upload {
+    type Rejection = ApiError;
+
+    async fn from_request(req: axum::extract::Request, st: &AppState) -> Result<Upload, ApiError> {
+        let (limit, declared) = upload_budget(st, req.headers())?;
+        Ok(Upload {
+            limit,
+            declared,
+            req,
+        })
+    }
+}
+
 /// The upload byte limit and the body's declared length; 413 or 507 before a byte is read.
-pub(super) fn upload_budget(
-    st: &AppState,
-    headers: &HeaderMap,
-) -> Result<(u64, Option<u64>), ApiError> {
+fn upload_budget(st: &AppState, headers: &HeaderMap) -> Result<(u64, Option<u64>), ApiError> {
     let limit = st.cfg.max_upload_bytes;
     let declared = declared_length(headers, limit)?;
     st.store.space.check_write(declared.unwrap_or(0))?;

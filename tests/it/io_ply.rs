@@ -893,6 +893,7 @@ fn bench_harness_runs_the_ply_cases() {
         repeat: 1,
         seed: 7,
         out_dir: None,
+        write_laz: None,
     };
     let mut out = Vec::new();
     let rows = run_to(&args, &mut out).unwrap();

@@ -349,3 +349,25 @@ async fn a_laz_upload_is_described_from_the_stored_file() {
     assert!(fields.iter().any(|f| f["name"] == "withheld"));
     assert!(!fields.iter().any(|f| f["name"] == "synthetic"));
 }
+
+/// The large-upload generator writes a valid survey-like LAZ point by point.
+#[test]
+fn the_survey_generator_writes_a_readable_laz() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("s.laz");
+    let bytes = pointd::bench::write_survey_laz(&path, 10_000, 3).expect("write");
+    assert_eq!(std::fs::metadata(&path).expect("file").len(), bytes);
+    let file = std::io::BufReader::new(std::fs::File::open(&path).expect("open"));
+    let l = DecodeLimits {
+        max_points: 1 << 20,
+        body_len: Some(bytes),
+    };
+    let c = io::decode_seekable(Format::Laz, file, l).expect("decode");
+    assert_eq!(c.len(), 10_000);
+    let (lo, hi) = c.bounds().expect("bounds");
+    assert!(lo[0] > 499_999.0 && hi[0] < 500_002.0 && lo[1] > 3_999_999.0 && hi[1] < 4_000_100.1);
+    let class = c.field("classification").expect("class").data.to_f64_vec();
+    assert!(class.iter().all(|&v| v == 2.0 || v == 6.0) && class.contains(&6.0));
+    let t = c.field("gps_time").expect("gps").data.to_f64_vec();
+    assert!(t.windows(2).all(|w| w[0] < w[1]));
+}
