@@ -155,6 +155,7 @@ const fn case(
 }
 
 pub mod ground_suite;
+pub mod ground_tune;
 mod raycast;
 
 /// Every benchmark, in the order they run.

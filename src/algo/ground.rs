@@ -70,6 +70,19 @@
 //! falls from 10% to 5% but its type II doubles, the steep ground and the buildings standing
 //! on it are not separable by the openings), a biharmonic DTM membrane, a noise allowance in
 //! the opening threshold, iterating step 6 or 7, a robust (trimmed) refinement plane.
+//! Measured on the synthetic suite (`bench::ground_suite`, 360 tuning tiles; issue #12) and kept
+//! off by default because the ISPRS five disagree (hidden [`Tuning`] fields, not job parameters):
+//! - `growSlope` (`grow_ground`): object cells joined to terrain without a step are taken back.
+//!   Suite 4.95 % → 1.92 % (κ 0.814 → 0.912) at 0.7, type I 4.4 % → 0.1 %; ISPRS five 3.00 % →
+//!   worse on four of five samples at every setting tried (0.3–1.0; samp11 15 % at 0.7, mean
+//!   3.62 % at 0.4 without gaps): real vegetation edges, pitched roofs and ramps join the terrain
+//!   gradually, the suite's spheres and flat-roofed boxes with tall walls do not.
+//! - `plateauDrop` (`plateaus`): grown cells between two cliffs (a deck, a roof reached from
+//!   uphill) are objects again. Suite with growth 1.92 % → 1.71 % (bridge 3.24 % → 2.30 %); ISPRS
+//!   with growth 0.5: 4.36 %.
+//! - `lowPointDepth` 0.5 (suite 4.96 %, ISPRS 3.00 %) and `slopeAdapt` 1.0 (suite 4.93 %, samp11
+//!   11.6 %): no gain.
+//!
 //! What remains is mostly samp11 (a steep, built-up hillside): ground ridges and terrace rims
 //! narrower than the opening disk are cut by the openings (type I), and low objects within
 //! 0.4 m of the ground cannot be told from it by height alone (type II, all samples).
@@ -117,6 +130,10 @@ pub struct Tuning {
     pub refine_scaler: f64,
     pub second_threshold: f64,
     pub low_point_depth: f64,
+    pub grow_slope: f64,
+    pub grow_gap: usize,
+    pub plateau_drop: f64,
+    pub plateau_slope: f64,
 }
 
 impl Tuning {
@@ -130,6 +147,10 @@ impl Tuning {
             refine_scaler: 1.0,
             second_threshold: 0.4,
             low_point_depth: 0.0,
+            grow_slope: 0.0,
+            grow_gap: 2,
+            plateau_drop: 0.0,
+            plateau_slope: 2.0,
         }
     }
 }
@@ -144,6 +165,10 @@ impl Default for Tuning {
             refine_scaler: REFINE_SCALER,
             second_threshold: REFINE_THRESHOLD,
             low_point_depth: 0.0,
+            grow_slope: 0.0,
+            grow_gap: 2,
+            plateau_drop: 0.0,
+            plateau_slope: 2.0,
         }
     }
 }
@@ -162,6 +187,18 @@ impl Default for SmrfParams {
 }
 
 impl SmrfParams {
+    /// The defaults before the suite (issue #3): for before/after comparisons.
+    pub fn previous() -> SmrfParams {
+        SmrfParams {
+            cell_size: None,
+            slope: 0.15,
+            window_max: 20.0,
+            elevation_threshold: 0.5,
+            elevation_scaler: 1.25,
+            tuning: Tuning::previous(),
+        }
+    }
+
     /// Checks every field; the error names the camelCase field.
     pub fn validate(&self) -> Result<(), AlgoError> {
         fn bad(field: &'static str, rule: &str, v: f64) -> AlgoError {
@@ -376,7 +413,7 @@ pub fn smrf(
     } else {
         None
     };
-    let object = progressive_filter(
+    let mut object = progressive_filter(
         &surface,
         &grid,
         params.slope,
@@ -384,6 +421,31 @@ pub fn smrf(
         max_radius,
         (progress, 0.25, 0.6),
     )?;
+    if tun.grow_slope > 0.0 {
+        let before = object.clone();
+        grow_ground(
+            &zmin,
+            &mut object,
+            &low,
+            &grid,
+            tun.grow_slope,
+            tun.grow_gap,
+        );
+        if tun.plateau_drop > 0.0 {
+            let grown: Vec<bool> = before.iter().zip(&object).map(|(&b, &o)| b && !o).collect();
+            let reach = max_radius;
+            for c in plateaus(
+                &zmin,
+                &grown,
+                &grid,
+                tun.plateau_drop,
+                tun.plateau_slope,
+                reach,
+            ) {
+                object[c] = true;
+            }
+        }
+    }
     out.object_cells = object.iter().filter(|&&o| o).count();
     progress.report(0.85, "dtm");
 
@@ -450,6 +512,133 @@ pub fn smrf(
     out.ground_points = flags.iter().filter(|&&g| g).count();
     progress.report(1.0, "done");
     Ok(out)
+}
+
+/// Takes object cells back as terrain where they join terrain without a step: breadth-first
+/// from every occupied non-object, non-low cell into 8-neighbouring object cells whose lowest
+/// point differs from the accepted neighbour's by at most `max_slope` times their distance.
+/// Terrain is continuous (an embankment flank, a ramp, a cut terrace rim rises at a finite
+/// slope) while buildings and canopy stand behind a wall or crown edge metres high; the
+/// openings cannot tell the two apart once the feature is narrower than the disk, continuity
+/// can. Only cell minima are compared, never inpainted values: a membrane across the empty
+/// cells of a wall's scan shadow is a gentle ramp onto the roof. Up to `max_gap` empty cells
+/// may lie between two compared cells (sparse data leave gaps on a crown), the allowed step
+/// growing with the distance.
+fn grow_ground(
+    zmin: &[f64],
+    object: &mut [bool],
+    low: &[bool],
+    g: &Grid,
+    max_slope: f64,
+    max_gap: usize,
+) {
+    let (nx, ny) = (g.nx, g.ny);
+    let step = max_slope * g.cell;
+    let mut seen: Vec<bool> = (0..nx * ny).map(|c| !object[c] || low[c]).collect();
+    let mut queue: std::collections::VecDeque<(usize, f64, usize)> = (0..nx * ny)
+        .filter(|&c| !object[c] && !low[c] && zmin[c].is_finite())
+        .map(|c| (c, zmin[c], 0))
+        .collect();
+    while let Some((c, h, gap)) = queue.pop_front() {
+        let (x, y) = (c % nx, c / nx);
+        for (dx, dy) in [
+            (-1, 0),
+            (1, 0),
+            (0, -1),
+            (0, 1),
+            (-1, -1),
+            (1, -1),
+            (-1, 1),
+            (1, 1),
+        ] {
+            let (Some(xn), Some(yn)) = (x.checked_add_signed(dx), y.checked_add_signed(dy)) else {
+                continue;
+            };
+            if xn >= nx || yn >= ny {
+                continue;
+            }
+            let n = yn * nx + xn;
+            if seen[n] {
+                continue;
+            }
+            let dist = gap as f64 + if dx != 0 && dy != 0 { 1.414 } else { 1.0 };
+            if zmin[n].is_finite() {
+                if (zmin[n] - h).abs() <= step * dist {
+                    seen[n] = true;
+                    object[n] = false;
+                    queue.push_back((n, zmin[n], 0));
+                }
+            } else if gap < max_gap {
+                seen[n] = true;
+                queue.push_back((n, h, gap + 1));
+            }
+        }
+    }
+}
+
+/// Grown cells (see [`grow_ground`]) that lie between two cliffs: walking from the cell along
+/// one of four axes, in both directions, through grown (or empty) cells only, a cliff top is met within
+/// `reach` cells on each side. A cliff top is an occupied cell with an occupied cell within two
+/// cells that is more than `drop` lower and lower by more than `slope` times the distance (a
+/// wall or a deck edge, not an embankment flank). A bridge deck reached from its ramps, or a
+/// roof reached from the uphill side of a slope, has its edges on both sides; a terrace has its
+/// rim on one side only, an embankment none.
+fn plateaus(
+    zmin: &[f64],
+    grown: &[bool],
+    g: &Grid,
+    drop: f64,
+    slope: f64,
+    reach: usize,
+) -> Vec<usize> {
+    let (nx, ny) = (g.nx, g.ny);
+    let at = |x: isize, y: isize| -> Option<usize> {
+        (x >= 0 && y >= 0 && (x as usize) < nx && (y as usize) < ny)
+            .then(|| y as usize * nx + x as usize)
+    };
+    let cliff: Vec<bool> = (0..nx * ny)
+        .into_par_iter()
+        .map(|c| {
+            if !grown[c] || !zmin[c].is_finite() {
+                return false;
+            }
+            let (x, y) = ((c % nx) as isize, (c / nx) as isize);
+            (-2..=2isize).any(|dy| {
+                (-2..=2isize).any(|dx| {
+                    at(x + dx, y + dy).is_some_and(|n| {
+                        let d = zmin[c] - zmin[n];
+                        let dist = ((dx * dx + dy * dy) as f64).sqrt() * g.cell;
+                        d > drop && d > slope * dist
+                    })
+                })
+            })
+        })
+        .collect();
+    let hits = |c: usize, dx: isize, dy: isize| -> bool {
+        let (mut x, mut y) = ((c % nx) as isize, (c / nx) as isize);
+        for _ in 0..=reach {
+            let Some(n) = at(x, y) else { return false };
+            if cliff[n] {
+                return true;
+            }
+            // Empty cells (scan gaps on a deck) are walked over; terrain or objects end it.
+            if zmin[n].is_finite() && !grown[n] {
+                return false;
+            }
+            x += dx;
+            y += dy;
+        }
+        false
+    };
+    (0..nx * ny)
+        .into_par_iter()
+        .filter(|&c| {
+            grown[c]
+                && [(1, 0), (0, 1), (1, 1), (1, -1)]
+                    .iter()
+                    .any(|&(dx, dy)| hits(c, dx, dy) && hits(c, -dx, -dy))
+        })
+        .collect()
 }
 
 /// The lowest z of the points in each cell; NaN where a cell has none.

@@ -24,7 +24,7 @@ const MEAN_TOTAL_BOUND: f64 = 0.030;
 /// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 8.3%).
 const SAMPLE_TOTAL_BOUND: f64 = 0.09;
 /// Mean total error and kappa on the CI synthetic suite ([`CI_SUITE`]).
-const SUITE_TOTAL_BOUND: f64 = 0.07; // measured 6.76% (defaults, 2026-12-17)
+const SUITE_TOTAL_BOUND: f64 = 0.07; // measured 6.76% (defaults, 2026-12-17; unchanged 2026-12-18)
 const SUITE_KAPPA_BOUND: f64 = 0.75; // measured 0.765
 
 struct Sample {
@@ -561,8 +561,10 @@ fn algo_ground_synthetic_suite_score_params() {
 }
 
 /// Times `smrf` on the `pointd bench` street scene (`GROUND_TIME_POINTS`, default 1M) with the
-/// defaults and with the pre-suite tuning (issue #3's constants, none of the new mechanisms),
-/// best of `GROUND_TIME_REPEAT` (3). A tool for the 1.5× speed budget; prints, asserts nothing.
+/// defaults and with the pre-suite defaults (issue #3's parameters and constants, none of the new
+/// mechanisms), `GROUND_TIME_REPEAT` (3) runs each, interleaved so that load from other processes
+/// hits both alike. A tool for the 1.5× speed budget; prints every run and the median, asserts
+/// nothing.
 #[test]
 #[ignore]
 fn algo_ground_time_against_previous_tuning() {
@@ -570,18 +572,189 @@ fn algo_ground_time_against_previous_tuning() {
     let n: usize = env("GROUND_TIME_POINTS", "1000000").parse().unwrap();
     let repeat: usize = env("GROUND_TIME_REPEAT", "3").parse().unwrap();
     let cloud = pointd::bench::lidar_cloud(n, 42);
-    let previous = SmrfParams {
-        tuning: pointd::algo::ground::Tuning::previous(),
-        ..SmrfParams::default()
-    };
-    for (label, p) in [("previous", previous), ("defaults", SmrfParams::default())] {
-        let mut best = f64::INFINITY;
-        for _ in 0..repeat.max(1) {
-            let t = Instant::now();
-            let r = smrf(&cloud.positions, &p, &NoProgress).unwrap();
-            best = best.min(t.elapsed().as_secs_f64());
+    let sets = [
+        ("previous", SmrfParams::previous()),
+        ("defaults", SmrfParams::default()),
+    ];
+    let mut times = vec![Vec::new(); sets.len()];
+    for _ in 0..repeat.max(1) {
+        for ((_, p), t) in sets.iter().zip(&mut times) {
+            let start = Instant::now();
+            let r = smrf(&cloud.positions, p, &NoProgress).unwrap();
+            t.push(start.elapsed().as_secs_f64());
             std::hint::black_box(r);
         }
-        println!("{label}: {n} points, best of {repeat}: {best:.3} s");
     }
+    for ((label, _), t) in sets.iter().zip(&mut times) {
+        t.sort_by(f64::total_cmp);
+        println!(
+            "{label}: {n} points, median of {} runs {:.3} s (runs {t:.3?})",
+            t.len(),
+            t[t.len() / 2]
+        );
+    }
+}
+
+/// The tuning tool (`bench::ground_tune`). `TUNE_SPLIT` = `tune` (default) or `holdout`;
+/// `TUNE_SETS` = a JSON array of parameter sets to score, or `TUNE_SEARCH` = `{"start": {..},
+/// "axes": [["slope", [0.1, 0.2]], ["tuning.refineThreshold", [0.3, 0.5]]], "rounds": 2}` for a
+/// coordinate descent. Tiles are cached in `TUNE_CACHE` (default: none). Run in release:
+/// `cargo test --release --test it algo_ground_tune -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn algo_ground_tune() {
+    use pointd::bench::ground_tune as tune;
+    let env = |k: &str| std::env::var(k).ok();
+    let split = match env("TUNE_SPLIT").as_deref() {
+        Some("holdout") => tune::holdout_split(),
+        _ => tune::tuning_split(),
+    };
+    let cache = env("TUNE_CACHE").map(std::path::PathBuf::from);
+    let t = Instant::now();
+    let tiles = tune::tiles(&split, cache.as_deref());
+    let points: usize = tiles.iter().map(|t| t.positions.len()).sum();
+    println!(
+        "{split:?}: {} tiles, {points} points, {:.1} s",
+        tiles.len(),
+        t.elapsed().as_secs_f64()
+    );
+    if let Some(tol) = env("TUNE_NEAR") {
+        let tol: f64 = tol.parse().unwrap();
+        for (k, (near, objects)) in KINDS.iter().zip(tune::near_ground_objects(&tiles, tol)) {
+            println!(
+                "{:<10} {near} of {objects} object points within {tol} m of the reference ground",
+                k.name()
+            );
+        }
+    }
+    if let Some(search) = env("TUNE_SEARCH") {
+        let v: serde_json::Value = serde_json::from_str(&search).unwrap();
+        let axes: Vec<(String, Vec<serde_json::Value>)> =
+            serde_json::from_value(v["axes"].clone()).unwrap();
+        let rounds = v["rounds"].as_u64().unwrap_or(2) as usize;
+        let start = v.get("start").cloned().unwrap_or(serde_json::json!({}));
+        let (best, s) =
+            tune::coordinate_descent(&tiles, start, &axes, rounds, &mut |l| println!("{l}"))
+                .unwrap();
+        println!("BEST {best}: {}", s.line());
+        return;
+    }
+    let sets: Vec<serde_json::Value> =
+        serde_json::from_str(&env("TUNE_SETS").unwrap_or_else(|| "[{}]".to_string())).unwrap();
+    for v in &sets {
+        let t = Instant::now();
+        let p = tune::params_from(v).unwrap();
+        let s = tune::summarise(&tune::scores(&tiles, &p));
+        println!("{v}: {} ({:.1} s)", s.line(), t.elapsed().as_secs_f64());
+        if env("TUNE_FAMILIES").is_some() {
+            for (k, f) in KINDS.iter().zip(&s.families) {
+                println!(
+                    "  {:<10} total {:.2}% I {:.2}% II {:.2}% k {:.3}",
+                    k.name(),
+                    100.0 * f.total,
+                    100.0 * f.type1,
+                    100.0 * f.type2,
+                    f.kappa
+                );
+            }
+        }
+    }
+}
+
+/// Jittered 0.5 m samples of `z(x, y)` over `w` × `h` m, at UTM-like coordinates.
+fn heightfield(w: f64, h: f64, z: impl Fn(f64, f64) -> Option<f64>) -> Vec<[f64; 3]> {
+    let step = 0.5;
+    let mut v = Vec::new();
+    for j in 0..(h / step) as usize {
+        for i in 0..(w / step) as usize {
+            let x = i as f64 * step + ((i * 7 + j * 13) % 10) as f64 * 0.03 * step;
+            let y = j as f64 * step + ((i * 11 + j * 3) % 10) as f64 * 0.03 * step;
+            if let Some(z) = z(x, y) {
+                v.push([512_000.0 + x, 5_403_000.0 + y, 300.0 + z]);
+            }
+        }
+    }
+    v
+}
+
+/// A road embankment 4 m high with 1:2.5 flanks and a 12 m crown, across an 100 m tile, and a
+/// 24 m bridge deck in it over an underpass (the deck's points replace the crown's; no returns
+/// under the deck, as in last-pulse data).
+fn embankment_with_deck() -> (Vec<[f64; 3]>, Vec<bool>) {
+    let crown = |x: f64| {
+        let d = (x - 50.0).abs();
+        if d <= 6.0 {
+            4.0
+        } else {
+            (4.0 - (d - 6.0) * 0.4).max(0.0)
+        }
+    };
+    let on_deck = |x: f64, y: f64| (x - 50.0).abs() <= 6.0 && (y - 50.0).abs() <= 12.0;
+    let under = |x: f64, y: f64| (x - 50.0).abs() <= 16.0 && (y - 50.0).abs() <= 12.0;
+    let mut pts = Vec::new();
+    let mut ground = Vec::new();
+    for p in heightfield(100.0, 100.0, |x, y| {
+        if under(x, y) && !on_deck(x, y) {
+            Some(0.0) // the underpass road beside the deck
+        } else if on_deck(x, y) {
+            None
+        } else {
+            Some(crown(x))
+        }
+    }) {
+        pts.push(p);
+        ground.push(true);
+    }
+    for p in heightfield(100.0, 100.0, |x, y| on_deck(x, y).then_some(4.15)) {
+        pts.push(p);
+        ground.push(false);
+    }
+    (pts, ground)
+}
+
+#[test]
+fn algo_ground_grow_recovers_the_crown_and_plateaus_keep_the_deck_off() {
+    use pointd::algo::ground::Tuning;
+    let (pts, truth) = embankment_with_deck();
+    let with = |grow: f64, plateau: f64| SmrfParams {
+        tuning: Tuning {
+            grow_slope: grow,
+            plateau_drop: plateau,
+            ..Tuning::default()
+        },
+        ..SmrfParams::default()
+    };
+    let count = |p: &SmrfParams| {
+        let r = smrf(&pts, p, &NoProgress).unwrap();
+        let crown_missed = (0..pts.len())
+            .filter(|&i| truth[i] && pts[i][2] > 303.5 && !r.ground[i])
+            .count();
+        let deck_ground = (0..pts.len()).filter(|&i| !truth[i] && r.ground[i]).count();
+        (crown_missed, deck_ground)
+    };
+    let crown = (0..pts.len())
+        .filter(|&i| truth[i] && pts[i][2] > 303.5)
+        .count();
+    let deck = truth.iter().filter(|g| !**g).count();
+    let (off_missed, _) = count(&with(0.0, 0.0));
+    let (grow_missed, grow_deck) = count(&with(0.7, 0.0));
+    let (both_missed, both_deck) = count(&with(0.7, 1.5));
+    println!(
+        "crown {crown}, deck {deck}: no growth misses {off_missed} crown points; growth misses \
+         {grow_missed}, accepts {grow_deck} deck points; with plateaus {both_missed} / {both_deck}"
+    );
+    // Measured: without growth 3123 of 4405 crown points are missed; growth misses none but
+    // walks onto the whole deck (1160 of 1160); the plateau test (deck edges above the underpass
+    // on both sides) takes about two thirds of the deck off again (373 left ground), the crown
+    // staying ground.
+    assert!(
+        grow_missed * 4 < off_missed.max(1),
+        "{grow_missed} vs {off_missed}"
+    );
+    assert!(grow_missed * 20 < crown, "{grow_missed} of {crown}");
+    assert!(both_missed * 20 < crown, "{both_missed} of {crown}");
+    assert!(
+        both_deck * 5 < deck * 2 && both_deck < grow_deck,
+        "{both_deck} of {deck} deck points ground"
+    );
 }
