@@ -689,7 +689,11 @@ pub fn write_survey_laz(path: &std::path::Path, points: u64, seed: u64) -> Resul
     for i in 0..points {
         let line = i / PER_LINE;
         let k = i % PER_LINE;
-        let across = if line.is_multiple_of(2) { k } else { PER_LINE - 1 - k };
+        let across = if line.is_multiple_of(2) {
+            k
+        } else {
+            PER_LINE - 1 - k
+        };
         let x = line as f64 * 0.25 + rng.random_range(-0.02..0.02);
         let y = across as f64 * 0.05 + rng.random_range(-0.02..0.02);
         let ground = 0.02 * x + 2.0 * (y / 30.0).sin() + rng.random_range(-0.03..0.03);
