@@ -3,7 +3,6 @@
 //! decoded cloud. Blocking code: callers run it on a blocking thread.
 
 use std::io::Read;
-use std::sync::Arc;
 
 use bytes::Bytes;
 
@@ -11,8 +10,8 @@ use crate::cloud::PointCloud;
 use crate::cloud::stats::CloudStats;
 use crate::io::{self, DecodeLimits, Format, FormatError};
 use crate::jobs::JobError;
-use crate::store::blobs::BlobReader;
-use crate::store::{BlobInfo, BlobStore, Bounds, CloudRecord, FieldInfo, new_id};
+use crate::store::blobs::{BlobReader, BlockingBlobs};
+use crate::store::{BlobInfo, Bounds, CloudRecord, FieldInfo, new_id};
 
 /// Lowers the calling thread's scheduling priority (Linux nice +10). Compute threads call it so that
 /// when the cores are saturated, the async runtime's threads (health checks, polls, status updates)
@@ -28,8 +27,7 @@ pub fn lower_thread_priority() {
 
 /// Decodes a stored cloud from its blob.
 pub fn load_cloud(
-    blobs: &Arc<dyn BlobStore>,
-    handle: &tokio::runtime::Handle,
+    blobs: &BlockingBlobs,
     rec: &CloudRecord,
     max_points: u64,
 ) -> Result<PointCloud, JobError> {
@@ -39,7 +37,7 @@ pub fn load_cloud(
             rec.id, rec.format
         ))
     })?;
-    let (reader, limits) = stored(blobs, handle, &rec.blob_id, rec.size_bytes, max_points);
+    let (reader, limits) = stored(blobs, &rec.blob_id, rec.size_bytes, max_points);
     io::decode_seekable(format, reader, limits)
         .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
 }
@@ -100,28 +98,25 @@ pub fn scan_stream(
 
 /// The statistics of a stored cloud, decoded from its blob run by run.
 pub fn scan_blob(
-    blobs: &Arc<dyn BlobStore>,
-    handle: &tokio::runtime::Handle,
+    blobs: &BlockingBlobs,
     blob: &BlobInfo,
     format: Format,
     max_points: u64,
 ) -> Result<CloudStats, FormatError> {
-    let (reader, limits) = stored(blobs, handle, &blob.id, blob.size_bytes, max_points);
+    let (reader, limits) = stored(blobs, &blob.id, blob.size_bytes, max_points);
     io::scan(format, reader, limits, io::RUN_POINTS)
 }
 
 /// A reader over a stored blob and the limits its decode runs under.
 fn stored(
-    blobs: &Arc<dyn BlobStore>,
-    handle: &tokio::runtime::Handle,
+    blobs: &BlockingBlobs,
     blob_id: &str,
     size: u64,
     max_points: u64,
 ) -> (BlobReader, DecodeLimits) {
-    let reader = BlobReader::new(blobs.clone(), handle.clone(), blob_id);
     let body_len = Some(size);
     (
-        reader,
+        blobs.reader(blob_id),
         DecodeLimits {
             max_points,
             body_len,
@@ -149,14 +144,13 @@ impl std::io::Write for ChannelWriter {
 /// Decodes a stored cloud and sends it, encoded as `format`, chunk by chunk on `tx`; any failure
 /// is sent as the stream's last item.
 pub fn transcode_to_channel(
-    blobs: &Arc<dyn BlobStore>,
-    handle: &tokio::runtime::Handle,
+    blobs: &BlockingBlobs,
     rec: &CloudRecord,
     max_points: u64,
     format: Format,
     tx: tokio::sync::mpsc::Sender<Result<Bytes, std::io::Error>>,
 ) {
-    let cloud = match load_cloud(blobs, handle, rec, max_points) {
+    let cloud = match load_cloud(blobs, rec, max_points) {
         Ok(c) => c,
         Err(e) => {
             let _ = tx.blocking_send(Err(std::io::Error::other(e.to_string())));

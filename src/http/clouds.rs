@@ -10,12 +10,15 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use super::shared::{Upload, blob_response, body_error, delete_with_blob, located};
+use super::shared::{
+    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located,
+};
 use crate::cloud::stats::CloudStats;
 use crate::code::Code;
 use crate::codec::{self, cloud_row, lower_thread_priority};
 use crate::io::{self, DecodeLimits, Format};
 use crate::store::BlobInfo;
+use crate::store::blobs::BlockingBlobs;
 use crate::store::clouds::{self, CloudFilter};
 use crate::store::{BlobWriter, CloudRecord};
 
@@ -30,18 +33,9 @@ pub struct UploadQuery {
     pub format: Option<String>,
 }
 
-#[utoipa::path(
-    post, path = "/v1/clouds", tag = "clouds",
-    params(UploadQuery),
+#[utoipa::path(post, path = "/v1/clouds", tag = "clouds", params(UploadQuery),
     request_body(content = Vec<u8>, description = "The cloud file: a raw body, or multipart/form-data with a `file` part", content_type = "application/octet-stream"),
-    responses(
-        (status = 201, description = "Stored", body = CloudRecord),
-        (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody),
-        (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody),
-        (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody),
-        (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody),
-    )
-)]
+    responses((status = 201, description = "Stored", body = CloudRecord), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<UploadQuery>,
@@ -238,13 +232,12 @@ async fn scan_stored(
     info: &BlobInfo,
     format: Format,
 ) -> Result<CloudStats, ApiError> {
-    let blobs = st.store.blobs.clone();
-    let handle = tokio::runtime::Handle::current();
+    let blobs = BlockingBlobs::current(st.store.blobs.clone());
     let info = info.clone();
     let max_points = st.cfg.max_points;
     tokio::task::spawn_blocking(move || {
         lower_thread_priority();
-        codec::scan_blob(&blobs, &handle, &info, format, max_points)
+        codec::scan_blob(&blobs, &info, format, max_points)
     })
     .await
     .map_err(|e| ApiError::internal("decoder task", &e))?
@@ -420,12 +413,11 @@ pub async fn download(
         headers.1.insert(DROPPED_POINTS, rec.nan_count.into());
     }
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
-    let blobs = st.store.blobs.clone();
-    let handle = tokio::runtime::Handle::current();
+    let blobs = BlockingBlobs::current(st.store.blobs.clone());
     let max_points = st.cfg.max_job_points;
     tokio::task::spawn_blocking(move || {
         lower_thread_priority();
-        codec::transcode_to_channel(&blobs, &handle, &rec, max_points, wanted, tx);
+        codec::transcode_to_channel(&blobs, &rec, max_points, wanted, tx);
     });
     let stream =
         futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|x| (x, rx)) });
@@ -439,9 +431,7 @@ const DROPPED_FIELDS: &str = "x-pointd-dropped-fields";
 const DROPPED_POINTS: &str = "x-pointd-dropped-points";
 
 #[utoipa::path(delete, path = "/v1/clouds/{id}", tag = "clouds", params(("id" = String, Path)),
-    responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody),
-        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody),
-        (status = 507, description = "Out of storage even after releasing the reserve (insufficient_storage)", body = ErrorBody)))]
+    responses(DeleteResponses))]
 pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,

@@ -11,7 +11,9 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use super::shared::{Upload, blob_response, body_error, delete_with_blob, located};
+use super::shared::{
+    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located,
+};
 use crate::code::Code;
 use crate::io::image as imageio;
 use crate::store::images::{self, ImageRecord};
@@ -28,18 +30,9 @@ pub struct ImageUploadQuery {
     pub name: Option<String>,
 }
 
-#[utoipa::path(
-    post, path = "/v1/images", tag = "images",
-    params(ImageUploadQuery),
+#[utoipa::path(post, path = "/v1/images", tag = "images", params(ImageUploadQuery),
     request_body(content = Vec<u8>, description = "The image file as a raw body: PNG (8/16-bit grey, grey+alpha, RGB, RGBA), TIFF (8/16-bit or 32-bit float greyscale) or PFM", content_type = "application/octet-stream"),
-    responses(
-        (status = 201, description = "Stored", body = ImageRecord),
-        (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody),
-        (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody),
-        (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody),
-        (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody),
-    )
-)]
+    responses((status = 201, description = "Stored", body = ImageRecord), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<ImageUploadQuery>,
@@ -173,9 +166,7 @@ pub async fn download(
 }
 
 #[utoipa::path(delete, path = "/v1/images/{id}", tag = "images", params(("id" = String, Path)),
-    responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody),
-        (status = 409, description = "A queued or running job reads it (conflict)", body = ErrorBody),
-        (status = 507, description = "Out of storage even after releasing the reserve (insufficient_storage)", body = ErrorBody)))]
+    responses(DeleteResponses))]
 pub async fn delete(
     State(st): State<AppState>,
     Path(id): Path<String>,

@@ -108,6 +108,24 @@ fn blob_body(blobs: Arc<dyn crate::store::BlobStore>, blob: String) -> Body {
     Body::from_stream(stream)
 }
 
+/// What deleting a cloud or an image answers (the OpenAPI responses both routes declare).
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // only its OpenAPI declaration is used
+pub enum DeleteResponses {
+    /// Deleted
+    #[response(status = 204)]
+    Deleted,
+    /// No such resource (not_found)
+    #[response(status = 404)]
+    NotFound(super::error::ErrorBody),
+    /// A queued or running job reads it (conflict)
+    #[response(status = 409)]
+    Conflict(super::error::ErrorBody),
+    /// Out of storage even after releasing the reserve (insufficient_storage)
+    #[response(status = 507)]
+    InsufficientStorage(super::error::ErrorBody),
+}
+
 /// Deletes a row with `delete`, which answers the row's blob, then the blob; 204.
 pub(super) async fn delete_with_blob<F, Fut>(
     st: &AppState,

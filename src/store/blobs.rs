@@ -250,6 +250,30 @@ impl BlobWriter for SqliteBlobWriter {
     }
 }
 
+/// A blob store as blocking code reaches it (decoders, encoders on blocking threads): the store and
+/// the handle of the runtime its async calls run on, which always travel together.
+#[derive(Clone)]
+pub struct BlockingBlobs {
+    pub store: std::sync::Arc<dyn BlobStore>,
+    pub handle: tokio::runtime::Handle,
+}
+
+impl BlockingBlobs {
+    /// The store, reached through the current runtime; call it from async code, use the result on
+    /// a blocking thread.
+    pub fn current(store: std::sync::Arc<dyn BlobStore>) -> BlockingBlobs {
+        BlockingBlobs {
+            store,
+            handle: tokio::runtime::Handle::current(),
+        }
+    }
+
+    /// A reader over the complete blob `id`.
+    pub fn reader(&self, id: &str) -> BlobReader {
+        BlobReader::new(self.store.clone(), self.handle.clone(), id)
+    }
+}
+
 /// A blocking `Read + Seek` over a complete blob, for decoders running on blocking threads. It
 /// fetches one chunk at a time through the runtime handle, so memory stays at one chunk; a seek
 /// outside the chunk in hand fetches the chunk that holds the target (chunks are `CHUNK_BYTES`

@@ -12,11 +12,10 @@ use std::time::Duration;
 use tokio::sync::{Notify, Semaphore, watch};
 
 use crate::algo::Progress;
-use crate::cloud::PointCloud;
 use crate::code::{Code, ErrorCode};
 use crate::io::{self, Format};
 use crate::jobs::{JobError, JobOutput, JobSpec, LoadedInputs};
-use crate::store::blobs::{BlobReader, BlobSink};
+use crate::store::blobs::{BlobSink, BlockingBlobs};
 use crate::store::images::{self, ImageRecord};
 use crate::store::jobs::{self as jobstore, ErrorInfo, JobRecord, JobStatus, NewArtifact};
 use crate::store::{Store, StoreError, clouds};
@@ -363,8 +362,7 @@ impl Scheduler {
                 .map_err(|e| store_failure("loading the inputs", e))?;
             image_sources.push((role, rec));
         }
-        let blobs = self.store.blobs.clone();
-        let handle = tokio::runtime::Handle::current();
+        let blobs = BlockingBlobs::current(self.store.blobs.clone());
         let pool = self.pool.clone();
         let max_points = self.cfg.max_points;
         let ctl = control.clone();
@@ -385,7 +383,7 @@ impl Scheduler {
                         ),
                     });
                 }
-                let cloud = load_cloud(&blobs, &handle, rec, max_points)?;
+                let cloud = load_cloud(&blobs, rec, max_points)?;
                 match role.as_str() {
                     "cloud" => inputs.cloud = Some(cloud),
                     "reference" => inputs.reference = Some(cloud),
@@ -395,7 +393,7 @@ impl Scheduler {
             }
             for (role, rec) in &image_sources {
                 ctl.report(0.0, "loading inputs");
-                let image = load_image(&blobs, &handle, rec, max_points)?;
+                let image = load_image(&blobs, rec, max_points)?;
                 inputs.images.insert(role.to_string(), image);
             }
             ctl.check()?;
@@ -434,8 +432,7 @@ impl Scheduler {
     async fn store_output(&self, job: &JobRecord, mut out: JobOutput) -> Result<(), JobError> {
         let summary = std::mem::take(&mut out.summary);
         let base = job.name.clone().unwrap_or_else(|| job.kind.clone());
-        let blobs = self.store.blobs.clone();
-        let handle = tokio::runtime::Handle::current();
+        let blobs = BlockingBlobs::current(self.store.blobs.clone());
         let job_id = job.id.clone();
         // Every blob this job creates, finished or not, so a failure leaves none of its output behind.
         let created = Arc::new(Mutex::new(Vec::<String>::new()));
@@ -446,9 +443,8 @@ impl Scheduler {
             let mut ids = Vec::new();
             let res = (|| -> Result<Vec<NewArtifact>, StoreError> {
                 for oc in &out.clouds {
-                    let info = write_blob(&blobs, &handle, &mut ids, |w| {
-                        io::encode(Format::Ply, &oc.cloud, w)
-                    })?;
+                    let info =
+                        write_blob(&blobs, &mut ids, |w| io::encode(Format::Ply, &oc.cloud, w))?;
                     new_clouds.push(cloud_row(
                         &CloudStats::of(&oc.cloud),
                         &info,
@@ -459,9 +455,8 @@ impl Scheduler {
                 }
                 let mut arts = Vec::new();
                 for a in &out.artifacts {
-                    let info = write_blob(&blobs, &handle, &mut ids, |w| {
-                        std::io::Write::write_all(w, &a.bytes)
-                    })?;
+                    let info =
+                        write_blob(&blobs, &mut ids, |w| std::io::Write::write_all(w, &a.bytes))?;
                     arts.push(NewArtifact {
                         name: a.name.clone(),
                         media_type: a.media_type.clone(),
@@ -505,14 +500,13 @@ impl Scheduler {
 /// Writes one blob through `fill` on a blocking thread, recording its id in `ids` before the first
 /// byte so the caller can remove it if anything later fails.
 fn write_blob(
-    blobs: &Arc<dyn crate::store::BlobStore>,
-    handle: &tokio::runtime::Handle,
+    blobs: &BlockingBlobs,
     ids: &mut Vec<String>,
     fill: impl FnOnce(&mut dyn std::io::Write) -> std::io::Result<()>,
 ) -> Result<crate::store::BlobInfo, StoreError> {
-    let w = handle.block_on(blobs.create())?;
+    let w = blobs.handle.block_on(blobs.store.create())?;
     ids.push(w.id().to_string());
-    let mut out = BufWriter::with_capacity(1 << 20, BlobSink::new(w, handle.clone()));
+    let mut out = BufWriter::with_capacity(1 << 20, BlobSink::new(w, blobs.handle.clone()));
     let res = fill(&mut out).and_then(|_| std::io::Write::flush(&mut out));
     let (mut sink, res) = match out.into_inner() {
         Ok(sink) => (sink, res),
@@ -571,38 +565,18 @@ pub fn run_guarded<T: Send>(
 /// Decodes a stored image from its blob (read whole: images are decoded from memory). Runs on a
 /// blocking thread.
 pub fn load_image(
-    blobs: &Arc<dyn crate::store::BlobStore>,
-    handle: &tokio::runtime::Handle,
+    blobs: &BlockingBlobs,
     rec: &ImageRecord,
     max_pixels: u64,
 ) -> Result<crate::cloud::image::Image, JobError> {
     let mut bytes = Vec::with_capacity(usize::try_from(rec.size_bytes).unwrap_or(0));
-    std::io::Read::read_to_end(
-        &mut BlobReader::new(blobs.clone(), handle.clone(), &rec.blob_id),
-        &mut bytes,
-    )
-    .map_err(|e| JobError::Failed {
-        code: Code::Internal,
-        message: format!("reading image {} failed: {e}", rec.id),
+    std::io::Read::read_to_end(&mut blobs.reader(&rec.blob_id), &mut bytes).map_err(|e| {
+        JobError::Failed {
+            code: Code::Internal,
+            message: format!("reading image {} failed: {e}", rec.id),
+        }
     })?;
     io::image::decode(&bytes, max_pixels)
         .map(|(_, img)| img)
         .map_err(|e| JobError::InvalidInput(format!("image {} could not be decoded: {e}", rec.id)))
-}
-
-/// Encodes a cloud into a new blob. Runs on a blocking thread.
-pub fn write_cloud(
-    blobs: &Arc<dyn crate::store::BlobStore>,
-    handle: &tokio::runtime::Handle,
-    cloud: &PointCloud,
-    format: Format,
-) -> Result<crate::store::BlobInfo, StoreError> {
-    let mut ids = Vec::new();
-    let res = write_blob(blobs, handle, &mut ids, |w| io::encode(format, cloud, w));
-    if res.is_err() {
-        for id in ids {
-            let _ = handle.block_on(blobs.delete(&id));
-        }
-    }
-    res
 }
