@@ -73,15 +73,19 @@ pub fn group_by_grid(
     }
     progress.report(0.0, "voxel keys");
     // One u128 per point (key, index): sorting it gives groups by key with indices ascending inside,
-    // with no hash map and no per-group allocation.
-    let mut packed: Vec<u128> = positions
-        .par_chunks(CHUNK)
+    // with no hash map and no per-group allocation. Written in place (16 B per point, not twice
+    // that for per-chunk vectors and their concatenation); a non-finite point gets `SKIP`, which
+    // sorts last and is cut off (no real entry is all ones: its index would be u32::MAX).
+    const SKIP: u128 = u128::MAX;
+    let mut packed = vec![SKIP; positions.len()];
+    packed
+        .par_chunks_mut(CHUNK)
+        .zip(positions.par_chunks(CHUNK))
         .enumerate()
-        .map(|(c, chunk)| {
+        .try_for_each(|(c, (out, chunk))| {
             progress.check()?;
             let base = c * CHUNK;
-            let mut v = Vec::with_capacity(chunk.len());
-            for (j, p) in chunk.iter().enumerate() {
+            for (j, (o, p)) in out.iter_mut().zip(chunk).enumerate() {
                 if is_finite3(p) {
                     let k = grid.key(p);
                     if k.iter().any(|&x| !(0..=u32::MAX as i64).contains(&x)) {
@@ -89,16 +93,16 @@ pub fn group_by_grid(
                             "point outside the voxel grid".into(),
                         ));
                     }
-                    v.push(pack_key(&k, (base + j) as u32));
+                    *o = pack_key(&k, (base + j) as u32);
                 }
             }
-            Ok(v)
-        })
-        .collect::<Result<Vec<Vec<u128>>, AlgoError>>()?
-        .concat();
+            Ok(())
+        })?;
     progress.check()?;
     progress.report(0.4, "voxel sort");
     packed.par_sort_unstable();
+    let finite = packed.partition_point(|&pk| pk != SKIP);
+    packed.truncate(finite);
     progress.check()?;
     let mut offsets = Vec::new();
     let mut keys = Vec::new();
