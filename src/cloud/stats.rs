@@ -67,8 +67,7 @@ impl CloudStats {
     pub fn bytes_if_whole(&mut self, names: &[&str]) {
         for f in &mut self.fields {
             if f.ty == ScalarType::F64 && names.contains(&f.name.as_str()) {
-                let bytes = f.whole && f.range.is_none_or(|(lo, hi)| lo >= 0.0 && hi <= 255.0);
-                if bytes {
+                if fits_bytes(f.whole, f.range) {
                     f.ty = ScalarType::U8;
                 } else {
                     f.ty = ScalarType::F32;
@@ -115,10 +114,15 @@ pub(crate) fn extend_bounds(
     non_finite
 }
 
+/// Whether a column with this wholeness and range is bytes: every value a whole number in 0..=255.
+pub(crate) fn fits_bytes(whole: bool, range: Option<(f64, f64)>) -> bool {
+    whole && range.is_none_or(|(lo, hi)| lo >= 0.0 && hi <= 255.0)
+}
+
 /// The smallest and largest finite value of a column, widened to f64 (exact for every type), and
 /// whether every value is a finite whole number.
 #[allow(clippy::unnecessary_cast)] // the macro casts the f64 column too
-fn column_range(data: &FieldData) -> (Option<(f64, f64)>, bool) {
+pub(crate) fn column_range(data: &FieldData) -> (Option<(f64, f64)>, bool) {
     let mut lo = f64::INFINITY;
     let mut hi = f64::NEG_INFINITY;
     let mut whole = true;

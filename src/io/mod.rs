@@ -10,7 +10,7 @@ pub mod xyz;
 
 use std::io::{Read, Seek, Write};
 
-use crate::cloud::stats::CloudStats;
+use crate::cloud::stats::{self, CloudStats};
 use crate::cloud::{CloudMeta, FieldData, PointCloud, ScalarType};
 
 /// A file format the service reads or writes.
@@ -426,10 +426,8 @@ fn collect_runs(
         if d.bytes_if_whole.contains(&f.name.as_str())
             && let FieldData::F64(v) = &f.data
         {
-            f.data = if v
-                .iter()
-                .all(|x| x.fract() == 0.0 && (0.0..=255.0).contains(x))
-            {
+            let (range, whole) = stats::column_range(&f.data);
+            f.data = if stats::fits_bytes(whole, range) {
                 FieldData::U8(v.iter().map(|&x| x as u8).collect())
             } else {
                 FieldData::F32(v.iter().map(|&x| x as f32).collect())

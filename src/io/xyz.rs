@@ -8,8 +8,8 @@
 use std::io::{self, Read, Write};
 
 use super::ply::input::{Input, Line};
-use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
-use crate::io::{DecodeLimits, Decoded, Decoding, FormatError, PointSink};
+use crate::cloud::{FieldData, PointCloud, ScalarType};
+use crate::io::{DecodeLimits, Decoded, Decoding, FormatError, PointSink, take_run};
 
 const MAX_LINE: usize = 1024 * 1024;
 /// Points reserved up front; a text format has no count to trust, vectors grow as lines arrive.
@@ -110,7 +110,7 @@ pub fn read_into(reader: impl Read, limits: DecodeLimits, out: &mut dyn PointSin
     let mut line_no = 0u64;
     let mut layout: Option<(Delimiter, Vec<Role>, Vec<String>)> = None;
     let mut positions: Vec<[f64; 3]> = Vec::with_capacity(reserve);
-    let mut columns: Vec<Vec<f64>> = Vec::new();
+    let mut columns: Vec<FieldData> = Vec::new();
     loop {
         let start = input.offset();
         let (content, total) = match input
@@ -198,7 +198,10 @@ pub fn read_into(reader: impl Read, limits: DecodeLimits, out: &mut dyn PointSin
                         ));
                     }
                 }
-                columns = vec![Vec::with_capacity(reserve); fields.len()];
+                columns = fields
+                    .iter()
+                    .map(|n| FieldData::with_capacity(column_type(n), reserve))
+                    .collect();
                 layout = Some((delim, roles, fields));
                 if is_header {
                     continue;
@@ -246,17 +249,30 @@ pub fn read_into(reader: impl Read, limits: DecodeLimits, out: &mut dyn PointSin
             })?;
             match role {
                 Role::Pos(k) => p[*k] = v,
-                Role::Field(i) => columns[*i].push(v),
+                Role::Field(i) => columns[*i].push_f64(v),
             }
         }
         positions.push(p);
         count += 1;
         if positions.len() >= run {
-            out.run(text_run(&mut positions, &mut columns, names, reserve))?;
+            let run = take_run(
+                &mut positions,
+                ScalarType::F64,
+                names,
+                &mut columns,
+                reserve,
+            );
+            out.run(run)?;
         }
     }
     let names = layout.map(|(_, _, names)| names).unwrap_or_default();
-    out.run(text_run(&mut positions, &mut columns, &names, 0))?;
+    out.run(take_run(
+        &mut positions,
+        ScalarType::F64,
+        &names,
+        &mut columns,
+        0,
+    ))?;
     Ok(Decoded {
         bytes_if_whole: &COLOURS,
         ..Default::default()
@@ -266,35 +282,12 @@ pub fn read_into(reader: impl Read, limits: DecodeLimits, out: &mut dyn PointSin
 /// Colour columns: bytes when every value is a whole number in 0..=255, else f32.
 const COLOURS: [&str; 4] = ["red", "green", "blue", "alpha"];
 
-/// The points gathered since the last run; `next` is the room made for the following one.
-fn text_run(
-    positions: &mut Vec<[f64; 3]>,
-    columns: &mut [Vec<f64>],
-    names: &[String],
-    next: usize,
-) -> PointCloud {
-    let fields = names
-        .iter()
-        .zip(columns.iter_mut())
-        .map(|(name, values)| Field {
-            name: name.clone(),
-            data: typed(name, std::mem::replace(values, Vec::with_capacity(next))),
-        })
-        .collect();
-    PointCloud {
-        positions: std::mem::replace(positions, Vec::with_capacity(next)),
-        position_type: ScalarType::F64,
-        fields,
-        meta: Default::default(),
-    }
-}
-
-/// The column type a text column gets within a run: f32 for normals, f64 for everything else
-/// (text carries no type, and f64 holds any decimal we wrote). Colours are narrowed at the end.
-fn typed(name: &str, values: Vec<f64>) -> FieldData {
+/// The column type a text column gets: f32 for normals, f64 for everything else (text carries no
+/// type, and f64 holds any decimal we wrote). Colours are narrowed at the end (`bytes_if_whole`).
+fn column_type(name: &str) -> ScalarType {
     match name {
-        "nx" | "ny" | "nz" => FieldData::F32(values.iter().map(|&v| v as f32).collect()),
-        _ => FieldData::F64(values),
+        "nx" | "ny" | "nz" => ScalarType::F32,
+        _ => ScalarType::F64,
     }
 }
 
