@@ -60,65 +60,104 @@ pub fn statistical_outlier(
             "stdRatio must be finite, got {std_ratio}"
         )));
     }
+    let (avg, _) = mean_knn_distances(positions, nb_neighbors, progress)?;
+    progress.check()?;
+    let valid = avg.iter().filter(|&&a| a >= 0.0).count();
+    if valid == 0 {
+        return Ok(vec![true; positions.len()]);
+    }
+    let mean = sor_mean(avg.iter().copied(), valid, drop_zero_distance);
+    let sq = sor_square_sum(avg.iter().copied(), mean, drop_zero_distance);
+    let thr = SorThreshold::new(mean, sq, valid, std_ratio, drop_zero_distance);
+    progress.report(1.0, "statistical outlier");
+    Ok(avg.iter().map(|&a| thr.is_outlier(a)).collect())
+}
+
+/// For each point, the mean distance to its k nearest (itself included) and the distance of the
+/// k-th, by input index; both are −1 for a non-finite point (Open3D's "no value").
+pub fn mean_knn_distances(
+    positions: &[[f64; 3]],
+    k: usize,
+    progress: &dyn Progress,
+) -> Result<(Vec<f64>, Vec<f64>), AlgoError> {
     let index = KdIndex::new(positions)?;
-    // avg < 0 marks "no value" (non-finite point), like Open3D's -1.
     let by_slot = index.par_knn_slots(
-        nb_neighbors,
+        k,
         None,
         progress,
         "statistical outlier: kNN",
         |_, nb| {
             // Ascending order, summed like std::accumulate over nanoflann's sorted result.
             let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
-            s / nb.len() as f64
+            // Fewer than k neighbours found: the k-th is farther than anything here.
+            let kth = if nb.len() < k {
+                f64::INFINITY
+            } else {
+                nb.last().map_or(0.0, |n| n.dist2.sqrt())
+            };
+            (s / nb.len() as f64, kth)
         },
     )?;
-    let avg = index.slots_to_original(by_slot, positions.len(), -1.0);
-    progress.check()?;
-    let valid = avg.iter().filter(|&&a| a >= 0.0).count();
-    if valid == 0 {
-        return Ok(vec![true; positions.len()]);
-    }
-    let outlier = if drop_zero_distance {
-        // Open3D, literally: sums skip non-positive entries but divide by the count of valid ones.
-        let mean = avg
-            .iter()
-            .fold(0.0, |x, &y| if y > 0.0 { x + y } else { x })
-            / valid as f64;
-        let sq = avg.iter().fold(0.0, |x, &y| {
-            if y > 0.0 {
-                x + (y - mean) * (y - mean)
-            } else {
-                x
-            }
-        });
-        let std = (sq / (valid as f64 - 1.0)).sqrt();
-        let thr = mean + std_ratio * std;
-        avg.iter().map(|&a| !(a > 0.0 && a < thr)).collect()
-    } else {
-        let mean = avg
-            .iter()
-            .fold(0.0, |x, &y| if y >= 0.0 { x + y } else { x })
-            / valid as f64;
-        let sq = avg.iter().fold(0.0, |x, &y| {
-            if y >= 0.0 {
-                x + (y - mean) * (y - mean)
-            } else {
-                x
-            }
-        });
-        let std = if valid > 1 {
+    Ok(index
+        .slots_to_original(by_slot, positions.len(), (-1.0, -1.0))
+        .into_iter()
+        .unzip())
+}
+
+/// Open3D's mean of the per-point mean distances, summed in index order over the valid ones
+/// (`avg ≥ 0`; with `drop_zero`, `avg > 0`) and divided by the `valid` count.
+pub fn sor_mean(avg: impl Iterator<Item = f64>, valid: usize, drop_zero: bool) -> f64 {
+    let counted = |y: f64| if drop_zero { y > 0.0 } else { y >= 0.0 };
+    avg.fold(0.0, |x, y| if counted(y) { x + y } else { x }) / valid as f64
+}
+
+/// The sum of squared deviations from `mean`, in index order, over the same points as `sor_mean`.
+pub fn sor_square_sum(avg: impl Iterator<Item = f64>, mean: f64, drop_zero: bool) -> f64 {
+    let counted = |y: f64| if drop_zero { y > 0.0 } else { y >= 0.0 };
+    avg.fold(0.0, |x, y| {
+        if counted(y) {
+            x + (y - mean) * (y - mean)
+        } else {
+            x
+        }
+    })
+}
+
+/// The statistical-outlier decision, from the two index-order sums (so a tiled run that streams
+/// the mean distances twice decides exactly as the whole-cloud run).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SorThreshold {
+    pub threshold: f64,
+    pub std: f64,
+    pub drop_zero: bool,
+}
+
+impl SorThreshold {
+    pub fn new(mean: f64, sq: f64, valid: usize, std_ratio: f64, drop_zero: bool) -> SorThreshold {
+        let std = if drop_zero {
+            // Open3D, literally (valid == 1 gives NaN, and every point is dropped).
+            (sq / (valid as f64 - 1.0)).sqrt()
+        } else if valid > 1 {
             (sq / (valid as f64 - 1.0)).sqrt()
         } else {
             0.0
         };
-        let thr = mean + std_ratio * std;
-        avg.iter()
-            .map(|&a| !(a >= 0.0 && (a < thr || std == 0.0)))
-            .collect()
-    };
-    progress.report(1.0, "statistical outlier");
-    Ok(outlier)
+        SorThreshold {
+            threshold: mean + std_ratio * std,
+            std,
+            drop_zero,
+        }
+    }
+
+    /// Whether a point with mean distance `a` (−1: non-finite) is an outlier.
+    #[inline]
+    pub fn is_outlier(&self, a: f64) -> bool {
+        if self.drop_zero {
+            !(a > 0.0 && a < self.threshold)
+        } else {
+            !(a >= 0.0 && (a < self.threshold || self.std == 0.0))
+        }
+    }
 }
 
 /// Parameters of [`radius_outlier`].

@@ -20,6 +20,7 @@ pub mod simulate;
 pub mod smooth;
 pub mod spatial;
 pub mod stereo;
+pub mod tile;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 

@@ -5,6 +5,7 @@ pub mod image;
 pub mod las;
 pub mod mesh;
 pub mod pcd;
+pub mod spill;
 pub mod ply;
 pub mod xyz;
 

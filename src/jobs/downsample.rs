@@ -160,7 +160,7 @@ pub fn voxel_cloud(
 
 /// One output point per group: the mean position and the mean of every field (integer fields rounded).
 /// Normals are renormalised because a mean of unit vectors is shorter than unit (Open3D leaves them so).
-fn average_groups(cloud: &PointCloud, groups: &ds::Groups) -> PointCloud {
+pub(crate) fn average_groups(cloud: &PointCloud, groups: &ds::Groups) -> PointCloud {
     let mut out = PointCloud {
         positions: ds::group_mean3(&cloud.positions, groups),
         position_type: cloud.position_type,

@@ -13,6 +13,7 @@ pub mod pipeline;
 pub mod segment;
 pub mod simulate;
 pub mod stereo;
+pub mod tiled;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;

@@ -37,5 +37,6 @@ mod io_stream;
 mod io_text;
 mod openapi;
 mod registry;
+mod tiled;
 mod walkthrough;
 mod worker;

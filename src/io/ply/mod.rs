@@ -18,7 +18,7 @@ use crate::io::FormatError;
 
 pub use read::{read, read_into};
 pub use read_mesh::read_mesh;
-pub use write::{write, write_mesh};
+pub use write::{StreamWriter, write, write_mesh};
 
 /// PLY body encodings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

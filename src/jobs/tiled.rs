@@ -1,0 +1,1029 @@
+//! Tiled execution of clouds too large to hold: the input is decoded in streaming passes, split into
+//! x/y tiles (each with the halo its kind's neighbourhoods need) spilled to scratch files, every
+//! tile processed on its own, and the results merged into one PLY written run by run. The result
+//! equals the whole-cloud run's, point for point and bit for bit (see each `Rule`).
+//!
+//! Resumable: the split and each tile's result are committed to the scratch directory by rename,
+//! under a fingerprint of the plan, so a run killed part way reuses what was finished.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use serde_json::{Value, json};
+
+use super::{JobError, JobSpec, downsample, filter};
+use crate::algo::filter::{self as f, SorThreshold, StatisticalParams};
+use crate::algo::spatial::{VoxelGrid, is_finite3, pack_key};
+use crate::algo::tile::{CellGrid, TilePlan, count_cells};
+use crate::algo::{self, Progress};
+use crate::cloud::stats::{CloudStats, fits_bytes};
+use crate::cloud::{CloudMeta, Field, FieldData, PointCloud, ScalarType};
+use crate::code::Code;
+use crate::io::spill::{Schema, SpillReader, SpillWriter};
+use crate::io::{Decoded, FormatError, PointSink, RUN_POINTS, ply};
+
+/// A cloud that can be decoded again from its start, as often as a tiled job needs.
+pub trait Source: Sync {
+    /// Decodes every point into `sink`, run by run, in file order.
+    fn decode(&self, sink: &mut dyn PointSink) -> Result<Decoded, JobError>;
+}
+
+/// Where and how finely to tile.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// Points a tile owns at most (halo not counted); also the threshold above which a job tiles.
+    pub tile_points: u64,
+    /// This job's scratch directory (kept across a restart of the same job, removed after it).
+    pub dir: PathBuf,
+}
+
+/// How a kind runs tiled, and why the result is exact.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Rule {
+    /// Tiles are unions of whole voxels of the global grid (origin = min_bound − v/2), so no voxel is
+    /// split and no halo is needed; tile outputs merge by voxel key, the whole-cloud order.
+    Voxel { size: f64 },
+    /// Halo = the radius: every neighbour of an owned point (d < radius) is in its tile.
+    RadiusOutlier {
+        nb_points: usize,
+        radius: f64,
+        mode: filter::Mode,
+    },
+    /// kNN halos grow: a tile's result stands once every owned point's k-th neighbour distance
+    /// fits inside its halo (the ball of that radius then holds every point of the cloud that
+    /// could be nearer); tiles that miss are redone with the halo their worst point needs. The
+    /// threshold is then summed over the mean distances in index order, as the whole-cloud run.
+    StatisticalOutlier {
+        params: StatisticalParams,
+        mode: filter::Mode,
+    },
+}
+
+impl Rule {
+    /// The rule of a job, when its kind and params tile.
+    pub fn of(spec: &JobSpec) -> Option<Rule> {
+        match spec {
+            JobSpec::Downsample(p) if p.method == downsample::Method::Voxel => Some(Rule::Voxel {
+                size: p.voxel_size.unwrap_or(1.0),
+            }),
+            JobSpec::Filter(p) if p.method == filter::Method::RadiusOutlier => {
+                Some(Rule::RadiusOutlier {
+                    nb_points: p.nb_points.unwrap_or(0),
+                    radius: p.radius.unwrap_or(1.0),
+                    mode: p.mode,
+                })
+            }
+            JobSpec::Filter(p) if p.method == filter::Method::StatisticalOutlier => {
+                Some(Rule::StatisticalOutlier {
+                    params: StatisticalParams {
+                        nb_neighbors: p.nb_neighbors.unwrap_or(20),
+                        std_ratio: p.std_ratio.unwrap_or(2.0),
+                        drop_zero_distance: p.drop_zero_distance.unwrap_or(false),
+                    },
+                    mode: p.mode,
+                })
+            }
+            _ => None,
+        }
+    }
+
+    fn needs_fields(&self) -> bool {
+        matches!(self, Rule::Voxel { .. })
+    }
+
+    fn suffix(&self) -> &'static str {
+        match self {
+            Rule::Voxel { .. } => "voxel",
+            _ => "filtered",
+        }
+    }
+}
+
+/// What a tiled run produced: the result cloud as a binary PLY file in the scratch directory.
+#[derive(Debug)]
+pub struct Tiled {
+    pub summary: Value,
+    pub suffix: &'static str,
+    pub path: PathBuf,
+    pub stats: CloudStats,
+    pub tiles: usize,
+}
+
+fn internal(what: &str, e: impl std::fmt::Display) -> JobError {
+    JobError::Failed {
+        code: Code::Internal,
+        message: format!("tiled execution: {what}: {e}"),
+    }
+}
+
+fn io_err(e: std::io::Error) -> JobError {
+    if e.raw_os_error() == Some(libc::ENOSPC) {
+        JobError::Failed {
+            code: Code::InsufficientStorage,
+            message: "tiled execution: the scratch disk is full".into(),
+        }
+    } else {
+        internal("scratch file", e)
+    }
+}
+
+/// A sink adapter: calls `f` with each run, and stops the decode on its error.
+struct Each<'a> {
+    f: &'a mut dyn FnMut(PointCloud) -> Result<(), JobError>,
+    err: Option<JobError>,
+}
+
+impl PointSink for Each<'_> {
+    fn run_points(&self) -> usize {
+        RUN_POINTS
+    }
+
+    fn run(&mut self, run: PointCloud) -> Result<(), FormatError> {
+        (self.f)(run).map_err(|e| {
+            self.err = Some(e);
+            FormatError::Io("stopped".into())
+        })
+    }
+}
+
+/// One decode of `source`, each run passed to `f`.
+fn each_run(
+    source: &dyn Source,
+    mut f: impl FnMut(PointCloud) -> Result<(), JobError>,
+) -> Result<Decoded, JobError> {
+    let mut sink = Each { f: &mut f, err: None };
+    let res = source.decode(&mut sink);
+    if let Some(e) = sink.err {
+        return Err(e);
+    }
+    res
+}
+
+/// What the first pass learns: the statistics and the decode's whole-file decisions.
+struct Survey {
+    decoded: Decoded,
+    raw: CloudStats,
+    /// The position type the decoder gave (what the whole-cloud result carries).
+    position_type: ScalarType,
+    /// Every coordinate is f32-exact (so a writer given `position_type` f32 writes `float`).
+    all_f32: bool,
+}
+
+impl Survey {
+    /// The run as the whole-cloud decode would have it: LAS flags no point sets dropped, text
+    /// colours narrowed (see `io::Decoded`).
+    fn finish_run(&self, mut run: PointCloud) -> PointCloud {
+        let d = &self.decoded;
+        let stat = |name: &str| self.raw.fields.iter().find(|s| s.name == name);
+        run.fields.retain(|f| {
+            !(d.drop_if_zero.contains(&f.name.as_str())
+                && stat(&f.name).is_none_or(|s| s.range.is_none_or(|r| r == (0.0, 0.0))))
+        });
+        for fl in &mut run.fields {
+            if d.bytes_if_whole.contains(&fl.name.as_str())
+                && let FieldData::F64(v) = &fl.data
+                && let Some(s) = stat(&fl.name)
+            {
+                fl.data = if fits_bytes(s.whole, s.range) {
+                    FieldData::U8(v.iter().map(|&x| x as u8).collect())
+                } else {
+                    FieldData::F32(v.iter().map(|&x| x as f32).collect())
+                };
+            }
+        }
+        run
+    }
+
+    /// The position type the whole-cloud writer would choose for these positions.
+    fn written(&self, f32_exact: bool) -> ScalarType {
+        if self.position_type != ScalarType::F64 && f32_exact {
+            ScalarType::F32
+        } else {
+            ScalarType::F64
+        }
+    }
+
+    /// The final statistics (what the stored cloud's metadata says).
+    fn stats(&self) -> CloudStats {
+        let mut s = self.raw.clone();
+        s.drop_if_zero(self.decoded.drop_if_zero);
+        s.bytes_if_whole(self.decoded.bytes_if_whole);
+        s
+    }
+}
+
+/// Per-kind scratch: `split.done` marks a complete split under a plan fingerprint; `in-T.spill` are
+/// the tiles' points, `out-T.spill` their results (both committed by rename).
+struct Scratch {
+    dir: PathBuf,
+}
+
+impl Scratch {
+    fn path(&self, name: &str) -> PathBuf {
+        self.dir.join(name)
+    }
+
+    fn input(&self, t: usize) -> PathBuf {
+        self.path(&format!("in-{t}.spill"))
+    }
+
+    fn output(&self, t: usize) -> PathBuf {
+        self.path(&format!("out-{t}.spill"))
+    }
+
+    /// Whether `name` holds exactly `fingerprint` (a step finished under this plan).
+    fn done(&self, name: &str, fingerprint: &str) -> bool {
+        fs::read_to_string(self.path(name)).is_ok_and(|s| s == fingerprint)
+    }
+
+    fn mark(&self, name: &str, fingerprint: &str) -> Result<(), JobError> {
+        let tmp = self.path(&format!("{name}.part"));
+        fs::write(&tmp, fingerprint).map_err(io_err)?;
+        fs::rename(&tmp, self.path(name)).map_err(io_err)
+    }
+}
+
+/// Runs `rule` on `source` tiled. Reports progress per tile; checks cancel between and inside
+/// tiles.
+pub fn run(
+    rule: &Rule,
+    source: &dyn Source,
+    settings: &Settings,
+    progress: &dyn Progress,
+) -> Result<Tiled, JobError> {
+    fs::create_dir_all(&settings.dir).map_err(io_err)?;
+    let scratch = Scratch {
+        dir: settings.dir.clone(),
+    };
+    // Pass 1: statistics (the bounds fix the grid; the field ranges, the decode's decisions).
+    progress.report(0.0, "tiling: reading the input");
+    let mut raw = CloudStats::default();
+    let mut position_type = None;
+    let mut all_f32 = true;
+    let decoded = each_run(source, |run| {
+        progress.check()?;
+        raw.add(&run);
+        position_type.get_or_insert(run.position_type);
+        all_f32 &= run.positions.iter().all(f32_exact);
+        Ok(())
+    })?;
+    let survey = Survey {
+        decoded,
+        raw,
+        position_type: position_type.unwrap_or(ScalarType::F32),
+        all_f32,
+    };
+    let stats = survey.stats();
+    let Some((lo, hi)) = stats.bounds else {
+        return Err(JobError::InvalidInput(
+            "the cloud has no finite point".into(),
+        ));
+    };
+    let (origin, unit, voxel) = match rule {
+        Rule::Voxel { size } => {
+            let grid = VoxelGrid::open3d(&[lo, hi], *size)?
+                .ok_or_else(|| internal("voxel grid", "no finite point"))?;
+            ([grid.origin[0], grid.origin[1]], *size, Some(grid))
+        }
+        _ => {
+            let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(f64::MIN_POSITIVE);
+            ([lo[0], lo[1]], extent / 1024.0, None)
+        }
+    };
+    let grid = CellGrid::new(origin, unit, [hi[0], hi[1]]);
+    // Pass 2: counts per cell, for a plan whose tiles hold at most `tile_points` each.
+    progress.report(0.0, "tiling: counting");
+    let mut counts = vec![0u64; grid.cell_count()];
+    each_run(source, |run| {
+        progress.check()?;
+        count_cells(&grid, &run.positions, &mut counts);
+        Ok(())
+    })?;
+    let plan = TilePlan::split(grid, &counts, settings.tile_points);
+    drop(counts);
+    let n_tiles = plan.tiles.len();
+    let schema_cloud = template(&survey, rule.needs_fields());
+    let fingerprint = format!(
+        "{rule:?}|{}|{}|{:?}",
+        stats.points,
+        settings.tile_points,
+        plan.tiles
+            .iter()
+            .map(|t| (t.lo, t.hi, t.points))
+            .collect::<Vec<_>>()
+    );
+    let mut halo = vec![initial_halo(rule, &plan); n_tiles];
+    let mut pending: Vec<usize> = (0..n_tiles).collect();
+    let mut round = 0;
+    // Tiles whose result stands, with their output count.
+    while !pending.is_empty() {
+        let key = format!("split-{round}.done");
+        let fp = format!("{fingerprint}|{halo:?}|{pending:?}");
+        if !scratch.done(&key, &fp) {
+            split(
+                source,
+                &survey,
+                &plan,
+                &halo,
+                &pending,
+                &schema_cloud,
+                &scratch,
+                progress,
+            )?;
+            scratch.mark(&key, &fp)?;
+        }
+        let mut again = Vec::new();
+        for (done, &t) in pending.iter().enumerate() {
+            progress.check()?;
+            let label = format!("tile {}/{n_tiles}", t + 1);
+            progress.report(done as f64 / pending.len() as f64, &label);
+            let out = scratch.output(t);
+            let out_fp = format!("{fp}|{t}");
+            if scratch.done(&format!("out-{t}.done"), &out_fp) {
+                continue;
+            }
+            let tp = Prefixed {
+                inner: progress,
+                prefix: &label,
+            };
+            match process_tile(rule, &plan, t, halo[t], voxel, &scratch, &out, &tp)? {
+                None => scratch.mark(&format!("out-{t}.done"), &out_fp)?,
+                Some(needed) => {
+                    halo[t] = grow(&plan, needed, halo[t]);
+                    again.push(t);
+                }
+            }
+            let _ = fs::remove_file(scratch.input(t));
+        }
+        pending = again;
+        round += 1;
+    }
+    progress.report(0.0, "merging tiles");
+    let path = scratch.path("result.ply");
+    let (summary, out_stats) = match rule {
+        Rule::Voxel { .. } => merge_voxels(&scratch, n_tiles, &survey, &path, progress)?,
+        Rule::RadiusOutlier { mode, .. } => {
+            let decide = |v: f64| v != 0.0;
+            merge_filter(
+                source, &survey, &scratch, n_tiles, *mode, "radiusOutlier", &decide, &path,
+                progress,
+            )?
+        }
+        Rule::StatisticalOutlier { params, mode } => {
+            let thr = sor_threshold(&scratch, n_tiles, params, progress)?;
+            let decide = |v: f64| thr.is_outlier(v);
+            merge_filter(
+                source,
+                &survey,
+                &scratch,
+                n_tiles,
+                *mode,
+                "statisticalOutlier",
+                &decide,
+                &path,
+                progress,
+            )?
+        }
+    };
+    let mut summary = summary;
+    summary["tiles"] = json!(n_tiles);
+    Ok(Tiled {
+        summary,
+        suffix: rule.suffix(),
+        path,
+        stats: out_stats,
+        tiles: n_tiles,
+    })
+}
+
+/// A progress that names the tile in every stage.
+struct Prefixed<'a> {
+    inner: &'a dyn Progress,
+    prefix: &'a str,
+}
+
+impl Progress for Prefixed<'_> {
+    fn report(&self, fraction: f64, stage: &str) {
+        self.inner
+            .report(fraction, &format!("{}: {stage}", self.prefix));
+    }
+    fn is_canceled(&self) -> bool {
+        self.inner.is_canceled()
+    }
+}
+
+/// An empty cloud with the columns tile inputs carry: every field for kinds that output them,
+/// positions alone for kinds that only decide per point.
+fn template(survey: &Survey, fields: bool) -> PointCloud {
+    let s = survey.stats();
+    PointCloud {
+        position_type: ScalarType::F64,
+        fields: if fields {
+            s.fields
+                .iter()
+                .map(|f| Field {
+                    name: f.name.clone(),
+                    data: FieldData::with_capacity(f.ty, 0),
+                })
+                .collect()
+        } else {
+            Vec::new()
+        },
+        ..Default::default()
+    }
+}
+
+/// The first halo of every tile.
+fn initial_halo(rule: &Rule, plan: &TilePlan) -> f64 {
+    match rule {
+        Rule::Voxel { .. } => 0.0,
+        Rule::RadiusOutlier { radius, .. } => *radius,
+        Rule::StatisticalOutlier { params, .. } => {
+            // The radius holding k points at the mean x/y density, doubled: most points' k-th
+            // neighbour is well inside it, and the few that are not are redone.
+            let area: f64 = plan
+                .tiles
+                .iter()
+                .map(|t| {
+                    let w = (plan.grid.edge(0, t.hi[0]) - plan.grid.edge(0, t.lo[0])).abs();
+                    let h = (plan.grid.edge(1, t.hi[1]) - plan.grid.edge(1, t.lo[1])).abs();
+                    w * h
+                })
+                .sum();
+            let n: u64 = plan.tiles.iter().map(|t| t.points).sum();
+            let per_point = area / n.max(1) as f64;
+            2.0 * (params.nb_neighbors as f64 * per_point / std::f64::consts::PI).sqrt()
+        }
+    }
+}
+
+/// The halo a redone tile gets: what its worst point needed, and at least half again the last, so
+/// the rounds end quickly even when the needed distance is not known (too few points in reach).
+fn grow(plan: &TilePlan, needed: f64, last: f64) -> f64 {
+    let g = &plan.grid;
+    let span = (g.edge(0, g.dims[0]) - g.origin[0]).max(g.edge(1, g.dims[1]) - g.origin[1]);
+    if needed.is_finite() {
+        needed.max(last * 1.5).min(2.0 * span)
+    } else {
+        (last * 2.0).max(span / 64.0).min(2.0 * span)
+    }
+}
+
+/// One decode pass that writes, for every tile in `which`, the points it owns and those in its halo.
+#[allow(clippy::too_many_arguments)]
+fn split(
+    source: &dyn Source,
+    survey: &Survey,
+    plan: &TilePlan,
+    halo: &[f64],
+    which: &[usize],
+    template: &PointCloud,
+    scratch: &Scratch,
+    progress: &dyn Progress,
+) -> Result<(), JobError> {
+    let schema = Schema::of(template);
+    let n_tiles = plan.tiles.len();
+    let mut active = vec![false; n_tiles];
+    let mut halo_of = vec![0.0; n_tiles];
+    for &t in which {
+        active[t] = true;
+        halo_of[t] = halo[t];
+    }
+    let max_halo = halo_of.iter().copied().fold(0.0, f64::max);
+    // Write buffers shrink with the tile count so that together they stay near 256 MiB.
+    let buffer = ((256usize << 20) / which.len().max(1)).clamp(64 << 10, 8 << 20);
+    let mut writers: Vec<Option<SpillWriter>> = (0..n_tiles).map(|_| None).collect();
+    for &t in which {
+        let part = scratch.path(&format!("in-{t}.spill.part"));
+        writers[t] = Some(SpillWriter::create(&part, &schema, buffer).map_err(io_err)?);
+    }
+    let total = survey.raw.points.max(1);
+    let mut index: u64 = 0;
+    let mut rows: Vec<Vec<usize>> = vec![Vec::new(); n_tiles];
+    let mut touched: Vec<usize> = Vec::new();
+    each_run(source, |run| {
+        progress.check()?;
+        progress.report(index as f64 / total as f64, "tiling: splitting");
+        let run = survey.finish_run(run);
+        for (r, p) in run.positions.iter().enumerate() {
+            if !is_finite3(p) {
+                continue;
+            }
+            let Some(owner) = plan.owner_of(p) else {
+                continue;
+            };
+            let mut add = |t: usize| {
+                if active[t] {
+                    if rows[t].is_empty() {
+                        touched.push(t);
+                    }
+                    rows[t].push(r);
+                }
+            };
+            add(owner);
+            plan.halo_tiles(p, owner, &halo_of, max_halo, &mut add);
+        }
+        for &t in &touched {
+            let sel = &rows[t];
+            let mut part = PointCloud {
+                positions: sel.iter().map(|&r| run.positions[r]).collect(),
+                position_type: ScalarType::F64,
+                fields: Vec::new(),
+                meta: CloudMeta::default(),
+            };
+            if !template.fields.is_empty() {
+                part.fields = run
+                    .fields
+                    .iter()
+                    .map(|f| Field {
+                        name: f.name.clone(),
+                        data: f.data.select(sel),
+                    })
+                    .collect();
+            }
+            let keys: Vec<u128> = sel.iter().map(|&r| (index + r as u64) as u128).collect();
+            if let Some(w) = writers[t].as_mut() {
+                w.push(&part, &keys).map_err(io_err)?;
+            }
+            rows[t].clear();
+        }
+        touched.clear();
+        index += run.len() as u64;
+        Ok(())
+    })?;
+    for &t in which {
+        if let Some(w) = writers[t].take() {
+            w.finish().map_err(io_err)?;
+            fs::rename(scratch.path(&format!("in-{t}.spill.part")), scratch.input(t))
+                .map_err(io_err)?;
+        }
+    }
+    Ok(())
+}
+
+/// Processes one tile into `out`: `Ok(None)` when its result stands, `Ok(Some(d))` when an owned
+/// point's neighbourhood reached past the halo (`d`: the halo it needs; infinite if unknown).
+#[allow(clippy::too_many_arguments)]
+fn process_tile(
+    rule: &Rule,
+    plan: &TilePlan,
+    t: usize,
+    halo: f64,
+    voxel: Option<VoxelGrid>,
+    scratch: &Scratch,
+    out: &Path,
+    progress: &dyn Progress,
+) -> Result<Option<f64>, JobError> {
+    let (cloud, keys) = SpillReader::open(&scratch.input(t))
+        .and_then(SpillReader::read_all)
+        .map_err(io_err)?;
+    let owned: Vec<bool> = cloud
+        .positions
+        .iter()
+        .map(|p| plan.owner_of(p) == Some(t))
+        .collect();
+    let part = out.with_extension("part");
+    let (result, result_keys) = match rule {
+        Rule::Voxel { .. } => {
+            let grid = voxel.ok_or_else(|| internal("voxel grid", "missing"))?;
+            let groups = algo::downsample::group_by_grid(&cloud.positions, grid, progress)?;
+            progress.check()?;
+            let keys: Vec<u128> = groups.keys.iter().map(|k| pack_key(k, 0)).collect();
+            (downsample::average_groups(&cloud, &groups), keys)
+        }
+        Rule::RadiusOutlier {
+            nb_points, radius, ..
+        } => {
+            let mask = f::radius_outlier(
+                &cloud.positions,
+                f::RadiusParams {
+                    nb_points: *nb_points,
+                    radius: *radius,
+                },
+                progress,
+            )?;
+            owned_values(&cloud, &owned, &keys, |i| f64::from(u8::from(mask[i])))
+        }
+        Rule::StatisticalOutlier { params, .. } => {
+            let (avg, kth) = f::mean_knn_distances(&cloud.positions, params.nb_neighbors, progress)?;
+            let mut needed: f64 = 0.0;
+            let mut short = false;
+            // A halo as wide as the cloud holds every point: nothing can be missing.
+            let everything = halo >= plan.span();
+            for (i, p) in cloud.positions.iter().enumerate() {
+                if owned[i] && !everything && kth[i] > plan.room(t, p, halo) {
+                    short = true;
+                    needed = needed.max(kth[i]);
+                }
+            }
+            if short {
+                return Ok(Some(needed));
+            }
+            owned_values(&cloud, &owned, &keys, |i| avg[i])
+        }
+    };
+    let mut w = SpillWriter::create(&part, &Schema::of(&result), 1 << 20).map_err(io_err)?;
+    for start in (0..result.len()).step_by(RUN_POINTS) {
+        let end = (start + RUN_POINTS).min(result.len());
+        let idx: Vec<usize> = (start..end).collect();
+        w.push(&result.select(&idx), &result_keys[start..end])
+            .map_err(io_err)?;
+    }
+    w.finish().map_err(io_err)?;
+    fs::rename(&part, out).map_err(io_err)?;
+    Ok(None)
+}
+
+/// The owned points with one f64 `value` each, keyed by input index (in index order, as spilled).
+fn owned_values(
+    cloud: &PointCloud,
+    owned: &[bool],
+    keys: &[u128],
+    value: impl Fn(usize) -> f64,
+) -> (PointCloud, Vec<u128>) {
+    let mut vals = Vec::new();
+    let mut positions = Vec::new();
+    let mut out_keys = Vec::new();
+    for (i, &o) in owned.iter().enumerate() {
+        if o {
+            vals.push(value(i));
+            positions.push(cloud.positions[i]);
+            out_keys.push(keys[i]);
+        }
+    }
+    let cloud = PointCloud {
+        positions,
+        position_type: ScalarType::F64,
+        fields: vec![Field {
+            name: "value".into(),
+            data: FieldData::F64(vals),
+        }],
+        meta: CloudMeta::default(),
+    };
+    (cloud, out_keys)
+}
+
+/// A k-way merge of the tiles' result files by key (ascending; keys are unique across tiles).
+struct Merge {
+    readers: Vec<Option<SpillReader>>,
+    runs: Vec<Option<(PointCloud, Vec<u128>)>>,
+    pos: Vec<usize>,
+    heap: BinaryHeap<Reverse<(u128, usize)>>,
+}
+
+impl Merge {
+    fn open(scratch: &Scratch, n_tiles: usize) -> Result<Merge, JobError> {
+        let mut m = Merge {
+            readers: Vec::with_capacity(n_tiles),
+            runs: Vec::with_capacity(n_tiles),
+            pos: vec![0; n_tiles],
+            heap: BinaryHeap::new(),
+        };
+        for t in 0..n_tiles {
+            let mut r = SpillReader::open(&scratch.output(t)).map_err(io_err)?;
+            let run = r.next_run().map_err(io_err)?;
+            if let Some((_, keys)) = &run {
+                m.heap.push(Reverse((keys[0], t)));
+            }
+            m.readers.push(Some(r));
+            m.runs.push(run);
+        }
+        Ok(m)
+    }
+
+    /// The next (key, tile, row), advancing past it.
+    fn next(&mut self) -> Result<Option<(u128, usize, usize)>, JobError> {
+        let Some(Reverse((key, t))) = self.heap.pop() else {
+            return Ok(None);
+        };
+        let row = self.pos[t];
+        Ok(Some((key, t, row)))
+    }
+
+    /// The run that `next` named for tile `t`.
+    fn run(&self, t: usize) -> &PointCloud {
+        &self.runs[t].as_ref().expect("a named run is loaded").0
+    }
+
+    /// Moves tile `t` past the row `next` returned (call after reading it).
+    fn advance(&mut self, t: usize) -> Result<(), JobError> {
+        self.pos[t] += 1;
+        let len = self.runs[t].as_ref().map_or(0, |r| r.1.len());
+        if self.pos[t] >= len {
+            self.pos[t] = 0;
+            self.runs[t] = match self.readers[t].as_mut() {
+                Some(r) => r.next_run().map_err(io_err)?,
+                None => None,
+            };
+        }
+        if let Some((_, keys)) = &self.runs[t] {
+            self.heap.push(Reverse((keys[self.pos[t]], t)));
+        } else {
+            self.readers[t] = None;
+        }
+        Ok(())
+    }
+}
+
+/// Copies row `r` of every field of `src` onto the end of the same fields of `dst`.
+fn push_row(dst: &mut PointCloud, src: &PointCloud, r: usize) {
+    dst.positions.push(src.positions[r]);
+    for (d, s) in dst.fields.iter_mut().zip(&src.fields) {
+        macro_rules! pair {
+            ($($v:ident),*) => {
+                match (&mut d.data, &s.data) {
+                    $((FieldData::$v(a), FieldData::$v(b)) => a.push(b[r]),)*
+                    _ => {}
+                }
+            };
+        }
+        pair!(I8, U8, I16, U16, I32, U32, F32, F64);
+    }
+}
+
+fn empty_like(c: &PointCloud) -> PointCloud {
+    PointCloud {
+        positions: Vec::new(),
+        position_type: c.position_type,
+        fields: c
+            .fields
+            .iter()
+            .map(|f| Field {
+                name: f.name.clone(),
+                data: FieldData::with_capacity(f.data.scalar_type(), 0),
+            })
+            .collect(),
+        meta: c.meta.clone(),
+    }
+}
+
+/// A PLY result file being written, with its statistics.
+struct Output {
+    writer: ply::StreamWriter<BufWriter<fs::File>>,
+    stats: CloudStats,
+}
+
+impl Output {
+    fn create(path: &Path, count: u64, pos_ty: ScalarType, template: &PointCloud) -> Result<Output, JobError> {
+        let file = fs::File::create(path).map_err(io_err)?;
+        let writer = ply::StreamWriter::begin(
+            BufWriter::with_capacity(1 << 20, file),
+            count,
+            pos_ty,
+            template,
+        )
+        .map_err(io_err)?;
+        Ok(Output {
+            writer,
+            stats: CloudStats::default(),
+        })
+    }
+
+    fn run(&mut self, run: &PointCloud) -> Result<(), JobError> {
+        self.stats.add(run);
+        self.writer.run(run).map_err(io_err)
+    }
+
+    fn finish(self, template: &PointCloud) -> Result<CloudStats, JobError> {
+        let mut w = self.writer.finish().map_err(io_err)?;
+        w.flush().map_err(io_err)?;
+        w.get_ref().sync_data().map_err(io_err)?;
+        let mut stats = self.stats;
+        if stats.points == 0 {
+            stats = CloudStats::of(template);
+        }
+        Ok(stats)
+    }
+}
+
+/// Whether positions would be written as `float` by the whole-cloud writer (`io::position_type`).
+fn f32_exact(p: &[f64; 3]) -> bool {
+    p.iter().all(|c| c.is_nan() || (*c as f32) as f64 == *c)
+}
+
+/// Merges the voxel tiles by key into the result file.
+fn merge_voxels(
+    scratch: &Scratch,
+    n_tiles: usize,
+    survey: &Survey,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    // First read: the count and the position type the gathered cloud would be written with.
+    let mut count = 0u64;
+    let mut exact = true;
+    let mut first: Option<PointCloud> = None;
+    for t in 0..n_tiles {
+        let mut r = SpillReader::open(&scratch.output(t)).map_err(io_err)?;
+        while let Some((run, _)) = r.next_run().map_err(io_err)? {
+            count += run.len() as u64;
+            exact &= run.positions.iter().all(f32_exact);
+            if first.is_none() {
+                first = Some(empty_like(&run));
+            }
+        }
+    }
+    let mut template = first.unwrap_or_else(|| template(survey, true));
+    template.meta = CloudMeta {
+        organized: None,
+        ..survey.decoded.meta.clone()
+    };
+    let pos_ty = survey.written(exact);
+    template.position_type = survey.position_type;
+    let mut out = Output::create(path, count, pos_ty, &template)?;
+    let mut merge = Merge::open(scratch, n_tiles)?;
+    let mut buf = empty_like(&template);
+    let mut written = 0u64;
+    while let Some((_, t, r)) = merge.next()? {
+        push_row(&mut buf, merge.run(t), r);
+        merge.advance(t)?;
+        if buf.len() >= RUN_POINTS {
+            progress.check()?;
+            progress.report(written as f64 / count.max(1) as f64, "merging tiles");
+            written += buf.len() as u64;
+            out.run(&buf)?;
+            buf = empty_like(&template);
+        }
+    }
+    if !buf.is_empty() {
+        out.run(&buf)?;
+    }
+    let stats = out.finish(&template)?;
+    let summary = json!({
+        "inputPoints": survey.raw.points,
+        "outputPoints": count,
+        "method": downsample::Method::Voxel,
+    });
+    Ok((summary, stats))
+}
+
+/// The statistical-outlier threshold from the tiles' mean distances, summed in index order.
+fn sor_threshold(
+    scratch: &Scratch,
+    n_tiles: usize,
+    params: &StatisticalParams,
+    progress: &dyn Progress,
+) -> Result<SorThreshold, JobError> {
+    let drop_zero = params.drop_zero_distance;
+    let stream = |f: &mut dyn FnMut(f64)| -> Result<(), JobError> {
+        let mut m = Merge::open(scratch, n_tiles)?;
+        let mut i = 0u64;
+        while let Some((_, t, r)) = m.next()? {
+            f(m.run(t).fields[0].data.get_f64(r));
+            m.advance(t)?;
+            i += 1;
+            if i % (1 << 20) == 0 {
+                progress.check()?;
+            }
+        }
+        Ok(())
+    };
+    let mut valid = 0usize;
+    // Non-finite points have no entry; their -1 would add nothing to either sum.
+    let mut sum = 0.0;
+    stream(&mut |a| {
+        if a >= 0.0 {
+            valid += 1;
+        }
+        if (drop_zero && a > 0.0) || (!drop_zero && a >= 0.0) {
+            sum += a;
+        }
+    })?;
+    if valid == 0 {
+        return Ok(SorThreshold {
+            threshold: f64::NEG_INFINITY,
+            std: 0.0,
+            drop_zero: true,
+        });
+    }
+    let mean = sum / valid as f64;
+    let mut sq = 0.0;
+    stream(&mut |a| {
+        if (drop_zero && a > 0.0) || (!drop_zero && a >= 0.0) {
+            sq += (a - mean) * (a - mean);
+        }
+    })?;
+    Ok(SorThreshold::new(
+        mean,
+        sq,
+        valid,
+        params.std_ratio,
+        drop_zero,
+    ))
+}
+
+/// The final pass of a filter: the input again, each point kept or labelled by its tile's value
+/// (`decide` gives "outlier"; a point with no value is non-finite, always an outlier).
+#[allow(clippy::too_many_arguments)]
+fn merge_filter(
+    source: &dyn Source,
+    survey: &Survey,
+    scratch: &Scratch,
+    n_tiles: usize,
+    mode: filter::Mode,
+    method: &str,
+    decide: &dyn Fn(f64) -> bool,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    // Count the outliers first: the header needs the kept count.
+    let mut outliers = survey.raw.non_finite;
+    let mut kept_f32 = true;
+    {
+        let mut m = Merge::open(scratch, n_tiles)?;
+        while let Some((_, t, r)) = m.next()? {
+            let run = m.run(t);
+            if decide(run.fields[0].data.get_f64(r)) {
+                outliers += 1;
+            } else {
+                kept_f32 &= f32_exact(&run.positions[r]);
+            }
+            m.advance(t)?;
+        }
+    }
+    let n = survey.raw.points;
+    let kept = n - outliers;
+    let mut template = {
+        let s = survey.stats();
+        PointCloud {
+            position_type: survey.position_type,
+            fields: s
+                .fields
+                .iter()
+                .map(|f| Field {
+                    name: f.name.clone(),
+                    data: FieldData::with_capacity(f.ty, 0),
+                })
+                .collect(),
+            meta: survey.decoded.meta.clone(),
+            ..Default::default()
+        }
+    };
+    match mode {
+        filter::Mode::Remove => template.meta.organized = None,
+        filter::Mode::Label => template.fields.push(Field {
+            name: "outlier".into(),
+            data: FieldData::U8(Vec::new()),
+        }),
+    }
+    // Positions are the input's: all of them (label), or the kept ones (remove).
+    let pos_ty = match mode {
+        filter::Mode::Label => survey.written(survey.all_f32),
+        filter::Mode::Remove => survey.written(kept_f32),
+    };
+    let count = match mode {
+        filter::Mode::Remove => kept,
+        filter::Mode::Label => n,
+    };
+    let mut out = Output::create(path, count, pos_ty, &template)?;
+    let mut m = Merge::open(scratch, n_tiles)?;
+    let mut next = m.next()?;
+    let mut index = 0u64;
+    each_run(source, |run| {
+        progress.check()?;
+        progress.report(index as f64 / n.max(1) as f64, "writing the result");
+        let run = survey.finish_run(run);
+        let mut outlier = Vec::with_capacity(run.len());
+        for r in 0..run.len() {
+            let i = (index + r as u64) as u128;
+            let o = match next {
+                Some((key, t, row)) if key == i => {
+                    let v = m.run(t).fields[0].data.get_f64(row);
+                    m.advance(t)?;
+                    next = m.next()?;
+                    decide(v)
+                }
+                _ => true,
+            };
+            outlier.push(o);
+        }
+        index += run.len() as u64;
+        let part = match mode {
+            filter::Mode::Remove => {
+                let keep: Vec<usize> = (0..run.len()).filter(|&r| !outlier[r]).collect();
+                run.select(&keep)
+            }
+            filter::Mode::Label => {
+                let mut c = run;
+                c.set_field(
+                    "outlier",
+                    FieldData::U8(outlier.iter().map(|&o| u8::from(o)).collect()),
+                );
+                c
+            }
+        };
+        out.run(&part)
+    })?;
+    let stats = out.finish(&template)?;
+    let summary = json!({
+        "inputPoints": n,
+        "outliers": outliers,
+        "outputPoints": count,
+        "method": method,
+        "mode": mode,
+    });
+    Ok((summary, stats))
+}

@@ -1,0 +1,237 @@
+//! Tiled execution equals the whole-cloud run: the same points, fields and summary, bit for bit,
+//! on street scenes, ISPRS terrain, UTM coordinates and random clouds, with tiles forced tiny.
+
+use std::path::PathBuf;
+
+use pointd::algo::NoProgress;
+use pointd::cloud::{FieldData, PointCloud, ScalarType};
+use pointd::io::{self, Decoded, DecodeLimits, Format, PointSink};
+use pointd::jobs::tiled::{self, Rule, Settings, Source};
+use pointd::jobs::{JobError, JobSpec, LoadedInputs};
+use proptest::prelude::*;
+use serde_json::{Value, json};
+
+use crate::common::{data, encode_ply, synthetic_cloud};
+
+/// An encoded cloud decoded afresh on every pass, in runs of `run` points (small runs exercise the
+/// run boundaries).
+struct Bytes {
+    bytes: Vec<u8>,
+    format: Format,
+    run: usize,
+}
+
+struct Runs<'a> {
+    sink: &'a mut dyn PointSink,
+    run: usize,
+}
+
+impl PointSink for Runs<'_> {
+    fn run_points(&self) -> usize {
+        self.run
+    }
+    fn run(&mut self, run: PointCloud) -> Result<(), io::FormatError> {
+        self.sink.run(run)
+    }
+}
+
+impl Source for Bytes {
+    fn decode(&self, sink: &mut dyn PointSink) -> Result<Decoded, JobError> {
+        let mut runs = Runs {
+            sink,
+            run: self.run,
+        };
+        io::decode_seekable_into(
+            self.format,
+            std::io::Cursor::new(self.bytes.clone()),
+            DecodeLimits::default(),
+            &mut runs,
+        )
+        .map_err(|e| JobError::InvalidInput(e.to_string()))
+    }
+}
+
+fn scratch(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join(name);
+    (dir, p)
+}
+
+/// Runs `job` whole and tiled on `cloud` (encoded as `format`); asserts they are equal and returns
+/// the tile count.
+fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: usize) -> usize {
+    let mut bytes = Vec::new();
+    io::encode(format, cloud, &mut bytes).unwrap();
+    let whole_in = io::decode_seekable(
+        format,
+        std::io::Cursor::new(bytes.clone()),
+        DecodeLimits::default(),
+    )
+    .unwrap();
+    let spec = JobSpec::parse(job["type"].as_str().unwrap(), &job["params"]).unwrap();
+    let rule = Rule::of(&spec).expect("this job tiles");
+    let whole = spec
+        .run(
+            LoadedInputs {
+                cloud: Some(whole_in),
+                ..Default::default()
+            },
+            &NoProgress,
+        )
+        .unwrap();
+    let (_keep, dir) = scratch("job");
+    let src = Bytes {
+        bytes,
+        format,
+        run,
+    };
+    let settings = Settings {
+        tile_points,
+        dir: dir.clone(),
+    };
+    let t = tiled::run(&rule, &src, &settings, &NoProgress).unwrap();
+    let got = io::decode_seekable(
+        Format::Ply,
+        std::fs::File::open(&t.path).unwrap(),
+        DecodeLimits::default(),
+    )
+    .unwrap();
+    let want = &whole.clouds[0].cloud;
+    // The result as stored: encoded by the whole-cloud writer and read back.
+    let want = io::decode(Format::Ply, &encode_ply(want)[..], DecodeLimits::default()).unwrap();
+    assert_eq!(got.len(), want.len(), "point count");
+    assert_eq!(got.position_type, want.position_type, "position type");
+    for (i, (a, b)) in got.positions.iter().zip(&want.positions).enumerate() {
+        assert!(
+            a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "point {i}: {a:?} vs {b:?}"
+        );
+    }
+    assert_eq!(got.fields.len(), want.fields.len(), "fields");
+    for (f, g) in got.fields.iter().zip(&want.fields) {
+        assert_eq!(f.name, g.name);
+        assert_eq!(f.data, g.data, "field {}", f.name);
+    }
+    let mut summary = t.summary.clone();
+    assert_eq!(summary["tiles"], json!(t.tiles));
+    summary.as_object_mut().unwrap().remove("tiles");
+    assert_eq!(summary, whole.summary);
+    assert_eq!(t.stats.points, want.len() as u64);
+    t.tiles
+}
+
+fn street() -> PointCloud {
+    crate::common::load_ply("scenes/street_a.ply")
+}
+
+fn voxel(v: f64) -> Value {
+    json!({"type": "downsample", "params": {"voxelSize": v}})
+}
+
+fn ror(nb: usize, r: f64, mode: &str) -> Value {
+    json!({"type": "filter", "params": {"method": "radiusOutlier", "nbPoints": nb, "radius": r, "mode": mode}})
+}
+
+fn sor(k: usize, ratio: f64, mode: &str) -> Value {
+    json!({"type": "filter", "params": {"method": "statisticalOutlier", "nbNeighbors": k, "stdRatio": ratio, "mode": mode}})
+}
+
+#[test]
+fn tiled_voxel_equals_whole_on_a_street_scene() {
+    let c = street();
+    let tiles = same(&c, Format::Ply, voxel(0.2), (c.len() / 60) as u64, 4096);
+    assert!(tiles > 50, "{tiles} tiles");
+    same(&c, Format::Ply, voxel(0.05), (c.len() / 8) as u64, io::RUN_POINTS);
+}
+
+#[test]
+fn tiled_filters_equal_whole_on_a_street_scene() {
+    let c = street();
+    let budget = (c.len() / 60) as u64;
+    assert!(same(&c, Format::Ply, ror(8, 0.3, "remove"), budget, 3000) > 50);
+    same(&c, Format::Ply, ror(4, 0.15, "label"), budget, 3000);
+    assert!(same(&c, Format::Ply, sor(20, 2.0, "remove"), budget, 3000) > 50);
+    same(&c, Format::Ply, sor(8, 1.0, "label"), budget, 3000);
+}
+
+#[test]
+fn tiled_jobs_equal_whole_on_isprs_terrain_in_utm() {
+    // samp11 at its UTM-like offset: a halo or key computed in single precision would show here.
+    let c = crate::common::load_ply("fixtures/samp11-utm.ply");
+    let budget = (c.len() / 40) as u64;
+    assert!(same(&c, Format::Ply, voxel(1.0), budget, 5000) > 20);
+    same(&c, Format::Ply, ror(3, 1.5, "remove"), budget, 5000);
+    same(&c, Format::Ply, sor(12, 2.0, "remove"), budget, 5000);
+    let _ = data("fixtures/samp11-utm.ply");
+}
+
+#[test]
+fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
+    // Non-finite points, an integer field and LAS's quantised coordinates (many equal distances).
+    let mut c = synthetic_cloud(40_000, [512_000.0, 5_400_000.0, 100.0]);
+    for i in (0..c.len()).step_by(97) {
+        c.positions[i] = [f64::NAN, 0.0, 0.0];
+    }
+    let n = c.len();
+    c.set_field(
+        "classification",
+        FieldData::U8((0..n).map(|i| (i % 7) as u8).collect()),
+    );
+    same(&c, Format::Ply, voxel(0.3), 700, 2000);
+    same(&c, Format::Ply, sor(10, 1.5, "label"), 700, 2000);
+    same(&c, Format::Ply, ror(5, 0.12, "remove"), 700, 2000);
+    // Through LAS: the decode drops all-zero flags and quantises to 1 mm.
+    same(&c, Format::Las, voxel(0.25), 900, 2000);
+    same(&c, Format::Laz, sor(6, 1.0, "remove"), 900, 2000);
+}
+
+#[test]
+fn one_tile_and_duplicates() {
+    let mut c = PointCloud::from_positions(vec![[1.0, 2.0, 3.0]; 50]);
+    c.position_type = ScalarType::F32;
+    assert_eq!(same(&c, Format::Ply, sor(5, 1.0, "remove"), 1000, 16), 1);
+    assert_eq!(same(&c, Format::Ply, voxel(0.5), 1000, 16), 1);
+    // Every point in one cell: the plan cannot split it, and the result is still exact.
+    assert_eq!(same(&c, Format::Ply, ror(3, 0.1, "label"), 5, 16), 1);
+}
+
+fn random_cloud(n: usize, seed: u64, clustered: bool) -> PointCloud {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut rnd = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let positions = (0..n)
+        .map(|i| {
+            let (cx, cy) = if clustered {
+                (((i % 5) as f64) * 7.0, ((i % 3) as f64) * 11.0)
+            } else {
+                (0.0, 0.0)
+            };
+            [cx + rnd() * 20.0, cy + rnd() * 10.0, rnd() * 2.0]
+        })
+        .collect();
+    let mut c = PointCloud::from_positions(positions);
+    c.position_type = ScalarType::F64;
+    c
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(12))]
+    #[test]
+    fn tiled_equals_whole_for_any_tile_size(
+        n in 200usize..3000,
+        seed in 0u64..1000,
+        clustered in any::<bool>(),
+        budget in 20u64..2000,
+        run in 50usize..5000,
+        k in 2usize..30,
+    ) {
+        let c = random_cloud(n, seed, clustered);
+        same(&c, Format::Ply, voxel(0.7), budget, run);
+        same(&c, Format::Ply, ror(k.min(10), 0.9, "remove"), budget, run);
+        same(&c, Format::Ply, sor(k, 1.0, "remove"), budget, run);
+    }
+}
