@@ -102,6 +102,8 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
         WorkerConfig {
             workers: cfg.workers,
             max_points: cfg.max_job_points,
+            tile_points: cfg.tile_points(),
+            scratch: cfg.data_dir.join("tiles"),
             max_job_wall: Duration::from_secs(cfg.max_job_seconds),
         },
     );

@@ -42,6 +42,28 @@ pub fn load_cloud(
         .map_err(|e| JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id)))
 }
 
+/// A stored cloud as a tiled job's source: decoded from its blob, in place, on every pass.
+pub struct StoredSource<'a> {
+    pub blobs: &'a BlockingBlobs,
+    pub rec: &'a CloudRecord,
+}
+
+impl crate::jobs::tiled::Source for StoredSource<'_> {
+    fn decode(&self, sink: &mut dyn io::PointSink) -> Result<io::Decoded, JobError> {
+        let rec = self.rec;
+        let format = Format::parse(&rec.format).ok_or_else(|| {
+            JobError::internal(format!(
+                "cloud {} has an unknown stored format {}",
+                rec.id, rec.format
+            ))
+        })?;
+        let (reader, limits) = stored(self.blobs, &rec.blob_id, rec.size_bytes, u64::MAX);
+        io::decode_seekable_into(format, reader, limits, sink).map_err(|e| {
+            JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id))
+        })
+    }
+}
+
 /// A blocking `Read` fed by an upload stream, so the decoder runs on a blocking thread while bytes arrive.
 struct ChannelReader {
     rx: tokio::sync::mpsc::Receiver<Bytes>,

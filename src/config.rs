@@ -34,6 +34,14 @@ pub struct Config {
     /// ~95 B/point peak, fits a 24 GiB machine.
     #[arg(long, env = "POINTD_MAX_JOB_POINTS", default_value_t = DEFAULT_MAX_JOB_POINTS)]
     pub max_job_points: u64,
+    /// Points a tile owns at most when a job runs tiled; a tileable job (voxel downsample,
+    /// radius and statistical outlier filters) whose input has more runs tiled, with bounded
+    /// memory, whatever the cloud's size (default: POINTD_TILE_MEMORY / 256 B).
+    #[arg(long, env = "POINTD_TILE_POINTS")]
+    pub tile_points: Option<u64>,
+    /// The memory budget of one tile, in bytes: sets the default POINTD_TILE_POINTS.
+    #[arg(long, env = "POINTD_TILE_MEMORY", default_value_t = DEFAULT_TILE_MEMORY)]
+    pub tile_memory: u64,
     /// Most jobs waiting in the queue; more get 429 queue_full.
     #[arg(long, env = "POINTD_MAX_QUEUED_JOBS", default_value_t = 1000)]
     pub max_queued_jobs: u64,
@@ -61,7 +69,20 @@ pub const DEFAULT_MAX_POINTS: u64 = 1_000_000_000;
 /// 2·10⁸ points.
 pub const DEFAULT_MAX_JOB_POINTS: u64 = 200_000_000;
 
+/// 4 GiB per tile.
+pub const DEFAULT_TILE_MEMORY: u64 = 4 << 30;
+/// Bytes of peak memory per tile point that the default tile size assumes (the heaviest tileable
+/// kind, statistical outlier, with its halo; see docs/benchmarks.md "Tiled jobs").
+pub const TILE_BYTES_PER_POINT: u64 = 256;
+
 impl Config {
+    /// The tile size in points: POINTD_TILE_POINTS, or the memory budget's share.
+    pub fn tile_points(&self) -> u64 {
+        self.tile_points
+            .unwrap_or(self.tile_memory / TILE_BYTES_PER_POINT)
+            .max(1)
+    }
+
     /// A config for tests and embedding: everything default, data in `dir`, an ephemeral port.
     pub fn for_dir(dir: impl Into<PathBuf>) -> Config {
         Config {
@@ -73,6 +94,8 @@ impl Config {
             max_upload_bytes: DEFAULT_MAX_UPLOAD_BYTES,
             max_points: DEFAULT_MAX_POINTS,
             max_job_points: DEFAULT_MAX_JOB_POINTS,
+            tile_points: None,
+            tile_memory: DEFAULT_TILE_MEMORY,
             max_queued_jobs: 1000,
             max_job_seconds: 3600,
             max_wait_seconds: 300,

@@ -81,23 +81,17 @@ pub fn mean_knn_distances(
     progress: &dyn Progress,
 ) -> Result<(Vec<f64>, Vec<f64>), AlgoError> {
     let index = KdIndex::new(positions)?;
-    let by_slot = index.par_knn_slots(
-        k,
-        None,
-        progress,
-        "statistical outlier: kNN",
-        |_, nb| {
-            // Ascending order, summed like std::accumulate over nanoflann's sorted result.
-            let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
-            // Fewer than k neighbours found: the k-th is farther than anything here.
-            let kth = if nb.len() < k {
-                f64::INFINITY
-            } else {
-                nb.last().map_or(0.0, |n| n.dist2.sqrt())
-            };
-            (s / nb.len() as f64, kth)
-        },
-    )?;
+    let by_slot = index.par_knn_slots(k, None, progress, "statistical outlier: kNN", |_, nb| {
+        // Ascending order, summed like std::accumulate over nanoflann's sorted result.
+        let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
+        // Fewer than k neighbours found: the k-th is farther than anything here.
+        let kth = if nb.len() < k {
+            f64::INFINITY
+        } else {
+            nb.last().map_or(0.0, |n| n.dist2.sqrt())
+        };
+        (s / nb.len() as f64, kth)
+    })?;
     Ok(index
         .slots_to_original(by_slot, positions.len(), (-1.0, -1.0))
         .into_iter()

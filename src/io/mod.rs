@@ -5,8 +5,8 @@ pub mod image;
 pub mod las;
 pub mod mesh;
 pub mod pcd;
-pub mod spill;
 pub mod ply;
+pub mod spill;
 pub mod xyz;
 
 use std::io::{Read, Seek, Write};
@@ -367,6 +367,9 @@ pub(crate) fn take_run(
 struct Collect {
     cloud: Option<PointCloud>,
     run: usize,
+    /// Stop once more than this many points have come (`decode_at_most`).
+    limit: u64,
+    over: bool,
 }
 
 impl PointSink for Collect {
@@ -375,6 +378,14 @@ impl PointSink for Collect {
     }
 
     fn run(&mut self, run: PointCloud) -> Result<(), FormatError> {
+        let held = self.cloud.as_ref().map_or(0, |c| c.len());
+        if (held + run.len()) as u64 > self.limit {
+            self.over = true;
+            self.cloud = None;
+            return Err(FormatError::TooLarge(
+                "over the limit of points to gather".into(),
+            ));
+        }
         match &mut self.cloud {
             None => self.cloud = Some(run),
             Some(c) => {
@@ -413,12 +424,44 @@ pub fn decode_runs(
     })
 }
 
+/// `decode_seekable` of a cloud of at most `max` points, or `None` as soon as the decode passes
+/// `max` (having held no more than about that many): whether to run whole or tiled, in one read
+/// when it is small.
+pub fn decode_at_most(
+    format: Format,
+    reader: impl SeekRead,
+    limits: DecodeLimits,
+    max: u64,
+) -> Result<Option<PointCloud>, FormatError> {
+    let mut sink = Collect {
+        cloud: None,
+        run: RUN_POINTS,
+        limit: max,
+        over: false,
+    };
+    match decode_seekable_into(format, reader, limits, &mut sink) {
+        Err(_) if sink.over => Ok(None),
+        Err(e) => Err(e),
+        Ok(d) => finish_collect(sink, d).map(Some),
+    }
+}
+
 fn collect_runs(
     run: usize,
     decode: impl FnOnce(&mut dyn PointSink) -> Decoding,
 ) -> Result<PointCloud, FormatError> {
-    let mut sink = Collect { cloud: None, run };
+    let mut sink = Collect {
+        cloud: None,
+        run,
+        limit: u64::MAX,
+        over: false,
+    };
     let d = decode(&mut sink)?;
+    finish_collect(sink, d)
+}
+
+/// Applies the decode's whole-file decisions to the gathered cloud.
+fn finish_collect(sink: Collect, d: Decoded) -> Result<PointCloud, FormatError> {
     let mut cloud = sink.cloud.unwrap_or_default();
     cloud
         .fields

@@ -439,6 +439,16 @@ pub struct OutputArtifact {
     pub bytes: Vec<u8>,
 }
 
+/// A result cloud already encoded to a file (a tiled job's PLY), with its statistics: stored like
+/// an `OutputCloud`, without ever being held.
+#[derive(Debug)]
+pub struct EncodedCloud {
+    pub suffix: String,
+    pub path: std::path::PathBuf,
+    pub format: crate::io::Format,
+    pub stats: crate::cloud::stats::CloudStats,
+}
+
 /// What a job produces.
 #[derive(Debug, Default)]
 pub struct JobOutput {

@@ -154,7 +154,10 @@ fn each_run(
     source: &dyn Source,
     mut f: impl FnMut(PointCloud) -> Result<(), JobError>,
 ) -> Result<Decoded, JobError> {
-    let mut sink = Each { f: &mut f, err: None };
+    let mut sink = Each {
+        f: &mut f,
+        err: None,
+    };
     let res = source.decode(&mut sink);
     if let Some(e) = sink.err {
         return Err(e);
@@ -318,6 +321,7 @@ pub fn run(
     let mut halo = vec![initial_halo(rule, &plan); n_tiles];
     let mut pending: Vec<usize> = (0..n_tiles).collect();
     let mut round = 0;
+    let mut reused = 0usize;
     // Tiles whose result stands, with their output count.
     while !pending.is_empty() {
         let key = format!("split-{round}.done");
@@ -343,6 +347,7 @@ pub fn run(
             let out = scratch.output(t);
             let out_fp = format!("{fp}|{t}");
             if scratch.done(&format!("out-{t}.done"), &out_fp) {
+                reused += 1;
                 continue;
             }
             let tp = Prefixed {
@@ -368,7 +373,14 @@ pub fn run(
         Rule::RadiusOutlier { mode, .. } => {
             let decide = |v: f64| v != 0.0;
             merge_filter(
-                source, &survey, &scratch, n_tiles, *mode, "radiusOutlier", &decide, &path,
+                source,
+                &survey,
+                &scratch,
+                n_tiles,
+                *mode,
+                "radiusOutlier",
+                &decide,
+                &path,
                 progress,
             )?
         }
@@ -390,6 +402,8 @@ pub fn run(
     };
     let mut summary = summary;
     summary["tiles"] = json!(n_tiles);
+    // Tiles a restart found finished and did not redo (0 on a run that was not interrupted).
+    summary["tilesReused"] = json!(reused);
     Ok(Tiled {
         summary,
         suffix: rule.suffix(),
@@ -557,8 +571,11 @@ fn split(
     for &t in which {
         if let Some(w) = writers[t].take() {
             w.finish().map_err(io_err)?;
-            fs::rename(scratch.path(&format!("in-{t}.spill.part")), scratch.input(t))
-                .map_err(io_err)?;
+            fs::rename(
+                scratch.path(&format!("in-{t}.spill.part")),
+                scratch.input(t),
+            )
+            .map_err(io_err)?;
         }
     }
     Ok(())
@@ -608,7 +625,8 @@ fn process_tile(
             owned_values(&cloud, &owned, &keys, |i| f64::from(u8::from(mask[i])))
         }
         Rule::StatisticalOutlier { params, .. } => {
-            let (avg, kth) = f::mean_knn_distances(&cloud.positions, params.nb_neighbors, progress)?;
+            let (avg, kth) =
+                f::mean_knn_distances(&cloud.positions, params.nb_neighbors, progress)?;
             let mut needed: f64 = 0.0;
             let mut short = false;
             // A halo as wide as the cloud holds every point: nothing can be missing.
@@ -669,7 +687,8 @@ fn owned_values(
 /// A k-way merge of the tiles' result files by key (ascending; keys are unique across tiles).
 struct Merge {
     readers: Vec<Option<SpillReader>>,
-    runs: Vec<Option<(PointCloud, Vec<u128>)>>,
+    /// Each tile's current run (empty once the tile is exhausted).
+    runs: Vec<(PointCloud, Vec<u128>)>,
     pos: Vec<usize>,
     heap: BinaryHeap<Reverse<(u128, usize)>>,
 }
@@ -684,9 +703,9 @@ impl Merge {
         };
         for t in 0..n_tiles {
             let mut r = SpillReader::open(&scratch.output(t)).map_err(io_err)?;
-            let run = r.next_run().map_err(io_err)?;
-            if let Some((_, keys)) = &run {
-                m.heap.push(Reverse((keys[0], t)));
+            let run = r.next_run().map_err(io_err)?.unwrap_or_default();
+            if let Some(&k) = run.1.first() {
+                m.heap.push(Reverse((k, t)));
             }
             m.readers.push(Some(r));
             m.runs.push(run);
@@ -705,24 +724,22 @@ impl Merge {
 
     /// The run that `next` named for tile `t`.
     fn run(&self, t: usize) -> &PointCloud {
-        &self.runs[t].as_ref().expect("a named run is loaded").0
+        &self.runs[t].0
     }
 
     /// Moves tile `t` past the row `next` returned (call after reading it).
     fn advance(&mut self, t: usize) -> Result<(), JobError> {
         self.pos[t] += 1;
-        let len = self.runs[t].as_ref().map_or(0, |r| r.1.len());
-        if self.pos[t] >= len {
+        if self.pos[t] >= self.runs[t].1.len() {
             self.pos[t] = 0;
             self.runs[t] = match self.readers[t].as_mut() {
-                Some(r) => r.next_run().map_err(io_err)?,
-                None => None,
+                Some(r) => r.next_run().map_err(io_err)?.unwrap_or_default(),
+                None => Default::default(),
             };
         }
-        if let Some((_, keys)) = &self.runs[t] {
-            self.heap.push(Reverse((keys[self.pos[t]], t)));
-        } else {
-            self.readers[t] = None;
+        match self.runs[t].1.get(self.pos[t]) {
+            Some(&k) => self.heap.push(Reverse((k, t))),
+            None => self.readers[t] = None,
         }
         Ok(())
     }
@@ -767,7 +784,12 @@ struct Output {
 }
 
 impl Output {
-    fn create(path: &Path, count: u64, pos_ty: ScalarType, template: &PointCloud) -> Result<Output, JobError> {
+    fn create(
+        path: &Path,
+        count: u64,
+        pos_ty: ScalarType,
+        template: &PointCloud,
+    ) -> Result<Output, JobError> {
         let file = fs::File::create(path).map_err(io_err)?;
         let writer = ply::StreamWriter::begin(
             BufWriter::with_capacity(1 << 20, file),
@@ -875,7 +897,7 @@ fn sor_threshold(
             f(m.run(t).fields[0].data.get_f64(r));
             m.advance(t)?;
             i += 1;
-            if i % (1 << 20) == 0 {
+            if i.is_multiple_of(1 << 20) {
                 progress.check()?;
             }
         }

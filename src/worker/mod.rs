@@ -14,7 +14,8 @@ use tokio::sync::{Notify, Semaphore, watch};
 use crate::algo::Progress;
 use crate::code::{Code, ErrorCode};
 use crate::io::{self, Format};
-use crate::jobs::{JobError, JobOutput, JobSpec, LoadedInputs};
+use crate::jobs::tiled::{self, Rule};
+use crate::jobs::{EncodedCloud, JobError, JobOutput, JobSpec, LoadedInputs};
 use crate::store::blobs::{BlobSink, BlockingBlobs};
 use crate::store::images::{self, ImageRecord};
 use crate::store::jobs::{self as jobstore, ErrorInfo, JobRecord, JobStatus, NewArtifact};
@@ -22,7 +23,7 @@ use crate::store::{Store, StoreError, clouds};
 
 use crate::cloud::stats::CloudStats;
 pub use crate::codec::lower_thread_priority;
-use crate::codec::{cloud_row, load_cloud};
+use crate::codec::{StoredSource, cloud_row, load_cloud};
 
 /// How many times a job may be started before an interruption fails it.
 pub const MAX_ATTEMPTS: u32 = 3;
@@ -33,6 +34,10 @@ pub struct WorkerConfig {
     pub workers: usize,
     /// Most points a job loads into memory (`POINTD_MAX_JOB_POINTS`).
     pub max_points: u64,
+    /// Inputs of tileable jobs above this many points run tiled (`POINTD_TILE_POINTS`).
+    pub tile_points: u64,
+    /// Tiled jobs' scratch directories, one per job id (kept across a restart, for resuming).
+    pub scratch: std::path::PathBuf,
     pub max_job_wall: Duration,
 }
 
@@ -162,6 +167,7 @@ impl Scheduler {
                 _ = shutdown.changed() => return,
             }
         }
+        self.sweep_scratch().await;
         loop {
             if *shutdown.borrow() {
                 return;
@@ -229,6 +235,24 @@ impl Scheduler {
                     tracing::warn!(error = %e, "recovering interrupted jobs failed; retrying until it commits");
                 }
                 false
+            }
+        }
+    }
+
+    /// Removes tiled jobs' scratch directories left by a crash whose job will not resume (finished,
+    /// deleted, or failed for good); those of queued jobs stay, so their tiles are reused.
+    async fn sweep_scratch(&self) {
+        let Ok(mut dirs) = tokio::fs::read_dir(&self.cfg.scratch).await else {
+            return;
+        };
+        while let Ok(Some(d)) = dirs.next_entry().await {
+            let id = d.file_name().to_string_lossy().into_owned();
+            let live = matches!(
+                jobstore::get(&self.store.db, &id).await,
+                Ok(j) if matches!(j.status, JobStatus::Queued | JobStatus::Running)
+            );
+            if !live {
+                let _ = tokio::fs::remove_dir_all(d.path()).await;
             }
         }
     }
@@ -366,6 +390,56 @@ impl Scheduler {
         let pool = self.pool.clone();
         let max_points = self.cfg.max_points;
         let ctl = control.clone();
+        let rule = Rule::of(&spec);
+        let tile = rule.clone().and_then(|rule| {
+            let (_, rec) = sources.iter().find(|(role, _)| role == "cloud")?;
+            // Above the tile size, or above what a job may hold: a kind that tiles never needs
+            // the whole cloud in memory.
+            let large = rec.point_count > self.cfg.tile_points.min(max_points);
+            (large && rec.bounds.is_some()).then(|| (rule, rec.clone()))
+        });
+        if let Some((rule, rec)) = tile {
+            let settings = tiled::Settings {
+                tile_points: self.cfg.tile_points.min(max_points),
+                dir: self.cfg.scratch.join(&job.id),
+            };
+            let dir = settings.dir.clone();
+            let done = tokio::task::spawn_blocking(move || {
+                lower_thread_priority();
+                run_guarded(&pool, || {
+                    let source = StoredSource {
+                        blobs: &blobs,
+                        rec: &rec,
+                    };
+                    tiled::run(&rule, &source, &settings, &*ctl)
+                })
+            })
+            .await
+            .map_err(|_| JobError::internal("the job failed with an internal error"));
+            let res = match done {
+                Ok(Ok(t)) => {
+                    control.report(1.0, "storing results");
+                    let out = JobOutput {
+                        summary: t.summary,
+                        ..Default::default()
+                    };
+                    let encoded = EncodedCloud {
+                        suffix: t.suffix.into(),
+                        path: t.path,
+                        format: Format::Ply,
+                        stats: t.stats,
+                    };
+                    match control.check() {
+                        Ok(()) => self.store_output(job, out, vec![encoded]).await,
+                        Err(e) => Err(e.into()),
+                    }
+                }
+                Ok(Err(e)) | Err(e) => Err(e),
+            };
+            // Kept only while the job may resume: a crash leaves it, an outcome removes it.
+            let _ = tokio::fs::remove_dir_all(&dir).await;
+            return res;
+        }
         let computed = tokio::task::spawn_blocking(move || {
             lower_thread_priority();
             let mut inputs = LoadedInputs {
@@ -378,7 +452,7 @@ impl Scheduler {
                     return Err(JobError::Failed {
                         code: Code::PayloadTooLarge,
                         message: format!(
-                            "input {role} (cloud {}) has {} points, over the {max_points} a job holds in memory (POINTD_MAX_JOB_POINTS); tiled execution of large clouds is not built yet",
+                            "input {role} (cloud {}) has {} points, over the {max_points} a job holds in memory (POINTD_MAX_JOB_POINTS); this job kind does not run tiled (see docs/large-clouds.md)",
                             rec.id, rec.point_count
                         ),
                     });
@@ -406,7 +480,11 @@ impl Scheduler {
         })??;
         control.check()?;
         control.report(1.0, "storing results");
-        self.store_output(job, computed).await
+        let mut computed = computed;
+        if rule.is_some() {
+            computed.summary["tiles"] = serde_json::json!(1);
+        }
+        self.store_output(job, computed, Vec::new()).await
     }
 
     /// The whole bytes of an artifact of an earlier job.
@@ -429,7 +507,12 @@ impl Scheduler {
         Ok(bytes)
     }
 
-    async fn store_output(&self, job: &JobRecord, mut out: JobOutput) -> Result<(), JobError> {
+    async fn store_output(
+        &self,
+        job: &JobRecord,
+        mut out: JobOutput,
+        encoded: Vec<EncodedCloud>,
+    ) -> Result<(), JobError> {
         let summary = std::mem::take(&mut out.summary);
         let base = job.name.clone().unwrap_or_else(|| job.kind.clone());
         let blobs = BlockingBlobs::current(self.store.blobs.clone());
@@ -450,6 +533,19 @@ impl Scheduler {
                         &info,
                         format!("{base}-{}", oc.suffix),
                         Format::Ply,
+                        Some(job_id.clone()),
+                    ));
+                }
+                for ec in &encoded {
+                    let info = write_blob(&blobs, &mut ids, |w| {
+                        let mut f = std::fs::File::open(&ec.path)?;
+                        std::io::copy(&mut f, w).map(|_| ())
+                    })?;
+                    new_clouds.push(cloud_row(
+                        &ec.stats,
+                        &info,
+                        format!("{base}-{}", ec.suffix),
+                        ec.format,
                         Some(job_id.clone()),
                     ));
                 }

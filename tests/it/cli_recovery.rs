@@ -8,7 +8,7 @@ use serde_json::json;
 
 use crate::common::*;
 
-fn free_port() -> u16 {
+pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .expect("bind")
         .local_addr()
@@ -17,7 +17,13 @@ fn free_port() -> u16 {
 }
 
 fn spawn_server(dir: &std::path::Path, port: u16) -> Child {
+    spawn_server_with(dir, port, &[])
+}
+
+/// `pointd serve` on `dir` and `port`, one worker, with extra environment variables.
+pub fn spawn_server_with(dir: &std::path::Path, port: u16, env: &[(&str, &str)]) -> Child {
     Command::new(env!("CARGO_BIN_EXE_pointd"))
+        .envs(env.iter().copied())
         .args([
             "serve",
             "--bind",
@@ -36,7 +42,7 @@ fn spawn_server(dir: &std::path::Path, port: u16) -> Child {
         .expect("spawn pointd")
 }
 
-async fn wait_healthy(base: &str) {
+pub async fn wait_healthy(base: &str) {
     let t = Instant::now();
     while t.elapsed() < Duration::from_secs(30) {
         if let Ok(r) = client().get(format!("{base}/v1/health")).send().await

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use pointd::algo::NoProgress;
 use pointd::cloud::{FieldData, PointCloud, ScalarType};
-use pointd::io::{self, Decoded, DecodeLimits, Format, PointSink};
+use pointd::io::{self, DecodeLimits, Decoded, Format, PointSink};
 use pointd::jobs::tiled::{self, Rule, Settings, Source};
 use pointd::jobs::{JobError, JobSpec, LoadedInputs};
 use proptest::prelude::*;
@@ -80,11 +80,7 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
         )
         .unwrap();
     let (_keep, dir) = scratch("job");
-    let src = Bytes {
-        bytes,
-        format,
-        run,
-    };
+    let src = Bytes { bytes, format, run };
     let settings = Settings {
         tile_points,
         dir: dir.clone(),
@@ -114,7 +110,9 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
     }
     let mut summary = t.summary.clone();
     assert_eq!(summary["tiles"], json!(t.tiles));
+    assert_eq!(summary["tilesReused"], json!(0));
     summary.as_object_mut().unwrap().remove("tiles");
+    summary.as_object_mut().unwrap().remove("tilesReused");
     assert_eq!(summary, whole.summary);
     assert_eq!(t.stats.points, want.len() as u64);
     t.tiles
@@ -141,7 +139,13 @@ fn tiled_voxel_equals_whole_on_a_street_scene() {
     let c = street();
     let tiles = same(&c, Format::Ply, voxel(0.2), (c.len() / 60) as u64, 4096);
     assert!(tiles > 50, "{tiles} tiles");
-    same(&c, Format::Ply, voxel(0.05), (c.len() / 8) as u64, io::RUN_POINTS);
+    same(
+        &c,
+        Format::Ply,
+        voxel(0.05),
+        (c.len() / 8) as u64,
+        io::RUN_POINTS,
+    );
 }
 
 #[test]
@@ -234,4 +238,143 @@ proptest! {
         same(&c, Format::Ply, ror(k.min(10), 0.9, "remove"), budget, run);
         same(&c, Format::Ply, sor(k, 1.0, "remove"), budget, run);
     }
+}
+
+/// Through the service: a server that tiles (POINTD_TILE_POINTS tiny) and one that does not give
+/// byte-identical result files and the same metadata and summaries.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn tiled_jobs_through_the_service_give_the_same_bytes() {
+    use crate::common::{TestServer, download, get_json, run_job, upload};
+    let tiling = TestServer::start_with(|c| c.tile_points = Some(800)).await;
+    let whole = TestServer::start().await;
+    let bytes = std::fs::read(data("scenes/street_a.ply")).unwrap();
+    let a = upload(&tiling, bytes.clone(), "street").await;
+    let b = upload(&whole, bytes, "street").await;
+    for params in [
+        json!({"voxelSize": 0.1}),
+        json!({"method": "radiusOutlier", "nbPoints": 6, "radius": 0.25}),
+        json!({"method": "statisticalOutlier", "nbNeighbors": 16, "stdRatio": 1.5, "mode": "label"}),
+    ] {
+        let kind = if params.get("voxelSize").is_some() {
+            "downsample"
+        } else {
+            "filter"
+        };
+        let ja = run_job(
+            &tiling,
+            json!({"type": kind, "params": params, "inputs": {"cloud": a["id"]}}),
+        )
+        .await;
+        let jb = run_job(
+            &whole,
+            json!({"type": kind, "params": params, "inputs": {"cloud": b["id"]}}),
+        )
+        .await;
+        assert_eq!(ja["status"], "succeeded", "{ja}");
+        assert_eq!(jb["status"], "succeeded", "{jb}");
+        let mut sa = ja["result"]["summary"].clone();
+        let sb = jb["result"]["summary"].clone();
+        assert!(sa["tiles"].as_u64().unwrap() > 20, "{sa}");
+        assert_eq!(sb["tiles"], 1, "{sb}");
+        sa["tiles"] = json!(1);
+        sa.as_object_mut().unwrap().remove("tilesReused");
+        assert_eq!(sa, sb);
+        let ca = ja["result"]["clouds"][0].as_str().unwrap();
+        let cb = jb["result"]["clouds"][0].as_str().unwrap();
+        assert_eq!(
+            download(&tiling, ca, None).await,
+            download(&whole, cb, None).await,
+            "{params}"
+        );
+        let (ma, mb) = (
+            get_json(&tiling, &format!("/v1/clouds/{ca}")).await,
+            get_json(&whole, &format!("/v1/clouds/{cb}")).await,
+        );
+        for k in [
+            "pointCount",
+            "nanCount",
+            "bounds",
+            "fields",
+            "sizeBytes",
+            "sha256",
+            "format",
+        ] {
+            assert_eq!(ma[k], mb[k], "{k}");
+        }
+    }
+    // The scratch directories are gone once the jobs are.
+    let tiles = tiling.dir.path().join("tiles");
+    let left = std::fs::read_dir(&tiles).map(|d| d.count()).unwrap_or(0);
+    assert_eq!(left, 0, "scratch left in {}", tiles.display());
+    tiling.stop().await;
+    whole.stop().await;
+}
+
+/// kill -9 in the middle of a tiled job: the restart reuses the tiles already finished
+/// (`tilesReused` > 0) and the result equals the untiled one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tiled_job_killed_mid_run_resumes_from_its_finished_tiles() {
+    use crate::cli_recovery::{free_port, spawn_server_with, wait_healthy};
+    use crate::common::{download, get_json, submit_job, upload, wait_job};
+    use std::time::Duration;
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let base = format!("http://127.0.0.1:{port}");
+    let env = [("POINTD_TILE_POINTS", "20000")];
+    let mut child = spawn_server_with(dir.path(), port, &env);
+    wait_healthy(&base).await;
+    let cloud = synthetic_cloud(1_500_000, [0.0; 3]);
+    let rec = upload(&base, encode_ply(&cloud), "big").await;
+    let job = json!({"type": "filter", "inputs": {"cloud": rec["id"]},
+        "params": {"method": "statisticalOutlier", "nbNeighbors": 30}});
+    let id = submit_job(&base, &job).await;
+    // Wait until some tiles are done, then kill.
+    let mut killed_at = String::new();
+    for _ in 0..6000 {
+        let j = get_json(&base, &format!("/v1/jobs/{id}")).await;
+        let stage = j["progress"]["stage"].as_str().unwrap_or("").to_string();
+        if let Some(rest) = stage.strip_prefix("tile ") {
+            let k: usize = rest.split('/').next().unwrap_or("0").parse().unwrap_or(0);
+            if k >= 5 {
+                killed_at = stage;
+                break;
+            }
+        }
+        assert_ne!(
+            j["status"], "succeeded",
+            "finished before it could be killed; make it bigger"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(!killed_at.is_empty(), "never reached tile 5");
+    child.kill().unwrap();
+    let _ = child.wait();
+    let scratch = dir.path().join("tiles").join(&id);
+    assert!(scratch.is_dir(), "the scratch of the killed job survives");
+    let mut child = spawn_server_with(dir.path(), port, &env);
+    wait_healthy(&base).await;
+    let done = wait_job(&base, &id).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let s = &done["result"]["summary"];
+    assert!(
+        s["tilesReused"].as_u64().unwrap() >= 4,
+        "killed at {killed_at}: {s}"
+    );
+    assert!(!scratch.exists(), "scratch removed after success");
+    // The result equals the whole-cloud run in this process.
+    let out = done["result"]["clouds"][0].as_str().unwrap();
+    let got = crate::common::decode_ply(&download(&base, out, None).await);
+    let spec = JobSpec::parse("filter", &job["params"]).unwrap();
+    let want = spec
+        .run(
+            LoadedInputs {
+                cloud: Some(crate::common::decode_ply(&encode_ply(&cloud))),
+                ..Default::default()
+            },
+            &NoProgress,
+        )
+        .unwrap();
+    assert_eq!(got.positions, want.clouds[0].cloud.positions);
+    let _ = child.kill();
+    let _ = child.wait();
 }
