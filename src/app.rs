@@ -104,6 +104,7 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
             max_points: cfg.max_job_points,
             tile_points: cfg.tile_points(),
             scratch: cfg.data_dir.join("tiles"),
+            gather_points: cfg.tile_memory / crate::config::GATHER_BYTES_PER_POINT,
             max_job_wall: Duration::from_secs(cfg.max_job_seconds),
         },
     );

@@ -74,6 +74,9 @@ pub const DEFAULT_TILE_MEMORY: u64 = 4 << 30;
 /// Bytes of peak memory per tile point that the default tile size assumes (the heaviest tileable
 /// kind, statistical outlier, with its halo; see docs/benchmarks.md "Tiled jobs").
 pub const TILE_BYTES_PER_POINT: u64 = 256;
+/// Bytes per point of tile inputs gathered in memory (positions, index, fields, growth slack),
+/// when a tiled job's spill would not fit on the disk.
+pub const GATHER_BYTES_PER_POINT: u64 = 64;
 
 impl Config {
     /// The tile size in points: POINTD_TILE_POINTS, or the memory budget's share.

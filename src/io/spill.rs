@@ -8,18 +8,26 @@ use std::path::Path;
 
 use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
 
-const MAGIC: &[u8; 8] = b"PDSPILL1";
+const MAGIC: &[u8; 8] = b"PDSPILL2";
 
 /// The columns every run of a spill file has.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Schema {
+    /// 8 (an input index) or 16 (a voxel key).
+    pub key_bytes: usize,
+    /// Whether positions are stored (results that are values per input point need none: read back,
+    /// their positions are zero).
+    pub positions: bool,
     pub position_type: ScalarType,
     pub fields: Vec<(String, ScalarType)>,
 }
 
 impl Schema {
-    pub fn of(cloud: &PointCloud) -> Schema {
+    /// The columns of `cloud`, with positions and keys of `key_bytes`.
+    pub fn of(cloud: &PointCloud, key_bytes: usize) -> Schema {
         Schema {
+            key_bytes,
+            positions: true,
             position_type: cloud.position_type,
             fields: cloud
                 .fields
@@ -29,9 +37,17 @@ impl Schema {
         }
     }
 
+    /// The same columns without positions.
+    pub fn without_positions(mut self) -> Schema {
+        self.positions = false;
+        self
+    }
+
     /// Bytes per point on disk, key included.
     pub fn record_bytes(&self) -> usize {
-        16 + 24 + self.fields.iter().map(|(_, t)| t.size()).sum::<usize>()
+        self.key_bytes
+            + if self.positions { 24 } else { 0 }
+            + self.fields.iter().map(|(_, t)| t.size()).sum::<usize>()
     }
 }
 
@@ -86,7 +102,7 @@ macro_rules! le {
         }
     )*};
 }
-le!(i8, u8, i16, u16, i32, u32, f32, f64, u128);
+le!(i8, u8, i16, u16, i32, u32, u64, f32, f64, u128);
 
 fn extend_le<T: Le>(v: &mut Vec<T>, raw: &[u8]) {
     v.extend(raw.chunks_exact(std::mem::size_of::<T>()).map(T::from_le));
@@ -103,8 +119,15 @@ pub struct SpillWriter {
 impl SpillWriter {
     pub fn create(path: &Path, schema: &Schema, buffer: usize) -> io::Result<SpillWriter> {
         let mut out = BufWriter::with_capacity(buffer, File::create(path)?);
+        if schema.key_bytes != 8 && schema.key_bytes != 16 {
+            return Err(bad("keys are 8 or 16 bytes"));
+        }
         out.write_all(MAGIC)?;
-        out.write_all(&[type_code(schema.position_type)])?;
+        out.write_all(&[
+            schema.key_bytes as u8,
+            u8::from(schema.positions),
+            type_code(schema.position_type),
+        ])?;
         out.write_all(&(schema.fields.len() as u32).to_le_bytes())?;
         for (name, ty) in &schema.fields {
             out.write_all(&[type_code(*ty)])?;
@@ -136,11 +159,18 @@ impl SpillWriter {
         b.clear();
         b.extend_from_slice(&(n as u64).to_le_bytes());
         for k in keys {
-            b.extend_from_slice(&k.to_le_bytes());
+            if self.schema.key_bytes == 8 {
+                let k = u64::try_from(*k).map_err(|_| bad("a key does not fit 8 bytes"))?;
+                b.extend_from_slice(&k.to_le_bytes());
+            } else {
+                b.extend_from_slice(&k.to_le_bytes());
+            }
         }
-        for p in &cloud.positions {
-            for c in p {
-                b.extend_from_slice(&c.to_le_bytes());
+        if self.schema.positions {
+            for p in &cloud.positions {
+                for c in p {
+                    b.extend_from_slice(&c.to_le_bytes());
+                }
             }
         }
         for (f, (name, ty)) in cloud.fields.iter().zip(&self.schema.fields) {
@@ -190,9 +220,14 @@ impl SpillReader {
         if &magic != MAGIC {
             return Err(bad("bad magic"));
         }
+        let mut head = [0u8; 3];
+        input.read_exact(&mut head)?;
+        let (key_bytes, positions) = (head[0] as usize, head[1] != 0);
+        if key_bytes != 8 && key_bytes != 16 {
+            return Err(bad("bad key width"));
+        }
+        let position_type = type_of(head[2])?;
         let mut t = [0u8; 1];
-        input.read_exact(&mut t)?;
-        let position_type = type_of(t[0])?;
         let nf = read_u32(&mut input)? as usize;
         let mut fields = Vec::with_capacity(nf.min(1024));
         for _ in 0..nf {
@@ -209,6 +244,8 @@ impl SpillReader {
         Ok(SpillReader {
             input,
             schema: Schema {
+                key_bytes,
+                positions,
                 position_type,
                 fields,
             },
@@ -235,17 +272,28 @@ impl SpillReader {
             at += len;
             s
         };
-        let keys: Vec<u128> = take(16 * n)
-            .chunks_exact(16)
-            .map(<u128 as Le>::from_le)
-            .collect();
-        let positions: Vec<[f64; 3]> = take(24 * n)
-            .chunks_exact(24)
+        let kb = self.schema.key_bytes;
+        let keys: Vec<u128> = take(kb * n)
+            .chunks_exact(kb)
             .map(|c| {
-                let f = |k: usize| f64::from_le(&c[8 * k..8 * k + 8]);
-                [f(0), f(1), f(2)]
+                if kb == 8 {
+                    <u64 as Le>::from_le(c) as u128
+                } else {
+                    <u128 as Le>::from_le(c)
+                }
             })
             .collect();
+        let positions: Vec<[f64; 3]> = if self.schema.positions {
+            take(24 * n)
+                .chunks_exact(24)
+                .map(|c| {
+                    let f = |k: usize| f64::from_le(&c[8 * k..8 * k + 8]);
+                    [f(0), f(1), f(2)]
+                })
+                .collect()
+        } else {
+            vec![[0.0; 3]; n]
+        };
         let mut fields = Vec::with_capacity(self.schema.fields.len());
         for (name, ty) in &self.schema.fields {
             let mut data = FieldData::with_capacity(*ty, n);

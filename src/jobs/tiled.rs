@@ -38,6 +38,24 @@ pub struct Settings {
     pub tile_points: u64,
     /// This job's scratch directory (kept across a restart of the same job, removed after it).
     pub dir: PathBuf,
+    /// Free bytes on the scratch directory's disk, when known: spilling every tile's points needs
+    /// about their size, and without the room the tiles are gathered in memory instead.
+    pub free_bytes: Option<u64>,
+    /// Points held in memory at once when tiles are gathered (one decode pass per batch).
+    pub gather_points: u64,
+    pub strategy: Strategy,
+}
+
+/// How tile inputs reach their tile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Strategy {
+    /// Spill when the disk has room for it, else gather.
+    Auto,
+    /// One decode pass writes every tile's points (owned and halo) to scratch files.
+    Spill,
+    /// A decode pass per batch of tiles gathers their points in memory: no scratch space, more
+    /// decoding (for clouds whose spill would not fit on the disk).
+    Gather,
 }
 
 /// How a kind runs tiled, and why the result is exact.
@@ -319,49 +337,118 @@ pub fn run(
             .collect::<Vec<_>>()
     );
     let mut halo = vec![initial_halo(rule, &plan); n_tiles];
+    let schema = Schema::of(&schema_cloud, 8);
+    let strategy = match settings.strategy {
+        Strategy::Auto => {
+            // The spill is about the points once (halo copies are a few per cent) plus a margin;
+            // keep the result and the rest of the disk in reserve.
+            let need = stats.points as f64 * schema.record_bytes() as f64 * 1.25;
+            let room = settings
+                .free_bytes
+                .map_or(f64::INFINITY, |f| f as f64 * 0.5);
+            if need <= room {
+                Strategy::Spill
+            } else {
+                Strategy::Gather
+            }
+        }
+        s => s,
+    };
     let mut pending: Vec<usize> = (0..n_tiles).collect();
     let mut round = 0;
     let mut reused = 0usize;
-    // Tiles whose result stands, with their output count.
+    let mut passes = 3usize;
     while !pending.is_empty() {
-        let key = format!("split-{round}.done");
         let fp = format!("{fingerprint}|{halo:?}|{pending:?}");
-        if !scratch.done(&key, &fp) {
-            split(
-                source,
-                &survey,
-                &plan,
-                &halo,
-                &pending,
-                &schema_cloud,
-                &scratch,
-                progress,
-            )?;
-            scratch.mark(&key, &fp)?;
-        }
+        let done = |t: usize| scratch.done(&format!("out-{t}.done"), &format!("{fp}|{t}"));
+        let todo: Vec<usize> = pending.iter().copied().filter(|&t| !done(t)).collect();
+        reused += pending.len() - todo.len();
+        // Batches of tiles whose inputs are read in one decode pass.
+        let batches: Vec<Vec<usize>> = match strategy {
+            Strategy::Gather => {
+                let mut batches: Vec<Vec<usize>> = Vec::new();
+                let mut held = 0u64;
+                for &t in &todo {
+                    // Owned points plus a halo allowance.
+                    let est = plan.tiles[t].points + plan.tiles[t].points / 4;
+                    match batches.last_mut() {
+                        Some(b) if held + est <= settings.gather_points.max(1) => b.push(t),
+                        _ => {
+                            batches.push(vec![t]);
+                            held = 0;
+                        }
+                    }
+                    held += est;
+                }
+                batches
+            }
+            _ => vec![todo.clone()],
+        };
         let mut again = Vec::new();
-        for (done, &t) in pending.iter().enumerate() {
-            progress.check()?;
-            let label = format!("tile {}/{n_tiles}", t + 1);
-            progress.report(done as f64 / pending.len() as f64, &label);
-            let out = scratch.output(t);
-            let out_fp = format!("{fp}|{t}");
-            if scratch.done(&format!("out-{t}.done"), &out_fp) {
-                reused += 1;
+        let mut finished = pending.len() - todo.len();
+        for batch in batches {
+            if batch.is_empty() {
                 continue;
             }
-            let tp = Prefixed {
-                inner: progress,
-                prefix: &label,
-            };
-            match process_tile(rule, &plan, t, halo[t], voxel, &scratch, &out, &tp)? {
-                None => scratch.mark(&format!("out-{t}.done"), &out_fp)?,
-                Some(needed) => {
-                    halo[t] = grow(&plan, needed, halo[t]);
-                    again.push(t);
+            let mut memory = match strategy {
+                Strategy::Gather => {
+                    passes += 1;
+                    let got = split(
+                        source,
+                        &survey,
+                        &plan,
+                        &halo,
+                        &batch,
+                        &schema_cloud,
+                        None,
+                        progress,
+                    )?;
+                    got.into_iter().map(Some).collect()
                 }
+                _ => {
+                    let key = format!("split-{round}.done");
+                    if !scratch.done(&key, &fp) {
+                        passes += 1;
+                        split(
+                            source,
+                            &survey,
+                            &plan,
+                            &halo,
+                            &batch,
+                            &schema_cloud,
+                            Some(&scratch),
+                            progress,
+                        )?;
+                        scratch.mark(&key, &fp)?;
+                    }
+                    vec![None; n_tiles]
+                }
+            };
+            for &t in &batch {
+                progress.check()?;
+                let label = format!("tile {}/{n_tiles}", t + 1);
+                progress.report(finished as f64 / pending.len() as f64, &label);
+                finished += 1;
+                let input = match memory.get_mut(t).and_then(Option::take) {
+                    Some(m) => m,
+                    None => SpillReader::open(&scratch.input(t))
+                        .and_then(SpillReader::read_all)
+                        .map_err(io_err)?,
+                };
+                let tp = Prefixed {
+                    inner: progress,
+                    prefix: &label,
+                };
+                let out = scratch.output(t);
+                match process_tile(rule, &plan, t, halo[t], voxel, input, &out, &tp)? {
+                    None => scratch.mark(&format!("out-{t}.done"), &format!("{fp}|{t}"))?,
+                    Some(needed) => {
+                        halo[t] = grow(&plan, needed, halo[t]);
+                        again.push(t);
+                    }
+                }
+                let _ = fs::remove_file(scratch.input(t));
             }
-            let _ = fs::remove_file(scratch.input(t));
         }
         pending = again;
         round += 1;
@@ -404,6 +491,9 @@ pub fn run(
     summary["tiles"] = json!(n_tiles);
     // Tiles a restart found finished and did not redo (0 on a run that was not interrupted).
     summary["tilesReused"] = json!(reused);
+    // Decode passes over the input (statistics, counts, splits or gathers, and the final pass of
+    // the filters): what a tiled job costs in I/O.
+    summary["inputPasses"] = json!(passes + usize::from(!matches!(rule, Rule::Voxel { .. })));
     Ok(Tiled {
         summary,
         suffix: rule.suffix(),
@@ -486,7 +576,9 @@ fn grow(plan: &TilePlan, needed: f64, last: f64) -> f64 {
     }
 }
 
-/// One decode pass that writes, for every tile in `which`, the points it owns and those in its halo.
+/// One decode pass that delivers, for every tile in `which`, the points it owns and those in its
+/// halo, keyed by input index: to scratch files (`to` given; returns nothing) or gathered in memory
+/// (returned by tile index).
 #[allow(clippy::too_many_arguments)]
 fn split(
     source: &dyn Source,
@@ -495,10 +587,10 @@ fn split(
     halo: &[f64],
     which: &[usize],
     template: &PointCloud,
-    scratch: &Scratch,
+    to: Option<&Scratch>,
     progress: &dyn Progress,
-) -> Result<(), JobError> {
-    let schema = Schema::of(template);
+) -> Result<Vec<(PointCloud, Vec<u128>)>, JobError> {
+    let schema = Schema::of(template, 8);
     let n_tiles = plan.tiles.len();
     let mut active = vec![false; n_tiles];
     let mut halo_of = vec![0.0; n_tiles];
@@ -510,9 +602,19 @@ fn split(
     // Write buffers shrink with the tile count so that together they stay near 256 MiB.
     let buffer = ((256usize << 20) / which.len().max(1)).clamp(64 << 10, 8 << 20);
     let mut writers: Vec<Option<SpillWriter>> = (0..n_tiles).map(|_| None).collect();
-    for &t in which {
-        let part = scratch.path(&format!("in-{t}.spill.part"));
-        writers[t] = Some(SpillWriter::create(&part, &schema, buffer).map_err(io_err)?);
+    let mut gathered: Vec<(PointCloud, Vec<u128>)> = Vec::new();
+    match to {
+        Some(scratch) => {
+            for &t in which {
+                let part = scratch.path(&format!("in-{t}.spill.part"));
+                writers[t] = Some(SpillWriter::create(&part, &schema, buffer).map_err(io_err)?);
+            }
+        }
+        None => {
+            gathered = (0..n_tiles)
+                .map(|_| (empty_like(template), Vec::new()))
+                .collect()
+        }
     }
     let total = survey.raw.points.max(1);
     let mut index: u64 = 0;
@@ -542,25 +644,36 @@ fn split(
         }
         for &t in &touched {
             let sel = &rows[t];
-            let mut part = PointCloud {
-                positions: sel.iter().map(|&r| run.positions[r]).collect(),
-                position_type: ScalarType::F64,
-                fields: Vec::new(),
-                meta: CloudMeta::default(),
-            };
-            if !template.fields.is_empty() {
-                part.fields = run
-                    .fields
-                    .iter()
-                    .map(|f| Field {
-                        name: f.name.clone(),
-                        data: f.data.select(sel),
-                    })
-                    .collect();
-            }
-            let keys: Vec<u128> = sel.iter().map(|&r| (index + r as u64) as u128).collect();
+            let keys = sel.iter().map(|&r| (index + r as u64) as u128);
             if let Some(w) = writers[t].as_mut() {
+                let mut part = PointCloud {
+                    positions: sel.iter().map(|&r| run.positions[r]).collect(),
+                    position_type: ScalarType::F64,
+                    fields: Vec::new(),
+                    meta: CloudMeta::default(),
+                };
+                if !template.fields.is_empty() {
+                    part.fields = run
+                        .fields
+                        .iter()
+                        .map(|f| Field {
+                            name: f.name.clone(),
+                            data: f.data.select(sel),
+                        })
+                        .collect();
+                }
+                let keys: Vec<u128> = keys.collect();
                 w.push(&part, &keys).map_err(io_err)?;
+            } else if let Some((cloud, k)) = gathered.get_mut(t) {
+                for &r in sel {
+                    cloud.positions.push(run.positions[r]);
+                }
+                if !template.fields.is_empty() {
+                    for (f, g) in cloud.fields.iter_mut().zip(&run.fields) {
+                        f.data.append(g.data.select(sel));
+                    }
+                }
+                k.extend(keys);
             }
             rows[t].clear();
         }
@@ -568,17 +681,19 @@ fn split(
         index += run.len() as u64;
         Ok(())
     })?;
-    for &t in which {
-        if let Some(w) = writers[t].take() {
-            w.finish().map_err(io_err)?;
-            fs::rename(
-                scratch.path(&format!("in-{t}.spill.part")),
-                scratch.input(t),
-            )
-            .map_err(io_err)?;
+    if let Some(scratch) = to {
+        for &t in which {
+            if let Some(w) = writers[t].take() {
+                w.finish().map_err(io_err)?;
+                fs::rename(
+                    scratch.path(&format!("in-{t}.spill.part")),
+                    scratch.input(t),
+                )
+                .map_err(io_err)?;
+            }
         }
     }
-    Ok(())
+    Ok(gathered)
 }
 
 /// Processes one tile into `out`: `Ok(None)` when its result stands, `Ok(Some(d))` when an owned
@@ -590,26 +705,26 @@ fn process_tile(
     t: usize,
     halo: f64,
     voxel: Option<VoxelGrid>,
-    scratch: &Scratch,
+    input: (PointCloud, Vec<u128>),
     out: &Path,
     progress: &dyn Progress,
 ) -> Result<Option<f64>, JobError> {
-    let (cloud, keys) = SpillReader::open(&scratch.input(t))
-        .and_then(SpillReader::read_all)
-        .map_err(io_err)?;
+    let (cloud, keys) = input;
     let owned: Vec<bool> = cloud
         .positions
         .iter()
         .map(|p| plan.owner_of(p) == Some(t))
         .collect();
     let part = out.with_extension("part");
-    let (result, result_keys) = match rule {
+    let (result, result_keys, schema) = match rule {
         Rule::Voxel { .. } => {
             let grid = voxel.ok_or_else(|| internal("voxel grid", "missing"))?;
             let groups = algo::downsample::group_by_grid(&cloud.positions, grid, progress)?;
             progress.check()?;
             let keys: Vec<u128> = groups.keys.iter().map(|k| pack_key(k, 0)).collect();
-            (downsample::average_groups(&cloud, &groups), keys)
+            let result = downsample::average_groups(&cloud, &groups);
+            let schema = Schema::of(&result, 16);
+            (result, keys, schema)
         }
         Rule::RadiusOutlier {
             nb_points, radius, ..
@@ -643,7 +758,7 @@ fn process_tile(
             owned_values(&cloud, &owned, &keys, |i| avg[i])
         }
     };
-    let mut w = SpillWriter::create(&part, &Schema::of(&result), 1 << 20).map_err(io_err)?;
+    let mut w = SpillWriter::create(&part, &schema, 1 << 20).map_err(io_err)?;
     for start in (0..result.len()).step_by(RUN_POINTS) {
         let end = (start + RUN_POINTS).min(result.len());
         let idx: Vec<usize> = (start..end).collect();
@@ -655,33 +770,41 @@ fn process_tile(
     Ok(None)
 }
 
-/// The owned points with one f64 `value` each, keyed by input index (in index order, as spilled).
+/// One f64 `value` per owned point and whether its position is f32-exact (for the result's
+/// position type), keyed by input index (owned points are in index order, as split); no positions.
 fn owned_values(
     cloud: &PointCloud,
     owned: &[bool],
     keys: &[u128],
     value: impl Fn(usize) -> f64,
-) -> (PointCloud, Vec<u128>) {
+) -> (PointCloud, Vec<u128>, Schema) {
     let mut vals = Vec::new();
-    let mut positions = Vec::new();
+    let mut exact = Vec::new();
     let mut out_keys = Vec::new();
     for (i, &o) in owned.iter().enumerate() {
         if o {
             vals.push(value(i));
-            positions.push(cloud.positions[i]);
+            exact.push(u8::from(f32_exact(&cloud.positions[i])));
             out_keys.push(keys[i]);
         }
     }
     let cloud = PointCloud {
-        positions,
+        positions: vec![[0.0; 3]; vals.len()],
         position_type: ScalarType::F64,
-        fields: vec![Field {
-            name: "value".into(),
-            data: FieldData::F64(vals),
-        }],
+        fields: vec![
+            Field {
+                name: "value".into(),
+                data: FieldData::F64(vals),
+            },
+            Field {
+                name: "f32Exact".into(),
+                data: FieldData::U8(exact),
+            },
+        ],
         meta: CloudMeta::default(),
     };
-    (cloud, out_keys)
+    let schema = Schema::of(&cloud, 8).without_positions();
+    (cloud, out_keys, schema)
 }
 
 /// A k-way merge of the tiles' result files by key (ascending; keys are unique across tiles).
@@ -961,7 +1084,7 @@ fn merge_filter(
             if decide(run.fields[0].data.get_f64(r)) {
                 outliers += 1;
             } else {
-                kept_f32 &= f32_exact(&run.positions[r]);
+                kept_f32 &= run.fields[1].data.get_f64(r) != 0.0;
             }
             m.advance(t)?;
         }

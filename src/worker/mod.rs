@@ -38,6 +38,8 @@ pub struct WorkerConfig {
     pub tile_points: u64,
     /// Tiled jobs' scratch directories, one per job id (kept across a restart, for resuming).
     pub scratch: std::path::PathBuf,
+    /// Points a tiled job gathers in memory per decode pass when its spill would not fit on disk.
+    pub gather_points: u64,
     pub max_job_wall: Duration,
 }
 
@@ -402,6 +404,12 @@ impl Scheduler {
             let settings = tiled::Settings {
                 tile_points: self.cfg.tile_points.min(max_points),
                 dir: self.cfg.scratch.join(&job.id),
+                free_bytes: crate::store::space::statvfs(
+                    self.cfg.scratch.parent().unwrap_or(&self.cfg.scratch),
+                )
+                .map(|(free, _)| free),
+                gather_points: self.cfg.gather_points,
+                strategy: tiled::Strategy::Auto,
             };
             let dir = settings.dir.clone();
             let done = tokio::task::spawn_blocking(move || {

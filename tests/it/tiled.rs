@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use pointd::algo::NoProgress;
 use pointd::cloud::{FieldData, PointCloud, ScalarType};
 use pointd::io::{self, DecodeLimits, Decoded, Format, PointSink};
-use pointd::jobs::tiled::{self, Rule, Settings, Source};
+use pointd::jobs::tiled::{self, Rule, Settings, Source, Strategy};
 use pointd::jobs::{JobError, JobSpec, LoadedInputs};
 use proptest::prelude::*;
 use serde_json::{Value, json};
@@ -79,43 +79,57 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
             &NoProgress,
         )
         .unwrap();
-    let (_keep, dir) = scratch("job");
-    let src = Bytes { bytes, format, run };
-    let settings = Settings {
-        tile_points,
-        dir: dir.clone(),
-    };
-    let t = tiled::run(&rule, &src, &settings, &NoProgress).unwrap();
-    let got = io::decode_seekable(
-        Format::Ply,
-        std::fs::File::open(&t.path).unwrap(),
-        DecodeLimits::default(),
-    )
-    .unwrap();
-    let want = &whole.clouds[0].cloud;
-    // The result as stored: encoded by the whole-cloud writer and read back.
-    let want = io::decode(Format::Ply, &encode_ply(want)[..], DecodeLimits::default()).unwrap();
-    assert_eq!(got.len(), want.len(), "point count");
-    assert_eq!(got.position_type, want.position_type, "position type");
-    for (i, (a, b)) in got.positions.iter().zip(&want.positions).enumerate() {
-        assert!(
-            a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
-            "point {i}: {a:?} vs {b:?}"
-        );
+    let mut tiles = 0;
+    for strategy in [Strategy::Spill, Strategy::Gather] {
+        let (_keep, dir) = scratch("job");
+        let src = Bytes {
+            bytes: bytes.clone(),
+            format,
+            run,
+        };
+        let settings = Settings {
+            tile_points,
+            dir: dir.clone(),
+            free_bytes: None,
+            // Several gathering passes: about three tiles each.
+            gather_points: 3 * tile_points,
+            strategy,
+        };
+        let t = tiled::run(&rule, &src, &settings, &NoProgress).unwrap();
+        let got = io::decode_seekable(
+            Format::Ply,
+            std::fs::File::open(&t.path).unwrap(),
+            DecodeLimits::default(),
+        )
+        .unwrap();
+        let want = &whole.clouds[0].cloud;
+        // The result as stored: encoded by the whole-cloud writer and read back.
+        let want = io::decode(Format::Ply, &encode_ply(want)[..], DecodeLimits::default()).unwrap();
+        assert_eq!(got.len(), want.len(), "{strategy:?}: point count");
+        assert_eq!(got.position_type, want.position_type, "position type");
+        for (i, (a, b)) in got.positions.iter().zip(&want.positions).enumerate() {
+            assert!(
+                a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{strategy:?}: point {i}: {a:?} vs {b:?}"
+            );
+        }
+        assert_eq!(got.fields.len(), want.fields.len(), "fields");
+        for (f, g) in got.fields.iter().zip(&want.fields) {
+            assert_eq!(f.name, g.name);
+            assert_eq!(f.data, g.data, "{strategy:?}: field {}", f.name);
+        }
+        let mut summary = t.summary.clone();
+        assert_eq!(summary["tiles"], json!(t.tiles));
+        assert_eq!(summary["tilesReused"], json!(0));
+        assert!(summary["inputPasses"].as_u64().unwrap() >= 3);
+        for k in ["tiles", "tilesReused", "inputPasses"] {
+            summary.as_object_mut().unwrap().remove(k);
+        }
+        assert_eq!(summary, whole.summary, "{strategy:?}");
+        assert_eq!(t.stats.points, want.len() as u64);
+        tiles = t.tiles;
     }
-    assert_eq!(got.fields.len(), want.fields.len(), "fields");
-    for (f, g) in got.fields.iter().zip(&want.fields) {
-        assert_eq!(f.name, g.name);
-        assert_eq!(f.data, g.data, "field {}", f.name);
-    }
-    let mut summary = t.summary.clone();
-    assert_eq!(summary["tiles"], json!(t.tiles));
-    assert_eq!(summary["tilesReused"], json!(0));
-    summary.as_object_mut().unwrap().remove("tiles");
-    summary.as_object_mut().unwrap().remove("tilesReused");
-    assert_eq!(summary, whole.summary);
-    assert_eq!(t.stats.points, want.len() as u64);
-    t.tiles
+    tiles
 }
 
 fn street() -> PointCloud {
@@ -278,6 +292,7 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
         assert_eq!(sb["tiles"], 1, "{sb}");
         sa["tiles"] = json!(1);
         sa.as_object_mut().unwrap().remove("tilesReused");
+        sa.as_object_mut().unwrap().remove("inputPasses");
         assert_eq!(sa, sb);
         let ca = ja["result"]["clouds"][0].as_str().unwrap();
         let cb = jb["result"]["clouds"][0].as_str().unwrap();
