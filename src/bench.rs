@@ -38,6 +38,10 @@ pub struct BenchArgs {
     /// streaming (no cloud in memory), for the large-upload measurements (`benches/ingest_rss.sh`).
     #[arg(long)]
     pub write_laz: Option<std::path::PathBuf>,
+    /// The scene `--write-laz` writes: `airborne` (a strip, 80 points/m²) or `street` (a
+    /// mobile-mapping run: road, curbs, facades and poles, thousands of points/m²).
+    #[arg(long, default_value = "airborne")]
+    pub scene: String,
 }
 
 impl Default for BenchArgs {
@@ -49,6 +53,7 @@ impl Default for BenchArgs {
             seed: 42,
             out_dir: None,
             write_laz: None,
+            scene: "airborne".into(),
         }
     }
 }
@@ -647,11 +652,15 @@ fn selected(case: &Case, only: &[String]) -> bool {
 pub fn run(args: BenchArgs) -> Result<Vec<Row>, BenchError> {
     if let Some(path) = &args.write_laz {
         let points = args.sizes.first().copied().unwrap_or(1_000_000) as u64;
-        let bytes =
-            write_survey_laz(path, points, args.seed).map_err(|message| BenchError::Case {
-                case: "write-laz",
-                message,
-            })?;
+        let written = match args.scene.as_str() {
+            "airborne" => write_survey_laz(path, points, args.seed),
+            "street" => write_street_laz(path, points, args.seed),
+            other => Err(format!("unknown --scene {other}: airborne or street")),
+        };
+        let bytes = written.map_err(|message| BenchError::Case {
+            case: "write-laz",
+            message,
+        })?;
         println!(
             "wrote {points} points, {bytes} bytes, to {}",
             path.display()
@@ -661,10 +670,11 @@ pub fn run(args: BenchArgs) -> Result<Vec<Row>, BenchError> {
     run_to(&args, &mut std::io::stdout().lock())
 }
 
-/// Streams an airborne-strip-like LAZ of `points` points to `path`, one point at a time: zigzag
-/// scan lines 100 m wide, 0.25 m apart, over sloping, rolling ground with box buildings, UTM
-/// coordinates at 1 mm, GPS time, intensity and class. Returns the file's size.
-pub fn write_survey_laz(path: &std::path::Path, points: u64, seed: u64) -> Result<u64, String> {
+/// A LAS 1.2 writer of point format 1 (GPS time), LAZ-compressed, at 1 mm around `offset`.
+fn laz_writer(
+    path: &std::path::Path,
+    offset: [f64; 2],
+) -> Result<las::Writer<std::io::BufWriter<std::fs::File>>, String> {
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
     let mut builder = las::Builder::from((1, 2));
     let mut format = las::point::Format::new(1).map_err(|e| err(&e))?;
@@ -675,15 +685,85 @@ pub fn write_survey_laz(path: &std::path::Path, points: u64, seed: u64) -> Resul
         offset,
     };
     builder.transforms = las::Vector {
-        x: t(500_000.0),
-        y: t(4_000_000.0),
+        x: t(offset[0]),
+        y: t(offset[1]),
         z: t(0.0),
     };
     builder.generating_software = "pointd bench".into();
     let header = builder.into_header().map_err(|e| err(&e))?;
     let file = std::fs::File::create(path).map_err(|e| err(&e))?;
     let out = std::io::BufWriter::with_capacity(1 << 20, file);
-    let mut w = las::Writer::new(out, header).map_err(|e| err(&e))?;
+    las::Writer::new(out, header).map_err(|e| err(&e))
+}
+
+/// Streams a mobile-mapping-like LAZ of `points` points to `path`, one point at a time: a profile
+/// scanner on a vehicle driving along x, one 2000-point profile every 2 cm, sweeping a cross-section
+/// of road (12 m, cambered), curbs, sidewalks and facades 9 m either side, 14 m tall, with poles
+/// every 25 m and scanner noise; UTM coordinates at 1 mm, GPS time, intensity and class.
+pub fn write_street_laz(path: &std::path::Path, points: u64, seed: u64) -> Result<u64, String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let mut w = laz_writer(path, [600_000.0, 5_300_000.0])?;
+    let mut rng = SmallRng::seed_from_u64(seed);
+    const PER_PROFILE: u64 = 2000;
+    for i in 0..points {
+        let profile = i / PER_PROFILE;
+        let k = (i % PER_PROFILE) as f64 / PER_PROFILE as f64;
+        let x = profile as f64 * 0.02;
+        // The beam angle sweeps the full circle; the range is the cross-section's nearest hit.
+        let a = k * std::f64::consts::TAU;
+        let (dy, dz) = (a.cos(), a.sin());
+        let h = 2.2; // scanner height
+        let (mut y, mut z, mut class) = if dz < -0.05 {
+            // Down: road (|y| < 6), then curb-raised sidewalk.
+            let t = h / -dz;
+            let y = t * dy;
+            if y.abs() < 6.0 {
+                (y, -0.02 * y.abs(), las::point::Classification::Ground)
+            } else {
+                let t = (h - 0.15) / -dz;
+                (t * dy, 0.15, las::point::Classification::Ground)
+            }
+        } else {
+            // Level or up: the facade at |y| = 9, unless the beam passes over it (sky: no return,
+            // so it is placed on the facade top edge).
+            let t = 9.0 / dy.abs().max(1e-3);
+            let z = h + t * dz;
+            (
+                9.0f64.copysign(dy),
+                z.min(14.0),
+                las::point::Classification::Building,
+            )
+        };
+        // A pole every 25 m at y = 6.5.
+        if x.rem_euclid(25.0) < 0.2 && y > 6.0 && z < 8.0 {
+            y = 6.5;
+            class = las::point::Classification::Unclassified;
+        }
+        z += rng.random_range(-0.005..0.005);
+        y += rng.random_range(-0.005..0.005);
+        let point = las::Point {
+            x: 600_000.0 + x + rng.random_range(-0.005..0.005),
+            y: 5_300_000.0 + y,
+            z,
+            intensity: rng.random_range(0..4096),
+            classification: class,
+            gps_time: Some(i as f64 * 1e-6),
+            ..Default::default()
+        };
+        w.write_point(point).map_err(|e| err(&e))?;
+    }
+    w.close().map_err(|e| err(&e))?;
+    std::fs::metadata(path)
+        .map(|m| m.len())
+        .map_err(|e| err(&e))
+}
+
+/// Streams an airborne-strip-like LAZ of `points` points to `path`, one point at a time: zigzag
+/// scan lines 100 m wide, 0.25 m apart, over sloping, rolling ground with box buildings, UTM
+/// coordinates at 1 mm, GPS time, intensity and class. Returns the file's size.
+pub fn write_survey_laz(path: &std::path::Path, points: u64, seed: u64) -> Result<u64, String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let mut w = laz_writer(path, [500_000.0, 4_000_000.0])?;
     let mut rng = SmallRng::seed_from_u64(seed);
     const PER_LINE: u64 = 2000;
     for i in 0..points {

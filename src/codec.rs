@@ -48,19 +48,41 @@ pub struct StoredSource<'a> {
     pub rec: &'a CloudRecord,
 }
 
+impl StoredSource<'_> {
+    fn format(&self) -> Result<Format, JobError> {
+        Format::parse(&self.rec.format).ok_or_else(|| {
+            JobError::internal(format!(
+                "cloud {} has an unknown stored format {}",
+                self.rec.id, self.rec.format
+            ))
+        })
+    }
+
+    fn failed(&self, e: FormatError) -> JobError {
+        JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", self.rec.id))
+    }
+}
+
 impl crate::jobs::tiled::Source for StoredSource<'_> {
     fn decode(&self, sink: &mut dyn io::PointSink) -> Result<io::Decoded, JobError> {
         let rec = self.rec;
-        let format = Format::parse(&rec.format).ok_or_else(|| {
-            JobError::internal(format!(
-                "cloud {} has an unknown stored format {}",
-                rec.id, rec.format
-            ))
-        })?;
         let (reader, limits) = stored(self.blobs, &rec.blob_id, rec.size_bytes, u64::MAX);
-        io::decode_seekable_into(format, reader, limits, sink).map_err(|e| {
-            JobError::InvalidInput(format!("cloud {} could not be decoded: {e}", rec.id))
-        })
+        io::decode_seekable_into(self.format()?, reader, limits, sink).map_err(|e| self.failed(e))
+    }
+
+    fn decode_ranges(
+        &self,
+        ranges: &[(u64, u64)],
+        sink: &mut dyn io::PointSink,
+    ) -> Option<Result<io::Decoded, JobError>> {
+        let format = match self.format() {
+            Ok(f) => f,
+            Err(e) => return Some(Err(e)),
+        };
+        let rec = self.rec;
+        let (reader, limits) = stored(self.blobs, &rec.blob_id, rec.size_bytes, u64::MAX);
+        io::decode_ranges_into(format, reader, limits, ranges, sink)
+            .map(|r| r.map_err(|e| self.failed(e)))
     }
 }
 

@@ -318,8 +318,20 @@ pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, Forma
 
 /// Reads a LAS or LAZ file in place, run by run.
 pub fn read_into<R: Read + Seek + Send + Sync + 'static>(
+    reader: R,
+    limits: DecodeLimits,
+    out: &mut dyn PointSink,
+) -> Decoding {
+    read_ranges_into(reader, limits, None, out)
+}
+
+/// `read_into` of the points in `ranges` only (ascending, disjoint `start..end` of point indices):
+/// LAZ seeks through its chunk table, so a tiled job reads only the chunks its tiles need. Every
+/// range ends its run (runs never span two ranges), and the last run may be empty.
+pub fn read_ranges_into<R: Read + Seek + Send + Sync + 'static>(
     mut reader: R,
     limits: DecodeLimits,
+    ranges: Option<&[(u64, u64)]>,
     out: &mut dyn PointSink,
 ) -> Decoding {
     let io_err = |e: io::Error| FormatError::Io(e.to_string());
@@ -339,25 +351,38 @@ pub fn read_into<R: Read + Seek + Send + Sync + 'static>(
     // LAZ has no minimum size per point, so reserve by the file's size; vectors grow past it if needed.
     let reserve = points.min(file_len).min(run);
     let mut columns = Columns::new(usize::try_from(reserve).unwrap_or(0), format);
-    let mut done = 0u64;
-    while done < points {
-        let data = r
-            .read_points(CHUNK.min(points - done).min(run))
-            .map_err(crate_err)?;
-        if data.is_empty() {
-            return Err(malformed(
-                format!("the LAS data ends after {done} of {points} points"),
-                None,
-                &format!("{points} points"),
-            ));
+    let whole = [(0, points)];
+    let ranges = ranges.unwrap_or(&whole);
+    for (k, &(start, end)) in ranges.iter().enumerate() {
+        let end = end.min(points);
+        if start >= end {
+            continue;
         }
-        for p in data.points() {
-            columns.push(&p.map_err(crate_err)?);
+        if ranges.len() > 1 || start > 0 {
+            r.seek(start).map_err(crate_err)?;
         }
-        done += data.len() as u64;
-        if columns.positions.len() as u64 >= run && done < points {
-            let next = (points - done).min(run);
-            out.run(columns.take_run(usize::try_from(next).unwrap_or(0)))?;
+        let mut done = start;
+        while done < end {
+            let data = r
+                .read_points(CHUNK.min(end - done).min(run))
+                .map_err(crate_err)?;
+            if data.is_empty() {
+                return Err(malformed(
+                    format!("the LAS data ends after {done} of {points} points"),
+                    None,
+                    &format!("{points} points"),
+                ));
+            }
+            for p in data.points() {
+                columns.push(&p.map_err(crate_err)?);
+            }
+            done += data.len() as u64;
+            let last_range = k + 1 == ranges.len();
+            let full = columns.positions.len() as u64 >= run;
+            if (full && done < end) || (done >= end && !last_range) {
+                let next = (end - done).clamp(1, run);
+                out.run(columns.take_run(usize::try_from(next).unwrap_or(0)))?;
+            }
         }
     }
     out.run(columns.take_run(0))?;

@@ -588,6 +588,23 @@ pub fn decode_seekable_into(
     }
 }
 
+/// `decode_seekable_into` of the points in `ranges` only (ascending, disjoint index ranges; each
+/// ends its run), for the formats that can seek to a point (LAS/LAZ); `None` for the others.
+pub fn decode_ranges_into(
+    format: Format,
+    reader: impl SeekRead,
+    limits: DecodeLimits,
+    ranges: &[(u64, u64)],
+    sink: &mut dyn PointSink,
+) -> Option<Decoding> {
+    match format {
+        Format::Las | Format::Laz => {
+            Some(las::read_ranges_into(reader, limits, Some(ranges), sink))
+        }
+        _ => None,
+    }
+}
+
 /// Encodes a cloud in the given format.
 pub fn encode(format: Format, cloud: &PointCloud, writer: impl Write) -> std::io::Result<()> {
     match format {

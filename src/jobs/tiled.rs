@@ -29,6 +29,16 @@ use crate::io::{Decoded, FormatError, PointSink, RUN_POINTS, ply};
 pub trait Source: Sync {
     /// Decodes every point into `sink`, run by run, in file order.
     fn decode(&self, sink: &mut dyn PointSink) -> Result<Decoded, JobError>;
+
+    /// Decodes only the points of `ranges` (ascending, disjoint index ranges, each ending its
+    /// run), or `None` when the source cannot seek to a point (then `decode` reads them all).
+    fn decode_ranges(
+        &self,
+        _ranges: &[(u64, u64)],
+        _sink: &mut dyn PointSink,
+    ) -> Option<Result<Decoded, JobError>> {
+        None
+    }
 }
 
 /// Where and how finely to tile.
@@ -183,6 +193,53 @@ fn each_run(
     res
 }
 
+/// `each_run` over the points of `ranges` only when the source can seek, with each run's first
+/// index; otherwise every run, indexed from 0.
+fn each_run_in(
+    source: &dyn Source,
+    ranges: &[(u64, u64)],
+    mut f: impl FnMut(u64, PointCloud) -> Result<(), JobError>,
+) -> Result<(), JobError> {
+    let mut at = (0usize, 0u64);
+    let mut g = |run: PointCloud| {
+        let Some(&(start, end)) = ranges.get(at.0) else {
+            return if run.is_empty() {
+                Ok(())
+            } else {
+                Err(internal("ranged decode", "points past the last range"))
+            };
+        };
+        let n = run.len() as u64;
+        f(start + at.1, run)?;
+        at.1 += n;
+        if start + at.1 >= end {
+            at = (at.0 + 1, 0);
+        }
+        Ok(())
+    };
+    let mut sink = Each {
+        f: &mut g,
+        err: None,
+    };
+    let res = source.decode_ranges(ranges, &mut sink);
+    if let Some(e) = sink.err {
+        return Err(e);
+    }
+    match res {
+        Some(r) => r.map(|_| ()),
+        None => {
+            let mut index = 0u64;
+            each_run(source, |run| {
+                let n = run.len() as u64;
+                f(index, run)?;
+                index += n;
+                Ok(())
+            })
+            .map(|_| ())
+        }
+    }
+}
+
 /// What the first pass learns: the statistics and the decode's whole-file decisions.
 struct Survey {
     decoded: Decoded,
@@ -318,9 +375,31 @@ pub fn run(
     // Pass 2: counts per cell, for a plan whose tiles hold at most `tile_points` each.
     progress.report(0.0, "tiling: counting");
     let mut counts = vec![0u64; grid.cell_count()];
+    // Each run's index range and x/y box: a gathering pass reads only the runs near its tiles.
+    let mut runs: Vec<(u64, u64, [f64; 4])> = Vec::new();
+    let mut at = 0u64;
     each_run(source, |run| {
         progress.check()?;
         count_cells(&grid, &run.positions, &mut counts);
+        let mut b = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        for p in run.positions.iter().filter(|p| is_finite3(p)) {
+            b = [
+                b[0].min(p[0]),
+                b[1].min(p[1]),
+                b[2].max(p[0]),
+                b[3].max(p[1]),
+            ];
+        }
+        let n = run.len() as u64;
+        if b[0] <= b[2] {
+            runs.push((at, at + n, b));
+        }
+        at += n;
         Ok(())
     })?;
     let plan = TilePlan::split(grid, &counts, settings.tile_points);
@@ -393,6 +472,7 @@ pub fn run(
             let mut memory = match strategy {
                 Strategy::Gather => {
                     passes += 1;
+                    let ranges = near_runs(&plan, &halo, &batch, &runs);
                     let got = split(
                         source,
                         &survey,
@@ -401,6 +481,7 @@ pub fn run(
                         &batch,
                         &schema_cloud,
                         None,
+                        &ranges,
                         progress,
                     )?;
                     got.into_iter().map(Some).collect()
@@ -417,6 +498,7 @@ pub fn run(
                             &batch,
                             &schema_cloud,
                             Some(&scratch),
+                            &[(0, survey.raw.points)],
                             progress,
                         )?;
                         scratch.mark(&key, &fp)?;
@@ -576,6 +658,39 @@ fn grow(plan: &TilePlan, needed: f64, last: f64) -> f64 {
     }
 }
 
+/// The index ranges of the runs whose x/y box meets a tile of `batch` grown by its halo, adjacent
+/// ones joined.
+fn near_runs(
+    plan: &TilePlan,
+    halo: &[f64],
+    batch: &[usize],
+    runs: &[(u64, u64, [f64; 4])],
+) -> Vec<(u64, u64)> {
+    let boxes: Vec<[f64; 4]> = batch
+        .iter()
+        .map(|&t| {
+            let [lo, hi] = plan.bounds(t);
+            // Wider than the halo test's rounding margin (relative to the coordinates).
+            let m = |a: f64, b: f64| 1e-6 * (1.0 + a.abs().min(b.abs()));
+            let h = halo[t] * (1.0 + 1e-6) + m(lo[0], hi[0]) + m(lo[1], hi[1]);
+            [lo[0] - h, lo[1] - h, hi[0] + h, hi[1] + h]
+        })
+        .collect();
+    let mut out: Vec<(u64, u64)> = Vec::new();
+    for &(start, end, b) in runs {
+        let meets = boxes
+            .iter()
+            .any(|t| b[0] <= t[2] && b[2] >= t[0] && b[1] <= t[3] && b[3] >= t[1]);
+        if meets {
+            match out.last_mut() {
+                Some(last) if last.1 == start => last.1 = end,
+                _ => out.push((start, end)),
+            }
+        }
+    }
+    out
+}
+
 /// One decode pass that delivers, for every tile in `which`, the points it owns and those in its
 /// halo, keyed by input index: to scratch files (`to` given; returns nothing) or gathered in memory
 /// (returned by tile index).
@@ -588,6 +703,7 @@ fn split(
     which: &[usize],
     template: &PointCloud,
     to: Option<&Scratch>,
+    ranges: &[(u64, u64)],
     progress: &dyn Progress,
 ) -> Result<Vec<(PointCloud, Vec<u128>)>, JobError> {
     let schema = Schema::of(template, 8);
@@ -617,10 +733,9 @@ fn split(
         }
     }
     let total = survey.raw.points.max(1);
-    let mut index: u64 = 0;
     let mut rows: Vec<Vec<usize>> = vec![Vec::new(); n_tiles];
     let mut touched: Vec<usize> = Vec::new();
-    each_run(source, |run| {
+    each_run_in(source, ranges, |index, run| {
         progress.check()?;
         progress.report(index as f64 / total as f64, "tiling: splitting");
         let run = survey.finish_run(run);
@@ -678,7 +793,6 @@ fn split(
             rows[t].clear();
         }
         touched.clear();
-        index += run.len() as u64;
         Ok(())
     })?;
     if let Some(scratch) = to {

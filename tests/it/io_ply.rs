@@ -894,6 +894,7 @@ fn bench_harness_runs_the_ply_cases() {
         seed: 7,
         out_dir: None,
         write_laz: None,
+        scene: "airborne".into(),
     };
     let mut out = Vec::new();
     let rows = run_to(&args, &mut out).unwrap();

@@ -19,6 +19,9 @@ struct Bytes {
     bytes: Vec<u8>,
     format: Format,
     run: usize,
+    /// Ranged decodes, and the points they asked for.
+    ranged: std::sync::atomic::AtomicU64,
+    ranged_points: std::sync::atomic::AtomicU64,
 }
 
 struct Runs<'a> {
@@ -48,6 +51,31 @@ impl Source for Bytes {
             &mut runs,
         )
         .map_err(|e| JobError::InvalidInput(e.to_string()))
+    }
+
+    fn decode_ranges(
+        &self,
+        ranges: &[(u64, u64)],
+        sink: &mut dyn PointSink,
+    ) -> Option<Result<Decoded, JobError>> {
+        use std::sync::atomic::Ordering::Relaxed;
+        let mut runs = Runs {
+            sink,
+            run: self.run,
+        };
+        let asked: u64 = ranges.iter().map(|r| r.1 - r.0).sum();
+        if matches!(self.format, Format::Las | Format::Laz) {
+            self.ranged.fetch_add(1, Relaxed);
+            self.ranged_points.fetch_add(asked, Relaxed);
+        }
+        io::decode_ranges_into(
+            self.format,
+            std::io::Cursor::new(self.bytes.clone()),
+            DecodeLimits::default(),
+            ranges,
+            &mut runs,
+        )
+        .map(|r| r.map_err(|e| JobError::InvalidInput(e.to_string())))
     }
 }
 
@@ -86,6 +114,8 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
             bytes: bytes.clone(),
             format,
             run,
+            ranged: Default::default(),
+            ranged_points: Default::default(),
         };
         let settings = Settings {
             tile_points,
@@ -127,6 +157,17 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
         }
         assert_eq!(summary, whole.summary, "{strategy:?}");
         assert_eq!(t.stats.points, want.len() as u64);
+        let calls = src.ranged.load(std::sync::atomic::Ordering::Relaxed);
+        if strategy == Strategy::Gather && matches!(format, Format::Las | Format::Laz) {
+            assert!(calls > 1, "LAS gathering seeks: {calls} ranged passes");
+            // Gathering passes read only the runs near their tiles, not the whole cloud each.
+            let asked = src.ranged_points.load(std::sync::atomic::Ordering::Relaxed);
+            assert!(
+                asked < calls * cloud.len() as u64,
+                "{asked} of {calls} x {}",
+                cloud.len()
+            );
+        }
         tiles = t.tiles;
     }
     tiles
