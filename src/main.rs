@@ -1,9 +1,10 @@
 //! The `pointd` binary: argument parsing and dispatch to `serve` (the service), `run` (one job on
-//! files, for CI scripts), `openapi` and `bench`.
+//! files, for CI scripts), `client` (a running service from the shell), `openapi`, `bench` and
+//! `completions`.
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 
 use pointd::config::Config;
 
@@ -25,10 +26,19 @@ enum Command {
     /// Run one job on local files, without a server. Exit codes: 0 ok, 1 the job failed,
     /// 2 the job file or params are invalid, 3 an input could not be read.
     Run(pointd::cli::RunArgs),
+    /// Use a running service (docs/cli.md). Exit codes: 0 ok, 1 the job failed, 2 invalid request,
+    /// 3 an input could not be read (a local file, or an id the service does not have), 4 the
+    /// service is unreachable or failed (5xx).
+    Client(pointd::cli::client::ClientArgs),
     /// Print the OpenAPI document.
     Openapi,
     /// Time every operation on generated LiDAR-like clouds and print points/s (and MB/s for I/O).
     Bench(pointd::bench::BenchArgs),
+    /// Print a shell completion script, e.g. `pointd completions bash > ~/.local/share/bash-completion/completions/pointd`.
+    Completions {
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
 }
 
 fn main() -> ExitCode {
@@ -78,5 +88,16 @@ fn main() -> ExitCode {
                 ExitCode::from(e.exit)
             }
         },
+        Command::Client(args) => match pointd::cli::client::run(&args) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("{}", e.body);
+                ExitCode::from(e.exit)
+            }
+        },
+        Command::Completions { shell } => {
+            clap_complete::generate(shell, &mut Cli::command(), "pointd", &mut std::io::stdout());
+            ExitCode::SUCCESS
+        }
     }
 }

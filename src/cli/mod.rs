@@ -1,24 +1,38 @@
-//! `pointd run`: one job on local files, without a server. Judges inputs with the same
-//! `InputSpec::check` as `POST /v1/jobs`, and reports errors in the API's JSON shape with exit codes
-//! from `Code`.
+//! The command line beside `serve`: `pointd run` (here: one job on local files, without a server;
+//! it judges inputs with the same `InputSpec::check` as `POST /v1/jobs`, and reports errors in the
+//! API's JSON shape with exit codes from `Code`), `pointd client` and the progress display both use.
+
+pub mod client;
+pub mod progress;
 
 use std::io::{BufReader, BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 
-use crate::algo::NoProgress;
+use crate::algo::Progress;
 use crate::cloud::PointCloud;
 use crate::cloud::image::Image;
 use crate::code::{Code, ErrorCode};
 use crate::io::{self, DecodeLimits, Format};
-use crate::jobs::{GivenInputs, JobError, JobSpec, LoadedInputs};
+use crate::jobs::{GivenInputs, JobError, JobSpec, KINDS, LoadedInputs};
+use progress::{Counted, OutputArgs, ProgressHandle, Reporter};
+
+/// The long help of a job file argument: its shape, and where every kind's params are described.
+pub fn job_file_help() -> String {
+    format!(
+        "Job file: {{\"type\": KIND, \"params\": {{...}}}}. Every params field of a kind, with its \
+         default and range, is described in docs/jobs/<KIND>.md of the pointd repository; omitted \
+         fields take their defaults. KIND is one of: {}.",
+        KINDS.join(", ")
+    )
+}
 
 /// The arguments of `pointd run`.
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
-    /// Job file: {"type": ..., "params": {...}}.
-    #[arg(long)]
+    /// Job file: {"type": ..., "params": {...}} (params: docs/jobs/<type>.md).
+    #[arg(long, long_help = job_file_help())]
     pub job: PathBuf,
     /// Input cloud file.
     #[arg(long)]
@@ -57,6 +71,8 @@ pub struct RunArgs {
     /// Threads for the computation (0 = one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    #[command(flatten)]
+    pub display: OutputArgs,
 }
 
 /// Why `pointd run` stopped: the API's error body, and the process exit code.
@@ -128,9 +144,21 @@ fn unwritable(path: &Path, e: std::io::Error) -> RunError {
     ))
 }
 
-fn read_cloud(path: &Path) -> Result<PointCloud, RunError> {
+/// The stage name of reading or writing a file: its name without the directory.
+fn file_stage(verb: &str, path: &Path) -> String {
+    let name = path.file_name().unwrap_or(path.as_os_str());
+    format!("{verb} {}", name.to_string_lossy())
+}
+
+fn read_cloud(path: &Path, progress: &ProgressHandle) -> Result<PointCloud, RunError> {
     let file = std::fs::File::open(path).map_err(|e| unreadable(path, e))?;
     let len = file.metadata().map(|m| m.len()).ok();
+    let file = Counted::new(
+        file,
+        len.unwrap_or(0),
+        file_stage("reading", path),
+        progress.clone(),
+    );
     let mut reader = BufReader::with_capacity(1 << 20, file);
     let mut head = [0u8; 4096];
     let n = {
@@ -214,7 +242,12 @@ impl RunArgs {
 
     /// Checks the files given against what the job takes (the rule `POST /v1/jobs` applies to
     /// ids), then loads them.
-    fn load_inputs(&self, kind: &str, spec: &JobSpec) -> Result<LoadedInputs, RunError> {
+    fn load_inputs(
+        &self,
+        kind: &str,
+        spec: &JobSpec,
+        progress: &ProgressHandle,
+    ) -> Result<LoadedInputs, RunError> {
         if let Some(r) = spec.artifact_inputs().first() {
             return Err(RunError::new(
                 Code::InvalidParams,
@@ -241,13 +274,13 @@ impl RunArgs {
         })?;
         let mut inputs = LoadedInputs::default();
         if let Some(p) = &self.input {
-            inputs.cloud = Some(read_cloud(p)?);
+            inputs.cloud = Some(read_cloud(p, progress)?);
         }
         if let Some(p) = &self.reference {
-            inputs.reference = Some(read_cloud(p)?);
+            inputs.reference = Some(read_cloud(p, progress)?);
         }
         for p in &self.epochs {
-            inputs.epochs.push(read_cloud(p)?);
+            inputs.epochs.push(read_cloud(p, progress)?);
         }
         for (id, role) in spec.extra_inputs() {
             let path = self
@@ -260,10 +293,13 @@ impl RunArgs {
                         format!("the params name cloud {id}: pass --param-cloud {id}=PATH"),
                     )
                 })?;
-            inputs.extra.push((role, read_cloud(Path::new(path))?));
+            inputs
+                .extra
+                .push((role, read_cloud(Path::new(path), progress)?));
         }
         for (role, path) in self.images() {
             if let Some(p) = path {
+                progress.report(0.0, &file_stage("reading", p));
                 inputs.images.insert(role.to_string(), read_image(p)?);
             }
         }
@@ -273,9 +309,12 @@ impl RunArgs {
 
 /// Runs one job as `pointd run` does: reads the job file and the inputs, runs on a pool of
 /// `args.threads`, writes the result clouds and artifacts next to `--output`, and the summary.
+/// Progress goes to stderr as `--progress` says.
 pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let (kind, spec) = read_job(&args.job)?;
-    let inputs = args.load_inputs(&kind, &spec)?;
+    let reporter = Reporter::new(args.display.mode());
+    let progress = reporter.handle();
+    let inputs = args.load_inputs(&kind, &spec, &progress)?;
     let mut pool = rayon::ThreadPoolBuilder::new();
     if args.threads > 0 {
         pool = pool.num_threads(args.threads);
@@ -284,7 +323,7 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
         .build()
         .map_err(|e| RunError::failed(RunError::new(Code::Internal, e.to_string())))?;
     let out = pool
-        .install(|| spec.run(inputs, &NoProgress))
+        .install(|| spec.run(inputs, &progress))
         .map_err(RunError::failed)?;
     if let Some(path) = &args.output {
         let format = args.output_format(path)?;
@@ -294,12 +333,15 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
             } else {
                 suffixed(path, &oc.suffix)
             };
+            progress.report(0.0, &file_stage("writing", &target));
             write_file(&target, |w| io::encode(format, &oc.cloud, w))?;
         }
         for a in &out.artifacts {
+            progress.report(0.0, &format!("writing {}", a.name));
             write_file(&path.with_file_name(&a.name), |w| w.write_all(&a.bytes))?;
         }
     }
+    reporter.finish();
     let summary = serde_json::to_string_pretty(&out.summary).unwrap_or_default();
     match &args.summary {
         Some(p) => std::fs::write(p, summary + "\n").map_err(|e| unwritable(p, e))?,
