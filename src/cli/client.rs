@@ -192,6 +192,8 @@ struct Client {
     server: String,
     key: Option<String>,
     http: reqwest::blocking::Client,
+    /// Notes for stderr once the progress display is done (fields a download format dropped).
+    notes: std::cell::RefCell<Vec<String>>,
 }
 
 impl Client {
@@ -216,6 +218,7 @@ impl Client {
             server: args.server.clone(),
             key: args.key.clone(),
             http,
+            notes: Default::default(),
         })
     }
 
@@ -330,6 +333,13 @@ impl Client {
     ) -> Result<(), ClientError> {
         let query: Vec<(&str, &str)> = format.map(|f| ("format", f)).into_iter().collect();
         let mut r = self.send(self.http.get(self.url(segments, &query)))?;
+        if let Some(dropped) = r.headers().get("x-pointd-dropped-fields") {
+            self.notes.borrow_mut().push(format!(
+                "{}: the format cannot carry {} (dropped)",
+                out.display(),
+                String::from_utf8_lossy(dropped.as_bytes())
+            ));
+        }
         let mut part = out.as_os_str().to_owned();
         part.push(".part");
         let part = PathBuf::from(part);
@@ -395,7 +405,24 @@ fn print_json(v: &Value) {
 pub fn run(args: &ClientArgs) -> Result<(), ClientError> {
     let client = Client::new(args)?;
     let mode = args.display.mode();
-    match &args.command {
+    let done = command(&client, &args.command, mode);
+    for n in client.notes.take() {
+        match mode {
+            ProgressMode::None => {}
+            // Every stderr line stays one JSON object for tools.
+            ProgressMode::Json => eprintln!("{}", json!({ "note": n })),
+            _ => eprintln!("note: {n}"),
+        }
+    }
+    done
+}
+
+fn command(
+    client: &Client,
+    command: &ClientCommand,
+    mode: ProgressMode,
+) -> Result<(), ClientError> {
+    match command {
         ClientCommand::Upload {
             file,
             name,
@@ -412,13 +439,13 @@ pub fn run(args: &ClientArgs) -> Result<(), ClientError> {
                 print_json(&rec);
             }
         }
-        ClientCommand::Job(job) => run_job(&client, job, mode)?,
+        ClientCommand::Job(job) => run_job(client, job, mode)?,
         ClientCommand::Get { id } => print_json(&client.get(&[collection(id), id], &[])?),
         ClientCommand::List {
             what,
             status,
             limit,
-        } => print_json(&list(&client, *what, status.as_deref(), *limit)?),
+        } => print_json(&list(client, *what, status.as_deref(), *limit)?),
         ClientCommand::Cancel { id } => {
             print_json(&client.json(client.http.post(client.url(&["jobs", id, "cancel"], &[])))?)
         }

@@ -339,3 +339,18 @@ pub fn pointd_run(args: &[&std::ffi::OsStr]) -> std::process::Output {
         .output()
         .expect("run pointd")
 }
+
+/// Runs `pointd client --server BASE ARGS` (the binary this test build made) without blocking the
+/// runtime that serves BASE; `POINTD_URL` and `POINTD_KEY` are cleared so the flags decide.
+pub async fn pointd_client(base: &str, args: &[&str]) -> std::process::Output {
+    tokio::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
+        .arg("client")
+        .arg("--server")
+        .arg(base)
+        .args(args)
+        .env_remove("POINTD_URL")
+        .env_remove("POINTD_KEY")
+        .output()
+        .await
+        .expect("run pointd client")
+}
