@@ -25,6 +25,7 @@ mod cli_inputs;
 mod cli_jobs;
 mod cli_progress;
 mod cli_recovery;
+mod cli_shell;
 mod common;
 mod http_api;
 mod http_catalogue;

@@ -1,4 +1,5 @@
-//! Runs the README's curl walkthrough verbatim (bar host and fixture path) against a live server.
+//! Runs the README's walkthroughs verbatim (bar host and fixture path) against a live server: the
+//! curl ones, and the `pointd client` one with the binary this test build made on PATH.
 
 use crate::common::*;
 
@@ -30,10 +31,19 @@ async fn run_block(srv: &TestServer, marker: &str) -> (tempfile::TempDir, String
             &format!("{}/tests/data/", env!("CARGO_MANIFEST_DIR")),
         );
     let work = tempfile::tempdir().expect("tempdir");
+    let bin = std::path::Path::new(env!("CARGO_BIN_EXE_pointd"))
+        .parent()
+        .expect("bin dir");
+    let path = format!(
+        "{}:{}",
+        bin.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
     let out = tokio::process::Command::new("bash")
         .arg("-c")
         .arg(format!("set -euo pipefail\n{script}"))
         .current_dir(work.path())
+        .env("PATH", path)
         .output()
         .await
         .expect("run bash");
@@ -114,5 +124,40 @@ async fn readme_street_walkthrough_finds_the_moved_car() {
     for f in ["distance", "lod", "significant"] {
         assert!(cloud.field(f).is_some(), "field {f} missing");
     }
+    srv.stop().await;
+}
+
+/// Issue #18's CI use: two epochs uploaded, M3C2 waited for, the change cloud downloaded as LAZ.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn readme_client_walkthrough_downloads_the_change_cloud_as_laz() {
+    let srv = TestServer::start().await;
+    let (work, _) = run_block(&srv, "walkthrough-client").await;
+    let job: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(work.path().join("job.json")).expect("job.json"))
+            .expect("json");
+    assert_eq!(job["status"], "succeeded", "{job}");
+    for (role, name) in [("reference", "street_a"), ("cloud", "street_b")] {
+        let id = job["inputs"][role].as_str().expect("input");
+        assert_eq!(
+            get_json(&srv, &format!("/v1/clouds/{id}")).await["name"],
+            name
+        );
+    }
+    let result = job["result"]["clouds"][0].as_str().expect("result cloud");
+    let rec = get_json(&srv, &format!("/v1/clouds/{result}")).await;
+    let files: Vec<_> = std::fs::read_dir(work.path().join("change"))
+        .expect("download dir")
+        .map(|e| e.expect("entry").path())
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    assert_eq!(files[0].extension().and_then(|e| e.to_str()), Some("laz"));
+    let bytes = std::fs::read(&files[0]).expect("laz");
+    let cloud = pointd::io::decode(
+        pointd::io::Format::Laz,
+        bytes.as_slice(),
+        Default::default(),
+    )
+    .expect("decode LAZ");
+    assert_eq!(Some(cloud.len() as u64), rec["pointCount"].as_u64());
     srv.stop().await;
 }
