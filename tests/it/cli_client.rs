@@ -35,6 +35,13 @@ fn failure(o: &Output, exit: i32) -> Value {
     e
 }
 
+/// Writes `text` to `dir/name` and returns the path.
+fn write_file(dir: &std::path::Path, name: &str, text: &str) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("write");
+    p
+}
+
 fn path_str(p: &std::path::Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
@@ -77,8 +84,7 @@ async fn client_uploads_runs_waits_downloads_lists_and_deletes() {
 
     // job: a FILE input is uploaded first, an id is used as it is; --wait follows it with
     // progress (JSON lines here), --download fetches the result clouds in --format.
-    let job_file = dir.path().join("m3c2.json");
-    std::fs::write(&job_file, M3C2).expect("job file");
+    let job_file = write_file(dir.path(), "m3c2.json", M3C2);
     let out = dir.path().join("out");
     let o = pointd_client(
         &srv.base,
@@ -245,12 +251,11 @@ async fn client_uploads_runs_waits_downloads_lists_and_deletes() {
 async fn client_job_download_fetches_artifacts() {
     let srv = TestServer::start().await;
     let dir = tempfile::tempdir().expect("tempdir");
-    let job_file = dir.path().join("alpha.json");
-    std::fs::write(
-        &job_file,
+    let job_file = write_file(
+        dir.path(),
+        "alpha.json",
         r#"{"type": "alphaShape", "params": {"alpha": 0.2}}"#,
-    )
-    .expect("job");
+    );
     let out = dir.path().join("mesh");
     let job = stdout_json(
         &pointd_client(
@@ -285,12 +290,11 @@ async fn client_job_that_fails_exits_1_with_its_error() {
     let dir = tempfile::tempdir().expect("tempdir");
     let big = dir.path().join("big.ply");
     std::fs::write(&big, encode_ply(&synthetic_cloud(5000, [0.0; 3]))).expect("cloud");
-    let job_file = dir.path().join("voxel.json");
-    std::fs::write(
-        &job_file,
+    let job_file = write_file(
+        dir.path(),
+        "voxel.json",
         r#"{"type": "downsample", "params": {"voxelSize": 0.1}}"#,
-    )
-    .expect("job");
+    );
     let o = pointd_client(
         &srv.base,
         &[
@@ -320,12 +324,11 @@ async fn client_refusals_exit_2_and_unreadable_inputs_exit_3() {
         .as_str()
         .expect("id")
         .to_string();
-    let bad = dir.path().join("bad.json");
-    std::fs::write(
-        &bad,
+    let bad = write_file(
+        dir.path(),
+        "bad.json",
         r#"{"type": "downsample", "params": {"voxelSize": -3}}"#,
-    )
-    .expect("job");
+    );
     let e = failure(
         &pointd_client(
             &srv.base,
@@ -337,16 +340,14 @@ async fn client_refusals_exit_2_and_unreadable_inputs_exit_3() {
     assert_eq!(e["error"]["code"], "invalid_params", "{e}");
     assert_eq!(e["error"]["details"]["field"], "voxelSize", "{e}");
     // A job file that is not JSON: 2, as for `pointd run`.
-    let junk = dir.path().join("junk.json");
-    std::fs::write(&junk, "{not json").expect("junk");
+    let junk = write_file(dir.path(), "junk.json", "{not json");
     let e = failure(
         &pointd_client(&srv.base, &["job", path_str(&junk), "--input", &id]).await,
         2,
     );
     assert_eq!(e["error"]["code"], "invalid_json", "{e}");
     // Not a cloud: the server's 415.
-    let text = dir.path().join("notes.txt");
-    std::fs::write(&text, "not a cloud").expect("notes");
+    let text = write_file(dir.path(), "notes.txt", "not a cloud");
     let e = failure(
         &pointd_client(&srv.base, &["upload", path_str(&text)]).await,
         2,
@@ -362,12 +363,11 @@ async fn client_refusals_exit_2_and_unreadable_inputs_exit_3() {
         2,
     );
 
-    let good = dir.path().join("good.json");
-    std::fs::write(
-        &good,
+    let good = write_file(
+        dir.path(),
+        "good.json",
         r#"{"type": "downsample", "params": {"voxelSize": 1}}"#,
-    )
-    .expect("job");
+    );
     let missing = dir.path().join("missing.ply");
     for args in [
         vec!["upload", path_str(&missing)],

@@ -67,12 +67,7 @@ fn pointd_run_executes_a_job_on_files_with_exit_codes() {
         r#"{"type":"downsample","params":{"method":"voxel","voxelSize":1}}"#,
     )
     .expect("job");
-    let junk = dir.path().join("junk.ply");
-    std::fs::write(
-        &junk,
-        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n",
-    )
-    .expect("junk");
+    let junk = truncated_ply(dir.path());
     let r = pointd_run(&[
         "--job".as_ref(),
         job.as_os_str(),

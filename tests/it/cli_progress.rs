@@ -192,12 +192,7 @@ fn pointd_run_quiet_prints_only_errors() {
 #[test]
 fn pointd_run_progress_lines_end_with_the_error_of_a_failed_run() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let junk = dir.path().join("junk.ply");
-    std::fs::write(
-        &junk,
-        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n",
-    )
-    .expect("junk");
+    let junk = truncated_ply(dir.path());
     let r = pointd_run(&[
         "--job".as_ref(),
         features_job(dir.path()).as_os_str(),

@@ -331,6 +331,17 @@ pub async fn result_cloud(
     decode_ply(&download(api, id, None).await)
 }
 
+/// Writes a PLY whose header promises 5 vertices and whose body has 1 (malformed_cloud), in `dir`.
+pub fn truncated_ply(dir: &std::path::Path) -> PathBuf {
+    let p = dir.join("junk.ply");
+    std::fs::write(
+        &p,
+        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n",
+    )
+    .expect("junk");
+    p
+}
+
 /// Runs `pointd run ARGS` (the binary this test build made) and returns its output.
 pub fn pointd_run(args: &[&std::ffi::OsStr]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
