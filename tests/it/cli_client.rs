@@ -171,6 +171,8 @@ async fn client_uploads_runs_waits_downloads_lists_and_deletes() {
     assert_eq!(queued, Value::Array(vec![]));
     let clouds = stdout_json(&pointd_client(&srv.base, &["list", "clouds"]).await);
     assert_eq!(clouds.as_array().expect("array").len(), 4, "{clouds}");
+    let images = stdout_json(&pointd_client(&srv.base, &["list", "images"]).await);
+    assert_eq!(images, Value::Array(vec![]));
     let one = stdout_json(&pointd_client(&srv.base, &["list", "clouds", "--limit", "1"]).await);
     assert_eq!(one.as_array().expect("array").len(), 1, "{one}");
 
@@ -407,5 +409,42 @@ async fn client_exits_4_when_the_server_is_unreachable() {
         let e = failure(&pointd_client(&base, &args).await, 4);
         assert_eq!(e["error"]["code"], "internal", "{e}");
         assert_eq!(e["error"]["details"]["server"], base.as_str(), "{e}");
+    }
+}
+
+/// `--key` and `POINTD_KEY` go out as `Authorization: Bearer KEY`. The service does not check keys
+/// yet, so a bare listener reads what the client sends (and hangs up: exit 4).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn client_sends_the_key_as_a_bearer_token() {
+    use std::io::{BufRead, BufReader};
+    for (flag, env) in [(Some("flag-key"), None), (None, Some("env-key"))] {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("listen");
+        let base = format!("http://{}", listener.local_addr().expect("addr"));
+        let reader = std::thread::spawn(move || {
+            let (conn, _) = listener.accept().expect("accept");
+            let mut head = Vec::new();
+            for line in BufReader::new(conn).lines() {
+                let line = line.expect("line");
+                if line.is_empty() {
+                    break;
+                }
+                head.push(line.to_ascii_lowercase());
+            }
+            head
+        });
+        let mut cmd = tokio::process::Command::new(env!("CARGO_BIN_EXE_pointd"));
+        cmd.args(["client", "--server", &base, "list", "clouds"])
+            .env_remove("POINTD_KEY");
+        if let Some(k) = flag {
+            cmd.args(["--key", k]);
+        }
+        if let Some(k) = env {
+            cmd.env("POINTD_KEY", k);
+        }
+        let o = cmd.output().await.expect("run pointd client");
+        failure(&o, 4);
+        let head = reader.join().expect("reader");
+        let want = format!("authorization: bearer {}", flag.or(env).expect("key"));
+        assert!(head.contains(&want), "{head:?}");
     }
 }
