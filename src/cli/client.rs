@@ -200,10 +200,12 @@ impl Client {
     fn new(args: &ClientArgs) -> Result<Client, ClientError> {
         let base = Url::parse(&args.server)
             .ok()
-            .filter(|u| !u.cannot_be_a_base() && matches!(u.scheme(), "http" | "https"))
+            // Only http: TLS (reqwest's `rustls` feature) is not built in yet.
+            .filter(|u| !u.cannot_be_a_base() && u.scheme() == "http")
             .ok_or_else(|| {
                 bad_arg(format!(
-                    "--server {} is not an http:// URL (default {DEFAULT_SERVER})",
+                    "--server {} is not an http:// URL (default {DEFAULT_SERVER}; https is not \
+                     supported yet)",
                     args.server
                 ))
             })?;

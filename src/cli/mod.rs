@@ -1,6 +1,7 @@
-//! The command line beside `serve`: `pointd run` (here: one job on local files, without a server;
-//! it judges inputs with the same `InputSpec::check` as `POST /v1/jobs`, and reports errors in the
-//! API's JSON shape with exit codes from `Code`), `pointd client` and the progress display both use.
+//! The command line beside `serve`: `pointd run` here (one job on local files, without a server),
+//! `pointd client` and the progress display they share in submodules. `run` judges inputs with the
+//! same `InputSpec::check` as `POST /v1/jobs`, and reports errors in the API's JSON shape with exit
+//! codes from `Code`.
 
 pub mod client;
 pub mod progress;

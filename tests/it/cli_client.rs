@@ -355,6 +355,12 @@ async fn client_refusals_exit_2_and_unreadable_inputs_exit_3() {
         2,
     );
     assert_eq!(e["error"]["code"], "unsupported_format", "{e}");
+    // https needs TLS, which is not built in: refused before any request.
+    let e = failure(
+        &pointd_client("https://127.0.0.1:1", &["list", "clouds"]).await,
+        2,
+    );
+    assert_eq!(e["error"]["code"], "invalid_params", "{e}");
     // --status is for jobs only; a bad status is the server's 400.
     failure(
         &pointd_client(&srv.base, &["list", "clouds", "--status", "failed"]).await,
