@@ -285,6 +285,8 @@ struct Lines {
 
 impl Lines {
     fn line(&mut self, stage: &str, fraction: f64, at: Duration) {
+        // A stage change stamped just before a periodic line may be drawn just after it.
+        let at = self.last.map_or(at, |last| at.max(last));
         let text = if self.json {
             json!({"stage": stage, "fraction": fraction, "elapsedMs": at.as_millis() as u64})
                 .to_string()
@@ -333,7 +335,7 @@ impl Bar {
         let bar = indicatif::ProgressBar::with_draw_target(Some(BAR_LEN), target)
             .with_elapsed(start.elapsed());
         if let Ok(style) = indicatif::ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] [{bar:30}] {percent:>3}% ETA {eta:<4} {wide_msg}",
+            "{spinner} [{elapsed_precise}] [{bar:20}] {percent:>3}% ETA {eta:<4} {wide_msg}",
         ) {
             bar.set_style(style.progress_chars("=> "));
         }
