@@ -240,6 +240,32 @@ async fn client_uploads_runs_waits_downloads_lists_and_deletes() {
     );
     wait_job(&srv, queued["id"].as_str().expect("id")).await;
 
+    // --epoch, repeated, mixes files and ids in time order.
+    let series = write_file(dir.path(), "series.json", r#"{"type": "changeSeries"}"#);
+    let job = stdout_json(
+        &pointd_client(
+            &srv.base,
+            &[
+                "job",
+                path_str(&series),
+                "--epoch",
+                path_str(&street_a),
+                "--epoch",
+                &after_id,
+                "--wait",
+                "--quiet",
+            ],
+        )
+        .await,
+    );
+    assert_eq!(job["status"], "succeeded", "{job}");
+    let epochs = job["inputs"]["epochs"].as_array().expect("epochs");
+    assert_eq!(epochs.len(), 2, "{job}");
+    assert!(
+        epochs[0] != before_id.as_str() && epochs[1] == after_id.as_str(),
+        "{job}"
+    );
+
     // delete, after which the cloud is gone: exit 3.
     let o = pointd_client(&srv.base, &["delete", &after_id]).await;
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

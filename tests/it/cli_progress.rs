@@ -1,5 +1,6 @@
-//! `pointd run`'s progress on stderr: the bar under a pseudo-terminal, plain lines and JSON lines in
-//! a log, and `--quiet`; the summary on stdout and the exit codes stay as they were.
+//! Progress on stderr: `pointd run`'s bar under a pseudo-terminal, plain lines and JSON lines in a
+//! log, and `--quiet`, with the summary on stdout and the exit codes as they were; and the same bar
+//! for `pointd client job --wait`.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -207,4 +208,40 @@ fn pointd_run_progress_lines_end_with_the_error_of_a_failed_run() {
     assert!(lines[0].contains("reading junk.ply"), "{stderr}");
     let e: Value = serde_json::from_str(lines.last().unwrap_or(&"")).expect("error json");
     assert_eq!(e["error"]["code"], "malformed_cloud", "{stderr}");
+}
+
+/// `pointd client job --wait` on a terminal draws the same bar, from the long-polled job.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn client_job_wait_draws_the_bar_on_a_terminal() {
+    let srv = TestServer::start().await;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let job = features_job(dir.path());
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_pointd"));
+    cmd.args(["client", "--server", &srv.base, "job"])
+        .arg(&job)
+        .arg("--input")
+        .arg(data("scenes/street_a.ply"))
+        .arg("--wait")
+        .env("TERM", "xterm-256color");
+    let text = tokio::task::spawn_blocking(move || {
+        let mut session = expectrl::Session::spawn(cmd).expect("spawn under a pty");
+        session.set_expect_timeout(Some(Duration::from_secs(300)));
+        let captured = session.expect(expectrl::Eof).expect("output until EOF");
+        let status = session.get_process().wait().expect("exit status");
+        let text = String::from_utf8_lossy(captured.as_bytes()).into_owned();
+        assert!(
+            matches!(status, expectrl::process::unix::WaitStatus::Exited(_, 0)),
+            "{status:?}\n{text}"
+        );
+        text
+    })
+    .await
+    .expect("pty session");
+    assert!(text.contains("\x1b[2K"), "no bar drawn:\n{text:?}");
+    assert!(text.contains("  uploading street_a.ply ("), "{text:?}");
+    assert!(text.contains("finished in "), "{text:?}");
+    // The job record follows the bar, on the terminal's stdout.
+    let record = &text[text.rfind("finished in ").expect("finished")..];
+    assert!(record.contains("\"status\": \"succeeded\""), "{record:?}");
+    srv.stop().await;
 }
