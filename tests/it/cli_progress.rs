@@ -64,6 +64,22 @@ fn assert_stages_in_order(seen: &[String]) {
     );
 }
 
+/// Runs `cmd` on a pseudo-terminal (stdout and stderr both), asserts it exits 0, and returns all
+/// it wrote, escape sequences included.
+fn run_in_pty(mut cmd: std::process::Command) -> String {
+    cmd.env("TERM", "xterm-256color");
+    let mut session = expectrl::Session::spawn(cmd).expect("spawn under a pty");
+    session.set_expect_timeout(Some(Duration::from_secs(300)));
+    let captured = session.expect(expectrl::Eof).expect("output until EOF");
+    let text = String::from_utf8_lossy(captured.as_bytes()).into_owned();
+    let status = session.get_process().wait().expect("exit status");
+    assert!(
+        matches!(status, expectrl::process::unix::WaitStatus::Exited(_, 0)),
+        "{status:?}\n{text}"
+    );
+    text
+}
+
 #[test]
 fn pointd_run_draws_a_bar_on_a_terminal_and_leaves_a_clean_last_line() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -77,17 +93,8 @@ fn pointd_run_draws_a_bar_on_a_terminal_and_leaves_a_clean_last_line() {
         .arg("--output")
         .arg(dir.path().join("out.ply"))
         .arg("--summary")
-        .arg(dir.path().join("summary.json"))
-        .env("TERM", "xterm-256color");
-    let mut session = expectrl::Session::spawn(cmd).expect("spawn under a pty");
-    session.set_expect_timeout(Some(Duration::from_secs(300)));
-    let captured = session.expect(expectrl::Eof).expect("output until EOF");
-    let text = String::from_utf8_lossy(captured.as_bytes()).into_owned();
-    let status = session.get_process().wait().expect("exit status");
-    assert!(
-        matches!(status, expectrl::process::unix::WaitStatus::Exited(_, 0)),
-        "{status:?}\n{text}"
-    );
+        .arg(dir.path().join("summary.json"));
+    let text = run_in_pty(cmd);
     // The bar redraws in place: carriage returns and erase-line sequences.
     assert!(text.contains("\x1b[2K"), "no bar drawn:\n{text:?}");
     // Each finished stage is printed above the bar with its duration.
@@ -221,22 +228,10 @@ async fn client_job_wait_draws_the_bar_on_a_terminal() {
         .arg(&job)
         .arg("--input")
         .arg(data("scenes/street_a.ply"))
-        .arg("--wait")
-        .env("TERM", "xterm-256color");
-    let text = tokio::task::spawn_blocking(move || {
-        let mut session = expectrl::Session::spawn(cmd).expect("spawn under a pty");
-        session.set_expect_timeout(Some(Duration::from_secs(300)));
-        let captured = session.expect(expectrl::Eof).expect("output until EOF");
-        let status = session.get_process().wait().expect("exit status");
-        let text = String::from_utf8_lossy(captured.as_bytes()).into_owned();
-        assert!(
-            matches!(status, expectrl::process::unix::WaitStatus::Exited(_, 0)),
-            "{status:?}\n{text}"
-        );
-        text
-    })
-    .await
-    .expect("pty session");
+        .arg("--wait");
+    let text = tokio::task::spawn_blocking(move || run_in_pty(cmd))
+        .await
+        .expect("pty session");
     assert!(text.contains("\x1b[2K"), "no bar drawn:\n{text:?}");
     assert!(text.contains("  uploading street_a.ply ("), "{text:?}");
     assert!(text.contains("finished in "), "{text:?}");
