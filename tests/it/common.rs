@@ -331,6 +331,17 @@ pub async fn result_cloud(
     decode_ply(&download(api, id, None).await)
 }
 
+/// Writes a PLY whose header promises 5 vertices and whose body has 1 (malformed_cloud), in `dir`.
+pub fn truncated_ply(dir: &std::path::Path) -> PathBuf {
+    let p = dir.join("junk.ply");
+    std::fs::write(
+        &p,
+        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n",
+    )
+    .expect("junk");
+    p
+}
+
 /// Runs `pointd run ARGS` (the binary this test build made) and returns its output.
 pub fn pointd_run(args: &[&std::ffi::OsStr]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
@@ -338,4 +349,19 @@ pub fn pointd_run(args: &[&std::ffi::OsStr]) -> std::process::Output {
         .args(args)
         .output()
         .expect("run pointd")
+}
+
+/// Runs `pointd client --server BASE ARGS` (the binary this test build made) without blocking the
+/// runtime that serves BASE; `POINTD_URL` and `POINTD_KEY` are cleared so the flags decide.
+pub async fn pointd_client(base: &str, args: &[&str]) -> std::process::Output {
+    tokio::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
+        .arg("client")
+        .arg("--server")
+        .arg(base)
+        .args(args)
+        .env_remove("POINTD_URL")
+        .env_remove("POINTD_KEY")
+        .output()
+        .await
+        .expect("run pointd client")
 }
