@@ -5,6 +5,7 @@
 
 pub mod client;
 pub mod progress;
+pub mod tiled;
 
 use std::io::{BufReader, BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
@@ -16,6 +17,7 @@ use crate::cloud::PointCloud;
 use crate::cloud::image::Image;
 use crate::code::{Code, ErrorCode};
 use crate::io::{self, DecodeLimits, Format};
+use crate::jobs::tiled::Rule;
 use crate::jobs::{GivenInputs, JobError, JobSpec, KINDS, LoadedInputs};
 use progress::{Counted, OutputArgs, ProgressHandle, Reporter};
 
@@ -74,6 +76,8 @@ pub struct RunArgs {
     pub threads: usize,
     #[command(flatten)]
     pub display: OutputArgs,
+    #[command(flatten)]
+    pub tiles: tiled::TileArgs,
 }
 
 /// Why `pointd run` stopped: the API's error body, and the process exit code.
@@ -87,7 +91,7 @@ pub struct RunError {
 
 impl RunError {
     /// An error that stops the run before the job runs: the exit code is the code's.
-    fn new(code: Code, message: impl Into<String>) -> RunError {
+    pub(crate) fn new(code: Code, message: impl Into<String>) -> RunError {
         RunError {
             exit: code.exit_code(),
             code,
@@ -105,7 +109,7 @@ impl RunError {
     }
 
     /// A failure of the job itself, or of writing its results: exit 1.
-    fn failed(e: impl Into<RunError>) -> RunError {
+    pub(crate) fn failed(e: impl Into<RunError>) -> RunError {
         RunError {
             exit: 1,
             ..e.into()
@@ -138,7 +142,7 @@ fn unreadable(path: &Path, e: std::io::Error) -> RunError {
     )
 }
 
-fn unwritable(path: &Path, e: std::io::Error) -> RunError {
+pub(crate) fn unwritable(path: &Path, e: std::io::Error) -> RunError {
     RunError::failed(RunError::new(
         Code::Internal,
         format!("cannot write {}: {e}", path.display()),
@@ -146,12 +150,34 @@ fn unwritable(path: &Path, e: std::io::Error) -> RunError {
 }
 
 /// The stage name of reading or writing a file: its name without the directory.
-fn file_stage(verb: &str, path: &Path) -> String {
+pub(crate) fn file_stage(verb: &str, path: &Path) -> String {
     let name = path.file_name().unwrap_or(path.as_os_str());
     format!("{verb} {}", name.to_string_lossy())
 }
 
 fn read_cloud(path: &Path, progress: &ProgressHandle) -> Result<PointCloud, RunError> {
+    let (format, reader, limits) = open_cloud(path, progress)?;
+    io::decode_seekable(format, reader, limits)
+        .map_err(|e| RunError::input(e.code(), format!("{}: {e}", path.display())))
+}
+
+/// A cloud of at most `max` points, or its format when it has more (read no further than that).
+fn read_cloud_at_most(
+    path: &Path,
+    max: u64,
+    progress: &ProgressHandle,
+) -> Result<Result<PointCloud, Format>, RunError> {
+    let (format, reader, limits) = open_cloud(path, progress)?;
+    io::decode_at_most(format, reader, limits, max)
+        .map(|c| c.ok_or(format))
+        .map_err(|e| RunError::input(e.code(), format!("{}: {e}", path.display())))
+}
+
+/// Opens a cloud file: its sniffed format, a reader that reports progress, and the limits.
+fn open_cloud(
+    path: &Path,
+    progress: &ProgressHandle,
+) -> Result<(Format, BufReader<Counted<std::fs::File>>, DecodeLimits), RunError> {
     let file = std::fs::File::open(path).map_err(|e| unreadable(path, e))?;
     let len = file.metadata().map(|m| m.len()).ok();
     let file = Counted::new(
@@ -182,8 +208,7 @@ fn read_cloud(path: &Path, progress: &ProgressHandle) -> Result<PointCloud, RunE
         max_points: u64::MAX,
         body_len: len,
     };
-    io::decode_seekable(format, reader, limits)
-        .map_err(|e| RunError::input(e.code(), format!("{}: {e}", path.display())))
+    Ok((format, reader, limits))
 }
 
 fn read_image(path: &Path) -> Result<Image, RunError> {
@@ -248,6 +273,7 @@ impl RunArgs {
         kind: &str,
         spec: &JobSpec,
         progress: &ProgressHandle,
+        cloud: Option<PointCloud>,
     ) -> Result<LoadedInputs, RunError> {
         if let Some(r) = spec.artifact_inputs().first() {
             return Err(RunError::new(
@@ -274,8 +300,10 @@ impl RunArgs {
             r => format!("--{r}"),
         })?;
         let mut inputs = LoadedInputs::default();
-        if let Some(p) = &self.input {
-            inputs.cloud = Some(read_cloud(p, progress)?);
+        match (cloud, &self.input) {
+            (Some(c), _) => inputs.cloud = Some(c),
+            (None, Some(p)) => inputs.cloud = Some(read_cloud(p, progress)?),
+            (None, None) => {}
         }
         if let Some(p) = &self.reference {
             inputs.reference = Some(read_cloud(p, progress)?);
@@ -315,7 +343,6 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let (kind, spec) = read_job(&args.job)?;
     let reporter = Reporter::new(args.display.mode());
     let progress = reporter.handle();
-    let inputs = args.load_inputs(&kind, &spec, &progress)?;
     let mut pool = rayon::ThreadPoolBuilder::new();
     if args.threads > 0 {
         pool = pool.num_threads(args.threads);
@@ -323,9 +350,35 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let pool = pool
         .build()
         .map_err(|e| RunError::failed(RunError::new(Code::Internal, e.to_string())))?;
-    let out = pool
+    // A kind that tiles reads its input only up to the tile size: past it, the job runs tiled.
+    let rule = Rule::of(&spec);
+    let mut small = None;
+    // (Other inputs given: `load_inputs` below refuses them, as for any job.)
+    let only_input = args.reference.is_none()
+        && args.epochs.is_empty()
+        && args.images().iter().all(|(_, p)| p.is_none());
+    if let (Some(rule), Some(input), true) = (&rule, &args.input, only_input) {
+        match read_cloud_at_most(input, args.tiles.tile_points(), &progress)? {
+            Ok(cloud) => small = Some(cloud),
+            Err(format) => {
+                let output = match &args.output {
+                    Some(p) => Some((p.as_path(), args.output_format(p)?)),
+                    None => None,
+                };
+                let summary =
+                    tiled::run(rule, input, format, output, &args.tiles, &pool, &progress)?;
+                reporter.finish();
+                return print_summary(args, &summary);
+            }
+        }
+    }
+    let inputs = args.load_inputs(&kind, &spec, &progress, small)?;
+    let mut out = pool
         .install(|| spec.run(inputs, &progress))
         .map_err(RunError::failed)?;
+    if rule.is_some() {
+        out.summary["tiles"] = json!(1);
+    }
     if let Some(path) = &args.output {
         let format = args.output_format(path)?;
         for (i, oc) in out.clouds.iter().enumerate() {
@@ -343,7 +396,12 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
         }
     }
     reporter.finish();
-    let summary = serde_json::to_string_pretty(&out.summary).unwrap_or_default();
+    print_summary(args, &out.summary)
+}
+
+/// Writes the summary JSON to `--summary`, or stdout.
+fn print_summary(args: &RunArgs, summary: &Value) -> Result<(), RunError> {
+    let summary = serde_json::to_string_pretty(summary).unwrap_or_default();
     match &args.summary {
         Some(p) => std::fs::write(p, summary + "\n").map_err(|e| unwritable(p, e))?,
         None => println!("{summary}"),

@@ -434,3 +434,85 @@ async fn a_tiled_job_killed_mid_run_resumes_from_its_finished_tiles() {
     let _ = child.kill();
     let _ = child.wait();
 }
+
+/// `pointd run` tiles a large input file (here: forced by --tile-points) and writes the same bytes
+/// as the whole-cloud run; both strategies; a tiled result must be binary PLY.
+#[test]
+fn pointd_run_tiles_large_files_with_the_same_result() {
+    use std::ffi::OsStr;
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("street.laz");
+    let cloud = street();
+    std::fs::write(&input, {
+        let mut b = Vec::new();
+        io::encode(Format::Laz, &cloud, &mut b).unwrap();
+        b
+    })
+    .unwrap();
+    for (i, job) in [voxel(0.1), sor(12, 2.0, "remove"), ror(5, 0.2, "label")]
+        .iter()
+        .enumerate()
+    {
+        let job_file = dir.path().join(format!("job{i}.json"));
+        std::fs::write(&job_file, job.to_string()).unwrap();
+        let run = |out: &str, extra: &[&str]| {
+            let out = dir.path().join(out);
+            let mut args: Vec<&OsStr> = vec![
+                OsStr::new("--job"),
+                job_file.as_os_str(),
+                OsStr::new("--input"),
+                input.as_os_str(),
+                OsStr::new("--output"),
+                out.as_os_str(),
+                OsStr::new("--quiet"),
+                OsStr::new("--scratch"),
+                dir.path().as_os_str(),
+            ];
+            args.extend(extra.iter().map(OsStr::new));
+            let o = crate::common::pointd_run(&args);
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            let summary: Value = serde_json::from_slice(&o.stdout).unwrap();
+            (std::fs::read(&out).unwrap(), summary)
+        };
+        let (whole, s1) = run("whole.ply", &[]);
+        assert_eq!(s1["tiles"], 1, "{s1}");
+        for strategy in ["spill", "gather"] {
+            let (tiled, s2) = run(
+                "tiled.ply",
+                &[
+                    "--tile-points",
+                    "700",
+                    "--tile-memory",
+                    "100000",
+                    "--tile-strategy",
+                    strategy,
+                ],
+            );
+            assert!(s2["tiles"].as_u64().unwrap() > 20, "{s2}");
+            assert_eq!(tiled, whole, "{job} {strategy}");
+        }
+    }
+    // Only the run's own scratch directory was made, and it is gone.
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("pointd-run-"))
+        .collect();
+    assert!(left.is_empty());
+    let job_file = dir.path().join("job0.json");
+    let out = dir.path().join("tiled.laz");
+    let o = crate::common::pointd_run(&[
+        OsStr::new("--job"),
+        job_file.as_os_str(),
+        OsStr::new("--input"),
+        input.as_os_str(),
+        OsStr::new("--output"),
+        out.as_os_str(),
+        OsStr::new("--tile-points"),
+        OsStr::new("700"),
+        OsStr::new("--quiet"),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err: Value = serde_json::from_slice(&o.stderr).unwrap();
+    assert_eq!(err["error"]["code"], "invalid_params", "{err}");
+}
