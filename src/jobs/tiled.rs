@@ -1223,10 +1223,14 @@ fn merge_filter(
     };
     match mode {
         filter::Mode::Remove => template.meta.organized = None,
-        filter::Mode::Label => template.fields.push(Field {
-            name: "outlier".into(),
-            data: FieldData::U8(Vec::new()),
-        }),
+        // As `set_field`: an input's own `outlier` column is replaced where it stands.
+        filter::Mode::Label => match template.fields.iter_mut().find(|f| f.name == "outlier") {
+            Some(f) => f.data = FieldData::U8(Vec::new()),
+            None => template.fields.push(Field {
+                name: "outlier".into(),
+                data: FieldData::U8(Vec::new()),
+            }),
+        },
     }
     // Positions are the input's: all of them (label), or the kept ones (remove).
     let pos_ty = match mode {

@@ -237,6 +237,10 @@ fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
         FieldData::U8((0..n).map(|i| (i % 7) as u8).collect()),
     );
     same(&c, Format::Ply, voxel(0.3), 700, 2000);
+    // A cloud that already has an `outlier` column (a labelled result, filtered again).
+    let mut labelled = c.clone();
+    labelled.set_field("outlier", FieldData::F32(vec![7.0; n]));
+    same(&labelled, Format::Ply, ror(5, 0.12, "label"), 700, 2000);
     same(&c, Format::Ply, sor(10, 1.5, "label"), 700, 2000);
     same(&c, Format::Ply, ror(5, 0.12, "remove"), 700, 2000);
     // Through LAS: the decode drops all-zero flags and quantises to 1 mm.
