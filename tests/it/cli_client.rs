@@ -310,7 +310,8 @@ async fn client_job_download_fetches_artifacts() {
     srv.stop().await;
 }
 
-/// A job that is accepted but fails while running (its input is over POINTD_MAX_JOB_POINTS):
+/// A job that is accepted but fails while running (its input is over POINTD_MAX_JOB_POINTS, and
+/// the kind does not tile):
 /// exit 1, the failed job on stdout and its error on stderr.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn client_job_that_fails_exits_1_with_its_error() {
@@ -318,11 +319,8 @@ async fn client_job_that_fails_exits_1_with_its_error() {
     let dir = tempfile::tempdir().expect("tempdir");
     let big = dir.path().join("big.ply");
     std::fs::write(&big, encode_ply(&synthetic_cloud(5000, [0.0; 3]))).expect("cloud");
-    let job_file = write_file(
-        dir.path(),
-        "voxel.json",
-        r#"{"type": "downsample", "params": {"voxelSize": 0.1}}"#,
-    );
+    // features does not run tiled, so it needs the whole cloud in memory.
+    let job_file = write_file(dir.path(), "features.json", r#"{"type": "features"}"#);
     let o = pointd_client(
         &srv.base,
         &[
