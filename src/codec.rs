@@ -84,6 +84,10 @@ impl crate::jobs::tiled::Source for StoredSource<'_> {
         io::decode_ranges_into(format, reader, limits, ranges, sink)
             .map(|r| r.map_err(|e| self.failed(e)))
     }
+
+    fn bounds_hint(&self) -> Option<([f64; 3], [f64; 3])> {
+        self.rec.bounds.as_ref().map(|b| (b.min, b.max))
+    }
 }
 
 /// A blocking `Read` fed by an upload stream, so the decoder runs on a blocking thread while bytes arrive.

@@ -85,6 +85,11 @@ impl Source for FileSource {
         io::decode_ranges_into(self.format, reader, limits, ranges, sink)
             .map(|r| r.map_err(|e| self.failed(e)))
     }
+
+    fn bounds_hint(&self) -> Option<([f64; 3], [f64; 3])> {
+        let (reader, _) = self.open().ok()?;
+        io::las::header_bounds(self.format, reader)
+    }
 }
 
 /// Runs `rule` tiled on `input`, moves the result to `output` (binary PLY only: it is written as

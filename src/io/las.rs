@@ -311,6 +311,20 @@ pub fn read_buffered_into(
     read_into(Cursor::new(buf), limits, out)
 }
 
+/// The bounds a LAS/LAZ header states (`None` for other formats or an unreadable header): a hint
+/// only, which writers usually but not always get exactly right.
+pub fn header_bounds(
+    format: crate::io::Format,
+    reader: impl Read + Seek + Send + Sync + 'static,
+) -> Option<([f64; 3], [f64; 3])> {
+    if !matches!(format, crate::io::Format::Las | crate::io::Format::Laz) {
+        return None;
+    }
+    let r = las::Reader::new(BufReader::new(reader)).ok()?;
+    let b = r.header().bounds();
+    Some(([b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]))
+}
+
 /// Reads a LAS or LAZ file.
 pub fn read(reader: impl Read, limits: DecodeLimits) -> Result<PointCloud, FormatError> {
     crate::io::collect(|sink| read_buffered_into(reader, limits, sink))

@@ -39,6 +39,13 @@ pub trait Source: Sync {
     ) -> Option<Result<Decoded, JobError>> {
         None
     }
+
+    /// The bounds of the finite points as the source's metadata states them, if it does (a stored
+    /// cloud's row, a LAS header): lets the first pass count cells too, saving a decode. Checked
+    /// against the decoded bounds before it is relied on.
+    fn bounds_hint(&self) -> Option<([f64; 3], [f64; 3])> {
+        None
+    }
 }
 
 /// Where and how finely to tile.
@@ -336,16 +343,22 @@ pub fn run(
     let scratch = Scratch {
         dir: settings.dir.clone(),
     };
-    // Pass 1: statistics (the bounds fix the grid; the field ranges, the decode's decisions).
+    // Pass 1: statistics (the bounds fix the grid; the field ranges, the decode's decisions) and,
+    // on the grid of the source's stated bounds, the cell counts of pass 2.
     progress.report(0.0, "tiling: reading the input");
+    let hinted = source
+        .bounds_hint()
+        .and_then(|(lo, hi)| grid_for(rule, lo, hi).ok());
     let mut raw = CloudStats::default();
     let mut position_type = None;
     let mut all_f32 = true;
+    let mut counted = Counting::new(hinted.map(|g| g.0));
     let decoded = each_run(source, |run| {
         progress.check()?;
         raw.add(&run);
         position_type.get_or_insert(run.position_type);
         all_f32 &= run.positions.iter().all(f32_exact);
+        counted.add(&run);
         Ok(())
     })?;
     let survey = Survey {
@@ -360,48 +373,27 @@ pub fn run(
             "the cloud has no finite point".into(),
         ));
     };
-    let (origin, unit, voxel) = match rule {
-        Rule::Voxel { size } => {
-            let grid = VoxelGrid::open3d(&[lo, hi], *size)?
-                .ok_or_else(|| internal("voxel grid", "no finite point"))?;
-            ([grid.origin[0], grid.origin[1]], *size, Some(grid))
-        }
-        _ => {
-            let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(f64::MIN_POSITIVE);
-            ([lo[0], lo[1]], extent / 1024.0, None)
-        }
+    let (exact_grid, voxel) = grid_for(rule, lo, hi)?;
+    // The stated bounds' grid stands when it is the decoded one, or (no voxel alignment needed)
+    // when it covers the points without being much wider; else pass 2 counts on the decoded grid.
+    let usable = hinted.is_some_and(|(g, _)| {
+        g == exact_grid
+            || (voxel.is_none() && covers(&g, lo, hi) && g.unit <= 1.5 * exact_grid.unit)
+    });
+    let (grid, counts, runs) = if usable {
+        let grid = counted.grid.unwrap_or(exact_grid);
+        (grid, counted.counts, counted.runs)
+    } else {
+        progress.report(0.0, "tiling: counting");
+        let mut c = Counting::new(Some(exact_grid));
+        each_run(source, |run| {
+            progress.check()?;
+            c.add(&run);
+            Ok(())
+        })?;
+        (exact_grid, c.counts, c.runs)
     };
-    let grid = CellGrid::new(origin, unit, [hi[0], hi[1]]);
-    // Pass 2: counts per cell, for a plan whose tiles hold at most `tile_points` each.
-    progress.report(0.0, "tiling: counting");
-    let mut counts = vec![0u64; grid.cell_count()];
-    // Each run's index range and x/y box: a gathering pass reads only the runs near its tiles.
-    let mut runs: Vec<(u64, u64, [f64; 4])> = Vec::new();
-    let mut at = 0u64;
-    each_run(source, |run| {
-        progress.check()?;
-        count_cells(&grid, &run.positions, &mut counts);
-        let mut b = [
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-        ];
-        for p in run.positions.iter().filter(|p| is_finite3(p)) {
-            b = [
-                b[0].min(p[0]),
-                b[1].min(p[1]),
-                b[2].max(p[0]),
-                b[3].max(p[1]),
-            ];
-        }
-        let n = run.len() as u64;
-        if b[0] <= b[2] {
-            runs.push((at, at + n, b));
-        }
-        at += n;
-        Ok(())
-    })?;
+    let mut passes = if usable { 1usize } else { 2 };
     let plan = TilePlan::split(grid, &counts, settings.tile_points);
     drop(counts);
     let n_tiles = plan.tiles.len();
@@ -436,7 +428,6 @@ pub fn run(
     let mut pending: Vec<usize> = (0..n_tiles).collect();
     let mut round = 0;
     let mut reused = 0usize;
-    let mut passes = 3usize;
     while !pending.is_empty() {
         let fp = format!("{fingerprint}|{halo:?}|{pending:?}");
         let done = |t: usize| scratch.done(&format!("out-{t}.done"), &format!("{fp}|{t}"));
@@ -583,6 +574,80 @@ pub fn run(
         stats: out_stats,
         tiles: n_tiles,
     })
+}
+
+/// The counting grid of a rule over bounds `lo..hi`, and the voxel grid for voxel.
+fn grid_for(
+    rule: &Rule,
+    lo: [f64; 3],
+    hi: [f64; 3],
+) -> Result<(CellGrid, Option<VoxelGrid>), JobError> {
+    Ok(match rule {
+        Rule::Voxel { size } => {
+            let grid = VoxelGrid::open3d(&[lo, hi], *size)?
+                .ok_or_else(|| internal("voxel grid", "no finite point"))?;
+            let origin = [grid.origin[0], grid.origin[1]];
+            (CellGrid::new(origin, *size, [hi[0], hi[1]]), Some(grid))
+        }
+        _ => {
+            let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(f64::MIN_POSITIVE);
+            (
+                CellGrid::new([lo[0], lo[1]], extent / 1024.0, [hi[0], hi[1]]),
+                None,
+            )
+        }
+    })
+}
+
+/// Whether every point of `lo..hi` falls inside the grid's cells (none clamped).
+fn covers(g: &CellGrid, lo: [f64; 3], hi: [f64; 3]) -> bool {
+    (0..2).all(|a| g.origin[a] <= lo[a] && g.edge(a, g.dims[a]) > hi[a])
+}
+
+/// Cell counts and each run's index range and x/y box (a gathering pass reads only the runs near
+/// its tiles), on `grid` when there is one yet.
+struct Counting {
+    grid: Option<CellGrid>,
+    counts: Vec<u64>,
+    runs: Vec<(u64, u64, [f64; 4])>,
+    at: u64,
+}
+
+impl Counting {
+    fn new(grid: Option<CellGrid>) -> Counting {
+        Counting {
+            counts: vec![0; grid.map_or(0, |g| g.cell_count())],
+            grid,
+            runs: Vec::new(),
+            at: 0,
+        }
+    }
+
+    fn add(&mut self, run: &PointCloud) {
+        let Some(grid) = &self.grid else {
+            return;
+        };
+        count_cells(grid, &run.positions, &mut self.counts);
+        let mut b = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        for p in run.positions.iter().filter(|p| is_finite3(p)) {
+            b = [
+                b[0].min(p[0]),
+                b[1].min(p[1]),
+                b[2].max(p[0]),
+                b[3].max(p[1]),
+            ];
+        }
+        let n = run.len() as u64;
+        if b[0] <= b[2] {
+            self.runs.push((self.at, self.at + n, b));
+        }
+        self.at += n;
+    }
 }
 
 /// A progress that names the tile in every stage.

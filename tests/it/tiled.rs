@@ -19,6 +19,8 @@ struct Bytes {
     bytes: Vec<u8>,
     format: Format,
     run: usize,
+    /// The bounds it states (a stored row's, a LAS header's).
+    hint: Option<([f64; 3], [f64; 3])>,
     /// Ranged decodes, and the points they asked for.
     ranged: std::sync::atomic::AtomicU64,
     ranged_points: std::sync::atomic::AtomicU64,
@@ -77,6 +79,10 @@ impl Source for Bytes {
         )
         .map(|r| r.map_err(|e| JobError::InvalidInput(e.to_string())))
     }
+
+    fn bounds_hint(&self) -> Option<([f64; 3], [f64; 3])> {
+        self.hint
+    }
 }
 
 fn scratch(name: &str) -> (tempfile::TempDir, PathBuf) {
@@ -96,6 +102,7 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
         DecodeLimits::default(),
     )
     .unwrap();
+    let whole_in_copy = whole_in.clone();
     let spec = JobSpec::parse(job["type"].as_str().unwrap(), &job["params"]).unwrap();
     let rule = Rule::of(&spec).expect("this job tiles");
     let whole = spec
@@ -108,12 +115,23 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
         )
         .unwrap();
     let mut tiles = 0;
-    for strategy in [Strategy::Spill, Strategy::Gather] {
+    let exact = pointd::cloud::stats::CloudStats::of(&whole_in_copy).bounds;
+    // Off by a little (a header rounded outwards) and by a lot (stale): the first pass's counts
+    // stand on the first (for the filters) and are redone on the second.
+    let near = exact.map(|(lo, hi)| (lo.map(|c| c - 0.013), hi.map(|c| c + 0.021)));
+    let stale = exact.map(|(lo, hi)| (lo.map(|c| c + 0.3), hi.map(|c| c - 0.4)));
+    for (strategy, hint) in [
+        (Strategy::Spill, None),
+        (Strategy::Gather, exact),
+        (Strategy::Spill, near),
+        (Strategy::Gather, stale),
+    ] {
         let (_keep, dir) = scratch("job");
         let src = Bytes {
             bytes: bytes.clone(),
             format,
             run,
+            hint,
             ranged: Default::default(),
             ranged_points: Default::default(),
         };
@@ -151,7 +169,17 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
         let mut summary = t.summary.clone();
         assert_eq!(summary["tiles"], json!(t.tiles));
         assert_eq!(summary["tilesReused"], json!(0));
-        assert!(summary["inputPasses"].as_u64().unwrap() >= 3);
+        // Statistics, counts (in the first pass when the stated bounds serve), a split or gather.
+        let passes = summary["inputPasses"].as_u64().unwrap();
+        assert!(
+            passes
+                >= if hint.is_none() || hint == stale {
+                    3
+                } else {
+                    2
+                },
+            "{passes}"
+        );
         for k in ["tiles", "tilesReused", "inputPasses"] {
             summary.as_object_mut().unwrap().remove(k);
         }
