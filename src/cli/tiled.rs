@@ -18,8 +18,8 @@ use crate::jobs::tiled::{self, Rule, Settings, Source, Strategy};
 /// Tiling flags of `pointd run` (the same settings as `pointd serve`'s).
 #[derive(clap::Args, Debug, Clone)]
 pub struct TileArgs {
-    /// Points a tile owns at most; a voxel downsample or radius/statistical outlier filter of a
-    /// larger input runs tiled, in bounded memory (default: --tile-memory / 256 B).
+    /// Points a tile owns at most; a voxel downsample, radius/statistical outlier filter or smooth
+    /// of a larger input runs tiled, in bounded memory (default: --tile-memory / 256 B).
     #[arg(long, env = "POINTD_TILE_POINTS")]
     pub tile_points: Option<u64>,
     /// Memory budget of one tile, in bytes.

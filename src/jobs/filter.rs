@@ -312,34 +312,56 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
     })
 }
 
-/// `method: smooth`: every point in input order, moved; other fields kept. MLS also writes the
-/// fitted surface normal (`nx ny nz`, turned to agree with the input normal when there was one).
-fn run_smooth(
-    p: &Params,
-    mut cloud: crate::cloud::PointCloud,
-    progress: &dyn Progress,
-) -> JobResult {
-    let method = p.smooth_method.unwrap_or_default();
-    let params = sm::SmoothParams {
+/// The smoother's params of `method: smooth`.
+pub(crate) fn smooth_params(p: &Params) -> sm::SmoothParams {
+    sm::SmoothParams {
         radius: p.radius.unwrap_or(1.0),
-        method: match method {
+        method: match p.smooth_method.unwrap_or_default() {
             SmoothMethod::Mls => sm::SmoothMethod::Mls,
             SmoothMethod::Rbf => sm::SmoothMethod::Rbf,
         },
         polynomial_order: p.polynomial_order.unwrap_or(2),
-    };
-    let out = sm::smooth(&cloud.positions, params, progress)?;
-    progress.check()?;
-    let mut moved = 0usize;
-    let mut max_shift = 0.0f64;
+    }
+}
+
+/// How far `smooth` moved the points, gathered over any number of runs.
+#[derive(Debug, Default)]
+pub(crate) struct Shift {
+    pub moved: usize,
+    pub max: f64,
+}
+
+impl Shift {
+    pub(crate) fn summary(&self, p: &Params, n: usize) -> serde_json::Value {
+        json!({
+            "inputPoints": n,
+            "outputPoints": n,
+            "outliers": 0,
+            "movedPoints": self.moved,
+            "maxShift": self.max,
+            "method": p.method,
+            "smoothMethod": p.smooth_method.unwrap_or_default(),
+            "mode": p.mode,
+        })
+    }
+}
+
+/// Moves `cloud`'s points to `out` (one per point, in order), counting the shifts; MLS also
+/// writes the fitted normal, turned to agree with the input normal when there was one.
+pub(crate) fn apply_smoothed(
+    cloud: &mut crate::cloud::PointCloud,
+    out: &[sm::Smoothed],
+    method: SmoothMethod,
+    shift: &mut Shift,
+) {
     for (o, q) in out.iter().zip(&cloud.positions) {
         let d = (0..3)
             .map(|k| (o.position[k] - q[k]).powi(2))
             .sum::<f64>()
             .sqrt();
         if d > 0.0 {
-            moved += 1;
-            max_shift = max_shift.max(d);
+            shift.moved += 1;
+            shift.max = shift.max.max(d);
         }
     }
     if method == SmoothMethod::Mls {
@@ -359,16 +381,21 @@ fn run_smooth(
         cloud.set_triple(names::NORMALS, &normals, ScalarType::F32);
     }
     cloud.positions = out.iter().map(|o| o.position).collect();
-    let summary = json!({
-        "inputPoints": cloud.len(),
-        "outputPoints": cloud.len(),
-        "outliers": 0,
-        "movedPoints": moved,
-        "maxShift": max_shift,
-        "method": p.method,
-        "smoothMethod": method,
-        "mode": p.mode,
-    });
+}
+
+/// `method: smooth`: every point in input order, moved; other fields kept. MLS also writes the
+/// fitted surface normal (`nx ny nz`, turned to agree with the input normal when there was one).
+fn run_smooth(
+    p: &Params,
+    mut cloud: crate::cloud::PointCloud,
+    progress: &dyn Progress,
+) -> JobResult {
+    let method = p.smooth_method.unwrap_or_default();
+    let out = sm::smooth(&cloud.positions, smooth_params(p), progress)?;
+    progress.check()?;
+    let mut shift = Shift::default();
+    apply_smoothed(&mut cloud, &out, method, &mut shift);
+    let summary = shift.summary(p, cloud.len());
     progress.report(1.0, "done");
     Ok(JobOutput {
         summary,

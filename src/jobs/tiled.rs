@@ -95,6 +95,9 @@ pub enum Rule {
         params: StatisticalParams,
         mode: filter::Mode,
     },
+    /// `filter` `smooth` (MLS or RBF). Halo = the radius, as for radiusOutlier, and the smoother
+    /// sums each point's neighbours in input-index order, which a tile keeps: the same sums.
+    Smooth(filter::Params),
 }
 
 impl Rule {
@@ -121,6 +124,9 @@ impl Rule {
                     mode: p.mode,
                 })
             }
+            JobSpec::Filter(p) if p.method == filter::Method::Smooth => {
+                Some(Rule::Smooth(p.clone()))
+            }
             _ => None,
         }
     }
@@ -132,6 +138,7 @@ impl Rule {
     fn suffix(&self) -> &'static str {
         match self {
             Rule::Voxel { .. } => "voxel",
+            Rule::Smooth(_) => "smoothed",
             _ => "filtered",
         }
     }
@@ -544,6 +551,7 @@ pub fn run(
                 progress,
             )?
         }
+        Rule::Smooth(p) => merge_smooth(source, &survey, &scratch, n_tiles, p, &path, progress)?,
         Rule::StatisticalOutlier { params, mode } => {
             let thr = sor_threshold(&scratch, n_tiles, params, progress)?;
             let decide = |v: f64| thr.is_outlier(v);
@@ -692,6 +700,7 @@ fn initial_halo(rule: &Rule, plan: &TilePlan) -> f64 {
     match rule {
         Rule::Voxel { .. } => 0.0,
         Rule::RadiusOutlier { radius, .. } => *radius,
+        Rule::Smooth(p) => filter::smooth_params(p).radius,
         Rule::StatisticalOutlier { params, .. } => {
             // The radius holding k points at the mean x/y density, doubled: most points' k-th
             // neighbour is well inside it, and the few that are not are redone.
@@ -917,6 +926,25 @@ fn process_tile(
                 progress,
             )?;
             owned_values(&cloud, &owned, &keys, |i| f64::from(u8::from(mask[i])))
+        }
+        Rule::Smooth(p) => {
+            let out =
+                crate::algo::smooth::smooth(&cloud.positions, filter::smooth_params(p), progress)?;
+            let mut positions = Vec::new();
+            let mut normals = Vec::new();
+            let mut out_keys = Vec::new();
+            for (i, o) in out.iter().enumerate() {
+                if owned[i] {
+                    positions.push(o.position);
+                    normals.push(o.normal);
+                    out_keys.push(keys[i]);
+                }
+            }
+            let mut result = PointCloud::from_positions(positions);
+            result.position_type = ScalarType::F64;
+            result.set_triple(crate::cloud::names::NORMALS, &normals, ScalarType::F64);
+            let schema = Schema::of(&result, 8);
+            (result, out_keys, schema)
         }
         Rule::StatisticalOutlier { params, .. } => {
             let (avg, kth) =
@@ -1237,6 +1265,84 @@ fn sor_threshold(
         params.std_ratio,
         drop_zero,
     ))
+}
+
+/// The final pass of `smooth`: the input again, each point moved to its tile's result (and given
+/// its normal, for MLS) exactly as the whole-cloud job does it, run by run.
+fn merge_smooth(
+    source: &dyn Source,
+    survey: &Survey,
+    scratch: &Scratch,
+    n_tiles: usize,
+    p: &filter::Params,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    let method = p.smooth_method.unwrap_or_default();
+    // The moved positions decide the position type; non-finite points stay, and are exact.
+    let mut exact = true;
+    {
+        let mut m = Merge::open(scratch, n_tiles)?;
+        while let Some((_, t, r)) = m.next()? {
+            exact &= f32_exact(&m.run(t).positions[r]);
+            m.advance(t)?;
+        }
+    }
+    let s = survey.stats();
+    let mut template = PointCloud {
+        position_type: survey.position_type,
+        fields: s
+            .fields
+            .iter()
+            .map(|f| Field {
+                name: f.name.clone(),
+                data: FieldData::with_capacity(f.ty, 0),
+            })
+            .collect(),
+        meta: survey.decoded.meta.clone(),
+        ..Default::default()
+    };
+    if method == filter::SmoothMethod::Mls {
+        template.set_triple(crate::cloud::names::NORMALS, &[], ScalarType::F32);
+    }
+    let n = survey.raw.points;
+    let mut out = Output::create(path, n, survey.written(exact), &template)?;
+    let mut m = Merge::open(scratch, n_tiles)?;
+    let mut next = m.next()?;
+    let mut shift = filter::Shift::default();
+    let mut index = 0u64;
+    each_run(source, |run| {
+        progress.check()?;
+        progress.report(index as f64 / n.max(1) as f64, "writing the result");
+        let mut run = survey.finish_run(run);
+        let mut moved = Vec::with_capacity(run.len());
+        for (r, q) in run.positions.iter().enumerate() {
+            let i = (index + r as u64) as u128;
+            moved.push(match next {
+                Some((key, t, row)) if key == i => {
+                    let res = m.run(t);
+                    let normal = [0, 1, 2].map(|k| res.fields[k].data.get_f64(row));
+                    let o = crate::algo::smooth::Smoothed {
+                        position: res.positions[row],
+                        normal,
+                    };
+                    m.advance(t)?;
+                    next = m.next()?;
+                    o
+                }
+                // Non-finite: left as it is, with no normal (as the smoother does).
+                _ => crate::algo::smooth::Smoothed {
+                    position: *q,
+                    normal: [f64::NAN; 3],
+                },
+            });
+        }
+        index += run.len() as u64;
+        filter::apply_smoothed(&mut run, &moved, method, &mut shift);
+        out.run(&run)
+    })?;
+    let stats = out.finish(&template)?;
+    Ok((shift.summary(p, n as usize), stats))
 }
 
 /// The final pass of a filter: the input again, each point kept or labelled by its tile's value

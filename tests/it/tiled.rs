@@ -164,8 +164,21 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
         assert_eq!(got.fields.len(), want.fields.len(), "fields");
         for (f, g) in got.fields.iter().zip(&want.fields) {
             assert_eq!(f.name, g.name);
-            assert_eq!(f.data, g.data, "{strategy:?}: field {}", f.name);
+            assert_eq!(f.data.scalar_type(), g.data.scalar_type(), "{}", f.name);
+            for i in 0..f.data.len() {
+                let (a, b) = (f.data.get_f64(i), g.data.get_f64(i));
+                assert!(
+                    a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                    "{strategy:?}: field {} at {i}: {a} vs {b}",
+                    f.name
+                );
+            }
         }
+        // And the file itself: what the whole-cloud writer makes of the whole result.
+        assert!(
+            std::fs::read(&t.path).unwrap() == encode_ply(&whole.clouds[0].cloud),
+            "{strategy:?}: the result files differ"
+        );
         let mut summary = t.summary.clone();
         assert_eq!(summary["tiles"], json!(t.tiles));
         assert_eq!(summary["tilesReused"], json!(0));
@@ -217,6 +230,10 @@ fn sor(k: usize, ratio: f64, mode: &str) -> Value {
     json!({"type": "filter", "params": {"method": "statisticalOutlier", "nbNeighbors": k, "stdRatio": ratio, "mode": mode}})
 }
 
+fn smooth(r: f64, method: &str) -> Value {
+    json!({"type": "filter", "params": {"method": "smooth", "radius": r, "smoothMethod": method}})
+}
+
 #[test]
 fn tiled_voxel_equals_whole_on_a_street_scene() {
     let c = street();
@@ -239,6 +256,8 @@ fn tiled_filters_equal_whole_on_a_street_scene() {
     same(&c, Format::Ply, ror(4, 0.15, "label"), budget, 3000);
     assert!(same(&c, Format::Ply, sor(20, 2.0, "remove"), budget, 3000) > 50);
     same(&c, Format::Ply, sor(8, 1.0, "label"), budget, 3000);
+    assert!(same(&c, Format::Ply, smooth(0.3, "mls"), budget, 3000) > 50);
+    same(&c, Format::Ply, smooth(0.2, "rbf"), budget, 3000);
 }
 
 #[test]
@@ -249,6 +268,7 @@ fn tiled_jobs_equal_whole_on_isprs_terrain_in_utm() {
     assert!(same(&c, Format::Ply, voxel(1.0), budget, 5000) > 20);
     same(&c, Format::Ply, ror(3, 1.5, "remove"), budget, 5000);
     same(&c, Format::Ply, sor(12, 2.0, "remove"), budget, 5000);
+    same(&c, Format::Ply, smooth(2.0, "mls"), budget, 5000);
     let _ = data("fixtures/samp11-utm.ply");
 }
 
@@ -271,6 +291,14 @@ fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
     same(&labelled, Format::Ply, ror(5, 0.12, "label"), 700, 2000);
     same(&c, Format::Ply, sor(10, 1.5, "label"), 700, 2000);
     same(&c, Format::Ply, ror(5, 0.12, "remove"), 700, 2000);
+    // Input normals: MLS turns its normals to agree with them, and keeps their type.
+    let mut with_normals = c.clone();
+    with_normals.set_triple(
+        pointd::cloud::names::NORMALS,
+        &vec![[0.0, 0.0, -1.0]; n],
+        ScalarType::F64,
+    );
+    same(&with_normals, Format::Ply, smooth(0.15, "mls"), 700, 2000);
     // Through LAS: the decode drops all-zero flags and quantises to 1 mm.
     same(&c, Format::Las, voxel(0.25), 900, 2000);
     same(&c, Format::Laz, sor(6, 1.0, "remove"), 900, 2000);
@@ -324,6 +352,7 @@ proptest! {
         same(&c, Format::Ply, voxel(0.7), budget, run);
         same(&c, Format::Ply, ror(k.min(10), 0.9, "remove"), budget, run);
         same(&c, Format::Ply, sor(k, 1.0, "remove"), budget, run);
+        same(&c, Format::Ply, smooth(1.1, "mls"), budget, run);
     }
 }
 
@@ -341,6 +370,7 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
         json!({"voxelSize": 0.1}),
         json!({"method": "radiusOutlier", "nbPoints": 6, "radius": 0.25}),
         json!({"method": "statisticalOutlier", "nbNeighbors": 16, "stdRatio": 1.5, "mode": "label"}),
+        json!({"method": "smooth", "radius": 0.3}),
     ] {
         let kind = if params.get("voxelSize").is_some() {
             "downsample"
