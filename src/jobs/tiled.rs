@@ -801,8 +801,17 @@ fn split(
             }
         }
         None => {
+            // Reserved at the owned count plus a tenth for the halo, so a batch holds about what
+            // it was planned for rather than up to twice that after the vectors double.
             gathered = (0..n_tiles)
-                .map(|_| (empty_like(template), Vec::new()))
+                .map(|t| {
+                    let cap = if active[t] {
+                        (plan.tiles[t].points + plan.tiles[t].points / 10) as usize
+                    } else {
+                        0
+                    };
+                    (with_capacity(template, cap), Vec::with_capacity(cap))
+                })
                 .collect()
         }
     }
@@ -1091,20 +1100,25 @@ fn push_row(dst: &mut PointCloud, src: &PointCloud, r: usize) {
     }
 }
 
-fn empty_like(c: &PointCloud) -> PointCloud {
+/// An empty cloud with `c`'s columns, room for `cap` points.
+fn with_capacity(c: &PointCloud, cap: usize) -> PointCloud {
     PointCloud {
-        positions: Vec::new(),
+        positions: Vec::with_capacity(cap),
         position_type: c.position_type,
         fields: c
             .fields
             .iter()
             .map(|f| Field {
                 name: f.name.clone(),
-                data: FieldData::with_capacity(f.data.scalar_type(), 0),
+                data: FieldData::with_capacity(f.data.scalar_type(), cap),
             })
             .collect(),
         meta: c.meta.clone(),
     }
+}
+
+fn empty_like(c: &PointCloud) -> PointCloud {
+    with_capacity(c, 0)
 }
 
 /// A PLY result file being written, with its statistics.
