@@ -744,9 +744,12 @@ fn near_runs(
         .iter()
         .map(|&t| {
             let [lo, hi] = plan.bounds(t);
-            // Wider than the halo test's rounding margin (relative to the coordinates).
-            let m = |a: f64, b: f64| 1e-6 * (1.0 + a.abs().min(b.abs()));
-            let h = halo[t] * (1.0 + 1e-6) + m(lo[0], hi[0]) + m(lo[1], hi[1]);
+            // Wider than the halo test's rounding margin (relative to the coordinates; a side
+            // at infinity has no magnitude, or the margin would be infinite too).
+            let mag = |v: f64| if v.is_finite() { v.abs() } else { 0.0 };
+            // Ten times the halo test's `slack` (1e-9 of the coordinates), a few centimetres at UTM.
+            let m = |a: f64, b: f64| 1e-8 * (1.0 + mag(a).max(mag(b)));
+            let h = halo[t] * (1.0 + 1e-8) + m(lo[0], hi[0]) + m(lo[1], hi[1]);
             [lo[0] - h, lo[1] - h, hi[0] + h, hi[1] + h]
         })
         .collect();

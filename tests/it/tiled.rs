@@ -202,10 +202,12 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
         if strategy == Strategy::Gather && matches!(format, Format::Las | Format::Laz) {
             assert!(calls > 1, "LAS gathering seeks: {calls} ranged passes");
             // Gathering passes read only the runs near their tiles, not the whole cloud each.
+            // Each pass reads the runs near its batch: on these scan-ordered clouds well under
+            // half the cloud on average, not all of it.
             let asked = src.ranged_points.load(std::sync::atomic::Ordering::Relaxed);
             assert!(
-                asked < calls * cloud.len() as u64,
-                "{asked} of {calls} x {}",
+                2 * asked <= calls * cloud.len() as u64,
+                "{asked} points read in {calls} passes over {}",
                 cloud.len()
             );
         }
@@ -299,6 +301,19 @@ fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
         ScalarType::F64,
     );
     same(&with_normals, Format::Ply, smooth(0.15, "mls"), 700, 2000);
+    // A strip along x, in scan order: its tiles span the whole y range (both sides infinite).
+    let strip = PointCloud::from_positions(
+        (0..30_000)
+            .map(|i| {
+                [
+                    512_000.0 + i as f64 * 0.01,
+                    5_400_000.0 + (i % 7) as f64 * 0.3,
+                    0.0,
+                ]
+            })
+            .collect(),
+    );
+    same(&strip, Format::Laz, voxel(0.05), 900, 2000);
     // Through LAS: the decode drops all-zero flags and quantises to 1 mm.
     same(&c, Format::Las, voxel(0.25), 900, 2000);
     same(&c, Format::Laz, sor(6, 1.0, "remove"), 900, 2000);
