@@ -75,6 +75,7 @@ macro_rules! each_variant {
         }
     };
 }
+pub(crate) use each_variant;
 
 pub mod stats;
 

@@ -6,7 +6,7 @@ use std::fs::File;
 use std::io::{self, BufReader, BufWriter, Read, Write};
 use std::path::Path;
 
-use crate::cloud::{Field, FieldData, PointCloud, ScalarType};
+use crate::cloud::{Field, FieldData, PointCloud, ScalarType, each_variant};
 
 const MAGIC: &[u8; 8] = b"PDSPILL2";
 
@@ -68,21 +68,6 @@ fn type_code(t: ScalarType) -> u8 {
 
 fn bad(what: &str) -> io::Error {
     io::Error::new(io::ErrorKind::InvalidData, format!("spill file: {what}"))
-}
-
-macro_rules! column_bytes {
-    ($data:expr, $v:ident => $body:expr) => {
-        match $data {
-            FieldData::I8($v) => $body,
-            FieldData::U8($v) => $body,
-            FieldData::I16($v) => $body,
-            FieldData::U16($v) => $body,
-            FieldData::I32($v) => $body,
-            FieldData::U32($v) => $body,
-            FieldData::F32($v) => $body,
-            FieldData::F64($v) => $body,
-        }
-    };
 }
 
 /// A column type read from its little-endian bytes.
@@ -177,7 +162,7 @@ impl SpillWriter {
             if f.name != *name || f.data.scalar_type() != *ty || f.data.len() != n {
                 return Err(bad("a run's field does not match its schema"));
             }
-            column_bytes!(&f.data, v => for x in v { b.extend_from_slice(&x.to_le_bytes()) });
+            each_variant!(&f.data, v => for x in v { b.extend_from_slice(&x.to_le_bytes()) });
         }
         self.out.write_all(b)?;
         self.points += n as u64;
@@ -298,7 +283,7 @@ impl SpillReader {
         for (name, ty) in &self.schema.fields {
             let mut data = FieldData::with_capacity(*ty, n);
             let raw = take(ty.size() * n);
-            column_bytes!(&mut data, v => extend_le(v, raw));
+            each_variant!(&mut data, v => extend_le(v, raw));
             fields.push(Field {
                 name: name.clone(),
                 data,

@@ -298,6 +298,25 @@ impl Survey {
         }
     }
 
+    /// An empty cloud with the input's columns, position type and metadata, as the whole-cloud
+    /// decode gives them: what a result that keeps every input point or field starts from.
+    fn output_template(&self) -> PointCloud {
+        PointCloud {
+            position_type: self.position_type,
+            fields: self
+                .stats()
+                .fields
+                .iter()
+                .map(|f| Field {
+                    name: f.name.clone(),
+                    data: FieldData::with_capacity(f.ty, 0),
+                })
+                .collect(),
+            meta: self.decoded.meta.clone(),
+            ..Default::default()
+        }
+    }
+
     /// The final statistics (what the stored cloud's metadata says).
     fn stats(&self) -> CloudStats {
         let mut s = self.raw.clone();
@@ -1305,20 +1324,7 @@ fn merge_smooth(
             m.advance(t)?;
         }
     }
-    let s = survey.stats();
-    let mut template = PointCloud {
-        position_type: survey.position_type,
-        fields: s
-            .fields
-            .iter()
-            .map(|f| Field {
-                name: f.name.clone(),
-                data: FieldData::with_capacity(f.ty, 0),
-            })
-            .collect(),
-        meta: survey.decoded.meta.clone(),
-        ..Default::default()
-    };
+    let mut template = survey.output_template();
     if method == filter::SmoothMethod::Mls {
         template.set_triple(crate::cloud::names::NORMALS, &[], ScalarType::F32);
     }
@@ -1393,22 +1399,7 @@ fn merge_filter(
     }
     let n = survey.raw.points;
     let kept = n - outliers;
-    let mut template = {
-        let s = survey.stats();
-        PointCloud {
-            position_type: survey.position_type,
-            fields: s
-                .fields
-                .iter()
-                .map(|f| Field {
-                    name: f.name.clone(),
-                    data: FieldData::with_capacity(f.ty, 0),
-                })
-                .collect(),
-            meta: survey.decoded.meta.clone(),
-            ..Default::default()
-        }
-    };
+    let mut template = survey.output_template();
     match mode {
         filter::Mode::Remove => template.meta.organized = None,
         // As `set_field`: an input's own `outlier` column is replaced where it stands.
