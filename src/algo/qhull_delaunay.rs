@@ -99,9 +99,13 @@ pub fn qhull_tetrahedra(points: &[[f64; 3]]) -> Result<Vec<[u32; 4]>, QhullFailu
 fn qhull_failure(e: &qhull::QhError<'_>) -> QhullFailure {
     let message = e.error_message.clone().unwrap_or_else(|| e.to_string());
     // Input errors that are degenerate geometry: QH6019 (all sites equal, 'Qbb' cannot scale),
-    // QH6239 (cospherical initial simplex; Qhull would need 'Qz', which Open3D does not pass).
+    // QH6239 (cospherical initial simplex; Qhull would need 'Qz', which Open3D does not pass),
+    // QH6012/QH6013 (the lifted sites span fewer than 4 dimensions: every point shares a coordinate,
+    // e.g. four copies of one point and one more point).
     let degenerate = PRECISION_EXITS.contains(&e.kind.error_code())
-        || ["QH6019", "QH6239"].iter().any(|c| message.contains(c));
+        || ["QH6012", "QH6013", "QH6019", "QH6239"]
+            .iter()
+            .any(|c| message.contains(c));
     QhullFailure {
         degenerate,
         message: message.trim().to_string(),

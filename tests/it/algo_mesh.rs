@@ -200,6 +200,29 @@ fn qhull_failures_come_back_as_errors_and_fall_back_to_exact() {
     ];
     let f = qhull_tetrahedra(&pts).unwrap_err();
     assert!(f.degenerate && f.message.contains("QH6239"), "{f:?}");
+    // Every site shares x (four copies of one point and one more): QH6013, found by the proptest
+    // below in CI. It is degenerate, so the job falls back to the exact Delaunay (no tetrahedra).
+    let same_x = vec![
+        [1.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [1.0, 0.0, 1.0],
+    ];
+    let f = qhull_tetrahedra(&same_x).unwrap_err();
+    assert!(f.degenerate && f.message.contains("QH6013"), "{f:?}");
+    let (mesh, used) = alpha_shape_used(
+        &same_x,
+        &AlphaShapeParams {
+            alpha: 0.5,
+            triangulation: Triangulation::Qhull,
+        },
+        &NoProgress,
+    )
+    .unwrap();
+    assert_eq!(used, Triangulation::Exact);
+    check_mesh(&mesh).unwrap();
+    assert!(mesh.triangles.is_empty());
     // Flat input: QH6154 (singular initial simplex).
     let f = qhull_tetrahedra(&lattice(5, 5, 1, 1.0, [0.0; 3])).unwrap_err();
     assert!(f.degenerate, "{f:?}");
