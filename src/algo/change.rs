@@ -407,16 +407,20 @@ fn core_normals(
     let pts = epoch1.points();
     let radii = params.normal_radii.as_slice();
     let largest = params.normal_radii.largest();
+    let ids = epoch1.slot_ids();
     par_map_in_order(order, core.len(), NONE, progress, "m3c2: normals", |i| {
         let q = &core[i];
         let mut hood = Vec::new();
         epoch1.radius_visit_slots(q, largest * largest, |s, d2| {
-            hood.push((pts[s as usize], d2))
+            hood.push((ids[s as usize], s, d2))
         });
+        // Summed in input order, not the kd-tree's: a tile's own tree then gives the same sums
+        // (tiled M3C2 equals the whole cloud's bit for bit).
+        hood.sort_unstable_by_key(|h| h.0);
         let mut best: Option<(f64, [f64; 3], f64)> = None;
         for &r in radii {
             let r2 = r * r;
-            let within = hood.iter().filter(|h| h.1 < r2).map(|h| h.0);
+            let within = hood.iter().filter(|h| h.2 < r2).map(|h| pts[h.1 as usize]);
             // The population covariance has the sample covariance's eigenvectors and planarity.
             let Some((vals, vecs)) = covariance_eigen(within) else {
                 continue;
@@ -488,32 +492,43 @@ fn cylinder_moments(index: &KdIndex, c: &[f64; 3], n: &[f64; 3], params: &M3c2Pa
     let ball2 = (r * r + slab_half * slab_half) * (1.0 + 1e-12);
     let slab_count = slabs as usize;
     let pts = index.points();
-    let mut m = Moments::default();
-    for k in 0..slab_count {
-        let offset = (2.0 * k as f64 + 1.0 - slabs) * slab_half;
-        let mid = [
-            c[0] + offset * n[0],
-            c[1] + offset * n[1],
-            c[2] + offset * n[2],
-        ];
-        index.radius_visit_slots(&mid, ball2, |s, _| {
-            let p = &pts[s as usize];
-            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
-            let t = dot(&d, n);
-            if t.abs() > half {
-                return;
-            }
-            let own = (((t + half) / (2.0 * slab_half)) as usize).min(slab_count - 1);
-            if own != k {
-                return;
-            }
-            let axis2 = dot(&d, &d) - t * t;
-            if axis2 <= r * r {
-                m.push(t);
-            }
-        });
-    }
-    m
+    let ids = index.slot_ids();
+    thread_local! { static HITS: std::cell::RefCell<Vec<(u32, f64)>> = const { std::cell::RefCell::new(Vec::new()) }; }
+    HITS.with(|h| {
+        let mut hits = h.borrow_mut();
+        hits.clear();
+        for k in 0..slab_count {
+            let offset = (2.0 * k as f64 + 1.0 - slabs) * slab_half;
+            let mid = [
+                c[0] + offset * n[0],
+                c[1] + offset * n[1],
+                c[2] + offset * n[2],
+            ];
+            index.radius_visit_slots(&mid, ball2, |s, _| {
+                let p = &pts[s as usize];
+                let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+                let t = dot(&d, n);
+                if t.abs() > half {
+                    return;
+                }
+                let own = (((t + half) / (2.0 * slab_half)) as usize).min(slab_count - 1);
+                if own != k {
+                    return;
+                }
+                let axis2 = dot(&d, &d) - t * t;
+                if axis2 <= r * r {
+                    hits.push((ids[s as usize], t));
+                }
+            });
+        }
+        // Welford's sums depend on the order: input order, as for the normals.
+        hits.sort_unstable_by_key(|h| h.0);
+        let mut m = Moments::default();
+        for &(_, t) in hits.iter() {
+            m.push(t);
+        }
+        m
+    })
 }
 
 /// Parameters of [`change_regions`].
