@@ -202,12 +202,40 @@ impl TilePlan {
         if max_halo <= 0.0 {
             return;
         }
-        let g = &self.grid;
         let reach = max_halo + slack(max_halo, p);
         // Most points are deep inside their own tile: no other tile's halo reaches them.
         if self.room(owner, p, 0.0) > 2.0 * reach {
             return;
         }
+        self.near_tiles(p, reach, |t| {
+            if t != owner && self.within(t, p, halo[t]) {
+                f(t)
+            }
+        });
+    }
+
+    /// Calls `f` with every tile whose box, grown by `halo[t]`, holds `p` (x/y), its owner
+    /// included: for the points of a second cloud, which may lie in cells this plan's cloud left
+    /// empty or outside its grid.
+    pub fn tiles_within(
+        &self,
+        p: &[f64; 3],
+        halo: &[f64],
+        max_halo: f64,
+        mut f: impl FnMut(usize),
+    ) {
+        let reach = max_halo + slack(max_halo, p);
+        self.near_tiles(p, reach, |t| {
+            if self.within(t, p, halo[t]) {
+                f(t)
+            }
+        });
+    }
+
+    /// Every tile with a cell within `reach` of `p` (x/y; clamped to the grid, whose border tiles
+    /// reach to infinity), each once, ascending.
+    fn near_tiles(&self, p: &[f64; 3], reach: f64, f: impl FnMut(usize)) {
+        let g = &self.grid;
         let range = |a: usize| {
             let lo = g.raw_cell(a, p[a] - reach) - 1;
             let hi = g.raw_cell(a, p[a] + reach) + 1;
@@ -218,7 +246,7 @@ impl TilePlan {
         };
         let (x0, x1) = range(0);
         let (y0, y1) = range(1);
-        let mut near: Vec<usize> = if (x1 - x0 + 1) * (y1 - y0 + 1) > 4 * self.tiles.len() + 64 {
+        let near: Vec<usize> = if (x1 - x0 + 1) * (y1 - y0 + 1) > 4 * self.tiles.len() + 64 {
             (0..self.tiles.len()).collect()
         } else {
             let mut v = Vec::new();
@@ -234,8 +262,7 @@ impl TilePlan {
             v.dedup();
             v
         };
-        near.retain(|&t| t != owner && self.within(t, p, halo[t]));
-        near.into_iter().for_each(&mut f);
+        near.into_iter().for_each(f);
     }
 
     /// The larger side of the grid: a halo this wide holds every point.

@@ -135,7 +135,7 @@ pub fn run(
         path: input.to_path_buf(),
         format,
     };
-    let res = pool.install(|| tiled::run(rule, &source, &settings, progress));
+    let res = pool.install(|| tiled::run(rule, &source, None, &settings, progress));
     let out = match res {
         Ok(t) => {
             if let Some((path, _)) = output {

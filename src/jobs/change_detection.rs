@@ -440,7 +440,7 @@ pub(crate) fn stats_json(values: &[f64]) -> Value {
     v
 }
 
-fn region_json(r: &ChangeRegion) -> Value {
+pub(crate) fn region_json(r: &ChangeRegion) -> Value {
     let mut v = finite_object(&[("meanChange", r.mean_change), ("maxChange", r.max_change)]);
     v["id"] = r.id.into();
     v["count"] = r.count.into();
@@ -477,6 +477,18 @@ pub(crate) fn run_m3c2(
     progress: &dyn Progress,
 ) -> Result<M3c2Result, AlgoError> {
     let o = shared_origin(&[epoch1, epoch2, core]);
+    run_m3c2_about(p, epoch1, epoch2, core, o, progress)
+}
+
+/// [`run_m3c2`] centred on origin `o` (a tiled job's is the whole cloud's).
+pub(crate) fn run_m3c2_about(
+    p: &Params,
+    epoch1: &[[f64; 3]],
+    epoch2: &[[f64; 3]],
+    core: &[[f64; 3]],
+    o: [f64; 3],
+    progress: &dyn Progress,
+) -> Result<M3c2Result, AlgoError> {
     let i1 = KdIndex::new(&centred(epoch1, o))?;
     let i2 = KdIndex::new(&centred(epoch2, o))?;
     let mut params = p.m3c2_params();
@@ -528,7 +540,7 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
         }
         Method::M3c2 => {
             // py4dgeo's epoch 1 is the reference (before); the core points and normals come from it.
-            let mut core = p.core_points(&reference, &mut inputs, progress)?;
+            let core = p.core_points(&reference, &mut inputs, progress)?;
             let res = run_m3c2(
                 p,
                 &reference.positions,
@@ -548,18 +560,24 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
             summary["distance"] = stats_json(&res.distance);
             summary["significant"] = significance_json(&res, &significant);
             summary["regions"] = regions.iter().map(region_json).collect();
-            core.set_normals(&res.normals);
-            put_m3c2_fields(&mut core, &res, &significant, "");
             Ok(JobOutput {
                 summary,
                 clouds: vec![OutputCloud {
                     suffix: "m3c2".into(),
-                    cloud: core,
+                    cloud: m3c2_cloud(core.positions, &res),
                 }],
                 artifacts: vec![],
             })
         }
     }
+}
+
+/// The m3c2 result cloud: the core points with their normals and M3C2 fields.
+pub(crate) fn m3c2_cloud(core: Vec<[f64; 3]>, res: &M3c2Result) -> PointCloud {
+    let mut cloud = PointCloud::from_positions(core);
+    cloud.set_normals(&res.normals);
+    put_m3c2_fields(&mut cloud, res, &res.significant(), "");
+    cloud
 }
 
 /// Writes distance, lod, significant, spread1, spread2, n1, n2, normalScale (each name + `suffix`).

@@ -14,9 +14,11 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 
+use super::change_detection::{self as cd, CorePoints};
 use super::{JobError, JobSpec, downsample, filter};
+use crate::algo::change::{M3c2Result, change_regions};
 use crate::algo::filter::{self as f, SorThreshold, StatisticalParams};
-use crate::algo::spatial::{VoxelGrid, is_finite3, pack_key};
+use crate::algo::spatial::{KdIndex, VoxelGrid, is_finite3, pack_key};
 use crate::algo::tile::{CellGrid, TilePlan, count_cells};
 use crate::algo::{self, Progress};
 use crate::cloud::stats::{CloudStats, fits_bytes};
@@ -98,6 +100,17 @@ pub enum Rule {
     /// `filter` `smooth` (MLS or RBF). Halo = the radius, as for radiusOutlier, and the smoother
     /// sums each point's neighbours in input-index order, which a tile keeps: the same sums.
     Smooth(filter::Params),
+    /// `changeDetection` c2c: `cloud` is tiled, each tile gets the `reference` points within its
+    /// halo. With `maxDistance` the halo is that distance (a nearer reference point is nearer in
+    /// x/y too); without, halos grow as for statisticalOutlier (k = 1) until every owned point's
+    /// nearest reference point is inside its tile's halo.
+    C2c { max_distance: Option<f64> },
+    /// `changeDetection` m3c2: the `reference` (epoch 1, the core points' cloud) is tiled, each
+    /// tile gets both epochs within the halo max(largest normal radius, √(r² + h²)) (h the
+    /// cylinder half-length): every point a normal or a cylinder counts is within it. Both sum
+    /// in input order (see `algo::change::m3c2`), around the whole cloud's origin, so the sums are
+    /// the whole cloud's. Core points "all" or `everyN`.
+    M3c2(Box<cd::Params>),
 }
 
 impl Rule {
@@ -127,6 +140,19 @@ impl Rule {
             JobSpec::Filter(p) if p.method == filter::Method::Smooth => {
                 Some(Rule::Smooth(p.clone()))
             }
+            // ICP aligns the whole clouds, and core points from a voxel grid or another cloud are
+            // not chosen tile by tile: those run whole.
+            JobSpec::ChangeDetection(p) if p.align.is_none() => match p.method {
+                cd::Method::C2c => Some(Rule::C2c {
+                    max_distance: p.max_distance,
+                }),
+                cd::Method::M3c2 => match p.core_points {
+                    None | Some(CorePoints::All(_) | CorePoints::EveryN { .. }) => {
+                        Some(Rule::M3c2(Box::new(p.clone())))
+                    }
+                    _ => None,
+                },
+            },
             _ => None,
         }
     }
@@ -139,8 +165,25 @@ impl Rule {
         match self {
             Rule::Voxel { .. } => "voxel",
             Rule::Smooth(_) => "smoothed",
+            Rule::C2c { .. } => "c2c",
+            Rule::M3c2(_) => "m3c2",
             _ => "filtered",
         }
+    }
+
+    /// The input role that is tiled, and the role of the second input each tile also gets.
+    pub fn roles(&self) -> (&'static str, Option<&'static str>) {
+        match self {
+            Rule::C2c { .. } => ("cloud", Some("reference")),
+            Rule::M3c2(_) => ("reference", Some("cloud")),
+            _ => ("cloud", None),
+        }
+    }
+
+    /// Whether the tiled cloud's non-finite points are results too (M3C2 on all points keeps them
+    /// as core points with undefined values); they go to tile 0.
+    fn keeps_non_finite(&self) -> bool {
+        matches!(self, Rule::M3c2(p) if matches!(p.core_points, None | Some(CorePoints::All(_))))
     }
 }
 
@@ -265,6 +308,31 @@ struct Survey {
 }
 
 impl Survey {
+    /// One decode of `source`, counting its points into `counted` on the way.
+    fn read(
+        source: &dyn Source,
+        counted: &mut Counting,
+        progress: &dyn Progress,
+    ) -> Result<Survey, JobError> {
+        let mut raw = CloudStats::default();
+        let mut position_type = None;
+        let mut all_f32 = true;
+        let decoded = each_run(source, |run| {
+            progress.check()?;
+            raw.add(&run);
+            position_type.get_or_insert(run.position_type);
+            all_f32 &= run.positions.iter().all(f32_exact);
+            counted.add(&run);
+            Ok(())
+        })?;
+        Ok(Survey {
+            decoded,
+            raw,
+            position_type: position_type.unwrap_or(ScalarType::F32),
+            all_f32,
+        })
+    }
+
     /// The run as the whole-cloud decode would have it: LAS flags no point sets dropped, text
     /// colours narrowed (see `io::Decoded`).
     fn finish_run(&self, mut run: PointCloud) -> PointCloud {
@@ -341,6 +409,11 @@ impl Scratch {
         self.path(&format!("in-{t}.spill"))
     }
 
+    /// Tile `t`'s points of the second input.
+    fn second_input(&self, t: usize) -> PathBuf {
+        self.path(&format!("sec-{t}.spill"))
+    }
+
     fn output(&self, t: usize) -> PathBuf {
         self.path(&format!("out-{t}.spill"))
     }
@@ -359,9 +432,11 @@ impl Scratch {
 
 /// Runs `rule` on `source` tiled. Reports progress per tile; checks cancel between and inside
 /// tiles.
+/// The second input of a two-input rule (`Rule::roles`), given as `second`.
 pub fn run(
     rule: &Rule,
     source: &dyn Source,
+    second: Option<&dyn Source>,
     settings: &Settings,
     progress: &dyn Progress,
 ) -> Result<Tiled, JobError> {
@@ -375,24 +450,8 @@ pub fn run(
     let hinted = source
         .bounds_hint()
         .and_then(|(lo, hi)| grid_for(rule, lo, hi).ok());
-    let mut raw = CloudStats::default();
-    let mut position_type = None;
-    let mut all_f32 = true;
     let mut counted = Counting::new(hinted.map(|g| g.0));
-    let decoded = each_run(source, |run| {
-        progress.check()?;
-        raw.add(&run);
-        position_type.get_or_insert(run.position_type);
-        all_f32 &= run.positions.iter().all(f32_exact);
-        counted.add(&run);
-        Ok(())
-    })?;
-    let survey = Survey {
-        decoded,
-        raw,
-        position_type: position_type.unwrap_or(ScalarType::F32),
-        all_f32,
-    };
+    let survey = Survey::read(source, &mut counted, progress)?;
     let stats = survey.stats();
     let Some((lo, hi)) = stats.bounds else {
         return Err(JobError::InvalidInput(
@@ -424,9 +483,24 @@ pub fn run(
     drop(counts);
     let n_tiles = plan.tiles.len();
     let schema_cloud = template(&survey, rule.needs_fields());
+    // The second input: its statistics, and its runs' boxes on this plan's grid for ranged reads.
+    let second = match (rule.roles().1, second) {
+        (None, _) => None,
+        (Some(role), None) => return Err(internal("the second input", format!("no {role}"))),
+        (Some(_), Some(src)) => {
+            progress.report(0.0, "tiling: reading the second input");
+            passes += 1;
+            let mut c = Counting::new(Some(grid));
+            let survey = Survey::read(src, &mut c, progress)?;
+            Some((src, survey, c.runs))
+        }
+    };
+    // The whole cloud's origin (M3C2 works around it: the same coordinates in every tile).
+    let origin = [0, 1, 2].map(|a| (lo[a] + hi[a]) / 2.0);
     let fingerprint = format!(
-        "{rule:?}|{}|{}|{:?}",
+        "{rule:?}|{}|{:?}|{}|{:?}",
         stats.points,
+        second.as_ref().map(|s| s.1.raw.points),
         settings.tile_points,
         plan.tiles
             .iter()
@@ -465,8 +539,9 @@ pub fn run(
                 let mut batches: Vec<Vec<usize>> = Vec::new();
                 let mut held = 0u64;
                 for &t in &todo {
-                    // Owned points plus a halo allowance.
-                    let est = plan.tiles[t].points + plan.tiles[t].points / 4;
+                    // Owned points plus a halo allowance (and as many of a second input).
+                    let est = (plan.tiles[t].points + plan.tiles[t].points / 4)
+                        * if second.is_some() { 2 } else { 1 };
                     match batches.last_mut() {
                         Some(b) if held + est <= settings.gather_points.max(1) => b.push(t),
                         _ => {
@@ -486,60 +561,86 @@ pub fn run(
             if batch.is_empty() {
                 continue;
             }
-            let mut memory = match strategy {
-                Strategy::Gather => {
-                    passes += 1;
-                    let ranges = near_runs(&plan, &halo, &batch, &runs);
-                    let got = split(
-                        source,
-                        &survey,
+            let inputs = [(source, &survey, &runs, false)]
+                .into_iter()
+                .chain(second.as_ref().map(|(src, sv, r)| (*src, sv, r, true)));
+            let mut memory: Vec<Vec<Option<TileInput>>> = Vec::new();
+            for (which, (src, sv, src_runs, is_second)) in inputs.enumerate() {
+                let how = SplitAs {
+                    second: is_second,
+                    keep_non_finite: !is_second && rule.keeps_non_finite(),
+                };
+                let split_to = |to: Option<&Scratch>, ranges: &[(u64, u64)]| {
+                    split(
+                        src,
+                        sv,
                         &plan,
                         &halo,
                         &batch,
                         &schema_cloud,
-                        None,
-                        &ranges,
+                        to,
+                        how,
+                        ranges,
                         progress,
-                    )?;
-                    got.into_iter().map(Some).collect()
-                }
-                _ => {
-                    let key = format!("split-{round}.done");
-                    if !scratch.done(&key, &fp) {
+                    )
+                };
+                memory.push(match strategy {
+                    Strategy::Gather => {
                         passes += 1;
-                        split(
-                            source,
-                            &survey,
-                            &plan,
-                            &halo,
-                            &batch,
-                            &schema_cloud,
-                            Some(&scratch),
-                            &[(0, survey.raw.points)],
-                            progress,
-                        )?;
-                        scratch.mark(&key, &fp)?;
+                        let ranges = near_runs(&plan, &halo, &batch, src_runs);
+                        let got = split_to(None, &ranges)?;
+                        got.into_iter().map(Some).collect()
                     }
-                    vec![None; n_tiles]
-                }
-            };
+                    _ => {
+                        let key = format!("split{which}-{round}.done");
+                        if !scratch.done(&key, &fp) {
+                            passes += 1;
+                            split_to(Some(&scratch), &[(0, sv.raw.points)])?;
+                            scratch.mark(&key, &fp)?;
+                        }
+                        vec![None; n_tiles]
+                    }
+                });
+            }
             for &t in &batch {
                 progress.check()?;
                 let label = format!("tile {}/{n_tiles}", t + 1);
                 progress.report(finished as f64 / pending.len() as f64, &label);
                 finished += 1;
-                let input = match memory.get_mut(t).and_then(Option::take) {
-                    Some(m) => m,
-                    None => SpillReader::open(&scratch.input(t))
+                let mut take = |which: usize, path: PathBuf| match memory[which]
+                    .get_mut(t)
+                    .and_then(Option::take)
+                {
+                    Some(m) => Ok(m),
+                    None => SpillReader::open(&path)
                         .and_then(SpillReader::read_all)
-                        .map_err(io_err)?,
+                        .map_err(io_err),
+                };
+                let input = take(0, scratch.input(t))?;
+                let other = match &second {
+                    Some((_, sv, _)) => {
+                        let (cloud, _) = take(1, scratch.second_input(t))?;
+                        Some(Other {
+                            cloud,
+                            all: covers_all(&plan, t, halo[t], sv.raw.bounds),
+                        })
+                    }
+                    None => None,
                 };
                 let tp = Prefixed {
                     inner: progress,
                     prefix: &label,
                 };
                 let out = scratch.output(t);
-                match process_tile(rule, &plan, t, halo[t], voxel, input, &out, &tp)? {
+                let work = TileWork {
+                    rule,
+                    plan: &plan,
+                    t,
+                    halo: halo[t],
+                    voxel,
+                    origin,
+                };
+                match process_tile(&work, input, other, &out, &tp)? {
                     None => scratch.mark(&format!("out-{t}.done"), &format!("{fp}|{t}"))?,
                     Some(needed) => {
                         halo[t] = grow(&plan, needed, halo[t]);
@@ -547,6 +648,7 @@ pub fn run(
                     }
                 }
                 let _ = fs::remove_file(scratch.input(t));
+                let _ = fs::remove_file(scratch.second_input(t));
             }
         }
         pending = again;
@@ -571,6 +673,14 @@ pub fn run(
             )?
         }
         Rule::Smooth(p) => merge_smooth(source, &survey, &scratch, n_tiles, p, &path, progress)?,
+        Rule::C2c { .. } => {
+            let points = second.as_ref().map_or(0, |s| s.1.raw.points);
+            merge_c2c(source, &survey, points, &scratch, n_tiles, &path, progress)?
+        }
+        Rule::M3c2(p) => {
+            let points = second.as_ref().map_or(0, |s| s.1.raw.points);
+            merge_m3c2(p, &survey, points, &scratch, n_tiles, &path, progress)?
+        }
         Rule::StatisticalOutlier { params, mode } => {
             let thr = sor_threshold(&scratch, n_tiles, params, progress)?;
             let decide = |v: f64| thr.is_outlier(v);
@@ -720,23 +830,48 @@ fn initial_halo(rule: &Rule, plan: &TilePlan) -> f64 {
         Rule::Voxel { .. } => 0.0,
         Rule::RadiusOutlier { radius, .. } => *radius,
         Rule::Smooth(p) => filter::smooth_params(p).radius,
-        Rule::StatisticalOutlier { params, .. } => {
-            // The radius holding k points at the mean x/y density, doubled: most points' k-th
-            // neighbour is well inside it, and the few that are not are redone.
-            let area: f64 = plan
-                .tiles
+        Rule::StatisticalOutlier { params, .. } => knn_halo(plan, params.nb_neighbors),
+        Rule::C2c { max_distance } => max_distance.unwrap_or_else(|| knn_halo(plan, 1)),
+        Rule::M3c2(p) => {
+            let m = p.m3c2_params();
+            let r = m.cylinder_radius;
+            let half = m.max_distance.max(r);
+            let largest = m
+                .normal_radii
+                .as_slice()
                 .iter()
-                .map(|t| {
-                    let w = (plan.grid.edge(0, t.hi[0]) - plan.grid.edge(0, t.lo[0])).abs();
-                    let h = (plan.grid.edge(1, t.hi[1]) - plan.grid.edge(1, t.lo[1])).abs();
-                    w * h
-                })
-                .sum();
-            let n: u64 = plan.tiles.iter().map(|t| t.points).sum();
-            let per_point = area / n.max(1) as f64;
-            2.0 * (params.nb_neighbors as f64 * per_point / std::f64::consts::PI).sqrt()
+                .copied()
+                .fold(0.0, f64::max);
+            largest.max((r * r + half * half).sqrt())
         }
     }
+}
+
+/// The radius holding k points at the mean x/y density, doubled: most points' k-th neighbour is
+/// well inside it, and the few that are not are redone.
+fn knn_halo(plan: &TilePlan, k: usize) -> f64 {
+    let area: f64 = plan
+        .tiles
+        .iter()
+        .map(|t| {
+            let w = (plan.grid.edge(0, t.hi[0]) - plan.grid.edge(0, t.lo[0])).abs();
+            let h = (plan.grid.edge(1, t.hi[1]) - plan.grid.edge(1, t.lo[1])).abs();
+            w * h
+        })
+        .sum();
+    let n: u64 = plan.tiles.iter().map(|t| t.points).sum();
+    let per_point = area / n.max(1) as f64;
+    2.0 * (k as f64 * per_point / std::f64::consts::PI).sqrt()
+}
+
+/// Whether tile `t`'s box grown by `halo` holds every point of a cloud with these finite bounds
+/// (all of them when it has none): the tile then has the whole second input.
+fn covers_all(plan: &TilePlan, t: usize, halo: f64, bounds: Option<([f64; 3], [f64; 3])>) -> bool {
+    let Some((lo, hi)) = bounds else {
+        return true;
+    };
+    let [blo, bhi] = plan.bounds(t);
+    (0..2).all(|a| blo[a] - halo <= lo[a] && hi[a] <= bhi[a] + halo)
 }
 
 /// The halo a redone tile gets: what its worst point needed, and at least half again the last, so
@@ -787,6 +922,15 @@ fn near_runs(
     out
 }
 
+/// Which points of an input a split delivers.
+#[derive(Debug, Clone, Copy)]
+struct SplitAs {
+    /// A second input: every tile whose halo holds a point gets it (no owner; its positions only).
+    second: bool,
+    /// Non-finite points go to tile 0 (results of their own), rather than nowhere.
+    keep_non_finite: bool,
+}
+
 /// One decode pass that delivers, for every tile in `which`, the points it owns and those in its
 /// halo, keyed by input index: to scratch files (`to` given; returns nothing) or gathered in memory
 /// (returned by tile index).
@@ -799,9 +943,15 @@ fn split(
     which: &[usize],
     template: &PointCloud,
     to: Option<&Scratch>,
+    how: SplitAs,
     ranges: &[(u64, u64)],
     progress: &dyn Progress,
 ) -> Result<Vec<(PointCloud, Vec<u128>)>, JobError> {
+    let file = |t: usize| match to {
+        Some(scratch) if how.second => scratch.second_input(t),
+        Some(scratch) => scratch.input(t),
+        None => PathBuf::new(),
+    };
     let schema = Schema::of(template, 8);
     let n_tiles = plan.tiles.len();
     let mut active = vec![false; n_tiles];
@@ -816,9 +966,9 @@ fn split(
     let mut writers: Vec<Option<SpillWriter>> = (0..n_tiles).map(|_| None).collect();
     let mut gathered: Vec<(PointCloud, Vec<u128>)> = Vec::new();
     match to {
-        Some(scratch) => {
+        Some(_) => {
             for &t in which {
-                let part = scratch.path(&format!("in-{t}.spill.part"));
+                let part = file(t).with_extension("spill.part");
                 writers[t] = Some(SpillWriter::create(&part, &schema, buffer).map_err(io_err)?);
             }
         }
@@ -845,12 +995,6 @@ fn split(
         progress.report(index as f64 / total as f64, "tiling: splitting");
         let run = survey.finish_run(run);
         for (r, p) in run.positions.iter().enumerate() {
-            if !is_finite3(p) {
-                continue;
-            }
-            let Some(owner) = plan.owner_of(p) else {
-                continue;
-            };
             let mut add = |t: usize| {
                 if active[t] {
                     if rows[t].is_empty() {
@@ -858,6 +1002,19 @@ fn split(
                     }
                     rows[t].push(r);
                 }
+            };
+            if !is_finite3(p) {
+                if how.keep_non_finite {
+                    add(0);
+                }
+                continue;
+            }
+            if how.second {
+                plan.tiles_within(p, &halo_of, max_halo, &mut add);
+                continue;
+            }
+            let Some(owner) = plan.owner_of(p) else {
+                continue;
             };
             add(owner);
             plan.halo_tiles(p, owner, &halo_of, max_halo, &mut add);
@@ -900,39 +1057,67 @@ fn split(
         touched.clear();
         Ok(())
     })?;
-    if let Some(scratch) = to {
+    if to.is_some() {
         for &t in which {
             if let Some(w) = writers[t].take() {
                 w.finish().map_err(io_err)?;
-                fs::rename(
-                    scratch.path(&format!("in-{t}.spill.part")),
-                    scratch.input(t),
-                )
-                .map_err(io_err)?;
+                fs::rename(file(t).with_extension("spill.part"), file(t)).map_err(io_err)?;
             }
         }
     }
     Ok(gathered)
 }
 
-/// Processes one tile into `out`: `Ok(None)` when its result stands, `Ok(Some(d))` when an owned
-/// point's neighbourhood reached past the halo (`d`: the halo it needs; infinite if unknown).
-#[allow(clippy::too_many_arguments)]
-fn process_tile(
-    rule: &Rule,
-    plan: &TilePlan,
+/// A tile's points and their input indices.
+type TileInput = (PointCloud, Vec<u128>);
+
+/// What a tile is processed with, besides its points.
+struct TileWork<'a> {
+    rule: &'a Rule,
+    plan: &'a TilePlan,
     t: usize,
     halo: f64,
     voxel: Option<VoxelGrid>,
+    /// The whole cloud's origin (see `run`).
+    origin: [f64; 3],
+}
+
+/// A tile's points of the second input (positions, in input order).
+struct Other {
+    cloud: PointCloud,
+    /// The tile has every finite point of it (its halo covers the whole cloud).
+    all: bool,
+}
+
+/// Processes one tile into `out`: `Ok(None)` when its result stands, `Ok(Some(d))` when an owned
+/// point's neighbourhood reached past the halo (`d`: the halo it needs; infinite if unknown).
+fn process_tile(
+    work: &TileWork,
     input: (PointCloud, Vec<u128>),
+    other: Option<Other>,
     out: &Path,
     progress: &dyn Progress,
 ) -> Result<Option<f64>, JobError> {
+    let TileWork {
+        rule,
+        plan,
+        t,
+        halo,
+        voxel,
+        origin,
+    } = *work;
     let (cloud, keys) = input;
+    // Non-finite points reach a tile only when they are results (tile 0's, see `SplitAs`).
     let owned: Vec<bool> = cloud
         .positions
         .iter()
-        .map(|p| plan.owner_of(p) == Some(t))
+        .map(|p| {
+            if is_finite3(p) {
+                plan.owner_of(p) == Some(t)
+            } else {
+                t == 0
+            }
+        })
         .collect();
     let part = out.with_extension("part");
     let (result, result_keys, schema) = match rule {
@@ -994,6 +1179,66 @@ fn process_tile(
                 return Ok(Some(needed));
             }
             owned_values(&cloud, &owned, &keys, |i| avg[i])
+        }
+        Rule::C2c { max_distance } => {
+            let other = other.ok_or_else(|| internal("c2c", "no reference points"))?;
+            let index = KdIndex::new(&other.cloud.positions)?;
+            let mine: Vec<usize> = (0..cloud.len()).filter(|&i| owned[i]).collect();
+            let pts: Vec<[f64; 3]> = mine.iter().map(|&i| cloud.positions[i]).collect();
+            let d = if index.is_empty() {
+                // No reference point here: farther than the halo. With a cap that is the cap;
+                // with none, the halo must grow (unless the reference has no finite point at all,
+                // when the whole-cloud run's answer is NaN too).
+                match (max_distance, other.all) {
+                    (_, true) => vec![f64::NAN; pts.len()],
+                    (Some(m), false) => vec![*m; pts.len()],
+                    (None, false) => return Ok(Some(f64::INFINITY)),
+                }
+            } else {
+                crate::algo::change::c2c_with(&index, &pts, *max_distance, progress)?
+            };
+            if max_distance.is_none() && !other.all {
+                let mut needed: f64 = 0.0;
+                for (k, p) in pts.iter().enumerate() {
+                    if d[k] > plan.room(t, p, halo) {
+                        needed = needed.max(d[k]);
+                    }
+                }
+                if needed > 0.0 {
+                    return Ok(Some(needed));
+                }
+            }
+            let mut value = vec![f64::NAN; cloud.len()];
+            for (k, &i) in mine.iter().enumerate() {
+                value[i] = d[k];
+            }
+            owned_values(&cloud, &owned, &keys, |i| value[i])
+        }
+        Rule::M3c2(p) => {
+            let other = other.ok_or_else(|| internal("m3c2", "no epoch 2 points"))?;
+            // The whole-cloud core points: every point (non-finite ones too), or the finite ones
+            // at indices 0, n, 2n, ... (`downsample::uniform`).
+            let core_of = |i: usize| match p.core_points {
+                Some(CorePoints::EveryN { every_n }) => {
+                    keys[i] % every_n as u128 == 0 && is_finite3(&cloud.positions[i])
+                }
+                _ => true,
+            };
+            let mine: Vec<usize> = (0..cloud.len())
+                .filter(|&i| owned[i] && core_of(i))
+                .collect();
+            let core: Vec<[f64; 3]> = mine.iter().map(|&i| cloud.positions[i]).collect();
+            let res = cd::run_m3c2_about(
+                p,
+                &cloud.positions,
+                &other.cloud.positions,
+                &core,
+                origin,
+                progress,
+            )?;
+            let result = cd::m3c2_cloud(core, &res);
+            let schema = Schema::of(&result, 8);
+            (result, mine.iter().map(|&i| keys[i]).collect(), schema)
         }
     };
     let mut w = SpillWriter::create(&part, &schema, 1 << 20).map_err(io_err)?;
@@ -1192,6 +1437,38 @@ fn f32_exact(p: &[f64; 3]) -> bool {
     p.iter().all(|c| c.is_nan() || (*c as f32) as f64 == *c)
 }
 
+/// Writes the tiles' result rows (`count` in all, columns as `template`) to `out` in key order,
+/// showing each row to `each` first.
+fn merge_rows(
+    scratch: &Scratch,
+    n_tiles: usize,
+    template: &PointCloud,
+    count: u64,
+    out: &mut Output,
+    progress: &dyn Progress,
+    mut each: impl FnMut(&PointCloud, usize),
+) -> Result<(), JobError> {
+    let mut merge = Merge::open(scratch, n_tiles)?;
+    let mut buf = empty_like(template);
+    let mut written = 0u64;
+    while let Some((_, t, r)) = merge.next()? {
+        each(merge.run(t), r);
+        push_row(&mut buf, merge.run(t), r);
+        merge.advance(t)?;
+        if buf.len() >= RUN_POINTS {
+            progress.check()?;
+            progress.report(written as f64 / count.max(1) as f64, "merging tiles");
+            written += buf.len() as u64;
+            out.run(&buf)?;
+            buf = empty_like(template);
+        }
+    }
+    if !buf.is_empty() {
+        out.run(&buf)?;
+    }
+    Ok(())
+}
+
 /// Merges the voxel tiles by key into the result file.
 fn merge_voxels(
     scratch: &Scratch,
@@ -1222,23 +1499,7 @@ fn merge_voxels(
     let pos_ty = survey.written(exact);
     template.position_type = survey.position_type;
     let mut out = Output::create(path, count, pos_ty, &template)?;
-    let mut merge = Merge::open(scratch, n_tiles)?;
-    let mut buf = empty_like(&template);
-    let mut written = 0u64;
-    while let Some((_, t, r)) = merge.next()? {
-        push_row(&mut buf, merge.run(t), r);
-        merge.advance(t)?;
-        if buf.len() >= RUN_POINTS {
-            progress.check()?;
-            progress.report(written as f64 / count.max(1) as f64, "merging tiles");
-            written += buf.len() as u64;
-            out.run(&buf)?;
-            buf = empty_like(&template);
-        }
-    }
-    if !buf.is_empty() {
-        out.run(&buf)?;
-    }
+    merge_rows(scratch, n_tiles, &template, count, &mut out, progress, |_, _| {})?;
     let stats = out.finish(&template)?;
     let summary = json!({
         "inputPoints": survey.raw.points,
@@ -1466,6 +1727,125 @@ fn merge_filter(
         "outputPoints": count,
         "method": method,
         "mode": mode,
+    });
+    Ok((summary, stats))
+}
+
+/// The final pass of c2c: the cloud again, each point given its tile's distance (NaN where it is
+/// not finite, as in the whole-cloud run), and the statistics over the distances in index order.
+fn merge_c2c(
+    source: &dyn Source,
+    survey: &Survey,
+    reference_points: u64,
+    scratch: &Scratch,
+    n_tiles: usize,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    let n = survey.raw.points;
+    let mut template = survey.output_template();
+    // As `set_field`: an input's own `distance` column is replaced where it stands.
+    match template.fields.iter_mut().find(|f| f.name == "distance") {
+        Some(f) => f.data = FieldData::F64(Vec::new()),
+        None => template.fields.push(Field {
+            name: "distance".into(),
+            data: FieldData::F64(Vec::new()),
+        }),
+    }
+    let mut out = Output::create(path, n, survey.written(survey.all_f32), &template)?;
+    let mut m = Merge::open(scratch, n_tiles)?;
+    let mut next = m.next()?;
+    let mut index = 0u64;
+    let mut all = Vec::with_capacity(n as usize);
+    each_run(source, |run| {
+        progress.check()?;
+        progress.report(index as f64 / n.max(1) as f64, "writing the result");
+        let mut run = survey.finish_run(run);
+        let mut d = Vec::with_capacity(run.len());
+        for r in 0..run.len() {
+            let i = (index + r as u64) as u128;
+            d.push(match next {
+                Some((key, t, row)) if key == i => {
+                    let v = m.run(t).fields[0].data.get_f64(row);
+                    m.advance(t)?;
+                    next = m.next()?;
+                    v
+                }
+                _ => f64::NAN,
+            });
+        }
+        index += run.len() as u64;
+        all.extend_from_slice(&d);
+        run.set_field("distance", FieldData::F64(d));
+        out.run(&run)
+    })?;
+    let stats = out.finish(&template)?;
+    let summary = json!({
+        "method": cd::Method::C2c,
+        "cloudPoints": n,
+        "referencePoints": reference_points,
+        "distance": cd::stats_json(&all),
+    });
+    Ok((summary, stats))
+}
+
+/// Merges the m3c2 tiles (core points with their fields) by index into the result file; the
+/// summary is the whole-cloud run's, from the distances in index order and the significant core
+/// points (the change regions cluster those alone).
+fn merge_m3c2(
+    p: &cd::Params,
+    survey: &Survey,
+    cloud_points: u64,
+    scratch: &Scratch,
+    n_tiles: usize,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    let template = cd::m3c2_cloud(Vec::new(), &M3c2Result::default());
+    let mut count = 0u64;
+    for t in 0..n_tiles {
+        let mut r = SpillReader::open(&scratch.output(t)).map_err(io_err)?;
+        while let Some((run, _)) = r.next_run().map_err(io_err)? {
+            count += run.len() as u64;
+        }
+    }
+    let col = |name: &str| {
+        template
+            .fields
+            .iter()
+            .position(|f| f.name == name)
+            .ok_or_else(|| internal("m3c2 result", format!("no {name} column")))
+    };
+    let (di, si) = (col("distance")?, col("significant")?);
+    let mut out = Output::create(path, count, ScalarType::F64, &template)?;
+    let mut distance = Vec::with_capacity(count as usize);
+    let mut significant = Vec::with_capacity(count as usize);
+    let (mut sig_pos, mut sig_d) = (Vec::new(), Vec::new());
+    merge_rows(scratch, n_tiles, &template, count, &mut out, progress, |run, r| {
+        let d = run.fields[di].data.get_f64(r);
+        let s = run.fields[si].data.get_f64(r) != 0.0;
+        distance.push(d);
+        significant.push(s);
+        if s {
+            sig_pos.push(run.positions[r]);
+            sig_d.push(d);
+        }
+    })?;
+    let stats = out.finish(&template)?;
+    progress.report(0.95, "change regions");
+    let all_true = vec![true; sig_pos.len()];
+    let regions = change_regions(&sig_pos, &sig_d, &all_true, p.region_params(), progress)?;
+    let res = M3c2Result {
+        distance,
+        ..Default::default()
+    };
+    let summary = json!({
+        "method": cd::Method::M3c2,
+        "cloudPoints": cloud_points,
+        "referencePoints": survey.raw.points,
+        "distance": cd::stats_json(&res.distance),
+        "significant": cd::significance_json(&res, &significant),
+        "regions": regions.iter().map(cd::region_json).collect::<Vec<_>>(),
     });
     Ok((summary, stats))
 }

@@ -394,13 +394,21 @@ impl Scheduler {
         let ctl = control.clone();
         let rule = Rule::of(&spec);
         let tile = rule.clone().and_then(|rule| {
-            let (_, rec) = sources.iter().find(|(role, _)| role == "cloud")?;
+            let (tiled_role, second_role) = rule.roles();
+            let find = |want: &str| sources.iter().find(|(role, _)| role == want).map(|s| &s.1);
+            let rec = find(tiled_role)?;
+            let second = match second_role {
+                Some(r) => Some(find(r)?.clone()),
+                None => None,
+            };
             // Above the tile size, or above what a job may hold: a kind that tiles never needs
             // the whole cloud in memory.
-            let large = rec.point_count > self.cfg.tile_points.min(max_points);
-            (large && rec.bounds.is_some()).then(|| (rule, rec.clone()))
+            let limit = self.cfg.tile_points.min(max_points);
+            let large =
+                rec.point_count > limit || second.as_ref().is_some_and(|s| s.point_count > limit);
+            (large && rec.bounds.is_some()).then(|| (rule, rec.clone(), second))
         });
-        if let Some((rule, rec)) = tile {
+        if let Some((rule, rec, second)) = tile {
             let settings = tiled::Settings {
                 tile_points: self.cfg.tile_points.min(max_points),
                 dir: self.cfg.scratch.join(&job.id),
@@ -419,7 +427,11 @@ impl Scheduler {
                         blobs: &blobs,
                         rec: &rec,
                     };
-                    tiled::run(&rule, &source, &settings, &*ctl)
+                    let second = second
+                        .as_ref()
+                        .map(|rec| StoredSource { blobs: &blobs, rec });
+                    let second = second.as_ref().map(|s| s as &dyn tiled::Source);
+                    tiled::run(&rule, &source, second, &settings, &*ctl)
                 })
             })
             .await

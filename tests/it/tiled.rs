@@ -94,38 +94,67 @@ fn scratch(name: &str) -> (tempfile::TempDir, PathBuf) {
 /// Runs `job` whole and tiled on `cloud` (encoded as `format`); asserts they are equal and returns
 /// the tile count.
 fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: usize) -> usize {
+    same_with(cloud, None, format, job, tile_points, run)
+}
+
+fn encoded(cloud: &PointCloud, format: Format) -> (Vec<u8>, PointCloud) {
     let mut bytes = Vec::new();
     io::encode(format, cloud, &mut bytes).unwrap();
-    let whole_in = io::decode_seekable(
+    let decoded = io::decode_seekable(
         format,
         std::io::Cursor::new(bytes.clone()),
         DecodeLimits::default(),
     )
     .unwrap();
-    let whole_in_copy = whole_in.clone();
+    (bytes, decoded)
+}
+
+/// As [`same`], for a job that also takes a `reference` (change detection).
+fn same_with(
+    cloud: &PointCloud,
+    reference: Option<&PointCloud>,
+    format: Format,
+    job: Value,
+    tile_points: u64,
+    run: usize,
+) -> usize {
+    let (cloud_bytes, cloud_in) = encoded(cloud, format);
+    let reference = reference.map(|r| encoded(r, format));
     let spec = JobSpec::parse(job["type"].as_str().unwrap(), &job["params"]).unwrap();
     let rule = Rule::of(&spec).expect("this job tiles");
     let whole = spec
         .run(
             LoadedInputs {
-                cloud: Some(whole_in),
+                cloud: Some(cloud_in.clone()),
+                reference: reference.as_ref().map(|r| r.1.clone()),
                 ..Default::default()
             },
             &NoProgress,
         )
         .unwrap();
+    // The tiled input and the second one, by role.
+    let (bytes, whole_in_copy, second) = match (rule.roles(), &reference) {
+        (("reference", _), Some(r)) => (r.0.clone(), r.1.clone(), Some(cloud_bytes.clone())),
+        ((_, Some(_)), Some(r)) => (cloud_bytes.clone(), cloud_in, Some(r.0.clone())),
+        _ => (cloud_bytes.clone(), cloud_in, None),
+    };
     let mut tiles = 0;
     let exact = pointd::cloud::stats::CloudStats::of(&whole_in_copy).bounds;
     // Off by a little (a header rounded outwards) and by a lot (stale): the first pass's counts
     // stand on the first (for the filters) and are redone on the second.
     let near = exact.map(|(lo, hi)| (lo.map(|c| c - 0.013), hi.map(|c| c + 0.021)));
     let stale = exact.map(|(lo, hi)| (lo.map(|c| c + 0.3), hi.map(|c| c - 0.4)));
-    for (strategy, hint) in [
+    let mut cases = vec![
         (Strategy::Spill, None),
         (Strategy::Gather, exact),
         (Strategy::Spill, near),
         (Strategy::Gather, stale),
-    ] {
+    ];
+    // The stated bounds are the tiled input's alone: with a second input, both strategies once.
+    if second.is_some() {
+        cases.truncate(2);
+    }
+    for (strategy, hint) in cases {
         let (_keep, dir) = scratch("job");
         let src = Bytes {
             bytes: bytes.clone(),
@@ -143,7 +172,22 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
             gather_points: 3 * tile_points,
             strategy,
         };
-        let t = tiled::run(&rule, &src, &settings, &NoProgress).unwrap();
+        let second = second.as_ref().map(|b| Bytes {
+            bytes: b.clone(),
+            format,
+            run,
+            hint: None,
+            ranged: Default::default(),
+            ranged_points: Default::default(),
+        });
+        let t = tiled::run(
+            &rule,
+            &src,
+            second.as_ref().map(|s| s as &dyn Source),
+            &settings,
+            &NoProgress,
+        )
+        .unwrap();
         let got = io::decode_seekable(
             Format::Ply,
             std::fs::File::open(&t.path).unwrap(),
@@ -190,7 +234,7 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
                     3
                 } else {
                     2
-                },
+                } + u64::from(second.is_some()),
             "{passes}"
         );
         for k in ["tiles", "tilesReused", "inputPasses"] {
@@ -206,9 +250,9 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
             // half the cloud on average, not all of it.
             let asked = src.ranged_points.load(std::sync::atomic::Ordering::Relaxed);
             assert!(
-                2 * asked <= calls * cloud.len() as u64,
+                2 * asked <= calls * whole_in_copy.len() as u64,
                 "{asked} points read in {calls} passes over {}",
-                cloud.len()
+                whole_in_copy.len()
             );
         }
         tiles = t.tiles;
@@ -260,6 +304,76 @@ fn tiled_filters_equal_whole_on_a_street_scene() {
     same(&c, Format::Ply, sor(8, 1.0, "label"), budget, 3000);
     assert!(same(&c, Format::Ply, smooth(0.3, "mls"), budget, 3000) > 50);
     same(&c, Format::Ply, smooth(0.2, "rbf"), budget, 3000);
+}
+
+fn c2c(max_distance: Option<f64>) -> Value {
+    let mut p = json!({"method": "c2c"});
+    if let Some(m) = max_distance {
+        p["maxDistance"] = json!(m);
+    }
+    json!({"type": "changeDetection", "params": p})
+}
+
+fn m3c2(normal: Value, r: f64, half: f64, core: Value) -> Value {
+    json!({"type": "changeDetection", "params": {"method": "m3c2", "normalRadius": normal,
+        "cylinderRadius": r, "maxDistance": half, "registrationError": 0.01, "corePoints": core}})
+}
+
+#[test]
+fn tiled_change_detection_equals_whole_on_two_street_epochs() {
+    // street_b is a second capture of the street: c2c and M3C2 between real epochs, 60+ tiles.
+    let (a, b) = (street(), crate::common::load_ply("scenes/street_b.ply"));
+    let budget = (a.len() / 60) as u64;
+    assert!(same_with(&b, Some(&a), Format::Ply, c2c(None), budget, 3000) > 50);
+    // M3C2 tiles the reference (epoch 1, the core points' cloud).
+    let every = json!({"everyN": 10});
+    assert!(
+        same_with(
+            &b,
+            Some(&a),
+            Format::Ply,
+            m3c2(json!(0.5), 0.3, 2.0, every),
+            budget,
+            3000
+        ) > 50
+    );
+}
+
+#[test]
+fn tiled_change_detection_keeps_nan_points_and_far_epochs() {
+    let mut a = synthetic_cloud(20_000, [512_000.0, 5_400_000.0, 100.0]);
+    for i in (0..a.len()).step_by(89) {
+        a.positions[i] = [f64::NAN, 0.0, 0.0];
+    }
+    let mut b = synthetic_cloud(15_000, [512_000.0, 5_400_000.0, 100.2]);
+    for i in (0..b.len()).step_by(61) {
+        b.positions[i][2] = f64::INFINITY;
+    }
+    // Part of the compared cloud lies outside the reference's tiles (and far from it).
+    for p in b.positions.iter_mut().take(500) {
+        p[0] += 40.0;
+    }
+    let n = b.len();
+    b.set_field("distance", FieldData::F32(vec![3.0; n]));
+    same_with(&b, Some(&a), Format::Ply, c2c(None), 600, 2000);
+    same_with(&b, Some(&a), Format::Ply, c2c(Some(0.2)), 600, 2000);
+    same_with(&a, Some(&b), Format::Ply, c2c(None), 600, 2000);
+    same_with(
+        &b,
+        Some(&a),
+        Format::Laz,
+        m3c2(json!(0.3), 0.2, 0.6, json!("all")),
+        600,
+        2000,
+    );
+    same_with(
+        &b,
+        Some(&a),
+        Format::Ply,
+        m3c2(json!([0.25, 0.5]), 0.25, 1.0, json!({"everyN": 7})),
+        600,
+        2000,
+    );
 }
 
 #[test]
@@ -381,25 +495,37 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
     let bytes = std::fs::read(data("scenes/street_a.ply")).unwrap();
     let a = upload(&tiling, bytes.clone(), "street").await;
     let b = upload(&whole, bytes, "street").await;
+    let epoch2 = std::fs::read(data("scenes/street_b.ply")).unwrap();
+    let a2 = upload(&tiling, epoch2.clone(), "street_b").await;
+    let b2 = upload(&whole, epoch2, "street_b").await;
     for params in [
         json!({"voxelSize": 0.1}),
         json!({"method": "radiusOutlier", "nbPoints": 6, "radius": 0.25}),
         json!({"method": "statisticalOutlier", "nbNeighbors": 16, "stdRatio": 1.5, "mode": "label"}),
         json!({"method": "smooth", "radius": 0.3}),
+        json!({"method": "c2c", "maxDistance": 1.0}),
+        json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0, "corePoints": {"everyN": 20}}),
     ] {
         let kind = if params.get("voxelSize").is_some() {
             "downsample"
+        } else if params["method"] == "c2c" || params["method"] == "m3c2" {
+            "changeDetection"
         } else {
             "filter"
         };
+        // Change detection compares street_b with street_a.
+        let inputs = |one: &Value, two: &Value| match kind {
+            "changeDetection" => json!({"cloud": two["id"], "reference": one["id"]}),
+            _ => json!({"cloud": one["id"]}),
+        };
         let ja = run_job(
             &tiling,
-            json!({"type": kind, "params": params, "inputs": {"cloud": a["id"]}}),
+            json!({"type": kind, "params": params, "inputs": inputs(&a, &a2)}),
         )
         .await;
         let jb = run_job(
             &whole,
-            json!({"type": kind, "params": params, "inputs": {"cloud": b["id"]}}),
+            json!({"type": kind, "params": params, "inputs": inputs(&b, &b2)}),
         )
         .await;
         assert_eq!(ja["status"], "succeeded", "{ja}");
