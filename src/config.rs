@@ -35,8 +35,9 @@ pub struct Config {
     #[arg(long, env = "POINTD_MAX_JOB_POINTS", default_value_t = DEFAULT_MAX_JOB_POINTS)]
     pub max_job_points: u64,
     /// Points a tile owns at most when a job runs tiled; a tileable job (voxel downsample,
-    /// radius and statistical outlier filters, smooth) whose input has more runs tiled, with bounded
-    /// memory, whatever the cloud's size (default: POINTD_TILE_MEMORY / 256 B).
+    /// radius and statistical outlier filters, smooth, c2c and m3c2 change detection) whose input
+    /// has more runs tiled, with bounded memory, whatever the cloud's size (default:
+    /// POINTD_TILE_MEMORY / 256 B).
     #[arg(long, env = "POINTD_TILE_POINTS")]
     pub tile_points: Option<u64>,
     /// The memory budget of one tile, in bytes: sets the default POINTD_TILE_POINTS.

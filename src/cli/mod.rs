@@ -274,6 +274,7 @@ impl RunArgs {
         spec: &JobSpec,
         progress: &ProgressHandle,
         cloud: Option<PointCloud>,
+        reference: Option<PointCloud>,
     ) -> Result<LoadedInputs, RunError> {
         if let Some(r) = spec.artifact_inputs().first() {
             return Err(RunError::new(
@@ -305,8 +306,10 @@ impl RunArgs {
             (None, Some(p)) => inputs.cloud = Some(read_cloud(p, progress)?),
             (None, None) => {}
         }
-        if let Some(p) = &self.reference {
-            inputs.reference = Some(read_cloud(p, progress)?);
+        match (reference, &self.reference) {
+            (Some(c), _) => inputs.reference = Some(c),
+            (None, Some(p)) => inputs.reference = Some(read_cloud(p, progress)?),
+            (None, None) => {}
         }
         for p in &self.epochs {
             inputs.epochs.push(read_cloud(p, progress)?);
@@ -352,27 +355,47 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
         .map_err(|e| RunError::failed(RunError::new(Code::Internal, e.to_string())))?;
     // A kind that tiles reads its input only up to the tile size: past it, the job runs tiled.
     let rule = Rule::of(&spec);
-    let mut small = None;
+    let (mut small, mut small_reference) = (None, None);
     // (Other inputs given: `load_inputs` below refuses them, as for any job.)
-    let only_input = args.reference.is_none()
+    let two = rule.as_ref().is_some_and(|r| r.roles().1.is_some());
+    let only_inputs = args.reference.is_some() == two
         && args.epochs.is_empty()
         && args.images().iter().all(|(_, p)| p.is_none());
-    if let (Some(rule), Some(input), true) = (&rule, &args.input, only_input) {
-        match read_cloud_at_most(input, args.tiles.tile_points(), &progress)? {
-            Ok(cloud) => small = Some(cloud),
-            Err(format) => {
-                let output = match &args.output {
-                    Some(p) => Some((p.as_path(), args.output_format(p)?)),
-                    None => None,
-                };
-                let summary =
-                    tiled::run(rule, input, format, output, &args.tiles, &pool, &progress)?;
-                reporter.finish();
-                return print_summary(args, &summary);
+    if let (Some(rule), Some(input), true) = (&rule, &args.input, only_inputs) {
+        let tile = args.tiles.tile_points();
+        let cloud = read_cloud_at_most(input, tile, &progress)?;
+        let reference = match &args.reference {
+            Some(p) => Some((p, read_cloud_at_most(p, tile, &progress)?)),
+            None => None,
+        };
+        let large = cloud.is_err() || reference.as_ref().is_some_and(|r| r.1.is_err());
+        if large {
+            let output = match &args.output {
+                Some(p) => Some((p.as_path(), args.output_format(p)?)),
+                None => None,
+            };
+            // The tiled input and the second, by role (M3C2 tiles the reference).
+            let given = |path: &Path, read: &Result<PointCloud, Format>| match read {
+                Err(format) => Ok((path.to_path_buf(), *format)),
+                Ok(_) => open_cloud(path, &progress).map(|o| (path.to_path_buf(), o.0)),
+            };
+            let mut files = vec![given(input, &cloud)?];
+            if let Some((p, r)) = &reference {
+                files.push(given(p, r)?);
             }
+            if rule.roles().0 == "reference" {
+                files.reverse();
+            }
+            // A small input read whole is read again, run by run, by the tiled passes.
+            drop((cloud, reference));
+            let summary = tiled::run(rule, &files, output, &args.tiles, &pool, &progress)?;
+            reporter.finish();
+            return print_summary(args, &summary);
         }
+        small = cloud.ok();
+        small_reference = reference.and_then(|r| r.1.ok());
     }
-    let inputs = args.load_inputs(&kind, &spec, &progress, small)?;
+    let inputs = args.load_inputs(&kind, &spec, &progress, small, small_reference)?;
     let mut out = pool
         .install(|| spec.run(inputs, &progress))
         .map_err(RunError::failed)?;

@@ -92,12 +92,11 @@ impl Source for FileSource {
     }
 }
 
-/// Runs `rule` tiled on `input`, moves the result to `output` (binary PLY only: it is written as
-/// it is computed) and returns the summary.
+/// Runs `rule` tiled on the first of `inputs` (with the second, for a two-input rule), moves the
+/// result to `output` (binary PLY only: it is written as it is computed) and returns the summary.
 pub fn run(
     rule: &Rule,
-    input: &Path,
-    format: Format,
+    inputs: &[(PathBuf, Format)],
     output: Option<(&Path, Format)>,
     args: &TileArgs,
     pool: &rayon::ThreadPool,
@@ -112,7 +111,11 @@ pub fn run(
                 Code::InvalidParams,
                 format!(
                     "{} is over the tile size, so this job runs tiled and writes its result as binary PLY while it computes; use a .ply --output (not {})",
-                    input.display(),
+                    inputs
+                        .iter()
+                        .map(|i| i.0.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(" or "),
                     f.as_str()
                 ),
             )
@@ -131,11 +134,15 @@ pub fn run(
             _ => Strategy::Auto,
         },
     };
-    let source = FileSource {
-        path: input.to_path_buf(),
-        format,
-    };
-    let res = pool.install(|| tiled::run(rule, &source, None, &settings, progress));
+    let sources: Vec<FileSource> = inputs
+        .iter()
+        .map(|(path, format)| FileSource {
+            path: path.clone(),
+            format: *format,
+        })
+        .collect();
+    let second = sources.get(1).map(|s| s as &dyn Source);
+    let res = pool.install(|| tiled::run(rule, &sources[0], second, &settings, progress));
     let out = match res {
         Ok(t) => {
             if let Some((path, _)) = output {

@@ -1499,7 +1499,15 @@ fn merge_voxels(
     let pos_ty = survey.written(exact);
     template.position_type = survey.position_type;
     let mut out = Output::create(path, count, pos_ty, &template)?;
-    merge_rows(scratch, n_tiles, &template, count, &mut out, progress, |_, _| {})?;
+    merge_rows(
+        scratch,
+        n_tiles,
+        &template,
+        count,
+        &mut out,
+        progress,
+        |_, _| {},
+    )?;
     let stats = out.finish(&template)?;
     let summary = json!({
         "inputPoints": survey.raw.points,
@@ -1821,16 +1829,24 @@ fn merge_m3c2(
     let mut distance = Vec::with_capacity(count as usize);
     let mut significant = Vec::with_capacity(count as usize);
     let (mut sig_pos, mut sig_d) = (Vec::new(), Vec::new());
-    merge_rows(scratch, n_tiles, &template, count, &mut out, progress, |run, r| {
-        let d = run.fields[di].data.get_f64(r);
-        let s = run.fields[si].data.get_f64(r) != 0.0;
-        distance.push(d);
-        significant.push(s);
-        if s {
-            sig_pos.push(run.positions[r]);
-            sig_d.push(d);
-        }
-    })?;
+    merge_rows(
+        scratch,
+        n_tiles,
+        &template,
+        count,
+        &mut out,
+        progress,
+        |run, r| {
+            let d = run.fields[di].data.get_f64(r);
+            let s = run.fields[si].data.get_f64(r) != 0.0;
+            distance.push(d);
+            significant.push(s);
+            if s {
+                sig_pos.push(run.positions[r]);
+                sig_d.push(d);
+            }
+        },
+    )?;
     let stats = out.finish(&template)?;
     progress.report(0.95, "change regions");
     let all_true = vec![true; sig_pos.len()];

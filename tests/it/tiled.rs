@@ -652,9 +652,18 @@ fn pointd_run_tiles_large_files_with_the_same_result() {
         b
     })
     .unwrap();
-    for (i, job) in [voxel(0.1), sor(12, 2.0, "remove"), ror(5, 0.2, "label")]
-        .iter()
-        .enumerate()
+    // Change detection's reference, as PLY: each input keeps its own format.
+    let reference = data("scenes/street_b.ply");
+    let every = json!({"everyN": 10});
+    for (i, job) in [
+        voxel(0.1),
+        sor(12, 2.0, "remove"),
+        ror(5, 0.2, "label"),
+        c2c(Some(0.5)),
+        m3c2(json!(0.5), 0.3, 1.0, every),
+    ]
+    .iter()
+    .enumerate()
     {
         let job_file = dir.path().join(format!("job{i}.json"));
         std::fs::write(&job_file, job.to_string()).unwrap();
@@ -671,6 +680,9 @@ fn pointd_run_tiles_large_files_with_the_same_result() {
                 OsStr::new("--scratch"),
                 dir.path().as_os_str(),
             ];
+            if job["type"] == "changeDetection" {
+                args.extend([OsStr::new("--reference"), reference.as_os_str()]);
+            }
             args.extend(extra.iter().map(OsStr::new));
             let o = crate::common::pointd_run(&args);
             assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
