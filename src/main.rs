@@ -50,6 +50,15 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Serve(_)) {
+        // A command-line tool piped into `head` should end quietly when the pipe closes, as `cat`
+        // does, not panic in `println!` (Rust ignores SIGPIPE by default). The server keeps
+        // ignoring it: a client hanging up must not kill it.
+        // SAFETY: at startup, before any thread exists; SIG_DFL is a valid disposition.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     match cli.command {
         Command::Serve(cfg) => {
             let rt = match tokio::runtime::Builder::new_multi_thread()

@@ -91,3 +91,47 @@ fn the_client_default_server_is_where_serve_binds_by_default() {
         format!("http://{bind}")
     );
 }
+
+#[test]
+fn output_into_a_closed_pipe_ends_quietly() {
+    // `pointd openapi | head -c 1` and `pointd run … | head`: the reader is gone before the
+    // output is written. The command must end as `cat` does (SIGPIPE), not panic in `println!`.
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let job = dir.path().join("job.json");
+    std::fs::write(
+        &job,
+        r#"{"type": "downsample", "params": {"voxelSize": 0.5}}"#,
+    )
+    .unwrap();
+    let input = crate::common::data("ply/airplane.ply");
+    let runs: [Vec<std::ffi::OsString>; 2] = [
+        vec!["openapi".into()],
+        vec![
+            "run".into(),
+            "--job".into(),
+            job.into_os_string(),
+            "--input".into(),
+            input.into_os_string(),
+            "--quiet".into(),
+        ],
+    ];
+    for args in runs {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_pointd"))
+            .args(&args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let o = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert_eq!(
+            o.status.signal(),
+            Some(libc::SIGPIPE),
+            "{args:?}: {:?} {err}",
+            o.status
+        );
+    }
+}
