@@ -513,7 +513,8 @@ pub fn run(
         Strategy::Auto => {
             // The spill is about the points once (halo copies are a few per cent) plus a margin;
             // keep the result and the rest of the disk in reserve.
-            let need = stats.points as f64 * schema.record_bytes() as f64 * 1.25;
+            let points = stats.points + second.as_ref().map_or(0, |s| s.1.raw.points);
+            let need = points as f64 * schema.record_bytes() as f64 * 1.25;
             let room = settings
                 .free_bytes
                 .map_or(f64::INFINITY, |f| f as f64 * 0.5);
