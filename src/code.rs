@@ -48,6 +48,8 @@ codes! {
     InvalidParams = "invalid_params", 400, 2;
     /// No such cloud, image, job, artifact, route or input file.
     NotFound = "not_found", 404, 3;
+    /// The route exists, but not with this method (the `Allow` header lists its methods).
+    MethodNotAllowed = "method_not_allowed", 405, 2;
     /// The resource is in use.
     Conflict = "conflict", 409, 1;
     /// Over a byte or point limit.

@@ -1,7 +1,7 @@
 //! Cloud routes: upload (raw or multipart, streamed with the size limit), list, get, download, delete.
 
 use axum::body::{Body, Bytes};
-use axum::extract::{FromRequest, Multipart, Path, Query, State};
+use axum::extract::{FromRequest, Multipart, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use futures_util::{Stream, StreamExt};
@@ -10,8 +10,9 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
+use super::extract::{Path, Query};
 use super::shared::{
-    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located,
+    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located, page_limit,
 };
 use crate::cloud::stats::CloudStats;
 use crate::code::Code;
@@ -33,9 +34,9 @@ pub struct UploadQuery {
     pub format: Option<String>,
 }
 
-#[utoipa::path(post, path = "/v1/clouds", tag = "clouds", params(UploadQuery),
+#[utoipa::path(post, path = "/v1/clouds", operation_id = "uploadCloud", tag = "clouds", params(UploadQuery),
     request_body(content = Vec<u8>, description = "The cloud file: a raw body, or multipart/form-data with a `file` part", content_type = "application/octet-stream"),
-    responses((status = 201, description = "Stored", body = CloudRecord), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
+    responses((status = 201, description = "Stored; Location names the cloud", body = CloudRecord), (status = 400, description = "A malformed multipart body, or one without a `file` part (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<UploadQuery>,
@@ -293,7 +294,8 @@ pub struct ListCloudsQuery {
     pub source_job: Option<String>,
     /// true: only uploads; false: only job results.
     pub uploaded: Option<bool>,
-    /// Page size, 1..1000 (default 100).
+    /// Page size (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
     /// The `nextCursor` of the previous page.
     pub cursor: Option<String>,
@@ -308,8 +310,8 @@ pub struct CloudPage {
     pub next_cursor: Option<String>,
 }
 
-#[utoipa::path(get, path = "/v1/clouds", tag = "clouds", params(ListCloudsQuery),
-    responses((status = 200, body = CloudPage)))]
+#[utoipa::path(get, path = "/v1/clouds", operation_id = "listClouds", tag = "clouds", params(ListCloudsQuery),
+    responses((status = 200, description = "A page of clouds, in id order", body = CloudPage), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody)))]
 pub async fn list(
     State(st): State<AppState>,
     Query(q): Query<ListCloudsQuery>,
@@ -320,7 +322,7 @@ pub async fn list(
             name: q.name,
             source_job: q.source_job,
             uploaded: q.uploaded,
-            limit: q.limit.unwrap_or(100),
+            limit: page_limit(q.limit)?,
             cursor: q.cursor,
         },
     )
@@ -328,8 +330,8 @@ pub async fn list(
     Ok(axum::Json(CloudPage { items, next_cursor }))
 }
 
-#[utoipa::path(get, path = "/v1/clouds/{id}", tag = "clouds", params(("id" = String, Path)),
-    responses((status = 200, body = CloudRecord), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/v1/clouds/{id}", operation_id = "getCloud", tag = "clouds", params(("id" = String, Path)),
+    responses((status = 200, description = "The cloud's metadata", body = CloudRecord), (status = 404, description = "No such cloud (not_found)", body = ErrorBody)))]
 pub async fn get(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -349,14 +351,14 @@ pub struct DownloadQuery {
     pub format: Option<String>,
 }
 
-#[utoipa::path(get, path = "/v1/clouds/{id}/data", tag = "clouds", params(("id" = String, Path), DownloadQuery),
+#[utoipa::path(get, path = "/v1/clouds/{id}/data", operation_id = "downloadCloud", tag = "clouds", params(("id" = String, Path), DownloadQuery),
     responses(
         (status = 200, description = "The cloud file, streamed", content_type = "application/octet-stream", body = Vec<u8>,
             headers(("X-Pointd-Dropped-Fields" = String, description = "Comma-separated fields the requested format cannot carry (absent when none)"),
                 ("X-Pointd-Dropped-Points" = u64, description = "Points left out because the format cannot hold their non-finite coordinates (LAS/LAZ; absent when none)"))),
-        (status = 404, body = ErrorBody),
+        (status = 404, description = "No such cloud (not_found)", body = ErrorBody),
         (status = 413, description = "A conversion of a cloud over POINTD_MAX_JOB_POINTS (payload_too_large); the stored format always streams", body = ErrorBody),
-        (status = 415, body = ErrorBody)))]
+        (status = 415, description = "An unknown `format` (unsupported_format)", body = ErrorBody)))]
 pub async fn download(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -430,7 +432,7 @@ const DROPPED_FIELDS: &str = "x-pointd-dropped-fields";
 /// Response header counting the points a download format could not hold (NaN/inf coordinates in LAS).
 const DROPPED_POINTS: &str = "x-pointd-dropped-points";
 
-#[utoipa::path(delete, path = "/v1/clouds/{id}", tag = "clouds", params(("id" = String, Path)),
+#[utoipa::path(delete, path = "/v1/clouds/{id}", operation_id = "deleteCloud", tag = "clouds", params(("id" = String, Path)),
     responses(DeleteResponses))]
 pub async fn delete(
     State(st): State<AppState>,

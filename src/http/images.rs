@@ -2,7 +2,7 @@
 //! Images are job inputs (depth maps, colour, stereo views), kept apart from clouds.
 
 use axum::body::Bytes;
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::Response;
 use futures_util::StreamExt;
@@ -11,8 +11,9 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
+use super::extract::{Path, Query};
 use super::shared::{
-    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located,
+    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located, page_limit,
 };
 use crate::code::Code;
 use crate::io::image as imageio;
@@ -30,9 +31,9 @@ pub struct ImageUploadQuery {
     pub name: Option<String>,
 }
 
-#[utoipa::path(post, path = "/v1/images", tag = "images", params(ImageUploadQuery),
+#[utoipa::path(post, path = "/v1/images", operation_id = "uploadImage", tag = "images", params(ImageUploadQuery),
     request_body(content = Vec<u8>, description = "The image file as a raw body: PNG (8/16-bit grey, grey+alpha, RGB, RGBA), TIFF (8/16-bit or 32-bit float greyscale) or PFM", content_type = "application/octet-stream"),
-    responses((status = 201, description = "Stored", body = ImageRecord), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
+    responses((status = 201, description = "Stored; Location names the image", body = ImageRecord), (status = 400, description = "The body could not be read (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<ImageUploadQuery>,
@@ -107,7 +108,8 @@ pub async fn upload(
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct ListImagesQuery {
-    /// Page size, 1..1000 (default 100).
+    /// Page size (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
     /// The `nextCursor` of the previous page.
     pub cursor: Option<String>,
@@ -122,19 +124,19 @@ pub struct ImagePage {
     pub next_cursor: Option<String>,
 }
 
-#[utoipa::path(get, path = "/v1/images", tag = "images", params(ListImagesQuery),
-    responses((status = 200, body = ImagePage), (status = 400, description = "A malformed query parameter", body = ErrorBody)))]
+#[utoipa::path(get, path = "/v1/images", operation_id = "listImages", tag = "images", params(ListImagesQuery),
+    responses((status = 200, description = "A page of images, in id order", body = ImagePage), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody)))]
 pub async fn list(
     State(st): State<AppState>,
     Query(q): Query<ListImagesQuery>,
 ) -> Result<axum::Json<ImagePage>, ApiError> {
     let (items, next_cursor) =
-        images::list(&st.store.db, q.limit.unwrap_or(100), q.cursor.as_deref()).await?;
+        images::list(&st.store.db, page_limit(q.limit)?, q.cursor.as_deref()).await?;
     Ok(axum::Json(ImagePage { items, next_cursor }))
 }
 
-#[utoipa::path(get, path = "/v1/images/{id}", tag = "images", params(("id" = String, Path)),
-    responses((status = 200, body = ImageRecord), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/v1/images/{id}", operation_id = "getImage", tag = "images", params(("id" = String, Path)),
+    responses((status = 200, description = "The image's metadata", body = ImageRecord), (status = 404, description = "No such image (not_found)", body = ErrorBody)))]
 pub async fn get(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -142,10 +144,10 @@ pub async fn get(
     Ok(axum::Json(images::get(&st.store.db, &id).await?))
 }
 
-#[utoipa::path(get, path = "/v1/images/{id}/data", tag = "images", params(("id" = String, Path)),
+#[utoipa::path(get, path = "/v1/images/{id}/data", operation_id = "downloadImage", tag = "images", params(("id" = String, Path)),
     responses(
         (status = 200, description = "The uploaded file, byte for byte", content_type = "application/octet-stream", body = Vec<u8>),
-        (status = 404, body = ErrorBody)))]
+        (status = 404, description = "No such image (not_found)", body = ErrorBody)))]
 pub async fn download(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -165,7 +167,7 @@ pub async fn download(
     ))
 }
 
-#[utoipa::path(delete, path = "/v1/images/{id}", tag = "images", params(("id" = String, Path)),
+#[utoipa::path(delete, path = "/v1/images/{id}", operation_id = "deleteImage", tag = "images", params(("id" = String, Path)),
     responses(DeleteResponses))]
 pub async fn delete(
     State(st): State<AppState>,

@@ -2,18 +2,17 @@
 
 use std::time::Duration;
 
-use axum::body::Bytes;
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
+use serde_json::Value;
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use super::shared::{blob_response, located};
-use crate::code::Code;
+use super::extract::{Json, Path, Query, empty_as_none};
+use super::shared::{blob_response, located, page_limit};
 use crate::jobs::{GivenInputs, JobSpec};
 use crate::store::jobs::{
     self as jobstore, CancelOutcome, JobFilter, JobInputs, JobRecord, JobStatus, NewJob,
@@ -26,6 +25,7 @@ use crate::store::new_id;
 pub struct CreateJob {
     /// The job kind, e.g. `downsample`.
     #[serde(rename = "type")]
+    #[schema(value_type = crate::jobs::JobType)]
     pub kind: String,
     #[serde(default)]
     pub inputs: JobInputs,
@@ -38,21 +38,18 @@ pub struct CreateJob {
     pub name: Option<String>,
 }
 
-#[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = CreateJob,
+#[utoipa::path(post, path = "/v1/jobs", operation_id = "createJob", tag = "jobs", request_body = CreateJob,
     responses(
         (status = 202, description = "Queued; Location names the job", body = JobRecord),
         (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
-        (status = 404, description = "An input cloud, image or artifact does not exist", body = ErrorBody),
+        (status = 404, description = "An input cloud, image or artifact does not exist (not_found)", body = ErrorBody),
+        (status = 413, description = "The request is over 2 MiB (payload_too_large)", body = ErrorBody),
         (status = 429, description = "The queue is full (queue_full)", body = ErrorBody),
         (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
-pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
-    let req: CreateJob = serde_json::from_slice(&body).map_err(|e| {
-        ApiError::new(
-            Code::InvalidJson,
-            format!("the body is not a valid job request: {e}"),
-        )
-        .with_details(json!({"line": e.line(), "column": e.column()}))
-    })?;
+pub async fn create(
+    State(st): State<AppState>,
+    Json(req): Json<CreateJob>,
+) -> Result<Response, ApiError> {
     let spec = JobSpec::parse(&req.kind, &req.params)?;
     spec.check_limits(st.cfg.max_job_points)?;
     for r in spec.artifact_inputs() {
@@ -86,19 +83,21 @@ pub async fn create(State(st): State<AppState>, body: Bytes) -> Result<Response,
     Ok(located(StatusCode::ACCEPTED, location, rec))
 }
 
-/// Listing filters.
+/// Listing filters. An empty `status` or `type` is the same as leaving it out.
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct ListJobsQuery {
-    /// queued, running, succeeded, failed or canceled.
-    pub status: Option<String>,
-    /// Job kind.
-    #[serde(rename = "type")]
-    #[param(rename = "type")]
+    /// Only jobs in this state.
+    #[serde(default, deserialize_with = "empty_as_none")]
+    pub status: Option<JobStatus>,
+    /// Only jobs of this kind.
+    #[serde(rename = "type", default, deserialize_with = "empty_as_none")]
+    #[param(rename = "type", value_type = Option<crate::jobs::JobType>)]
     pub kind: Option<String>,
     /// Only jobs that read this cloud.
     pub cloud: Option<String>,
-    /// Page size, 1..1000 (default 100).
+    /// Page size (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
     /// The `nextCursor` of the previous page.
     pub cursor: Option<String>,
@@ -112,28 +111,26 @@ pub struct JobPage {
     pub next_cursor: Option<String>,
 }
 
-#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(ListJobsQuery),
-    responses((status = 200, body = JobPage), (status = 400, body = ErrorBody)))]
+#[utoipa::path(get, path = "/v1/jobs", operation_id = "listJobs", tag = "jobs", params(ListJobsQuery),
+    responses((status = 200, description = "A page of jobs, in id order", body = JobPage), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody)))]
 pub async fn list(
     State(st): State<AppState>,
     Query(q): Query<ListJobsQuery>,
 ) -> Result<axum::Json<JobPage>, ApiError> {
-    let status = match q.status.as_deref() {
-        Some(s) => Some(JobStatus::parse(s).ok_or_else(|| {
-            ApiError::invalid_params(
-                format!("status must be queued, running, succeeded, failed or canceled, got `{s}`"),
-                "status",
-            )
-        })?),
-        None => None,
-    };
+    if let Some(k) = q.kind.as_deref()
+        && !crate::jobs::KINDS.contains(&k)
+    {
+        return Err(ApiError::from(crate::jobs::JobError::UnknownType(
+            k.to_string(),
+        )));
+    }
     let (items, next_cursor) = jobstore::list(
         &st.store.db,
         &JobFilter {
-            status,
+            status: q.status,
             kind: q.kind,
             cloud: q.cloud,
-            limit: q.limit.unwrap_or(100),
+            limit: page_limit(q.limit)?,
             cursor: q.cursor,
         },
     )
@@ -147,11 +144,12 @@ pub async fn list(
 pub struct GetJobQuery {
     /// Wait up to this many seconds for the job to reach a terminal state (capped by
     /// POINTD_MAX_WAIT_SECONDS); answers the moment it does.
+    #[param(minimum = 0)]
     pub wait: Option<f64>,
 }
 
-#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path), GetJobQuery),
-    responses((status = 200, body = JobRecord), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/v1/jobs/{id}", operation_id = "getJob", tag = "jobs", params(("id" = String, Path), GetJobQuery),
+    responses((status = 200, description = "The job, once terminal or when the wait is over", body = JobRecord), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody), (status = 404, description = "No such job (not_found)", body = ErrorBody)))]
 pub async fn get(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -180,9 +178,10 @@ pub async fn get(
     }
 }
 
-#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path)),
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", operation_id = "cancelJob", tag = "jobs", params(("id" = String, Path)),
     responses((status = 202, description = "Canceled if queued; a running job stops at its next cancel check", body = JobRecord),
-        (status = 404, body = ErrorBody)))]
+        (status = 404, description = "No such job (not_found)", body = ErrorBody),
+        (status = 507, description = "Out of storage even after releasing the reserve (insufficient_storage)", body = ErrorBody)))]
 pub async fn cancel(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -201,10 +200,10 @@ pub async fn cancel(
     Ok((StatusCode::ACCEPTED, axum::Json(job)).into_response())
 }
 
-#[utoipa::path(get, path = "/v1/jobs/{id}/artifacts/{name}", tag = "jobs",
+#[utoipa::path(get, path = "/v1/jobs/{id}/artifacts/{name}", operation_id = "getJobArtifact", tag = "jobs",
     params(("id" = String, Path), ("name" = String, Path)),
     responses((status = 200, description = "The artifact, streamed", content_type = "application/octet-stream", body = Vec<u8>),
-        (status = 404, body = ErrorBody)))]
+        (status = 404, description = "No such job or artifact (not_found)", body = ErrorBody)))]
 pub async fn artifact(
     State(st): State<AppState>,
     Path((id, name)): Path<(String, String)>,

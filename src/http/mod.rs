@@ -3,6 +3,7 @@
 
 pub mod clouds;
 pub mod error;
+pub mod extract;
 pub mod images;
 pub mod jobs;
 mod shared;
@@ -18,7 +19,6 @@ use utoipa_swagger_ui::SwaggerUi;
 
 use crate::config::Config;
 use crate::store::Store;
-use error::ApiError;
 
 /// What handlers need of the scheduler. `app` implements it for `worker::Scheduler`, so `http`
 /// depends on no worker code.
@@ -59,7 +59,7 @@ pub struct Health {
     pub storage: crate::store::StorageHealth,
 }
 
-#[utoipa::path(get, path = "/v1/health", tag = "service", responses((status = 200, body = Health)))]
+#[utoipa::path(get, path = "/v1/health", operation_id = "getHealth", tag = "service", responses((status = 200, description = "The service answers", body = Health)))]
 pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
     axum::Json(Health {
         status: "ok".into(),
@@ -69,10 +69,6 @@ pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
         workers: st.cfg.workers,
         storage: st.store.space.health(),
     })
-}
-
-async fn not_found() -> ApiError {
-    ApiError::not_found("no such route; see /v1/openapi.json or /docs")
 }
 
 /// The OpenAPI document of the v1 API.
@@ -150,7 +146,8 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}", get(jobs::get))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
         .route("/v1/jobs/{id}/artifacts/{name}", get(jobs::artifact))
-        .fallback(not_found)
+        .fallback(extract::not_found)
+        .method_not_allowed_fallback(extract::method_not_allowed)
         .with_state(state);
     api.merge(SwaggerUi::new("/docs").url("/v1/openapi.json", ApiDoc::openapi()))
 }

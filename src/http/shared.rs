@@ -63,6 +63,22 @@ fn declared_length(headers: &HeaderMap, limit: u64) -> Result<Option<u64>, ApiEr
     Ok(declared)
 }
 
+/// Most items a list page holds; the spec declares the same bounds on every `limit`.
+pub const MAX_PAGE: u32 = 1000;
+
+/// A list's `?limit=`: 100 when absent, else 1..=MAX_PAGE (400 `invalid_params` outside, since
+/// the spec declares those bounds and a client that sends 0 or 10⁶ has a bug worth hearing of).
+pub(super) fn page_limit(limit: Option<u32>) -> Result<u32, ApiError> {
+    match limit {
+        None => Ok(100),
+        Some(n) if (1..=MAX_PAGE).contains(&n) => Ok(n),
+        Some(n) => Err(ApiError::invalid_params(
+            format!("limit must be between 1 and {MAX_PAGE}, got {n}"),
+            "limit",
+        )),
+    }
+}
+
 pub(super) fn body_error(e: &axum::Error) -> ApiError {
     ApiError::new(Code::InvalidParams, format!("reading the body failed: {e}"))
 }

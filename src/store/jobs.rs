@@ -151,6 +151,7 @@ pub struct ErrorInfo {
 pub struct JobRecord {
     pub id: String,
     #[serde(rename = "type")]
+    #[schema(value_type = crate::jobs::JobType)]
     pub kind: String,
     pub name: Option<String>,
     pub status: JobStatus,

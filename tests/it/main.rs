@@ -30,6 +30,7 @@ mod common;
 mod http_api;
 mod http_catalogue;
 mod http_change;
+mod http_contract;
 mod http_health;
 mod http_images;
 mod http_jobs;

@@ -25,10 +25,7 @@ fn every_route_documents_its_errors() {
     for (path, ops) in paths {
         for (method, op) in ops.as_object().expect("ops") {
             let responses = op["responses"].as_object().expect("responses");
-            if path != "/v1/health"
-                && !(path == "/v1/clouds" && method == "get")
-                && !(path == "/v1/jobs" && method == "get")
-            {
+            if path != "/v1/health" {
                 assert!(
                     responses.keys().any(|k| k.starts_with('4')),
                     "{method} {path} documents no 4xx"
