@@ -1,5 +1,30 @@
 //! pointd: a point-cloud processing service (upload, queue Open3D-compatible jobs, download results).
 
+/// Declares `$name`, whose OpenAPI schema is a string enum of `$values` (a `&[&str]` known at
+/// run time, such as the kind registry's `KINDS`), for `#[schema(value_type = $name)]`.
+macro_rules! string_enum_schema {
+    ($(#[$doc:meta])* $name:ident = $values:expr, $description:literal) => {
+        $(#[$doc])*
+        pub struct $name;
+
+        impl utoipa::PartialSchema for $name {
+            fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+                utoipa::openapi::ObjectBuilder::new()
+                    .schema_type(utoipa::openapi::Type::String)
+                    .enum_values(Some($values.iter().copied()))
+                    .description(Some($description))
+                    .into()
+            }
+        }
+
+        impl utoipa::ToSchema for $name {
+            fn name() -> std::borrow::Cow<'static, str> {
+                stringify!($name).into()
+            }
+        }
+    };
+}
+
 /// Pure algorithms (math crates only).
 pub mod algo;
 /// Wiring: pools, migrations, stores, scheduler, router, graceful shutdown.

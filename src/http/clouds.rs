@@ -10,7 +10,7 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
 use super::error::{ApiError, ErrorBody};
-use super::extract::{Path, Query};
+use super::extract::{Path, Query, empty_as_none};
 use super::shared::{
     DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located, page_limit,
 };
@@ -30,13 +30,15 @@ pub struct UploadQuery {
     /// Name of the cloud (default: the multipart file name, or `cloud`).
     pub name: Option<String>,
     /// Overrides format sniffing: ply, ply-ascii, ply-be, pcd, pcd-ascii, pcd-compressed, las, laz,
-    /// xyz, csv (any variant of a family reads every encoding of it).
+    /// xyz, csv (any variant of a family reads every encoding of it). Empty: sniff.
+    #[serde(default, deserialize_with = "empty_as_none")]
+    #[param(value_type = Option<FormatName>)]
     pub format: Option<String>,
 }
 
 #[utoipa::path(post, path = "/v1/clouds", operation_id = "uploadCloud", tag = "clouds", params(UploadQuery),
     request_body(content = Vec<u8>, description = "The cloud file: a raw body, or multipart/form-data with a `file` part", content_type = "application/octet-stream"),
-    responses((status = 201, description = "Stored; Location names the cloud", body = CloudRecord), (status = 400, description = "A malformed multipart body, or one without a `file` part (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
+    responses((status = 201, description = "Stored; Location names the cloud", body = CloudRecord), (status = 400, description = "A malformed multipart body, one without a `file` part, or a query parameter given twice (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<UploadQuery>,
@@ -91,6 +93,31 @@ pub async fn upload(
     };
     let location = format!("/v1/clouds/{}", rec.id);
     Ok(located(StatusCode::CREATED, location, rec))
+}
+
+/// Every `?format=` name `Format::parse` takes (its aliases too), lowercase.
+pub const FORMAT_PARAM_NAMES: &[&str] = &[
+    "ply",
+    "ply-binary",
+    "ply-le",
+    "ply-ascii",
+    "ply-be",
+    "pcd",
+    "pcd-binary",
+    "pcd-ascii",
+    "pcd-compressed",
+    "pcd-binary-compressed",
+    "las",
+    "laz",
+    "xyz",
+    "txt",
+    "pts",
+    "csv",
+];
+
+string_enum_schema! {
+    /// A `?format=` value: in the OpenAPI document, the enum of `FORMAT_PARAM_NAMES`.
+    FormatName = FORMAT_PARAM_NAMES, "A cloud file format (docs/formats.md)."
 }
 
 /// A `?format=` value, or 415 naming the formats there are.
@@ -347,7 +374,9 @@ pub struct DownloadQuery {
     /// (binary_compressed, LZF), las, laz, xyz (space-separated with a header row), csv.
     /// Default: the stored format, byte for byte. Fields the format cannot carry are named in
     /// `X-Pointd-Dropped-Fields`; points LAS/LAZ cannot hold (non-finite coordinates) are counted
-    /// in `X-Pointd-Dropped-Points`.
+    /// in `X-Pointd-Dropped-Points`. Empty: the stored format.
+    #[serde(default, deserialize_with = "empty_as_none")]
+    #[param(value_type = Option<FormatName>)]
     pub format: Option<String>,
 }
 
@@ -357,6 +386,7 @@ pub struct DownloadQuery {
             headers(("X-Pointd-Dropped-Fields" = String, description = "Comma-separated fields the requested format cannot carry (absent when none)"),
                 ("X-Pointd-Dropped-Points" = u64, description = "Points left out because the format cannot hold their non-finite coordinates (LAS/LAZ; absent when none)"))),
         (status = 404, description = "No such cloud (not_found)", body = ErrorBody),
+        (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody),
         (status = 413, description = "A conversion of a cloud over POINTD_MAX_JOB_POINTS (payload_too_large); the stored format always streams", body = ErrorBody),
         (status = 415, description = "An unknown `format` (unsupported_format)", body = ErrorBody)))]
 pub async fn download(

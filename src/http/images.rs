@@ -33,7 +33,7 @@ pub struct ImageUploadQuery {
 
 #[utoipa::path(post, path = "/v1/images", operation_id = "uploadImage", tag = "images", params(ImageUploadQuery),
     request_body(content = Vec<u8>, description = "The image file as a raw body: PNG (8/16-bit grey, grey+alpha, RGB, RGBA), TIFF (8/16-bit or 32-bit float greyscale) or PFM", content_type = "application/octet-stream"),
-    responses((status = 201, description = "Stored; Location names the image", body = ImageRecord), (status = 400, description = "The body could not be read (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
+    responses((status = 201, description = "Stored; Location names the image", body = ImageRecord), (status = 400, description = "The body could not be read, or a query parameter given twice (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
     Query(q): Query<ImageUploadQuery>,

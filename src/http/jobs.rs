@@ -27,15 +27,41 @@ pub struct CreateJob {
     #[serde(rename = "type")]
     #[schema(value_type = crate::jobs::JobType)]
     pub kind: String,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "inputs_object")]
     pub inputs: JobInputs,
     /// Kind-specific parameters (see the `*Params` schemas); omitted fields take their defaults.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "params_object")]
     #[schema(value_type = Object)]
     pub params: Value,
     /// Optional label; result clouds are named after it.
     #[serde(default)]
     pub name: Option<String>,
+}
+
+/// `inputs` as a JSON object only: serde would also read a struct from an array (`[null, null]`),
+/// which the spec does not allow.
+fn inputs_object<'de, D: serde::Deserializer<'de>>(de: D) -> Result<JobInputs, D::Error> {
+    let v = object_or_null(de, "inputs", false)?;
+    serde_json::from_value(v).map_err(serde::de::Error::custom)
+}
+
+/// `params` as a JSON object, or null (the same as absent).
+fn params_object<'de, D: serde::Deserializer<'de>>(de: D) -> Result<Value, D::Error> {
+    object_or_null(de, "params", true)
+}
+
+fn object_or_null<'de, D: serde::Deserializer<'de>>(
+    de: D,
+    what: &str,
+    null: bool,
+) -> Result<Value, D::Error> {
+    match Value::deserialize(de)? {
+        v @ Value::Object(_) => Ok(v),
+        Value::Null if null => Ok(Value::Null),
+        other => Err(serde::de::Error::custom(format!(
+            "{what} must be an object, got {other}"
+        ))),
+    }
 }
 
 #[utoipa::path(post, path = "/v1/jobs", operation_id = "createJob", tag = "jobs", request_body = CreateJob,

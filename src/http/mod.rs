@@ -7,6 +7,7 @@ pub mod extract;
 pub mod images;
 pub mod jobs;
 mod shared;
+pub mod spec;
 
 use std::sync::Arc;
 
@@ -15,6 +16,7 @@ use axum::extract::{DefaultBodyLimit, State};
 use axum::routing::{get, post};
 use serde::Serialize;
 use utoipa::{OpenApi, ToSchema};
+
 use utoipa_swagger_ui::SwaggerUi;
 
 use crate::config::Config;
@@ -84,8 +86,8 @@ pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
     modifiers(&KindSchemas),
     components(schemas(
         error::ErrorBody, error::ErrorDetail, crate::code::Code, Health, crate::store::StorageHealth,
-        crate::store::CloudRecord, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
-        crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
+        crate::store::CloudRecord, clouds::FormatName, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
+        crate::store::JobRecord, crate::store::JobStatus, crate::jobs::JobType, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
         crate::store::images::ImageRecord, images::ImagePage,
@@ -115,8 +117,7 @@ impl utoipa::Modify for KindSchemas {
 
 /// The OpenAPI document as pretty JSON (what `pointd openapi` prints and `openapi/openapi.json` holds).
 pub fn openapi_json() -> String {
-    ApiDoc::openapi()
-        .to_pretty_json()
+    serde_json::to_string_pretty(&spec::document())
         .unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"))
 }
 
@@ -149,5 +150,8 @@ pub fn router(state: AppState) -> Router {
         .fallback(extract::not_found)
         .method_not_allowed_fallback(extract::method_not_allowed)
         .with_state(state);
-    api.merge(SwaggerUi::new("/docs").url("/v1/openapi.json", ApiDoc::openapi()))
+    api.merge(
+        SwaggerUi::new("/docs")
+            .external_urls_from_iter_unchecked([("/v1/openapi.json", spec::document())]),
+    )
 }

@@ -168,7 +168,7 @@ impl InputSpec {
     }
 }
 
-const ONE_CLOUD: InputSpec = InputSpec {
+pub const ONE_CLOUD: InputSpec = InputSpec {
     cloud: true,
     reference: false,
     min_epochs: 0,
@@ -370,24 +370,10 @@ kinds! {
     Stereo = "stereo" in stereo: STEREO_PAIR, r#"{"focalLength": 500.0, "baseline": 0.1}"#, ["algo_stereo", "http_images"];
 }
 
-/// A job's `type`: in the OpenAPI document, a string enum of every kind in `KINDS`, so that
-/// generated clients reject a misspelt kind.
-pub struct JobType;
-
-impl utoipa::PartialSchema for JobType {
-    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
-        utoipa::openapi::ObjectBuilder::new()
-            .schema_type(utoipa::openapi::Type::String)
-            .enum_values(Some(KINDS.iter().copied()))
-            .description(Some("The job kind; each has a page under docs/jobs/."))
-            .into()
-    }
-}
-
-impl utoipa::ToSchema for JobType {
-    fn name() -> std::borrow::Cow<'static, str> {
-        "JobType".into()
-    }
+string_enum_schema! {
+    /// A job's `type`: in the OpenAPI document, a string enum of every kind in `KINDS`, so that
+    /// generated clients reject a misspelt kind.
+    JobType = KINDS, "The job kind; each has a page under docs/jobs/."
 }
 
 /// Inputs loaded in memory, by role.

@@ -31,6 +31,9 @@ pub struct PipelineRequest {
     pub steps: Vec<StepRequest>,
 }
 
+/// Most steps a pipeline takes.
+pub const MAX_STEPS: usize = 32;
+
 /// A validated pipeline.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Params {
@@ -40,7 +43,7 @@ pub struct Params {
 impl super::KindParams for Params {
     fn parse(params: &Value) -> Result<Params, JobError> {
         let req: PipelineRequest = super::parse_params(params)?;
-        if req.steps.is_empty() || req.steps.len() > 32 {
+        if req.steps.is_empty() || req.steps.len() > MAX_STEPS {
             return Err(JobError::invalid(
                 "steps",
                 format!(

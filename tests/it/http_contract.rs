@@ -156,6 +156,15 @@ async fn job_bodies_are_refused_in_the_json_shape() {
     let (status, _, body) = send(&srv, "POST", "/v1/jobs", Some(big)).await;
     assert_eq!(status, 413, "{body}");
     assert_eq!(body["error"]["code"], "payload_too_large");
+    // Inputs are an object of ids: serde alone would read the struct from an array too.
+    let (status, body) = post_json(
+        &srv,
+        "/v1/jobs",
+        &json!({"type": "simulate", "inputs": [null, null]}),
+    )
+    .await;
+    assert_eq!(status, 400, "{body}");
+    assert_eq!(body["error"]["code"], "invalid_json");
     // An unknown top-level field is not a job request.
     let (status, body) = post_json(&srv, "/v1/jobs", &json!({"type": "filter", "typo": 1})).await;
     assert_eq!(status, 400, "{body}");
