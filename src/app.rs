@@ -27,6 +27,8 @@ pub enum AppError {
     Pool(String),
     #[error("server error: {0}")]
     Serve(std::io::Error),
+    #[error("configuration: {0}")]
+    Config(String),
 }
 
 /// A running service (tests hold one; `serve` waits on one).
@@ -53,6 +55,7 @@ impl Running {
 
 /// Opens everything and starts serving in the background.
 pub async fn start(cfg: Config) -> Result<Running, AppError> {
+    let cors = crate::http::edge::cors(&cfg.cors_origins).map_err(AppError::Config)?;
     let store = Store::open_with(
         &cfg.data_dir,
         cfg.database_url.as_deref(),
@@ -126,7 +129,7 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
     };
     let mut srx = rx;
     let server = tokio::spawn(async move {
-        axum::serve(listener, router(state))
+        axum::serve(listener, router(state, cors))
             .with_graceful_shutdown(async move {
                 let _ = srx.wait_for(|stop| *stop).await;
             })

@@ -60,6 +60,15 @@ pub struct Config {
     /// recovery can commit (default: 2% of the filesystem, between 1 and 8 MiB).
     #[arg(long, env = "POINTD_RESERVE_BYTES")]
     pub reserve_bytes: Option<u64>,
+    /// An origin (`https://app.example.com`) whose pages may call the API from a browser
+    /// (CORS); repeat the flag, or comma-separate the variable, for several. `*` allows every
+    /// origin. None: no CORS headers, so browsers let no other origin read the answers.
+    #[arg(
+        long = "cors-origin",
+        env = "POINTD_CORS_ORIGINS",
+        value_delimiter = ','
+    )]
+    pub cors_origins: Vec<String>,
 }
 
 /// 20 GiB: a survey capture of 10⁹ points as LAZ is about 8–15 GB.
@@ -104,6 +113,7 @@ impl Config {
             max_wait_seconds: 300,
             min_free_bytes: None,
             reserve_bytes: None,
+            cors_origins: Vec::new(),
         }
     }
 }

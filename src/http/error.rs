@@ -27,6 +27,10 @@ pub struct ErrorDetail {
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
     pub details: Option<Value>,
+    /// On a 5xx: the request's `X-Request-Id`, to quote when reporting it (the server log's
+    /// line for the request carries the same id).
+    #[serde(rename = "requestId", skip_serializing_if = "Option::is_none")]
+    pub request_id: Option<String>,
 }
 
 /// An error on its way to becoming a response.
@@ -89,11 +93,17 @@ impl ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
+        let request_id = if status.is_server_error() {
+            super::edge::current_request_id()
+        } else {
+            None
+        };
         let body = ErrorBody {
             error: ErrorDetail {
                 code: self.code,
                 message: self.message,
                 details: self.details,
+                request_id,
             },
         };
         let mut resp = (status, axum::Json(body)).into_response();

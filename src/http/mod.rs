@@ -2,6 +2,7 @@
 //! Handlers are thin: they parse, call `store`/`jobs` and the scheduler (through `Dispatch`), and map errors through `ApiError`.
 
 pub mod clouds;
+pub mod edge;
 pub mod error;
 pub mod extract;
 pub mod images;
@@ -122,7 +123,9 @@ pub fn openapi_json() -> String {
 }
 
 /// The router with every route, Swagger UI at /docs and the spec at /v1/openapi.json.
-pub fn router(state: AppState) -> Router {
+/// Every response carries `X-Request-Id`; with `cors`, browsers on the allowed origins may call
+/// the API (preflights are answered before routing, so OPTIONS needs no route).
+pub fn router(state: AppState, cors: Option<tower_http::cors::CorsLayer>) -> Router {
     let api = Router::new()
         .route("/v1/health", get(health))
         .route(
@@ -150,8 +153,13 @@ pub fn router(state: AppState) -> Router {
         .fallback(extract::not_found)
         .method_not_allowed_fallback(extract::method_not_allowed)
         .with_state(state);
-    api.merge(
+    let mut app = api.merge(
         SwaggerUi::new("/docs")
             .external_urls_from_iter_unchecked([("/v1/openapi.json", spec::document())]),
-    )
+    );
+    if let Some(cors) = cors {
+        app = app.layer(cors);
+    }
+    // Outermost, so that preflight answers and fallbacks carry the id too.
+    app.layer(axum::middleware::from_fn(edge::with_request_id))
 }

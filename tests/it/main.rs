@@ -31,6 +31,7 @@ mod http_api;
 mod http_catalogue;
 mod http_change;
 mod http_contract;
+mod http_cors;
 mod http_health;
 mod http_images;
 mod http_jobs;
