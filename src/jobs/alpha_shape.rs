@@ -17,6 +17,7 @@ use crate::io::ply::{Encoding, write_mesh};
 #[serde(rename_all = "camelCase", deny_unknown_fields)]
 pub struct Params {
     /// Keep the tetrahedra whose circumradius is <= alpha (in the cloud's units; required).
+    #[schema(exclusive_minimum = 0)]
     pub alpha: f64,
     /// `exact` (default): our exact Delaunay and an accurate radius: robust, deterministic, faster
     /// than `qhull`, and the true alpha shape on cospherical points, where Qhull and Open3D leave

@@ -29,8 +29,10 @@ fn default_stride() -> usize {
 #[serde(rename_all = "camelCase", deny_unknown_fields)]
 pub struct Params {
     /// Focal length along x, in pixels (required).
+    #[schema(exclusive_minimum = 0)]
     pub fx: f64,
     /// Focal length along y, in pixels (required).
+    #[schema(exclusive_minimum = 0)]
     pub fy: f64,
     /// Principal point x, in pixels (required).
     pub cx: f64,
@@ -38,12 +40,15 @@ pub struct Params {
     pub cy: f64,
     /// Depth units per metre: z = depth / depthScale (1000 for millimetre PNGs).
     #[serde(default = "default_depth_scale")]
+    #[schema(exclusive_minimum = 0)]
     pub depth_scale: f64,
     /// Pixels with z >= depthTrunc (metres) are skipped, like pixels with depth 0.
     #[serde(default = "default_depth_trunc")]
+    #[schema(exclusive_minimum = 0)]
     pub depth_trunc: f64,
     /// Use every stride-th pixel in each direction.
     #[serde(default = "default_stride")]
+    #[schema(minimum = 1)]
     pub stride: usize,
     /// Optional 4×4 world-to-camera matrix, row-major (Open3D's `extrinsic`); points are mapped to
     /// the world with its inverse. Default: identity (camera coordinates).

@@ -38,15 +38,19 @@ pub struct Params {
     pub method: Method,
     /// Voxel edge length (> 0) for `voxel` and `voxelNearest`.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub voxel_size: Option<f64>,
     /// Keep every k-th point (k ≥ 1) for `uniform`.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1)]
     pub every_k: Option<usize>,
     /// Fraction in [0, 1] to keep for `random`.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0, maximum = 1)]
     pub ratio: Option<f64>,
     /// Number of points for `farthestPoint`.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1)]
     pub count: Option<usize>,
     /// Seed of `random` (default 0) and of `farthestPoint`'s start (default: the first point, as Open3D).
     #[serde(skip_serializing_if = "Option::is_none")]

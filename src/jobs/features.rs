@@ -46,8 +46,10 @@ pub struct Params {
     /// Which features to write (default `[normals, curvature]`).
     pub features: Vec<Feature>,
     /// Hybrid search: at most `maxNn` neighbours at d < radius. Omit for plain kNN of `maxNn`.
+    #[schema(exclusive_minimum = 0)]
     pub radius: Option<f64>,
     /// Neighbour cap, the point itself included (default 30; Open3D's KDTreeSearchParamHybrid max_nn).
+    #[schema(minimum = 1)]
     pub max_nn: usize,
     pub orient: Orient,
     /// For `orient: viewpoint` (default the origin).
@@ -57,9 +59,11 @@ pub struct Params {
     /// edges: largest tangent-plane gap between neighbours, in degrees, above which a point is a
     /// boundary (default 90, PCL's π/2).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0)]
     pub edge_angle_deg: Option<f64>,
     /// edges: curvature above which a point is on a sharp feature (default 0.05).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0)]
     pub curvature_threshold: Option<f64>,
 }
 

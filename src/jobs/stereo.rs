@@ -58,8 +58,10 @@ fn d_disp12() -> f64 {
 #[serde(rename_all = "camelCase", deny_unknown_fields)]
 pub struct Params {
     /// Focal length in pixels (required).
+    #[schema(exclusive_minimum = 0)]
     pub focal_length: f64,
     /// Distance between the camera centres, in metres (required); sets the cloud's scale.
+    #[schema(exclusive_minimum = 0)]
     pub baseline: f64,
     /// Principal point x in pixels; null = (width − 1) / 2.
     #[serde(default)]
@@ -71,30 +73,36 @@ pub struct Params {
     pub method: StereoMethod,
     /// Smallest disparity searched, in pixels (>= 0).
     #[serde(default = "d_min_disparity")]
+    #[schema(maximum = 4096)]
     pub min_disparity: usize,
     /// How many disparities are searched (1..=512; any count, not only multiples of 16).
     #[serde(default = "d_num_disparities")]
+    #[schema(minimum = 1, maximum = 512)]
     pub num_disparities: usize,
     /// Odd side (1..=11) of the window over which census Hamming costs are averaged.
     #[serde(default = "d_block_size")]
+    #[schema(minimum = 1, maximum = 11)]
     pub block_size: usize,
     /// Penalty for a ±1 disparity step between neighbours, in quarter bits of Hamming cost.
     #[serde(default = "d_p1")]
     pub p1: u16,
     /// Penalty for larger disparity jumps (> p1, <= 4000), same unit.
     #[serde(default = "d_p2")]
+    #[schema(maximum = 4000)]
     pub p2: u16,
     /// Lower P2 across intensity edges: P2 / (1 + |ΔI| / 16), at least p1 + 1.
     #[serde(default = "d_true")]
     pub adaptive_p2: bool,
     /// Percent by which the best cost must beat the second best, 0..=100.
     #[serde(default = "d_uniqueness")]
+    #[schema(maximum = 100)]
     pub uniqueness_ratio: u32,
     /// Left-right consistency check.
     #[serde(default = "d_true")]
     pub lr_check: bool,
     /// Largest |d_left − d_right| (pixels) the consistency check keeps.
     #[serde(default = "d_disp12")]
+    #[schema(minimum = 0)]
     pub disp12_max_diff: f64,
     /// 3×3 median filter over the valid disparities.
     #[serde(default = "d_true")]
@@ -102,6 +110,7 @@ pub struct Params {
     /// Pixels whose 9×7 window in the left image spans fewer grey levels than this stay invalid
     /// (0 disables the test).
     #[serde(default = "d_texture")]
+    #[schema(minimum = 0)]
     pub texture_threshold: f32,
 }
 

@@ -187,3 +187,51 @@ async fn empty_filters_are_absent_and_limits_are_the_declared_range() {
         assert!(page["items"].is_array(), "{path}: {page}");
     }
 }
+
+/// Every numeric bound a params schema declares is enforced: for each kind and each bounded
+/// field, the registry's example params with that field just outside its range are refused with
+/// 400 naming the field (schemathesis's negative phase checks the same at random in CI). A field
+/// of another method than the example's may be refused as misplaced instead, which also names it.
+#[tokio::test]
+async fn the_server_enforces_every_params_bound_the_spec_declares() {
+    let srv = TestServer::start().await;
+    let spec: Value = serde_json::from_str(&pointd::http::openapi_json()).expect("spec");
+    let schemas = &spec["components"]["schemas"];
+    let mut checked = 0;
+    for info in pointd::jobs::REGISTRY {
+        let props = &schemas[(info.schema)()]["properties"];
+        let Some(props) = props.as_object() else {
+            continue;
+        };
+        for (field, s) in props {
+            let outside = [
+                s["minimum"].as_f64().map(|m| m - 1.0),
+                s["exclusiveMinimum"].as_f64(),
+                s["maximum"].as_f64().map(|m| m + 1.0),
+            ];
+            for bad in outside.into_iter().flatten() {
+                let integer = s["type"] == "integer" || s["type"][0] == "integer";
+                if integer && bad < 0.0 {
+                    continue; // the type alone refuses it
+                }
+                let mut params: Value = serde_json::from_str(info.example).expect("example");
+                params[field] = if integer {
+                    json!(bad as i64)
+                } else {
+                    json!(bad)
+                };
+                let job = json!({"type": info.kind, "params": params});
+                let (status, body) = post_json(&srv, "/v1/jobs", &job).await;
+                assert_eq!(status, 400, "{job} → {body}");
+                let named = body["error"]["details"]["field"] == field.as_str()
+                    || body["error"]["message"]
+                        .as_str()
+                        .unwrap_or("")
+                        .contains(field.as_str());
+                assert!(named, "{job} → {body}");
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 20, "only {checked} bounds checked");
+}
