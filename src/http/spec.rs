@@ -16,6 +16,7 @@ pub fn document() -> Value {
         drop_null_defaults(schemas);
     }
     links(&mut doc);
+    response_headers(&mut doc);
     let cloud_types: Vec<&str> = super::clouds::FORMAT_PARAM_NAMES
         .iter()
         .filter_map(|n| crate::io::Format::parse(n))
@@ -315,5 +316,50 @@ fn media_types(doc: &mut Value, path: &str, types: &[&str]) {
     content.clear();
     for t in types {
         content.insert((*t).to_string(), entry.clone());
+    }
+}
+
+/// Declares the headers every response carries (`X-Request-Id`, see `edge`) and the `Location`
+/// of the creates, so generated clients can read them and schemathesis checks they are there.
+fn response_headers(doc: &mut Value) {
+    let Some(paths) = doc.get_mut("paths").and_then(Value::as_object_mut) else {
+        return;
+    };
+    for (path, ops) in paths.iter_mut() {
+        let Some(ops) = ops.as_object_mut() else {
+            continue;
+        };
+        let creates = ["/v1/clouds", "/v1/images", "/v1/jobs"].contains(&path.as_str());
+        for (method, op) in ops.iter_mut() {
+            let Some(responses) = op.get_mut("responses").and_then(Value::as_object_mut) else {
+                continue;
+            };
+            for (status, r) in responses.iter_mut() {
+                let headers = r
+                    .as_object_mut()
+                    .map(|r| r.entry("headers").or_insert_with(|| json!({})));
+                let Some(headers) = headers.and_then(Value::as_object_mut) else {
+                    continue;
+                };
+                headers.insert(
+                    "X-Request-Id".into(),
+                    json!({
+                        "description": "The client's X-Request-Id, or one the server made; its log line and a 5xx body quote it.",
+                        "required": true,
+                        "schema": {"type": "string"},
+                    }),
+                );
+                if creates && method == "post" && (status == "201" || status == "202") {
+                    headers.insert(
+                        "Location".into(),
+                        json!({
+                            "description": "The path of the created resource.",
+                            "required": true,
+                            "schema": {"type": "string"},
+                        }),
+                    );
+                }
+            }
+        }
     }
 }

@@ -71,6 +71,7 @@ pub struct Params {
     pub mode: Mode,
     /// statisticalOutlier: k of the kNN, the point included (default 20).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1)]
     pub nb_neighbors: Option<usize>,
     /// statisticalOutlier: threshold in standard deviations (default 2.0).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -83,12 +84,14 @@ pub struct Params {
     pub nb_points: Option<usize>,
     /// radiusOutlier, smooth: search radius (required).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub radius: Option<f64>,
     /// smooth: `mls` (default) or `rbf`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub smooth_method: Option<SmoothMethod>,
     /// smooth with mls: 1 (project on the PCA plane) or 2 (quadratic fit; default).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1, maximum = 2)]
     pub polynomial_order: Option<u32>,
     /// passThrough: `x`, `y`, `z` or the name of a scalar field (required).
     #[serde(skip_serializing_if = "Option::is_none")]

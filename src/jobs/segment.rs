@@ -40,18 +40,23 @@ pub struct Params {
     pub method: Method,
     /// plane: inlier iff |n·p + d| < distanceThreshold (required).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub distance_threshold: Option<f64>,
     /// plane: points per RANSAC sample (default 3).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 3)]
     pub ransac_n: Option<usize>,
     /// plane: RANSAC iterations (default 1000).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1)]
     pub num_iterations: Option<usize>,
     /// plane: early-exit confidence (default 0.99999999).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0, maximum = 1)]
     pub probability: Option<f64>,
     /// plane: planes to extract one after another (default 1).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1)]
     pub max_planes: Option<usize>,
     /// plane: stop when a plane has fewer inliers (default 1).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -61,12 +66,14 @@ pub struct Params {
     pub seed: Option<u64>,
     /// dbscan: neighbourhood radius, strict d < eps (required).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub eps: Option<f64>,
     /// dbscan: core-point neighbourhood size, the point included (default 10).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub min_points: Option<usize>,
     /// euclidean: cluster tolerance (required).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub tolerance: Option<f64>,
     /// euclidean, regionGrowing, connectedComponents: smallest cluster kept (default 1).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -76,15 +83,19 @@ pub struct Params {
     pub max_size: Option<usize>,
     /// regionGrowing: neighbours for normals and growth (default 30).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1)]
     pub knn: Option<usize>,
     /// regionGrowing: largest normal angle between neighbours, degrees (default 30).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub angle_threshold_deg: Option<f64>,
     /// regionGrowing: largest curvature of a seed point (default 0.05).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub curvature_threshold: Option<f64>,
     /// connectedComponents: voxel edge (required).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
     pub voxel_size: Option<f64>,
 }
 
