@@ -8,6 +8,17 @@ use utoipa::OpenApi;
 use super::ApiDoc;
 use crate::jobs::{InputSpec, KindInfo, REGISTRY};
 
+/// The media types job kinds give their artifacts (meshes, reports, images). A kind that adds
+/// another must list it here; schemathesis's content-type check in CI fails until it does.
+const ARTIFACT_MEDIA_TYPES: &[&str] = &[
+    "application/x-ply",
+    "model/obj",
+    "model/gltf-binary",
+    "application/octet-stream",
+    "image/png",
+    "text/csv",
+];
+
 /// The whole document.
 pub fn document() -> Value {
     let mut doc = serde_json::to_value(ApiDoc::openapi()).unwrap_or_else(|_| json!({}));
@@ -30,6 +41,11 @@ pub fn document() -> Value {
     ]
     .map(|f| f.media_type());
     media_types(&mut doc, "/v1/images/{id}/data", &image_types);
+    media_types(
+        &mut doc,
+        "/v1/jobs/{id}/artifacts/{name}",
+        ARTIFACT_MEDIA_TYPES,
+    );
     empty_means_absent(&mut doc, "/v1/jobs", "get", &["status", "type"]);
     empty_means_absent(&mut doc, "/v1/clouds", "post", &["format"]);
     empty_means_absent(&mut doc, "/v1/clouds/{id}/data", "get", &["format"]);

@@ -86,7 +86,7 @@ set +e
 (cd "$here" && "$venv/bin/schemathesis" --no-color --config-file "$here/schemathesis.toml" run \
   "$base/v1/openapi.json" --url "$base" \
   --phases examples,coverage,fuzzing,stateful --checks all \
-  --seed 20261218 --max-examples "${SCHEMATHESIS_MAX_EXAMPLES:-100}" \
+  --seed "${SCHEMATHESIS_SEED:-20261218}" --max-examples "${SCHEMATHESIS_MAX_EXAMPLES:-100}" \
   --report junit --report-dir "$target/schemathesis-report")
 rc=$?
 set -e
