@@ -1,6 +1,7 @@
 //! The OpenAPI document as served and committed: utoipa's derive (`ApiDoc`), refined where its
 //! macros cannot say it: one job-request schema per kind (from the kind registry), the links
-//! between operations, and the query parameters whose empty value means absent.
+//! between operations, the headers and media types responses carry, and the query parameters
+//! whose empty value means absent.
 
 use serde_json::{Map, Value, json};
 use utoipa::OpenApi;
