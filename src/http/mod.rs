@@ -2,10 +2,13 @@
 //! Handlers are thin: they parse, call `store`/`jobs` and the scheduler (through `Dispatch`), and map errors through `ApiError`.
 
 pub mod clouds;
+pub mod edge;
 pub mod error;
+pub mod extract;
 pub mod images;
 pub mod jobs;
 mod shared;
+pub mod spec;
 
 use std::sync::Arc;
 
@@ -14,11 +17,11 @@ use axum::extract::{DefaultBodyLimit, State};
 use axum::routing::{get, post};
 use serde::Serialize;
 use utoipa::{OpenApi, ToSchema};
+
 use utoipa_swagger_ui::SwaggerUi;
 
 use crate::config::Config;
 use crate::store::Store;
-use error::ApiError;
 
 /// What handlers need of the scheduler. `app` implements it for `worker::Scheduler`, so `http`
 /// depends on no worker code.
@@ -59,7 +62,7 @@ pub struct Health {
     pub storage: crate::store::StorageHealth,
 }
 
-#[utoipa::path(get, path = "/v1/health", tag = "service", responses((status = 200, body = Health)))]
+#[utoipa::path(get, path = "/v1/health", operation_id = "getHealth", tag = "service", responses((status = 200, description = "The service answers", body = Health)))]
 pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
     axum::Json(Health {
         status: "ok".into(),
@@ -69,10 +72,6 @@ pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
         workers: st.cfg.workers,
         storage: st.store.space.health(),
     })
-}
-
-async fn not_found() -> ApiError {
-    ApiError::not_found("no such route; see /v1/openapi.json or /docs")
 }
 
 /// The OpenAPI document of the v1 API.
@@ -88,8 +87,8 @@ async fn not_found() -> ApiError {
     modifiers(&KindSchemas),
     components(schemas(
         error::ErrorBody, error::ErrorDetail, crate::code::Code, Health, crate::store::StorageHealth,
-        crate::store::CloudRecord, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
-        crate::store::JobRecord, crate::store::JobStatus, crate::store::jobs::JobInputs,
+        crate::store::CloudRecord, clouds::FormatName, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
+        crate::store::JobRecord, crate::store::JobStatus, crate::jobs::JobType, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
         crate::store::images::ImageRecord, images::ImagePage,
@@ -119,13 +118,14 @@ impl utoipa::Modify for KindSchemas {
 
 /// The OpenAPI document as pretty JSON (what `pointd openapi` prints and `openapi/openapi.json` holds).
 pub fn openapi_json() -> String {
-    ApiDoc::openapi()
-        .to_pretty_json()
+    serde_json::to_string_pretty(&spec::document())
         .unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"))
 }
 
 /// The router with every route, Swagger UI at /docs and the spec at /v1/openapi.json.
-pub fn router(state: AppState) -> Router {
+/// Every response carries `X-Request-Id`; with `cors`, browsers on the allowed origins may call
+/// the API (preflights are answered before routing, so OPTIONS needs no route).
+pub fn router(state: AppState, cors: Option<tower_http::cors::CorsLayer>) -> Router {
     let api = Router::new()
         .route("/v1/health", get(health))
         .route(
@@ -150,7 +150,16 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}", get(jobs::get))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
         .route("/v1/jobs/{id}/artifacts/{name}", get(jobs::artifact))
-        .fallback(not_found)
+        .fallback(extract::not_found)
+        .method_not_allowed_fallback(extract::method_not_allowed)
         .with_state(state);
-    api.merge(SwaggerUi::new("/docs").url("/v1/openapi.json", ApiDoc::openapi()))
+    let mut app = api.merge(
+        SwaggerUi::new("/docs")
+            .external_urls_from_iter_unchecked([("/v1/openapi.json", spec::document())]),
+    );
+    if let Some(cors) = cors {
+        app = app.layer(cors);
+    }
+    // Outermost, so that preflight answers and fallbacks carry the id too.
+    app.layer(axum::middleware::from_fn(edge::with_request_id))
 }

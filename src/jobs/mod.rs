@@ -168,7 +168,7 @@ impl InputSpec {
     }
 }
 
-const ONE_CLOUD: InputSpec = InputSpec {
+pub const ONE_CLOUD: InputSpec = InputSpec {
     cloud: true,
     reference: false,
     min_epochs: 0,
@@ -368,6 +368,12 @@ kinds! {
     Segment = "segment" in segment: ONE_CLOUD, r#"{"distanceThreshold": 0.01}"#, ["algo_segment", "http_jobs"];
     Simulate = "simulate" in simulate: NO_INPUTS, "{}", ["algo_simulate", "http_simulate"];
     Stereo = "stereo" in stereo: STEREO_PAIR, r#"{"focalLength": 500.0, "baseline": 0.1}"#, ["algo_stereo", "http_images"];
+}
+
+string_enum_schema! {
+    /// A job's `type`: in the OpenAPI document, a string enum of every kind in `KINDS`, so that
+    /// generated clients reject a misspelt kind.
+    JobType = KINDS, "The job kind; each has a page under docs/jobs/."
 }
 
 /// Inputs loaded in memory, by role.
