@@ -20,7 +20,9 @@ RUN apt-get update \
 COPY --from=build /src/target/release/pointd /usr/local/bin/pointd
 USER pointd
 VOLUME ["/data"]
+# Listening beyond loopback needs keys: make them with `docker compose run --rm pointd keys create`.
 ENV POINTD_BIND=0.0.0.0:8080 \
+    POINTD_AUTH=keys \
     POINTD_DATA_DIR=/data \
     POINTD_LOG=info
 EXPOSE 8080

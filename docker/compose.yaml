@@ -1,4 +1,6 @@
-# Single-node pointd with its data in a named volume.
+# Single-node pointd with its data in a named volume, with API keys on (the image sets
+# POINTD_AUTH=keys). Make the first key with:
+#   docker compose run --rm pointd keys create --tenant default --role admin
 services:
   pointd:
     build:

@@ -38,6 +38,7 @@ pub struct Running {
     server: tokio::task::JoinHandle<Result<(), std::io::Error>>,
     scheduler: tokio::task::JoinHandle<()>,
     housekeeping: tokio::task::JoinHandle<()>,
+    retention: tokio::task::JoinHandle<()>,
 }
 
 impl Running {
@@ -46,6 +47,7 @@ impl Running {
         let _ = self.shutdown.send(true);
         let _ = self.scheduler.await;
         let _ = self.housekeeping.await;
+        let _ = self.retention.await;
         match self.server.await {
             Ok(r) => r.map_err(AppError::Serve),
             Err(e) => Err(AppError::Serve(std::io::Error::other(e))),
@@ -55,6 +57,7 @@ impl Running {
 
 /// Opens everything and starts serving in the background.
 pub async fn start(cfg: Config) -> Result<Running, AppError> {
+    cfg.check_exposure().map_err(AppError::Config)?;
     let cors = crate::http::edge::cors(&cfg.cors_origins).map_err(AppError::Config)?;
     let store = Store::open_with(
         &cfg.data_dir,
@@ -109,11 +112,18 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
             scratch: cfg.data_dir.join("tiles"),
             gather_points: cfg.tile_memory / crate::config::GATHER_BYTES_PER_POINT,
             max_job_wall: Duration::from_secs(cfg.max_job_seconds),
+            tenant_max_running: crate::config::unlimited(cfg.quota_running_jobs),
         },
     );
     let (shutdown, rx) = watch::channel(false);
     let sched_task = tokio::spawn(scheduler.clone().run(rx.clone()));
     let housekeeping = tokio::spawn(store.clone().housekeeping(rx.clone()));
+    let retention = tokio::spawn(retention(
+        store.clone(),
+        cfg.result_ttl,
+        Duration::from_secs(cfg.max_job_seconds).saturating_add(Duration::from_secs(3600)),
+        rx.clone(),
+    ));
     let listener = tokio::net::TcpListener::bind(cfg.bind)
         .await
         .map_err(|source| AppError::Bind {
@@ -142,7 +152,41 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
         server,
         scheduler: sched_task,
         housekeeping,
+        retention,
     })
+}
+
+/// Every minute: expires results past `--result-ttl`, and every ten minutes removes blobs that
+/// nothing references and that are older than `grace` (a crash's leftovers are swept at start).
+async fn retention(
+    store: Store,
+    ttl: Option<Duration>,
+    grace: Duration,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let mut tick = tokio::time::interval(Duration::from_secs(60));
+    let mut n: u64 = 0;
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = shutdown.changed() => return,
+        }
+        if let Some(ttl) = ttl {
+            match store.expire_results(ttl).await {
+                Ok(0) => {}
+                Ok(k) => tracing::info!(jobs = k, "expired finished jobs past --result-ttl"),
+                Err(e) => tracing::warn!(error = %e, "expiring results failed; retrying later"),
+            }
+        }
+        if n % 10 == 9 {
+            match store.sweep_old_orphans(grace).await {
+                Ok(0) => {}
+                Ok(k) => tracing::warn!(blobs = k, "removed unreferenced blobs"),
+                Err(e) => tracing::warn!(error = %e, "sweeping unreferenced blobs failed"),
+            }
+        }
+        n += 1;
+    }
 }
 
 /// Serves until SIGINT or SIGTERM.

@@ -46,6 +46,10 @@ codes! {
     InvalidJson = "invalid_json", 400, 2;
     /// Unknown job type, bad or unknown parameter, missing or extra input.
     InvalidParams = "invalid_params", 400, 2;
+    /// `--auth keys`: no `Authorization: Bearer` key, or not a working one.
+    Unauthorized = "unauthorized", 401, 2;
+    /// The key's role may not do this (a `read` key writing, a non-admin managing keys).
+    Forbidden = "forbidden", 403, 2;
     /// No such cloud, image, job, artifact, route or input file.
     NotFound = "not_found", 404, 3;
     /// The route exists, but not with this method (the `Allow` header lists its methods).
@@ -66,6 +70,8 @@ codes! {
     Internal = "internal", 500, 1;
     /// The disk is full.
     InsufficientStorage = "insufficient_storage", 507, 1;
+    /// The tenant stores `--quota-bytes` already (uploads and new jobs wait for deletes).
+    OverQuota = "over_quota", 507, 1;
     /// The job's inputs do not suit it (e.g. an input vanished, an empty cloud).
     InvalidInput = "invalid_input", 0, 1;
     /// The job was canceled.
@@ -116,7 +122,7 @@ impl ErrorCode for crate::store::StoreError {
         match self {
             E::NotFound { .. } => Code::NotFound,
             E::Conflict(_) => Code::Conflict,
-            E::QueueFull { .. } => Code::QueueFull,
+            E::QueueFull { .. } | E::TenantQueueFull { .. } => Code::QueueFull,
             E::InsufficientStorage(_) => Code::InsufficientStorage,
             _ => Code::Internal,
         }

@@ -213,13 +213,14 @@ pub fn transcode_to_channel(
     }
 }
 
-/// The metadata row of a stored cloud, to insert (`store::clouds::insert` dates it).
+/// The metadata row of a stored cloud of `tenant`, to insert (`store::clouds::insert` dates it).
 pub fn cloud_row(
     stats: &CloudStats,
     blob: &BlobInfo,
     name: String,
     format: Format,
     source_job: Option<String>,
+    tenant: &str,
 ) -> CloudRecord {
     CloudRecord {
         id: new_id("cld"),
@@ -243,5 +244,6 @@ pub fn cloud_row(
         blob_id: blob.id.clone(),
         source_job,
         created_at: String::new(), // set by the insert
+        tenant: tenant.to_string(),
     }
 }

@@ -70,6 +70,70 @@ pub struct Config {
         value_delimiter = ','
     )]
     pub cors_origins: Vec<String>,
+    /// Bytes each tenant may store (clouds, images, job artifacts); past it, uploads and new jobs
+    /// answer 507 over_quota until it deletes. 0: no quota.
+    #[arg(long, env = "POINTD_QUOTA_BYTES", default_value_t = 0)]
+    pub quota_bytes: u64,
+    /// Jobs each tenant may have queued; more get 429 queue_full. 0: only --max-queued-jobs.
+    #[arg(long, env = "POINTD_QUOTA_QUEUED_JOBS", default_value_t = 0)]
+    pub quota_queued_jobs: u64,
+    /// Jobs of one tenant running at once; its others wait while other tenants' run. 0: no limit
+    /// (the scheduler still takes the next job from the tenant running the fewest).
+    #[arg(long, env = "POINTD_QUOTA_RUNNING_JOBS", default_value_t = 0)]
+    pub quota_running_jobs: u64,
+    /// How long a finished job and its results are kept, e.g. `7d`, `12h`, `90m`, `3600s`: older
+    /// ones are deleted with their result clouds and artifacts (a result another job still reads
+    /// stays). Uploads never expire. Unset: kept until deleted.
+    #[arg(long, env = "POINTD_RESULT_TTL", value_parser = parse_duration)]
+    pub result_ttl: Option<std::time::Duration>,
+    /// `none`: no keys, one tenant, and `serve` listens on loopback only. `keys`: every request
+    /// but /v1/health, /v1/openapi.json and /docs needs `Authorization: Bearer <key>`; make keys
+    /// with `pointd keys create`.
+    #[arg(long, env = "POINTD_AUTH", value_enum, default_value_t = AuthMode::None)]
+    pub auth: AuthMode,
+    /// Serve `--auth none` on a non-loopback address anyway: anyone who reaches the port can then
+    /// read, change and delete everything.
+    #[arg(long, env = "POINTD_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: bool,
+}
+
+/// A limit flag's value, with 0 meaning none.
+pub fn unlimited(v: u64) -> u64 {
+    if v == 0 { u64::MAX } else { v }
+}
+
+/// A duration: a whole number with an `s`, `m`, `h` or `d` suffix (seconds without one).
+pub fn parse_duration(s: &str) -> Result<std::time::Duration, String> {
+    let s = s.trim();
+    let (num, unit) = match s.find(|c: char| !c.is_ascii_digit()) {
+        Some(i) => s.split_at(i),
+        None => (s, "s"),
+    };
+    let n: u64 = num
+        .parse()
+        .map_err(|_| format!("`{s}` is not a duration like 7d, 12h, 90m or 3600s"))?;
+    let secs = match unit {
+        "s" => 1,
+        "m" => 60,
+        "h" => 3600,
+        "d" => 86_400,
+        _ => return Err(format!("`{s}`: the unit must be s, m, h or d")),
+    };
+    if n == 0 {
+        return Err("a duration must be more than 0".into());
+    }
+    n.checked_mul(secs)
+        .map(std::time::Duration::from_secs)
+        .ok_or_else(|| format!("`{s}` is too long"))
+}
+
+/// How callers are identified.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AuthMode {
+    /// No keys: every caller is the `default` tenant's admin.
+    None,
+    /// Bearer API keys, each of a tenant and a role.
+    Keys,
 }
 
 /// 20 GiB: a survey capture of 10⁹ points as LAZ is about 8–15 GB.
@@ -89,6 +153,26 @@ pub const TILE_BYTES_PER_POINT: u64 = 256;
 pub const GATHER_BYTES_PER_POINT: u64 = 64;
 
 impl Config {
+    /// Refuses settings that would expose the service: `--auth none` on a non-loopback address
+    /// (unless `--insecure-no-auth`), and CORS for every origin (`*`) with keys, since any page
+    /// could then use a key its visitor's browser holds.
+    pub fn check_exposure(&self) -> Result<(), String> {
+        if self.auth == AuthMode::None && !self.bind.ip().is_loopback() && !self.insecure_no_auth {
+            return Err(format!(
+                "--auth none serves everyone who reaches {}: use --auth keys (and `pointd keys create`), \
+                 bind a loopback address, or pass --insecure-no-auth",
+                self.bind
+            ));
+        }
+        if self.auth == AuthMode::Keys && self.cors_origins.iter().any(|o| o.trim() == "*") {
+            return Err(
+                "--cors-origin '*' is refused with --auth keys: name the origins that may call the API"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+
     /// The tile size in points: POINTD_TILE_POINTS, or the memory budget's share.
     pub fn tile_points(&self) -> u64 {
         self.tile_points
@@ -115,6 +199,12 @@ impl Config {
             min_free_bytes: None,
             reserve_bytes: None,
             cors_origins: Vec::new(),
+            auth: AuthMode::None,
+            insecure_no_auth: false,
+            quota_bytes: 0,
+            quota_queued_jobs: 0,
+            quota_running_jobs: 0,
+            result_ttl: None,
         }
     }
 }

@@ -30,6 +30,8 @@ enum Command {
     /// 3 an input could not be read (a local file, or an id the service does not have), 4 the
     /// service is unreachable or failed (5xx).
     Client(pointd::cli::client::ClientArgs),
+    /// Make, list and revoke the API keys of `serve --auth keys`, on its database (docs/auth.md).
+    Keys(pointd::cli::keys::KeysArgs),
     /// Print the OpenAPI document.
     Openapi,
     /// Time every operation on generated LiDAR-like clouds and print points/s (and MB/s for I/O).
@@ -79,6 +81,13 @@ fn main() -> ExitCode {
                 }
             }
         }
+        Command::Keys(args) => match pointd::cli::keys::run(&args) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("pointd keys: {e}");
+                ExitCode::from(2)
+            }
+        },
         Command::Openapi => {
             println!("{}", pointd::http::openapi_json());
             ExitCode::SUCCESS

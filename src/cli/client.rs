@@ -28,7 +28,7 @@ pub struct ClientArgs {
     /// Base URL of the service.
     #[arg(long, env = "POINTD_URL", default_value = DEFAULT_SERVER, global = true)]
     pub server: String,
-    /// API key, sent as `Authorization: Bearer KEY` (the service does not check keys yet).
+    /// API key, sent as `Authorization: Bearer KEY` (needed when the service runs `--auth keys`).
     #[arg(long, env = "POINTD_KEY", hide_env_values = true, global = true)]
     pub key: Option<String>,
     #[command(flatten)]

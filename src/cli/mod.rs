@@ -4,6 +4,7 @@
 //! codes from `Code`.
 
 pub mod client;
+pub mod keys;
 pub mod progress;
 pub mod tiled;
 

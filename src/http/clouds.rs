@@ -9,10 +9,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
+use super::auth::Caller;
 use super::error::{ApiError, ErrorBody};
 use super::extract::{Path, Query, empty_as_none};
 use super::shared::{
-    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located, page_limit,
+    DeleteResponses, Upload, blob_response, body_error, check_quota, delete_with_blob, located,
+    page_limit,
 };
 use crate::cloud::stats::CloudStats;
 use crate::code::Code;
@@ -38,9 +40,10 @@ pub struct UploadQuery {
 
 #[utoipa::path(post, path = "/v1/clouds", operation_id = "uploadCloud", tag = "clouds", params(UploadQuery),
     request_body(content = Vec<u8>, description = "The cloud file: a raw body, or multipart/form-data with a `file` part", content_type = "application/octet-stream"),
-    responses((status = 201, description = "Stored; Location names the cloud", body = CloudRecord), (status = 400, description = "A malformed multipart body, one without a `file` part, or a query parameter given twice (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
+    responses((status = 201, description = "Stored; Location names the cloud", body = CloudRecord), (status = 400, description = "A malformed multipart body, one without a `file` part, or a query parameter given twice (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or POINTD_MAX_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed file; details name the line or byte (malformed_cloud)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage), or the tenant is at its --quota-bytes (over_quota)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
+    caller: Caller,
     Query(q): Query<UploadQuery>,
     body: Upload,
 ) -> Result<Response, ApiError> {
@@ -54,6 +57,7 @@ pub async fn upload(
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v.starts_with("multipart/form-data"));
+    check_quota(&st, &caller.tenant, declared.unwrap_or(0)).await?;
     let rec = if is_multipart {
         let mut mp = Multipart::from_request(req, &st)
             .await
@@ -81,7 +85,7 @@ pub async fn upload(
                     Err(e) => Some((Err(multipart_error(limit)(e)), f)),
                 }
             });
-            break ingest(&st, Box::pin(chunks), name, format, None).await?;
+            break ingest(&st, &caller.tenant, Box::pin(chunks), name, format, None).await?;
         }
     } else {
         let name = q.name.clone().unwrap_or_else(|| "cloud".into());
@@ -89,8 +93,24 @@ pub async fn upload(
             .into_body()
             .into_data_stream()
             .map(|r| r.map_err(|e| body_error(&e)));
-        ingest(&st, Box::pin(chunks), name, format, declared).await?
+        ingest(
+            &st,
+            &caller.tenant,
+            Box::pin(chunks),
+            name,
+            format,
+            declared,
+        )
+        .await?
     };
+    if let Err(e) = check_quota(&st, &caller.tenant, 0).await {
+        // Stored past the quota by a body longer than declared (or undeclared): undone.
+        delete_with_blob(&st, || {
+            clouds::delete(&st.store.db, &caller.tenant, &rec.id)
+        })
+        .await?;
+        return Err(e);
+    }
     let location = format!("/v1/clouds/{}", rec.id);
     Ok(located(StatusCode::CREATED, location, rec))
 }
@@ -162,6 +182,7 @@ const SNIFF_BYTES: usize = 4096;
 /// and the cloud row only when both succeed. Any failure leaves nothing behind.
 async fn ingest(
     st: &AppState,
+    tenant: &str,
     mut chunks: std::pin::Pin<Box<dyn Stream<Item = Result<Bytes, ApiError>> + Send + '_>>,
     name: String,
     format: Option<Format>,
@@ -240,7 +261,7 @@ async fn ingest(
     };
     let stored = match stored {
         Ok((stats, info)) => {
-            let row = cloud_row(&stats, &info, name, stored_format, None);
+            let row = cloud_row(&stats, &info, name, stored_format, None, tenant);
             clouds::insert(&st.store.db, &row)
                 .await
                 .map_err(ApiError::from)
@@ -341,10 +362,12 @@ pub struct CloudPage {
     responses((status = 200, description = "A page of clouds, in id order", body = CloudPage), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody)))]
 pub async fn list(
     State(st): State<AppState>,
+    caller: Caller,
     Query(q): Query<ListCloudsQuery>,
 ) -> Result<axum::Json<CloudPage>, ApiError> {
     let (items, next_cursor) = clouds::list(
         &st.store.db,
+        &caller.tenant,
         &CloudFilter {
             name: q.name,
             source_job: q.source_job,
@@ -361,9 +384,12 @@ pub async fn list(
     responses((status = 200, description = "The cloud's metadata", body = CloudRecord), (status = 404, description = "No such cloud (not_found)", body = ErrorBody)))]
 pub async fn get(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<axum::Json<CloudRecord>, ApiError> {
-    Ok(axum::Json(clouds::get(&st.store.db, &id).await?))
+    Ok(axum::Json(
+        clouds::get(&st.store.db, &caller.tenant, &id).await?,
+    ))
 }
 
 /// Download options.
@@ -391,10 +417,11 @@ pub struct DownloadQuery {
         (status = 415, description = "An unknown `format` (unsupported_format)", body = ErrorBody)))]
 pub async fn download(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
     Query(q): Query<DownloadQuery>,
 ) -> Result<Response, ApiError> {
-    let rec = clouds::get(&st.store.db, &id).await?;
+    let rec = clouds::get(&st.store.db, &caller.tenant, &id).await?;
     let stored = Format::parse(&rec.format);
     let wanted = match q.format.as_deref() {
         Some(f) => parse_format(f)?,
@@ -466,7 +493,8 @@ const DROPPED_POINTS: &str = "x-pointd-dropped-points";
     responses(DeleteResponses))]
 pub async fn delete(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    delete_with_blob(&st, || clouds::delete(&st.store.db, &id)).await
+    delete_with_blob(&st, || clouds::delete(&st.store.db, &caller.tenant, &id)).await
 }

@@ -75,8 +75,8 @@ const EXPOSED: [&str; 7] = [
 
 /// The CORS layer for `--cors-origin` values, `None` when there are none (browsers then get no
 /// `Access-Control-Allow-*`, so other origins cannot read answers). `*` allows any origin; it
-/// must stand alone. There is no auth mode yet: once `--auth keys` exists (#14 part 1), `*` is
-/// to be refused there, since any page could then use a key a browser holds.
+/// must stand alone, and `Config::check_exposure` refuses it with `--auth keys`, since any page
+/// could then use a key a browser holds.
 pub fn cors(origins: &[String]) -> Result<Option<CorsLayer>, String> {
     if origins.is_empty() {
         return Ok(None);
@@ -110,7 +110,7 @@ pub fn cors(origins: &[String]) -> Result<Option<CorsLayer>, String> {
             .allow_origin(allow)
             // The methods and request headers the API uses.
             .allow_methods([Method::GET, Method::POST, Method::DELETE])
-            .allow_headers([header::CONTENT_TYPE, REQUEST_ID])
+            .allow_headers([header::CONTENT_TYPE, header::AUTHORIZATION, REQUEST_ID])
             .expose_headers(EXPOSED.map(HeaderName::from_static))
             .max_age(Duration::from_secs(3600)),
     ))

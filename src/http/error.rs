@@ -130,6 +130,11 @@ impl From<StoreError> for ApiError {
                 format!("the job queue is full ({limit} queued); retry later"),
             )
             .with_details(json!({"limit": limit})),
+            StoreError::TenantQueueFull { limit } => ApiError::new(
+                code,
+                format!("you have {limit} jobs queued, your quota (--quota-queued-jobs); retry when some have started"),
+            )
+            .with_details(json!({"limit": limit, "scope": "tenant"})),
             StoreError::InsufficientStorage(m) => {
                 ApiError::new(code, "the server is out of storage space")
                     .with_details(json!({"cause": m}))

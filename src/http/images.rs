@@ -10,10 +10,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
+use super::auth::Caller;
 use super::error::{ApiError, ErrorBody};
 use super::extract::{Path, Query};
 use super::shared::{
-    DeleteResponses, Upload, blob_response, body_error, delete_with_blob, located, page_limit,
+    DeleteResponses, Upload, blob_response, body_error, check_quota, delete_with_blob, located,
+    page_limit,
 };
 use crate::code::Code;
 use crate::io::image as imageio;
@@ -33,9 +35,10 @@ pub struct ImageUploadQuery {
 
 #[utoipa::path(post, path = "/v1/images", operation_id = "uploadImage", tag = "images", params(ImageUploadQuery),
     request_body(content = Vec<u8>, description = "The image file as a raw body: PNG (8/16-bit grey, grey+alpha, RGB, RGBA), TIFF (8/16-bit or 32-bit float greyscale) or PFM", content_type = "application/octet-stream"),
-    responses((status = 201, description = "Stored; Location names the image", body = ImageRecord), (status = 400, description = "The body could not be read, or a query parameter given twice (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
+    responses((status = 201, description = "Stored; Location names the image", body = ImageRecord), (status = 400, description = "The body could not be read, or a query parameter given twice (invalid_params)", body = ErrorBody), (status = 413, description = "Over POINTD_MAX_UPLOAD_BYTES or 1 GiB, or more pixels than POINTD_MAX_JOB_POINTS (payload_too_large)", body = ErrorBody), (status = 415, description = "Not a supported image format (unsupported_format)", body = ErrorBody), (status = 422, description = "Malformed image (malformed_image)", body = ErrorBody), (status = 507, description = "Out of storage (insufficient_storage), or the tenant is at its --quota-bytes (over_quota)", body = ErrorBody)))]
 pub async fn upload(
     State(st): State<AppState>,
+    caller: Caller,
     Query(q): Query<ImageUploadQuery>,
     body: Upload,
 ) -> Result<Response, ApiError> {
@@ -74,6 +77,7 @@ pub async fn upload(
     .await
     .map_err(|e| ApiError::internal("image decoder task", &e))??;
     st.store.space.check_write(body.len() as u64)?;
+    check_quota(&st, &caller.tenant, body.len() as u64).await?;
     let mut writer = st.store.blobs.create().await?;
     if let Err(e) = writer.write(&body).await {
         writer.abort().await;
@@ -92,6 +96,7 @@ pub async fn upload(
         sha256: info.sha256,
         blob_id: info.id,
         created_at: String::new(),
+        tenant: caller.tenant.clone(),
     };
     let rec = match images::insert(&st.store.db, &row).await {
         Ok(r) => r,
@@ -100,6 +105,13 @@ pub async fn upload(
             return Err(e.into());
         }
     };
+    if let Err(e) = check_quota(&st, &caller.tenant, 0).await {
+        delete_with_blob(&st, || {
+            images::delete(&st.store.db, &caller.tenant, &rec.id)
+        })
+        .await?;
+        return Err(e);
+    }
     let location = format!("/v1/images/{}", rec.id);
     Ok(located(StatusCode::CREATED, location, rec))
 }
@@ -128,10 +140,16 @@ pub struct ImagePage {
     responses((status = 200, description = "A page of images, in id order", body = ImagePage), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody)))]
 pub async fn list(
     State(st): State<AppState>,
+    caller: Caller,
     Query(q): Query<ListImagesQuery>,
 ) -> Result<axum::Json<ImagePage>, ApiError> {
-    let (items, next_cursor) =
-        images::list(&st.store.db, page_limit(q.limit)?, q.cursor.as_deref()).await?;
+    let (items, next_cursor) = images::list(
+        &st.store.db,
+        &caller.tenant,
+        page_limit(q.limit)?,
+        q.cursor.as_deref(),
+    )
+    .await?;
     Ok(axum::Json(ImagePage { items, next_cursor }))
 }
 
@@ -139,9 +157,12 @@ pub async fn list(
     responses((status = 200, description = "The image's metadata", body = ImageRecord), (status = 404, description = "No such image (not_found)", body = ErrorBody)))]
 pub async fn get(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<axum::Json<ImageRecord>, ApiError> {
-    Ok(axum::Json(images::get(&st.store.db, &id).await?))
+    Ok(axum::Json(
+        images::get(&st.store.db, &caller.tenant, &id).await?,
+    ))
 }
 
 #[utoipa::path(get, path = "/v1/images/{id}/data", operation_id = "downloadImage", tag = "images", params(("id" = String, Path)),
@@ -150,9 +171,10 @@ pub async fn get(
         (status = 404, description = "No such image (not_found)", body = ErrorBody)))]
 pub async fn download(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let rec = images::get(&st.store.db, &id).await?;
+    let rec = images::get(&st.store.db, &caller.tenant, &id).await?;
     let media = match rec.format.as_str() {
         "png" => imageio::ImageFormat::Png.media_type(),
         "tiff" => imageio::ImageFormat::Tiff.media_type(),
@@ -171,7 +193,8 @@ pub async fn download(
     responses(DeleteResponses))]
 pub async fn delete(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    delete_with_blob(&st, || images::delete(&st.store.db, &id)).await
+    delete_with_blob(&st, || images::delete(&st.store.db, &caller.tenant, &id)).await
 }

@@ -10,9 +10,10 @@ use serde_json::Value;
 use utoipa::{IntoParams, ToSchema};
 
 use super::AppState;
+use super::auth::Caller;
 use super::error::{ApiError, ErrorBody};
 use super::extract::{Json, Path, Query, empty_as_none};
-use super::shared::{blob_response, located, page_limit};
+use super::shared::{blob_response, check_quota, located, page_limit};
 use crate::jobs::{GivenInputs, JobSpec};
 use crate::store::jobs::{
     self as jobstore, CancelOutcome, JobFilter, JobInputs, JobRecord, JobStatus, NewJob,
@@ -70,16 +71,18 @@ fn object_or_null<'de, D: serde::Deserializer<'de>>(
         (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
         (status = 404, description = "An input cloud, image or artifact does not exist (not_found)", body = ErrorBody),
         (status = 413, description = "The request is over 2 MiB (payload_too_large)", body = ErrorBody),
-        (status = 429, description = "The queue is full (queue_full)", body = ErrorBody),
-        (status = 507, description = "Out of storage (insufficient_storage)", body = ErrorBody)))]
+        (status = 429, description = "The queue, or the tenant's share of it (--quota-queued-jobs), is full (queue_full); Retry-After says when to try again", body = ErrorBody,
+            headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        (status = 507, description = "Out of storage (insufficient_storage), or the tenant is at its --quota-bytes (over_quota)", body = ErrorBody)))]
 pub async fn create(
     State(st): State<AppState>,
+    caller: Caller,
     Json(req): Json<CreateJob>,
 ) -> Result<Response, ApiError> {
     let spec = JobSpec::parse(&req.kind, &req.params)?;
     spec.check_limits(st.cfg.max_job_points)?;
     for r in spec.artifact_inputs() {
-        jobstore::artifact(&st.store.db, &r.job, &r.name).await?;
+        jobstore::artifact(&st.store.db, &caller.tenant, &r.job, &r.name).await?;
     }
     let given = GivenInputs {
         cloud: req.inputs.cloud.is_some(),
@@ -96,6 +99,7 @@ pub async fn create(
         .check(&req.kind, &given, |role| format!("inputs.{role}"))?;
     let job = NewJob {
         id: new_id("job"),
+        tenant: caller.tenant.clone(),
         kind: spec.kind().to_string(),
         name: req.name,
         params: spec.params_json(),
@@ -103,7 +107,14 @@ pub async fn create(
         extra_inputs: spec.extra_inputs(),
     };
     st.store.space.check_write(0)?;
-    let rec = jobstore::enqueue(&st.store.db, &job, st.cfg.max_queued_jobs).await?;
+    check_quota(&st, &caller.tenant, 0).await?;
+    let rec = jobstore::enqueue(
+        &st.store.db,
+        &job,
+        st.cfg.max_queued_jobs,
+        crate::config::unlimited(st.cfg.quota_queued_jobs),
+    )
+    .await?;
     st.scheduler.wake();
     let location = format!("/v1/jobs/{}", rec.id);
     Ok(located(StatusCode::ACCEPTED, location, rec))
@@ -141,6 +152,7 @@ pub struct JobPage {
     responses((status = 200, description = "A page of jobs, in id order", body = JobPage), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody)))]
 pub async fn list(
     State(st): State<AppState>,
+    caller: Caller,
     Query(q): Query<ListJobsQuery>,
 ) -> Result<axum::Json<JobPage>, ApiError> {
     if let Some(k) = q.kind.as_deref()
@@ -152,6 +164,7 @@ pub async fn list(
     }
     let (items, next_cursor) = jobstore::list(
         &st.store.db,
+        &caller.tenant,
         &JobFilter {
             status: q.status,
             kind: q.kind,
@@ -178,6 +191,7 @@ pub struct GetJobQuery {
     responses((status = 200, description = "The job, once terminal or when the wait is over", body = JobRecord), (status = 400, description = "A query parameter does not parse or is out of its range (invalid_params; details.field names it)", body = ErrorBody), (status = 404, description = "No such job (not_found)", body = ErrorBody)))]
 pub async fn get(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
     Query(q): Query<GetJobQuery>,
 ) -> Result<axum::Json<JobRecord>, ApiError> {
@@ -193,7 +207,7 @@ pub async fn get(
     // Subscribe before reading, so a finish between the read and the wait is not missed.
     let mut changes = st.scheduler.subscribe();
     loop {
-        let job = jobstore::get(&st.store.db, &id).await?;
+        let job = jobstore::get(&st.store.db, &caller.tenant, &id).await?;
         if job.status.is_terminal() || tokio::time::Instant::now() >= deadline {
             return Ok(axum::Json(job));
         }
@@ -210,19 +224,20 @@ pub async fn get(
         (status = 507, description = "Out of storage even after releasing the reserve (insufficient_storage)", body = ErrorBody)))]
 pub async fn cancel(
     State(st): State<AppState>,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     // Cancelling is a way out of a full disk, so it may use the reserve.
     let outcome = st
         .store
-        .critical(|| jobstore::request_cancel(&st.store.db, &id))
+        .critical(|| jobstore::request_cancel(&st.store.db, &caller.tenant, &id))
         .await?;
     match outcome {
         CancelOutcome::Canceled => st.scheduler.job_changed(),
         CancelOutcome::Requested => st.scheduler.cancel_running(&id),
         CancelOutcome::AlreadyFinished => {}
     }
-    let job = jobstore::get(&st.store.db, &id).await?;
+    let job = jobstore::get(&st.store.db, &caller.tenant, &id).await?;
     Ok((StatusCode::ACCEPTED, axum::Json(job)).into_response())
 }
 
@@ -232,9 +247,10 @@ pub async fn cancel(
         (status = 404, description = "No such job or artifact (not_found)", body = ErrorBody)))]
 pub async fn artifact(
     State(st): State<AppState>,
+    caller: Caller,
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let a = jobstore::artifact(&st.store.db, &id, &name).await?;
+    let a = jobstore::artifact(&st.store.db, &caller.tenant, &id, &name).await?;
     Ok(blob_response(
         &st,
         [(header::CONTENT_TYPE, a.media_type)],
@@ -242,4 +258,41 @@ pub async fn artifact(
         a.size_bytes,
         None,
     ))
+}
+
+/// Deletion options.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct DeleteJobQuery {
+    /// Also delete the job's result clouds (default false: they stay, without `sourceJob`). Its
+    /// artifacts go in either case, since only the job reaches them.
+    pub results: Option<bool>,
+}
+
+#[utoipa::path(delete, path = "/v1/jobs/{id}", operation_id = "deleteJob", tag = "jobs", params(("id" = String, Path), DeleteJobQuery),
+    responses((status = 204, description = "Deleted, with its artifacts (and result clouds with ?results=true); their space is reclaimed"),
+        (status = 400, description = "A query parameter does not parse (invalid_params; details.field names it)", body = ErrorBody),
+        (status = 404, description = "No such job (not_found)", body = ErrorBody),
+        (status = 409, description = "The job is queued or running, or (with ?results=true) a result cloud is an input of an unfinished job (conflict)", body = ErrorBody),
+        (status = 507, description = "Out of storage even after releasing the reserve (insufficient_storage)", body = ErrorBody)))]
+pub async fn delete(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<DeleteJobQuery>,
+) -> Result<StatusCode, ApiError> {
+    let results = q.results.unwrap_or(false);
+    let blobs = st
+        .store
+        .critical(|| {
+            crate::store::usage::delete_job(&st.store.db, &caller.tenant, &id, results, false)
+        })
+        .await?;
+    for blob in blobs {
+        if let Err(e) = st.store.delete_blob(&blob).await {
+            // The rows are gone; the orphaned blob is swept later.
+            tracing::warn!(error = %e, blob, "deleting a blob failed");
+        }
+    }
+    Ok(StatusCode::NO_CONTENT)
 }

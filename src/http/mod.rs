@@ -1,12 +1,14 @@
 //! The HTTP API (axum): routes, shared state, health, and the OpenAPI document (utoipa, Swagger UI at /docs).
 //! Handlers are thin: they parse, call `store`/`jobs` and the scheduler (through `Dispatch`), and map errors through `ApiError`.
 
+pub mod auth;
 pub mod clouds;
 pub mod edge;
 pub mod error;
 pub mod extract;
 pub mod images;
 pub mod jobs;
+pub mod keys;
 mod shared;
 pub mod spec;
 
@@ -47,7 +49,65 @@ pub struct AppState {
     pub started: Arc<std::time::Instant>,
 }
 
-/// Health report. Answered from memory, never waiting on the database, so it stays fast under load.
+/// A tenant's usage against its quotas.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct UsageReport {
+    pub tenant: String,
+    pub storage: UsageStorage,
+    pub jobs: UsageJobs,
+}
+
+/// Stored bytes against `--quota-bytes`.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct UsageStorage {
+    /// Bytes of the tenant's clouds, images and job artifacts.
+    pub used_bytes: u64,
+    /// Null: no quota.
+    pub quota_bytes: Option<u64>,
+}
+
+/// Jobs against `--quota-queued-jobs` and `--quota-running-jobs`.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct UsageJobs {
+    pub queued: u64,
+    pub running: u64,
+    /// Null: only the service's --max-queued-jobs.
+    pub max_queued: Option<u64>,
+    /// Null: no per-tenant limit.
+    pub max_running: Option<u64>,
+}
+
+fn quota(v: u64) -> Option<u64> {
+    (v > 0).then_some(v)
+}
+
+#[utoipa::path(get, path = "/v1/usage", operation_id = "getUsage", tag = "service",
+    responses((status = 200, description = "The caller's tenant: what it stores and runs, against its quotas", body = UsageReport)))]
+pub async fn usage(
+    State(st): State<AppState>,
+    caller: auth::Caller,
+) -> Result<axum::Json<UsageReport>, error::ApiError> {
+    let u = crate::store::usage::usage(&st.store.db, Some(&caller.tenant)).await?;
+    Ok(axum::Json(UsageReport {
+        storage: UsageStorage {
+            used_bytes: u.used_bytes,
+            quota_bytes: quota(st.cfg.quota_bytes),
+        },
+        jobs: UsageJobs {
+            queued: u.queued_jobs,
+            running: u.running_jobs,
+            max_queued: quota(st.cfg.quota_queued_jobs),
+            max_running: quota(st.cfg.quota_running_jobs),
+        },
+        tenant: caller.tenant,
+    }))
+}
+
+/// Health report. Answered from memory, never waiting on the database, so it stays fast under
+/// load; only an admin's request (any request with `--auth none`) also gets the stored bytes.
 #[derive(Debug, Serialize, ToSchema)]
 #[serde(rename_all = "camelCase")]
 pub struct Health {
@@ -60,11 +120,39 @@ pub struct Health {
     pub workers: usize,
     /// Free space, the watermark and the reserve; `status: full` means writes answer 507.
     pub storage: crate::store::StorageHealth,
+    /// For admins only: every tenant's stored bytes, and the per-tenant quota.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub usage: Option<UsageStorage>,
 }
 
 #[utoipa::path(get, path = "/v1/health", operation_id = "getHealth", tag = "service", responses((status = 200, description = "The service answers", body = Health)))]
-pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
+pub async fn health(
+    State(st): State<AppState>,
+    headers: axum::http::HeaderMap,
+) -> axum::Json<Health> {
+    let admin = match st.cfg.auth {
+        crate::config::AuthMode::None => true,
+        crate::config::AuthMode::Keys => match auth::bearer(&headers) {
+            Some(token) => matches!(
+                crate::store::keys::authenticate(&st.store.db, token).await,
+                Ok(Some(k)) if k.role == crate::store::keys::Role::Admin
+            ),
+            None => false,
+        },
+    };
+    let usage = if admin {
+        crate::store::usage::usage(&st.store.db, None)
+            .await
+            .ok()
+            .map(|u| UsageStorage {
+                used_bytes: u.used_bytes,
+                quota_bytes: quota(st.cfg.quota_bytes),
+            })
+    } else {
+        None
+    };
     axum::Json(Health {
+        usage,
         status: "ok".into(),
         version: env!("CARGO_PKG_VERSION").into(),
         uptime_seconds: st.started.elapsed().as_secs_f64(),
@@ -79,25 +167,28 @@ pub async fn health(State(st): State<AppState>) -> axum::Json<Health> {
 #[openapi(
     info(title = "pointd", description = "Point-cloud processing service: upload clouds, run Open3D-compatible jobs, download results."),
     paths(
-        health,
+        health, usage,
         clouds::upload, clouds::list, clouds::get, clouds::download, clouds::delete,
-        jobs::create, jobs::list, jobs::get, jobs::cancel, jobs::artifact,
+        jobs::create, jobs::list, jobs::get, jobs::delete, jobs::cancel, jobs::artifact,
         images::upload, images::list, images::get, images::download, images::delete,
+        keys::create, keys::list, keys::revoke,
     ),
     modifiers(&KindSchemas),
     components(schemas(
-        error::ErrorBody, error::ErrorDetail, crate::code::Code, Health, crate::store::StorageHealth,
+        error::ErrorBody, error::ErrorDetail, crate::code::Code, Health, crate::store::StorageHealth, UsageReport, UsageStorage, UsageJobs,
         crate::store::CloudRecord, clouds::FormatName, crate::store::Bounds, crate::store::FieldInfo, clouds::CloudPage,
         crate::store::JobRecord, crate::store::JobStatus, crate::jobs::JobType, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
         crate::store::images::ImageRecord, images::ImagePage,
+        crate::store::keys::Role, crate::store::keys::KeyRecord, keys::CreateKey, keys::NewKey, keys::KeyList,
     )),
     tags(
         (name = "clouds", description = "Upload, inspect, download and delete point clouds"),
         (name = "jobs", description = "Queue processing jobs and collect their results"),
         (name = "images", description = "Upload depth maps, colour images and stereo views as job inputs"),
-        (name = "service", description = "Health"),
+        (name = "keys", description = "API keys of `--auth keys` (admin keys only)"),
+        (name = "service", description = "Health and usage"),
     )
 )]
 pub struct ApiDoc;
@@ -147,11 +238,20 @@ pub fn router(state: AppState, cors: Option<tower_http::cors::CorsLayer>) -> Rou
         .route("/v1/images/{id}", get(images::get).delete(images::delete))
         .route("/v1/images/{id}/data", get(images::download))
         .route("/v1/jobs", post(jobs::create).get(jobs::list))
-        .route("/v1/jobs/{id}", get(jobs::get))
+        .route("/v1/jobs/{id}", get(jobs::get).delete(jobs::delete))
+        .route("/v1/usage", get(usage))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
         .route("/v1/jobs/{id}/artifacts/{name}", get(jobs::artifact))
+        .route("/v1/keys", post(keys::create).get(keys::list))
+        .route("/v1/keys/{id}", axum::routing::delete(keys::revoke))
         .fallback(extract::not_found)
         .method_not_allowed_fallback(extract::method_not_allowed)
+        // Inside the routes' own layers but around every handler and the fallbacks, so an
+        // unknown route answers 401 without a key rather than telling what exists.
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_key,
+        ))
         .with_state(state);
     let mut app = api.merge(
         SwaggerUi::new("/docs")

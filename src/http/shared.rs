@@ -63,6 +63,30 @@ fn declared_length(headers: &HeaderMap, limit: u64) -> Result<Option<u64>, ApiEr
     Ok(declared)
 }
 
+/// 507 `over_quota` when `tenant`'s stored bytes plus `adding` would pass `--quota-bytes`. Uploads
+/// check before (with their declared length) and again once stored, since a body's length is
+/// known only then; concurrent uploads can so pass the quota by what they hold between the two.
+pub(super) async fn check_quota(st: &AppState, tenant: &str, adding: u64) -> Result<(), ApiError> {
+    let quota = st.cfg.quota_bytes;
+    if quota == 0 {
+        return Ok(());
+    }
+    let used = crate::store::usage::usage(&st.store.db, Some(tenant))
+        .await?
+        .used_bytes;
+    if used.saturating_add(adding) > quota {
+        return Err(ApiError::new(
+            Code::OverQuota,
+            format!(
+                "this tenant stores {used} bytes, and its quota is {quota} (--quota-bytes){}; delete clouds, images or jobs (DELETE /v1/jobs/{{id}}?results=true) to make room",
+                if adding > 0 { format!(" with {adding} more asked for") } else { String::new() }
+            ),
+        )
+        .with_details(serde_json::json!({"usedBytes": used, "quotaBytes": quota, "addingBytes": adding})));
+    }
+    Ok(())
+}
+
 /// Most items a list page holds; the spec declares the same bounds on every `limit`.
 pub const MAX_PAGE: u32 = 1000;
 

@@ -50,7 +50,62 @@ pub fn document() -> Value {
     empty_means_absent(&mut doc, "/v1/jobs", "get", &["status", "type"]);
     empty_means_absent(&mut doc, "/v1/clouds", "post", &["format"]);
     empty_means_absent(&mut doc, "/v1/clouds/{id}/data", "get", &["format"]);
+    security(&mut doc);
     doc
+}
+
+/// The bearer scheme of `--auth keys`, on every operation but the public ones, with the 401 each
+/// can answer and the 403 of those a `read` key (or, for keys, a non-admin) may not use. An empty
+/// requirement sits beside it, since `--auth none` (the embedded default) asks for no key.
+fn security(doc: &mut Value) {
+    if let Some(c) = doc
+        .pointer_mut("/components")
+        .and_then(Value::as_object_mut)
+    {
+        c.insert(
+            "securitySchemes".into(),
+            json!({"bearerKey": {
+                "type": "http",
+                "scheme": "bearer",
+                "description": "An API key from `pointd keys create` or POST /v1/keys (with `--auth keys`).",
+            }}),
+        );
+    }
+    let Some(paths) = doc.get_mut("paths").and_then(Value::as_object_mut) else {
+        return;
+    };
+    for (path, item) in paths.iter_mut() {
+        if super::auth::is_public(path) {
+            continue;
+        }
+        let Some(item) = item.as_object_mut() else {
+            continue;
+        };
+        for (method, op) in item.iter_mut() {
+            let Ok(m) = method.to_ascii_uppercase().parse::<axum::http::Method>() else {
+                continue;
+            };
+            let Some(op) = op.as_object_mut() else {
+                continue;
+            };
+            op.insert("security".into(), json!([{"bearerKey": []}, {}]));
+            let Some(responses) = op.get_mut("responses").and_then(Value::as_object_mut) else {
+                continue;
+            };
+            let error =
+                json!({"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}});
+            responses.entry("401").or_insert(json!({
+                "description": "With --auth keys: no `Authorization: Bearer` key, or one that is not valid (unauthorized)",
+                "content": error,
+            }));
+            if super::auth::required_role(&m, path) > crate::store::keys::Role::Read {
+                responses.entry("403").or_insert(json!({
+                    "description": "The key's role may not do this (forbidden)",
+                    "content": error,
+                }));
+            }
+        }
+    }
 }
 
 /// The schema name of a kind's variant: `downsample`, `Job` → `DownsampleJob`.
@@ -258,6 +313,7 @@ fn links(doc: &mut Value) {
             &[
                 ("getJob", "id"),
                 ("cancelJob", "id"),
+                ("deleteJob", "id"),
                 ("getJobArtifact", "id"),
                 ("listClouds", "sourceJob"),
             ],

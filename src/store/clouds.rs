@@ -50,6 +50,9 @@ pub struct CloudRecord {
     pub created_at: String,
     #[serde(skip)]
     pub blob_id: String,
+    /// The tenant that owns it (never shown: a caller only ever sees its own).
+    #[serde(skip)]
+    pub tenant: String,
 }
 
 #[derive(sqlx::FromRow)]
@@ -66,6 +69,7 @@ struct Row {
     blob_id: String,
     source_job: Option<String>,
     created_at: String,
+    tenant: String,
 }
 
 impl Row {
@@ -90,11 +94,12 @@ impl Row {
             source_job: self.source_job,
             created_at: self.created_at,
             blob_id: self.blob_id,
+            tenant: self.tenant,
         })
     }
 }
 
-const COLUMNS: &str = "id, name, format, point_count, nan_count, bounds, fields, size_bytes, sha256, blob_id, source_job, created_at";
+const COLUMNS: &str = "id, name, format, point_count, nan_count, bounds, fields, size_bytes, sha256, blob_id, source_job, created_at, tenant";
 
 /// Inserts a cloud row inside an open transaction or on the pool. The row's `created_at` is the
 /// time of the insert, whatever `c` holds.
@@ -106,8 +111,8 @@ where
     let bounds = c.bounds.as_ref().map(|b| serde_json::json!(b).to_string());
     let fields = serde_json::json!(c.fields).to_string();
     sqlx::query(
-        "insert into cloud (id, name, format, point_count, nan_count, bounds, fields, size_bytes, sha256, blob_id, source_job, created_at) \
-         values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "insert into cloud (id, name, format, point_count, nan_count, bounds, fields, size_bytes, sha256, blob_id, source_job, created_at, tenant) \
+         values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(&c.id)
     .bind(&c.name)
@@ -121,6 +126,7 @@ where
     .bind(&c.blob_id)
     .bind(&c.source_job)
     .bind(&created_at)
+    .bind(&c.tenant)
     .execute(exec)
     .await
     .map_err(StoreError::classify)?;
@@ -130,10 +136,12 @@ where
     })
 }
 
-pub async fn get(db: &SqlitePool, id: &str) -> Result<CloudRecord, StoreError> {
-    let sql = format!("select {COLUMNS} from cloud where id = ?");
+/// The cloud `id` of `tenant`; another tenant's cloud is `NotFound`, as if it did not exist.
+pub async fn get(db: &SqlitePool, tenant: &str, id: &str) -> Result<CloudRecord, StoreError> {
+    let sql = format!("select {COLUMNS} from cloud where id = ? and tenant = ?");
     let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(id)
+        .bind(tenant)
         .fetch_optional(db)
         .await?;
     row.ok_or_else(|| StoreError::not_found("cloud", id))?
@@ -155,13 +163,14 @@ pub struct CloudFilter {
 /// Lists clouds newest-last by id; returns the page and the cursor of the next page.
 pub async fn list(
     db: &SqlitePool,
+    tenant: &str,
     f: &CloudFilter,
 ) -> Result<(Vec<CloudRecord>, Option<String>), StoreError> {
     let limit = f.limit.clamp(1, 1000) as i64;
     let sql = format!(
         "select {COLUMNS} from cloud where (?1 is null or name = ?1) and (?2 is null or source_job = ?2) \
          and (?3 is null or (?3 = 1 and source_job is null) or (?3 = 0 and source_job is not null)) \
-         and (?4 is null or id > ?4) order by id limit ?5"
+         and (?4 is null or id > ?4) and tenant = ?6 order by id limit ?5"
     );
     let rows: Vec<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(&f.name)
@@ -169,6 +178,7 @@ pub async fn list(
         .bind(f.uploaded.map(i64::from))
         .bind(&f.cursor)
         .bind(limit + 1)
+        .bind(tenant)
         .fetch_all(db)
         .await?;
     page(rows, limit as usize)
@@ -193,12 +203,14 @@ fn page(
 }
 
 /// Deletes a cloud's row; refuses (409) while a queued or running job reads it. Returns the blob id to free.
-pub async fn delete(db: &SqlitePool, id: &str) -> Result<String, StoreError> {
+pub async fn delete(db: &SqlitePool, tenant: &str, id: &str) -> Result<String, StoreError> {
     let mut tx = super::write_tx(db).await?;
-    let blob: Option<String> = sqlx::query_scalar("select blob_id from cloud where id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
+    let blob: Option<String> =
+        sqlx::query_scalar("select blob_id from cloud where id = ? and tenant = ?")
+            .bind(id)
+            .bind(tenant)
+            .fetch_optional(&mut *tx)
+            .await?;
     let blob = blob.ok_or_else(|| StoreError::not_found("cloud", id))?;
     let busy: Option<String> = sqlx::query_scalar(
         "select j.id from job_input i join job j on j.id = i.job_id \

@@ -29,18 +29,20 @@ pub struct ImageRecord {
     pub created_at: String,
     #[serde(skip)]
     pub blob_id: String,
+    /// The tenant that owns it (never shown).
+    #[serde(skip)]
+    pub tenant: String,
 }
 
-const COLUMNS: &str =
-    "id, name, format, width, height, channels, bit_depth, size_bytes, sha256, blob_id, created_at";
+const COLUMNS: &str = "id, name, format, width, height, channels, bit_depth, size_bytes, sha256, blob_id, created_at, tenant";
 
 /// Inserts an image row; `created_at` is filled in.
 pub async fn insert(db: &SqlitePool, img: &ImageRecord) -> Result<ImageRecord, StoreError> {
     let mut rec = img.clone();
     rec.created_at = now_rfc3339();
     sqlx::query(
-        "insert into image (id, name, format, width, height, channels, bit_depth, size_bytes, sha256, blob_id, created_at) \
-         values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        "insert into image (id, name, format, width, height, channels, bit_depth, size_bytes, sha256, blob_id, created_at, tenant) \
+         values (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(&rec.id)
     .bind(&rec.name)
@@ -53,16 +55,19 @@ pub async fn insert(db: &SqlitePool, img: &ImageRecord) -> Result<ImageRecord, S
     .bind(&rec.sha256)
     .bind(&rec.blob_id)
     .bind(&rec.created_at)
+    .bind(&rec.tenant)
     .execute(db)
     .await
     .map_err(StoreError::classify)?;
     Ok(rec)
 }
 
-pub async fn get(db: &SqlitePool, id: &str) -> Result<ImageRecord, StoreError> {
-    let sql = format!("select {COLUMNS} from image where id = ?");
+/// The image `id` of `tenant`; another tenant's image is `NotFound`.
+pub async fn get(db: &SqlitePool, tenant: &str, id: &str) -> Result<ImageRecord, StoreError> {
+    let sql = format!("select {COLUMNS} from image where id = ? and tenant = ?");
     let row: Option<ImageRecord> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(id)
+        .bind(tenant)
         .fetch_optional(db)
         .await?;
     row.ok_or_else(|| StoreError::not_found("image", id))
@@ -71,15 +76,18 @@ pub async fn get(db: &SqlitePool, id: &str) -> Result<ImageRecord, StoreError> {
 /// Images in id (creation) order after `cursor`; returns the page and the next cursor.
 pub async fn list(
     db: &SqlitePool,
+    tenant: &str,
     limit: u32,
     cursor: Option<&str>,
 ) -> Result<(Vec<ImageRecord>, Option<String>), StoreError> {
     let limit = limit.clamp(1, 1000) as i64;
-    let sql =
-        format!("select {COLUMNS} from image where (?1 is null or id > ?1) order by id limit ?2");
+    let sql = format!(
+        "select {COLUMNS} from image where (?1 is null or id > ?1) and tenant = ?3 order by id limit ?2"
+    );
     let mut rows: Vec<ImageRecord> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(cursor)
         .bind(limit + 1)
+        .bind(tenant)
         .fetch_all(db)
         .await?;
     let more = rows.len() as i64 > limit;
@@ -93,12 +101,14 @@ pub async fn list(
 }
 
 /// Deletes an image's row; refuses (409) while a queued or running job reads it. Returns the blob id.
-pub async fn delete(db: &SqlitePool, id: &str) -> Result<String, StoreError> {
+pub async fn delete(db: &SqlitePool, tenant: &str, id: &str) -> Result<String, StoreError> {
     let mut tx = super::write_tx(db).await?;
-    let blob: Option<String> = sqlx::query_scalar("select blob_id from image where id = ?")
-        .bind(id)
-        .fetch_optional(&mut *tx)
-        .await?;
+    let blob: Option<String> =
+        sqlx::query_scalar("select blob_id from image where id = ? and tenant = ?")
+            .bind(id)
+            .bind(tenant)
+            .fetch_optional(&mut *tx)
+            .await?;
     let blob = blob.ok_or_else(|| StoreError::not_found("image", id))?;
     // job_input.cloud_id holds image ids too, under an image role.
     let busy: Option<String> = sqlx::query_scalar(

@@ -170,6 +170,9 @@ pub struct JobRecord {
     pub attempts: u32,
     #[serde(skip)]
     pub cancel_requested: bool,
+    /// The tenant that owns it; its result clouds belong to the same one.
+    #[serde(skip)]
+    pub tenant: String,
 }
 
 #[derive(sqlx::FromRow)]
@@ -190,6 +193,7 @@ struct Row {
     created_at: String,
     started_at: Option<String>,
     finished_at: Option<String>,
+    tenant: String,
 }
 
 fn json<T: serde::de::DeserializeOwned>(s: &str) -> Result<T, StoreError> {
@@ -230,16 +234,19 @@ impl Row {
             duration_ms,
             attempts: self.attempts as u32,
             cancel_requested: self.cancel_requested != 0,
+            tenant: self.tenant,
         })
     }
 }
 
-const COLUMNS: &str = "id, type, name, status, params, inputs, progress, stage, result, error, cancel_requested, attempts, created_at, started_at, finished_at";
+const COLUMNS: &str = "id, type, name, status, params, inputs, progress, stage, result, error, cancel_requested, attempts, created_at, started_at, finished_at, tenant";
 
 /// A job to enqueue.
 #[derive(Debug, Clone)]
 pub struct NewJob {
     pub id: String,
+    /// The tenant posting it: every input must be that tenant's.
+    pub tenant: String,
     pub kind: String,
     pub name: Option<String>,
     pub params: Value,
@@ -256,41 +263,55 @@ impl NewJob {
     }
 }
 
-/// Inserts a queued job, unless `max_queued` jobs are already queued (then `QueueFull`).
-/// Every input cloud and image must exist (else `NotFound`). The count and insert share one transaction.
+/// Inserts a queued job, unless `max_queued` jobs are already queued (then `QueueFull`), or its
+/// tenant has `tenant_max_queued` (then `TenantQueueFull`). Every input cloud and image must be
+/// the tenant's (else `NotFound`). The counts and the insert share one transaction.
 pub async fn enqueue(
     db: &SqlitePool,
     job: &NewJob,
     max_queued: u64,
+    tenant_max_queued: u64,
 ) -> Result<JobRecord, StoreError> {
     let mut tx = super::write_tx(db).await?;
-    let queued: i64 = sqlx::query_scalar("select count(*) from job where status = 'queued'")
-        .fetch_one(&mut *tx)
-        .await?;
+    let (queued, mine): (i64, i64) = sqlx::query_as(
+        "select count(*), coalesce(sum(tenant = ?), 0) from job where status = 'queued'",
+    )
+    .bind(&job.tenant)
+    .fetch_one(&mut *tx)
+    .await?;
     if queued as u64 >= max_queued {
         return Err(StoreError::QueueFull { limit: max_queued });
     }
+    if mine as u64 >= tenant_max_queued {
+        return Err(StoreError::TenantQueueFull {
+            limit: tenant_max_queued,
+        });
+    }
     for (cloud, _) in job.all_inputs() {
-        let exists: Option<i64> = sqlx::query_scalar("select 1 from cloud where id = ?")
-            .bind(&cloud)
-            .fetch_optional(&mut *tx)
-            .await?;
+        let exists: Option<i64> =
+            sqlx::query_scalar("select 1 from cloud where id = ? and tenant = ?")
+                .bind(&cloud)
+                .bind(&job.tenant)
+                .fetch_optional(&mut *tx)
+                .await?;
         if exists.is_none() {
             return Err(StoreError::not_found("cloud", &cloud));
         }
     }
     for (_, image) in job.inputs.image_roles() {
-        let exists: Option<i64> = sqlx::query_scalar("select 1 from image where id = ?")
-            .bind(&image)
-            .fetch_optional(&mut *tx)
-            .await?;
+        let exists: Option<i64> =
+            sqlx::query_scalar("select 1 from image where id = ? and tenant = ?")
+                .bind(&image)
+                .bind(&job.tenant)
+                .fetch_optional(&mut *tx)
+                .await?;
         if exists.is_none() {
             return Err(StoreError::not_found("image", &image));
         }
     }
     let now = now_rfc3339();
     sqlx::query(
-        "insert into job (id, type, name, status, params, inputs, created_at) values (?, ?, ?, 'queued', ?, ?, ?)",
+        "insert into job (id, type, name, status, params, inputs, created_at, tenant) values (?, ?, ?, 'queued', ?, ?, ?, ?)",
     )
     .bind(&job.id)
     .bind(&job.kind)
@@ -298,6 +319,7 @@ pub async fn enqueue(
     .bind(job.params.to_string())
     .bind(serde_json::json!(job.inputs).to_string())
     .bind(&now)
+    .bind(&job.tenant)
     .execute(&mut *tx)
     .await
     .map_err(StoreError::classify)?;
@@ -314,10 +336,24 @@ pub async fn enqueue(
             .await?;
     }
     tx.commit().await?;
-    get(db, &job.id).await
+    get(db, &job.tenant, &job.id).await
 }
 
-pub async fn get(db: &SqlitePool, id: &str) -> Result<JobRecord, StoreError> {
+/// The job `id` of `tenant`; another tenant's job is `NotFound`.
+pub async fn get(db: &SqlitePool, tenant: &str, id: &str) -> Result<JobRecord, StoreError> {
+    let sql = format!("select {COLUMNS} from job where id = ? and tenant = ?");
+    let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+        .bind(id)
+        .bind(tenant)
+        .fetch_optional(db)
+        .await?;
+    row.ok_or_else(|| StoreError::not_found("job", id))?
+        .into_record()
+}
+
+/// The job `id` whoever owns it: for the worker, which acts for every tenant. Requests go
+/// through [`get`].
+pub async fn get_any(db: &SqlitePool, id: &str) -> Result<JobRecord, StoreError> {
     let sql = format!("select {COLUMNS} from job where id = ?");
     let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(id)
@@ -339,13 +375,14 @@ pub struct JobFilter {
 
 pub async fn list(
     db: &SqlitePool,
+    tenant: &str,
     f: &JobFilter,
 ) -> Result<(Vec<JobRecord>, Option<String>), StoreError> {
     let limit = f.limit.clamp(1, 1000) as i64;
     let sql = format!(
         "select {COLUMNS} from job where (?1 is null or status = ?1) and (?2 is null or type = ?2) \
          and (?3 is null or id in (select job_id from job_input where cloud_id = ?3)) \
-         and (?4 is null or id > ?4) order by id limit ?5"
+         and (?4 is null or id > ?4) and tenant = ?6 order by id limit ?5"
     );
     let mut rows: Vec<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(f.status.map(JobStatus::as_str))
@@ -353,6 +390,7 @@ pub async fn list(
         .bind(&f.cloud)
         .bind(&f.cursor)
         .bind(limit + 1)
+        .bind(tenant)
         .fetch_all(db)
         .await?;
     let more = rows.len() as i64 > limit;
@@ -369,29 +407,36 @@ pub async fn list(
     Ok((items, next))
 }
 
-/// Atomically takes the oldest queued job, marking it running and counting the attempt.
+/// Atomically takes the next queued job (see [`claim_next_within`]), marking it running and
+/// counting the attempt.
 pub async fn claim_next(db: &SqlitePool) -> Result<Option<JobRecord>, StoreError> {
-    claim_next_within(db, u64::MAX).await
+    claim_next_within(db, u64::MAX, u64::MAX).await
 }
 
 /// `claim_next`, skipping jobs whose estimated output is over `budget` bytes: they stay queued until
 /// space returns. The estimate is the total size of the job's input clouds (most kinds write at most
-/// about that much; a job without input clouds estimates 0).
+/// about that much; a job without input clouds estimates 0). Fair share: the job comes from the
+/// tenant with the fewest jobs running (oldest first among equals), and never from one that runs
+/// `tenant_max_running` already, so one tenant's burst cannot starve the others.
 pub async fn claim_next_within(
     db: &SqlitePool,
     budget: u64,
+    tenant_max_running: u64,
 ) -> Result<Option<JobRecord>, StoreError> {
     let sql = format!(
         "update job set status = 'running', started_at = ?, attempts = attempts + 1, progress = 0, stage = 'starting' \
          where id = (select j.id from job j where j.status = 'queued' and \
            (select coalesce(sum(c.size_bytes), 0) from job_input i join cloud c on c.id = i.cloud_id \
             where i.job_id = j.id) <= ? \
-         order by j.created_at, j.id limit 1) \
+           and (select count(*) from job r where r.tenant = j.tenant and r.status = 'running') < ? \
+         order by (select count(*) from job r where r.tenant = j.tenant and r.status = 'running'), \
+           j.created_at, j.id limit 1) \
          returning {COLUMNS}"
     );
     let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(now_rfc3339())
         .bind(i64::try_from(budget).unwrap_or(i64::MAX))
+        .bind(i64::try_from(tenant_max_running).unwrap_or(i64::MAX))
         .fetch_optional(db)
         .await?;
     row.map(Row::into_record).transpose()
@@ -510,7 +555,11 @@ pub enum CancelOutcome {
     AlreadyFinished,
 }
 
-pub async fn request_cancel(db: &SqlitePool, id: &str) -> Result<CancelOutcome, StoreError> {
+pub async fn request_cancel(
+    db: &SqlitePool,
+    tenant: &str,
+    id: &str,
+) -> Result<CancelOutcome, StoreError> {
     let err = serde_json::json!(ErrorInfo {
         code: crate::code::Code::Canceled.name().into(),
         message: "canceled by request before it started".into(),
@@ -518,24 +567,28 @@ pub async fn request_cancel(db: &SqlitePool, id: &str) -> Result<CancelOutcome, 
     })
     .to_string();
     let q = sqlx::query(
-        "update job set status = 'canceled', cancel_requested = 1, error = ?, finished_at = ? where id = ? and status = 'queued'",
+        "update job set status = 'canceled', cancel_requested = 1, error = ?, finished_at = ? where id = ? and tenant = ? and status = 'queued'",
     )
     .bind(err)
     .bind(now_rfc3339())
     .bind(id)
+    .bind(tenant)
     .execute(db)
     .await?;
     if q.rows_affected() == 1 {
         return Ok(CancelOutcome::Canceled);
     }
-    let r = sqlx::query("update job set cancel_requested = 1 where id = ? and status = 'running'")
-        .bind(id)
-        .execute(db)
-        .await?;
+    let r = sqlx::query(
+        "update job set cancel_requested = 1 where id = ? and tenant = ? and status = 'running'",
+    )
+    .bind(id)
+    .bind(tenant)
+    .execute(db)
+    .await?;
     if r.rows_affected() == 1 {
         return Ok(CancelOutcome::Requested);
     }
-    get(db, id).await?;
+    get(db, tenant, id).await?;
     Ok(CancelOutcome::AlreadyFinished)
 }
 
@@ -573,13 +626,20 @@ pub async fn recover_interrupted(
     Ok((requeued, failed))
 }
 
-/// The artifact's blob id and media type.
-pub async fn artifact(db: &SqlitePool, job: &str, name: &str) -> Result<NewArtifact, StoreError> {
+/// The blob id and media type of an artifact of `tenant`'s job.
+pub async fn artifact(
+    db: &SqlitePool,
+    tenant: &str,
+    job: &str,
+    name: &str,
+) -> Result<NewArtifact, StoreError> {
     let row: Option<(String, String, i64, String)> = sqlx::query_as(
-        "select media_type, blob_id, size_bytes, sha256 from artifact where job_id = ? and name = ?",
+        "select a.media_type, a.blob_id, a.size_bytes, a.sha256 from artifact a join job j on j.id = a.job_id \
+         where a.job_id = ? and a.name = ? and j.tenant = ?",
     )
     .bind(job)
     .bind(name)
+    .bind(tenant)
     .fetch_optional(db)
     .await?;
     let (media_type, blob_id, size, sha256) =

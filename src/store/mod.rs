@@ -4,7 +4,9 @@ pub mod blobs;
 pub mod clouds;
 pub mod images;
 pub mod jobs;
+pub mod keys;
 pub mod space;
+pub mod usage;
 
 use std::path::Path;
 use std::str::FromStr;
@@ -30,6 +32,8 @@ pub enum StoreError {
     Conflict(String),
     #[error("the queue is full ({limit} jobs queued)")]
     QueueFull { limit: u64 },
+    #[error("this tenant has {limit} jobs queued, its quota")]
+    TenantQueueFull { limit: u64 },
     #[error("insufficient storage: {0}")]
     InsufficientStorage(String),
     #[error("database error: {0}")]
@@ -116,6 +120,26 @@ pub async fn open_sqlite(
         .await?;
     first.close().await?;
     Ok(pool)
+}
+
+/// Opens only the metadata database (migrated), for commands that work beside a running server
+/// (`pointd keys`): the blob store and the space reserve stay the server's.
+pub async fn open_meta(data_dir: &Path, meta_url: Option<&str>) -> Result<SqlitePool, StoreError> {
+    let meta = match meta_url {
+        Some(u) => u.to_string(),
+        None => {
+            std::fs::create_dir_all(data_dir).map_err(|e| {
+                StoreError::Corrupt(format!(
+                    "cannot create data dir {}: {e}",
+                    data_dir.display()
+                ))
+            })?;
+            data_dir.join("pointd.db").to_string_lossy().into_owned()
+        }
+    };
+    let db = open_sqlite(&meta, 1).await?;
+    sqlx::migrate!("./migrations/meta").run(&db).await?;
+    Ok(db)
 }
 
 /// The metadata database plus the blob store behind its trait.
@@ -216,6 +240,62 @@ impl Store {
             }
             if *shutdown.borrow() {
                 return;
+            }
+        }
+    }
+
+    /// The sweep while serving: complete blobs that nothing references and that were made before
+    /// `grace` ago (a job writes its results before it commits them, within its wall-time limit,
+    /// so a younger unreferenced blob may be one about to be committed). Returns how many went.
+    pub async fn sweep_old_orphans(&self, grace: Duration) -> Result<u64, StoreError> {
+        let cutoff = std::time::SystemTime::now()
+            .checked_sub(grace)
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map(|d| d.as_millis())
+            .unwrap_or(0);
+        // Blob ids start with their creation time in hex milliseconds (`new_id`), so they sort by age.
+        let before = format!("blob_{cutoff:012x}");
+        let referenced: Vec<String> =
+            sqlx::query_scalar("select blob_id from cloud union select blob_id from artifact union select blob_id from image")
+                .fetch_all(&self.db)
+                .await?;
+        let referenced: std::collections::HashSet<String> = referenced.into_iter().collect();
+        let mut removed = 0;
+        for id in self.blobs.list_complete().await? {
+            if id.as_str() < before.as_str() && !referenced.contains(&id) {
+                self.delete_blob(&id).await?;
+                removed += 1;
+            }
+        }
+        Ok(removed)
+    }
+
+    /// Deletes the finished jobs that ended more than `ttl` ago, with their artifacts and the
+    /// result clouds no unfinished job reads, in batches; returns how many jobs went.
+    pub async fn expire_results(&self, ttl: Duration) -> Result<u64, StoreError> {
+        let Some(before) = time::OffsetDateTime::now_utc()
+            .checked_sub(time::Duration::try_from(ttl).unwrap_or(time::Duration::MAX))
+        else {
+            return Ok(0);
+        };
+        let fmt = time::macros::format_description!(
+            "[year]-[month]-[day]T[hour]:[minute]:[second].[subsecond digits:3]Z"
+        );
+        let before = before.format(&fmt).unwrap_or_default();
+        let mut removed = 0;
+        loop {
+            let batch = usage::expired_jobs(&self.db, &before, 100).await?;
+            if batch.is_empty() {
+                return Ok(removed);
+            }
+            for (tenant, id) in batch {
+                let blobs = self
+                    .critical(|| usage::delete_job(&self.db, &tenant, &id, true, true))
+                    .await?;
+                for b in blobs {
+                    self.delete_blob(&b).await?;
+                }
+                removed += 1;
             }
         }
     }

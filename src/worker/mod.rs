@@ -41,6 +41,8 @@ pub struct WorkerConfig {
     /// Points a tiled job gathers in memory per decode pass when its spill would not fit on disk.
     pub gather_points: u64,
     pub max_job_wall: Duration,
+    /// Most jobs of one tenant running at once (`--quota-running-jobs`; `u64::MAX`: no limit).
+    pub tenant_max_running: u64,
 }
 
 /// The live state of one running job, shared between the algorithm (as `Progress`) and the scheduler.
@@ -184,7 +186,8 @@ impl Scheduler {
             let claimed = if self.store.space.is_full() {
                 Ok(None)
             } else {
-                jobstore::claim_next_within(&self.store.db, budget).await
+                jobstore::claim_next_within(&self.store.db, budget, self.cfg.tenant_max_running)
+                    .await
             };
             match claimed {
                 Ok(Some(job)) => {
@@ -250,7 +253,7 @@ impl Scheduler {
         while let Ok(Some(d)) = dirs.next_entry().await {
             let id = d.file_name().to_string_lossy().into_owned();
             let live = matches!(
-                jobstore::get(&self.store.db, &id).await,
+                jobstore::get_any(&self.store.db, &id).await,
                 Ok(j) if matches!(j.status, JobStatus::Queued | JobStatus::Running)
             );
             if !live {
@@ -353,7 +356,7 @@ impl Scheduler {
                     last = now;
                 }
                 // Cancels requested through another process show up only in the database.
-                if let Ok(j) = jobstore::get(&db, &id).await
+                if let Ok(j) = jobstore::get_any(&db, &id).await
                     && j.cancel_requested
                 {
                     control.cancel();
@@ -371,19 +374,19 @@ impl Scheduler {
         spec.check_limits(self.cfg.max_points)?;
         let mut artifacts = Vec::new();
         for r in spec.artifact_inputs() {
-            let bytes = self.read_artifact(&r.job, &r.name).await?;
+            let bytes = self.read_artifact(&job.tenant, &r.job, &r.name).await?;
             artifacts.push((r, bytes));
         }
         let mut sources = Vec::new();
         for (cloud_id, role) in job.inputs.roles().into_iter().chain(spec.extra_inputs()) {
-            let rec = clouds::get(&self.store.db, &cloud_id)
+            let rec = clouds::get(&self.store.db, &job.tenant, &cloud_id)
                 .await
                 .map_err(|e| store_failure("loading the inputs", e))?;
             sources.push((role, rec));
         }
         let mut image_sources = Vec::new();
         for (role, image_id) in job.inputs.image_roles() {
-            let rec = images::get(&self.store.db, &image_id)
+            let rec = images::get(&self.store.db, &job.tenant, &image_id)
                 .await
                 .map_err(|e| store_failure("loading the inputs", e))?;
             image_sources.push((role, rec));
@@ -508,8 +511,13 @@ impl Scheduler {
     }
 
     /// The whole bytes of an artifact of an earlier job.
-    async fn read_artifact(&self, job: &str, name: &str) -> Result<Vec<u8>, JobError> {
-        let a = jobstore::artifact(&self.store.db, job, name)
+    async fn read_artifact(
+        &self,
+        tenant: &str,
+        job: &str,
+        name: &str,
+    ) -> Result<Vec<u8>, JobError> {
+        let a = jobstore::artifact(&self.store.db, tenant, job, name)
             .await
             .map_err(|e| store_failure("loading an artifact input", e))?;
         let mut bytes = Vec::with_capacity(usize::try_from(a.size_bytes).unwrap_or(0));
@@ -537,6 +545,7 @@ impl Scheduler {
         let base = job.name.clone().unwrap_or_else(|| job.kind.clone());
         let blobs = BlockingBlobs::current(self.store.blobs.clone());
         let job_id = job.id.clone();
+        let tenant = job.tenant.clone();
         // Every blob this job creates, finished or not, so a failure leaves none of its output behind.
         let created = Arc::new(Mutex::new(Vec::<String>::new()));
         let track = created.clone();
@@ -554,6 +563,7 @@ impl Scheduler {
                         format!("{base}-{}", oc.suffix),
                         Format::Ply,
                         Some(job_id.clone()),
+                        &tenant,
                     ));
                 }
                 for ec in &encoded {
@@ -567,6 +577,7 @@ impl Scheduler {
                         format!("{base}-{}", ec.suffix),
                         ec.format,
                         Some(job_id.clone()),
+                        &tenant,
                     ));
                 }
                 let mut arts = Vec::new();

@@ -62,9 +62,12 @@ echo "== contract: openapi-typescript + tsc"
 echo "== contract: schemathesis against a live server"
 data=$(mktemp -d)
 port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+# With keys on, so that schemathesis's auth checks see every operation refuse a request without
+# one (an admin key, so that no operation is out of its reach).
+key=$("$bin" keys --data-dir "$data" create --tenant contract --role admin | python3 -c 'import json, sys; print(json.load(sys.stdin)["token"])')
 # Small limits keep what the fuzzer posts cheap: a long poll returns within a second, and a job
 # (simulate needs no input) stays small and short.
-"$bin" serve --bind "127.0.0.1:$port" --data-dir "$data" --workers 1 --threads 2 \
+"$bin" serve --auth keys --bind "127.0.0.1:$port" --data-dir "$data" --workers 1 --threads 2 \
   --max-wait-seconds 1 --max-job-points 200000 --max-job-seconds 30 --max-queued-jobs 200 \
   >"$data/server.log" 2>&1 &
 server=$!
@@ -84,7 +87,7 @@ curl -fsS "$base/v1/health" >/dev/null
 
 set +e
 (cd "$here" && "$venv/bin/schemathesis" --no-color --config-file "$here/schemathesis.toml" run \
-  "$base/v1/openapi.json" --url "$base" \
+  "$base/v1/openapi.json" --url "$base" --header "Authorization: Bearer $key" \
   --phases examples,coverage,fuzzing,stateful --checks all \
   --seed "${SCHEMATHESIS_SEED:-20261218}" --max-examples "${SCHEMATHESIS_MAX_EXAMPLES:-100}" \
   --report junit --report-dir "$target/schemathesis-report")

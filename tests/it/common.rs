@@ -107,6 +107,34 @@ async fn answer(r: reqwest::Response) -> (u16, serde_json::Value) {
     (status, r.json().await.expect("json answer"))
 }
 
+/// `method path` as `key` (none: no `Authorization` header), with an optional raw body; the
+/// status, the headers and the body (JSON when it parses, else null).
+pub async fn send_as(
+    api: &(impl Api + ?Sized),
+    key: Option<&str>,
+    method: &str,
+    path: &str,
+    body: Option<Vec<u8>>,
+) -> (u16, reqwest::header::HeaderMap, serde_json::Value) {
+    let m = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
+    let mut req = client().request(m, api.url(path));
+    if let Some(k) = key {
+        req = req.bearer_auth(k);
+    }
+    if let Some(b) = body {
+        req = req.body(b);
+    }
+    let r = req.send().await.expect("request");
+    let status = r.status().as_u16();
+    let headers = r.headers().clone();
+    let bytes = r.bytes().await.expect("body");
+    (
+        status,
+        headers,
+        serde_json::from_slice(&bytes).unwrap_or(serde_json::Value::Null),
+    )
+}
+
 /// POSTs a JSON body to `path`; returns the status and the JSON answer.
 pub async fn post_json(
     api: &(impl Api + ?Sized),

@@ -122,7 +122,13 @@ async fn every_rejection_has_the_json_error_shape() {
         // Percent-encoded invalid UTF-8 in an id names no resource.
         ("GET", "/v1/clouds/%FF%FE", 404, "not_found", None),
         ("PUT", "/v1/jobs", 405, "method_not_allowed", None),
-        ("DELETE", "/v1/jobs/job_x", 405, "method_not_allowed", None),
+        (
+            "DELETE",
+            "/v1/jobs/job_x/cancel",
+            405,
+            "method_not_allowed",
+            None,
+        ),
         ("PATCH", "/v1/clouds/abc", 405, "method_not_allowed", None),
         ("POST", "/v1/health", 405, "method_not_allowed", None),
     ];

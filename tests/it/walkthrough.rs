@@ -20,12 +20,16 @@ fn walkthrough_script(marker: &str) -> String {
     block[code_start..code_end].to_string()
 }
 
-/// Runs a README block against `srv` in a fresh directory (fixture paths made absolute); asserts
-/// it succeeds and returns the directory and stdout.
+/// Runs a README block against `srv` in a fresh directory (fixture paths made absolute, and
+/// `./data` the server's data directory); asserts it succeeds and returns the directory and stdout.
 async fn run_block(srv: &TestServer, marker: &str) -> (tempfile::TempDir, String) {
     let host = srv.base.trim_start_matches("http://").to_string();
     let script = walkthrough_script(marker)
         .replace("localhost:8080", &host)
+        .replace(
+            "--data-dir ./data",
+            &format!("--data-dir {}", srv.dir.path().display()),
+        )
         .replace(
             "tests/data/",
             &format!("{}/tests/data/", env!("CARGO_MANIFEST_DIR")),
@@ -159,5 +163,16 @@ async fn readme_client_walkthrough_downloads_the_change_cloud_as_laz() {
     )
     .expect("decode LAZ");
     assert_eq!(Some(cloud.len() as u64), rec["pointCount"].as_u64());
+    srv.stop().await;
+}
+
+/// Issue #14's keys: a key made offline on the running server's database works at once, and a
+/// request without one is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn readme_keys_walkthrough_uses_a_key_made_offline() {
+    let srv = TestServer::start_with(|c| c.auth = pointd::config::AuthMode::Keys).await;
+    let (_, stdout) = run_block(&srv, "walkthrough-keys").await;
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines, ["unauthorized", "1335", "airplane"], "{stdout}");
     srv.stop().await;
 }

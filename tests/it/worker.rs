@@ -47,12 +47,14 @@ async fn interrupted_jobs_requeue_then_fail_after_three_attempts() {
         &store.db,
         &NewJob {
             id: id.clone(),
+            tenant: "default".into(),
             kind: "downsample".into(),
             name: None,
             params: serde_json::json!({"method": "voxel", "voxelSize": 1.0}),
             inputs: JobInputs::default(),
             extra_inputs: vec![],
         },
+        10,
         10,
     )
     .await
@@ -76,7 +78,7 @@ async fn interrupted_jobs_requeue_then_fail_after_three_attempts() {
         jobstore::recover_interrupted(&store.db, MAX_ATTEMPTS)
             .await
             .expect("recover");
-        let j = jobstore::get(&store.db, &id).await.expect("get");
+        let j = jobstore::get(&store.db, "default", &id).await.expect("get");
         if attempt < MAX_ATTEMPTS {
             assert_eq!(j.status, JobStatus::Queued, "attempt {attempt}");
         } else {
