@@ -619,6 +619,13 @@ async fn a_tiled_job_killed_mid_run_resumes_from_its_finished_tiles() {
         s["tilesReused"].as_u64().unwrap() >= 4,
         "killed at {killed_at}: {s}"
     );
+    // The worker removes it right after committing the result, which a waiter may see first.
+    for _ in 0..200 {
+        if !scratch.exists() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     assert!(!scratch.exists(), "scratch removed after success");
     // The result equals the whole-cloud run in this process.
     let out = done["result"]["clouds"][0].as_str().unwrap();
