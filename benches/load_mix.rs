@@ -74,11 +74,14 @@ impl Load {
         match answer {
             Some((status, Ok(body))) => {
                 tally.times.entry(kind).or_default().push(us);
-                *tally
-                    .statuses
-                    .entry(format!("{kind} {}xx", status / 100))
-                    .or_default() += 1;
-                serde_json::from_slice(&body).ok()
+                let v: Option<Value> = serde_json::from_slice(&body).ok();
+                // Refusals are counted by their code, so a 429 queue_full is told from a bug.
+                let class = match v.as_ref().and_then(|v| v["error"]["code"].as_str()) {
+                    Some(code) if status >= 400 => format!("{kind} {status} {code}"),
+                    _ => format!("{kind} {}xx", status / 100),
+                };
+                *tally.statuses.entry(class).or_default() += 1;
+                v
             }
             _ => {
                 tally.dropped += 1;
@@ -283,7 +286,7 @@ fn main() {
         let five_xx: u64 = tally
             .statuses
             .iter()
-            .filter(|(k, _)| k.ends_with("5xx"))
+            .filter(|(k, _)| k.split(' ').nth(1).is_some_and(|s| s.starts_with('5')))
             .map(|(_, v)| v)
             .sum();
         let report = json!({
