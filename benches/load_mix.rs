@@ -129,11 +129,18 @@ async fn client_loop(load: Arc<Load>, seed: u64, think_ms: f64) {
             load.run("poll", load.req(&c, M::GET, &path)).await;
         } else if pick < 0.50 {
             if let Some(j) = &last_job {
-                load.run("waitPoll", load.req(&c, M::GET, &format!("/v1/jobs/{j}?wait=1")))
-                    .await;
+                load.run(
+                    "waitPoll",
+                    load.req(&c, M::GET, &format!("/v1/jobs/{j}?wait=1")),
+                )
+                .await;
             }
         } else if pick < 0.65 {
-            let path = if rnd() < 0.5 { "/v1/clouds?limit=50" } else { "/v1/jobs?limit=50" };
+            let path = if rnd() < 0.5 {
+                "/v1/clouds?limit=50"
+            } else {
+                "/v1/jobs?limit=50"
+            };
             load.run("list", load.req(&c, M::GET, path)).await;
         } else if pick < 0.80 {
             load.run(
@@ -144,7 +151,8 @@ async fn client_loop(load: Arc<Load>, seed: u64, think_ms: f64) {
         } else if pick < 0.90 {
             load.run(
                 "upload",
-                load.req(&c, M::POST, "/v1/clouds?name=load").body(load.small.clone()),
+                load.req(&c, M::POST, "/v1/clouds?name=load")
+                    .body(load.small.clone()),
             )
             .await;
         } else {
@@ -173,7 +181,12 @@ async fn feeder(load: Arc<Load>) {
                 Ok(r) => r
                     .json::<Value>()
                     .await
-                    .map(|v| matches!(v["status"].as_str(), Some("succeeded" | "failed" | "canceled")))
+                    .map(|v| {
+                        matches!(
+                            v["status"].as_str(),
+                            Some("succeeded" | "failed" | "canceled")
+                        )
+                    })
                     .unwrap_or(false),
                 Err(_) => false,
             };

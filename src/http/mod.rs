@@ -107,7 +107,8 @@ pub async fn usage(
 }
 
 /// Health report. Answered from memory, never waiting on the database, so it stays fast under
-/// load; only an admin's request (any request with `--auth none`) also gets the stored bytes.
+/// load; only an admin's request (any request with `--auth none`) also gets the stored bytes (as
+/// of the last 5 s), and only with `--auth keys` does checking the admin's key read the database.
 #[derive(Debug, Serialize, ToSchema)]
 #[serde(rename_all = "camelCase")]
 pub struct Health {
@@ -140,17 +141,16 @@ pub async fn health(
             None => false,
         },
     };
-    let usage = if admin {
-        crate::store::usage::usage(&st.store.db, None)
-            .await
-            .ok()
-            .map(|u| UsageStorage {
-                used_bytes: u.used_bytes,
-                quota_bytes: quota(st.cfg.quota_bytes),
-            })
-    } else {
-        None
-    };
+    // From memory (the housekeeping loop refreshes it every 5 s), like the rest of health.
+    let used = st
+        .store
+        .space
+        .used_bytes
+        .load(std::sync::atomic::Ordering::Relaxed);
+    let usage = (admin && used != u64::MAX).then(|| UsageStorage {
+        used_bytes: used,
+        quota_bytes: quota(st.cfg.quota_bytes),
+    });
     axum::Json(Health {
         usage,
         status: "ok".into(),

@@ -215,9 +215,18 @@ impl Store {
     /// Runs until `shutdown` flips: watches free space (leaving the full state and re-creating the reserve
     /// when space returns) and gives deleted blob pages back to the filesystem in bounded steps.
     pub async fn housekeeping(self, mut shutdown: tokio::sync::watch::Receiver<bool>) {
+        let mut last_usage: Option<std::time::Instant> = None;
         loop {
             let space = self.space.clone();
             let _ = tokio::task::spawn_blocking(move || space.tick()).await;
+            if last_usage.is_none_or(|t| t.elapsed() >= Duration::from_secs(5))
+                && let Ok(u) = usage::usage(&self.db, None).await
+            {
+                self.space
+                    .used_bytes
+                    .store(u.used_bytes, std::sync::atomic::Ordering::Relaxed);
+                last_usage = Some(std::time::Instant::now());
+            }
             loop {
                 match self.critical(|| self.blobs.reclaim_step()).await {
                     Ok(true) => {}

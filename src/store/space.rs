@@ -65,6 +65,9 @@ pub struct Space {
     total: AtomicU64,
     seen_events: AtomicU64,
     pub(crate) recovery_pending: AtomicBool,
+    /// Every tenant's stored bytes, refreshed by the housekeeping loop (`u64::MAX`: not yet read),
+    /// so that health can report it from memory.
+    pub used_bytes: AtomicU64,
     /// Notified after deletes, so reclaiming freed pages starts without waiting for the next tick.
     pub freed: tokio::sync::Notify,
 }
@@ -88,6 +91,7 @@ impl Space {
             total: AtomicU64::new(total),
             seen_events: AtomicU64::new(DISK_FULL_EVENTS.load(Ordering::Relaxed)),
             recovery_pending: AtomicBool::new(false),
+            used_bytes: AtomicU64::new(u64::MAX),
             freed: tokio::sync::Notify::new(),
         }
     }

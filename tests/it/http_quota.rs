@@ -93,12 +93,20 @@ async fn stored_bytes_quota_refuses_uploads_and_jobs_until_deletes_make_room() {
     assert_eq!(usage["storage"]["usedBytes"], cow.len() as u64, "{usage}");
     let (s, body) = post_json(&srv, "/v1/jobs", &again).await;
     assert_eq!(s, 202, "{body}");
-    // Health shows the stored bytes (here everyone is admin: --auth none).
-    let h = get_json(&srv, "/v1/health").await;
-    assert!(
-        h["usage"]["usedBytes"].as_u64().unwrap() >= cow.len() as u64,
-        "{h}"
-    );
+    // Health shows every tenant's stored bytes to admins (here everyone: --auth none), from
+    // memory, as of its last refresh (every 5 s).
+    wait_job(&srv, &id(&body)).await;
+    let want = get_json(&srv, "/v1/usage").await["storage"]["usedBytes"].clone();
+    let mut h = Value::Null;
+    for _ in 0..100 {
+        h = get_json(&srv, "/v1/health").await;
+        if h["usage"]["usedBytes"] == want {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(h["usage"]["usedBytes"], want, "{h}");
+    assert_eq!(h["usage"]["quotaBytes"].as_u64(), Some(quota), "{h}");
     srv.stop().await;
 }
 
@@ -389,7 +397,7 @@ async fn five_gb_through_upload_process_delete_keeps_the_blob_file_at_live_size(
         let up = upload(&srv, bytes.clone(), "big").await;
         let job = run_job(&srv, json!({"type": "downsample", "inputs": {"cloud": id(&up)}, "params": {"voxelSize": 1.0}})).await;
         assert_eq!(job["status"], "succeeded", "{job}");
-        let live = get_json(&srv, "/v1/health").await["usage"]["usedBytes"]
+        let live = get_json(&srv, "/v1/usage").await["storage"]["usedBytes"]
             .as_u64()
             .unwrap();
         peak_live = peak_live.max(live);
