@@ -21,6 +21,7 @@ pub mod smooth;
 pub mod spatial;
 pub mod stereo;
 pub mod tile;
+pub mod transform;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 

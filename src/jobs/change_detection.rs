@@ -500,10 +500,7 @@ pub(crate) fn run_m3c2_about(
 
 pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
-    let reference = inputs
-        .reference
-        .take()
-        .ok_or_else(|| JobError::InvalidInput("this job needs inputs.reference".into()))?;
+    let reference = inputs.take_reference()?;
     let aligned = align(
         p.align.as_ref(),
         &cloud.positions,

@@ -9,11 +9,14 @@ pub mod downsample;
 pub mod features;
 pub mod filter;
 pub mod ground;
+pub mod normalize;
 pub mod pipeline;
+pub mod register;
 pub mod segment;
 pub mod simulate;
 pub mod stereo;
 pub mod tiled;
+pub mod transform;
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -243,9 +246,12 @@ serde_params!(
     features::Params,
     filter::Params,
     ground::Params,
+    normalize::Params,
+    register::Params,
     segment::Params,
     simulate::Params,
     stereo::Params,
+    transform::Params,
 );
 
 /// What the registry knows of a kind without parsing params (see `kinds!`).
@@ -364,10 +370,13 @@ kinds! {
     Features = "features" in features: ONE_CLOUD, "{}", ["algo_features", "http_jobs"];
     Filter = "filter" in filter: ONE_CLOUD, "{}", ["algo_filter", "http_jobs"];
     Ground = "ground" in ground: ONE_CLOUD, "{}", ["algo_ground", "http_jobs"];
+    Normalize = "normalize" in normalize: ONE_CLOUD, "{}", ["algo_register", "http_register"];
     Pipeline = "pipeline" in pipeline as PipelineRequest: ONE_CLOUD, r#"{"steps": [{"type": "downsample", "params": {"voxelSize": 0.05}}]}"#, ["http_jobs"];
+    Register = "register" in register: CLOUD_AND_REFERENCE, r#"{"maxCorrespondence": 0.05}"#, ["algo_register", "http_register"];
     Segment = "segment" in segment: ONE_CLOUD, r#"{"distanceThreshold": 0.01}"#, ["algo_segment", "http_jobs"];
     Simulate = "simulate" in simulate: NO_INPUTS, "{}", ["algo_simulate", "http_simulate"];
     Stereo = "stereo" in stereo: STEREO_PAIR, r#"{"focalLength": 500.0, "baseline": 0.1}"#, ["algo_stereo", "http_images"];
+    Transform = "transform" in transform: ONE_CLOUD, r#"{"matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}"#, ["algo_register", "http_register"];
 }
 
 string_enum_schema! {
@@ -413,6 +422,12 @@ impl LoadedInputs {
         self.cloud
             .take()
             .ok_or_else(|| JobError::InvalidInput("this job needs inputs.cloud".into()))
+    }
+
+    pub fn take_reference(&mut self) -> Result<PointCloud, JobError> {
+        self.reference
+            .take()
+            .ok_or_else(|| JobError::InvalidInput("this job needs inputs.reference".into()))
     }
 
     /// Removes and returns the extra input loaded under `role`.
@@ -476,6 +491,20 @@ pub fn parse_params<T: DeserializeOwned>(params: &Value) -> Result<T, JobError> 
     serde_path_to_error::deserialize(params).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner().to_string();
+        // A missing required field is reported at its parent ("."); name the field itself.
+        let missing = inner
+            .strip_prefix("missing field `")
+            .and_then(|rest| rest.split('`').next())
+            .map(|name| match path.as_str() {
+                "." => name.to_string(),
+                parent => format!("{parent}.{name}"),
+            });
+        if let Some(f) = missing {
+            return JobError::InvalidParams {
+                message: format!("params.{f} is required"),
+                field: Some(f),
+            };
+        }
         let field = (path != ".").then_some(path);
         JobError::InvalidParams {
             message: match &field {

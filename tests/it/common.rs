@@ -145,6 +145,15 @@ pub async fn upload(api: &(impl Api + ?Sized), bytes: Vec<u8>, name: &str) -> se
 }
 
 /// Posts a job, asserting 202; returns its id.
+/// Uploads a file under `tests/data`; returns the cloud id.
+pub async fn upload_file(api: &(impl Api + ?Sized), rel: &str, name: &str) -> String {
+    let bytes = std::fs::read(data(rel)).expect("fixture");
+    upload(api, bytes, name).await["id"]
+        .as_str()
+        .expect("cloud id")
+        .to_string()
+}
+
 pub async fn submit_job(api: &(impl Api + ?Sized), job: &serde_json::Value) -> String {
     let (status, body) = post_json(api, "/v1/jobs", job).await;
     assert_eq!(status, 202, "job rejected: {job} → {body}");

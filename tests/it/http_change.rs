@@ -7,16 +7,8 @@ use serde_json::{Value, json};
 
 use crate::common::{
     TestServer, assert_invalid, cancel_job, client, data, decode_ply, download, encode_ply,
-    get_json, post_json, reference, run_job, submit_job, synthetic_cloud, upload,
+    get_json, post_json, reference, run_job, submit_job, synthetic_cloud, upload, upload_file,
 };
-
-async fn upload_file(srv: &TestServer, rel: &str, name: &str) -> String {
-    let bytes = std::fs::read(data(rel)).unwrap();
-    upload(srv, bytes, name).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string()
-}
 
 fn field(cloud: &pointd::cloud::PointCloud, name: &str) -> Vec<f64> {
     cloud

@@ -19,14 +19,29 @@ export const jobs: CreateJob[] = [
   { type: "features", inputs: { cloud: "cld_1" } },
   { type: "filter", inputs: { cloud: "cld_1" }, params: { method: "statisticalOutlier", nbNeighbors: 20 } },
   { type: "ground", inputs: { cloud: "cld_1" }, params: {} },
+  { type: "normalize", inputs: { cloud: "cld_1" }, params: { mode: "unitScale", fit: "cube" } },
   {
     type: "pipeline",
     inputs: { cloud: "cld_1" },
     params: { steps: [{ type: "downsample", params: { voxelSize: 0.05 } }] },
   },
+  {
+    type: "register",
+    inputs: { cloud: "cld_2", reference: "cld_1" },
+    params: {
+      estimation: "generalized",
+      maxCorrespondence: 0.5,
+      initial: [[1, 0, 0, 0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+    },
+  },
   { type: "segment", inputs: { cloud: "cld_1" }, params: { distanceThreshold: 0.01 } },
   { type: "simulate" },
   { type: "stereo", inputs: { left: "img_1", right: "img_2" }, params: { focalLength: 500.0, baseline: 0.1 } },
+  {
+    type: "transform",
+    inputs: { cloud: "cld_1" },
+    params: { matrix: [[0, -1, 0, 500000], [1, 0, 0, 5400000], [0, 0, 1, 0], [0, 0, 0, 1]] },
+  },
 ];
 
 // Narrowing on the discriminator gives the kind's own params.
