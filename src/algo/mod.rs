@@ -10,6 +10,7 @@ pub mod features;
 pub mod filter;
 pub mod fpfh;
 pub mod ground;
+pub mod iss;
 pub mod mesh;
 pub mod qhull_delaunay;
 pub mod raycast;

@@ -1,6 +1,7 @@
 //! `features` job: per-point normals (Open3D `estimate_normals`, hybrid search), curvature (λmin/Σλ),
 //! eigenvalue features and edge flags from one neighbourhood search; the radius-neighbour line set
-//! (`edges.ply`) and FPFH descriptors (`fpfh.npy`, Open3D `compute_fpfh_feature`) as artifacts.
+//! (`edges.ply`) and FPFH descriptors (`fpfh.npy`, Open3D `compute_fpfh_feature`) as artifacts;
+//! ISS keypoints (Open3D `compute_iss_keypoints`) as a second cloud.
 
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -13,6 +14,7 @@ use super::{
 use crate::algo::Progress;
 use crate::algo::features::{self as fx, SearchParams};
 use crate::algo::fpfh::{FPFH_LEN, fpfh};
+use crate::algo::iss::{IssParams, iss_keypoints};
 use crate::cloud::{FieldData, ScalarType, names};
 
 /// A feature to compute.
@@ -34,6 +36,57 @@ pub enum Feature {
     /// Uses the normals computed by this job when `normals` is asked for, else the cloud's `nx ny nz`,
     /// else normals estimated with the same search (arbitrary sign).
     Fpfh,
+    /// A second result cloud: the ISS keypoints (Open3D `compute_iss_keypoints`, params `iss`),
+    /// every attribute kept, plus `lambda1 lambda2 lambda3` (their neighbourhood's covariance
+    /// eigenvalues, descending) and the ratios `gamma21` = λ2/λ1, `gamma32` = λ3/λ2.
+    Iss,
+}
+
+/// ISS keypoint parameters (Open3D's `compute_iss_keypoints` arguments and defaults).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(as = IssParams)]
+#[serde(rename_all = "camelCase", deny_unknown_fields)]
+pub struct Iss {
+    /// Covariance neighbourhood radius, strict d < r (default: 6 × the model resolution, the mean
+    /// distance to the nearest other point; Open3D's 0.0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
+    pub salient_radius: Option<f64>,
+    /// Non-maximum suppression radius (default: 4 × the model resolution).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0)]
+    pub non_max_radius: Option<f64>,
+    /// Salient when λ2/λ1 < gamma21 (default 0.975).
+    #[serde(default = "default_gamma")]
+    #[schema(exclusive_minimum = 0)]
+    pub gamma21: f64,
+    /// ... and λ3/λ2 < gamma32 (default 0.975).
+    #[serde(default = "default_gamma")]
+    #[schema(exclusive_minimum = 0)]
+    pub gamma32: f64,
+    /// Fewest points in either neighbourhood, the point included (default 5).
+    #[serde(default = "default_min_neighbors")]
+    #[schema(minimum = 1)]
+    pub min_neighbors: usize,
+}
+
+fn default_gamma() -> f64 {
+    0.975
+}
+fn default_min_neighbors() -> usize {
+    5
+}
+
+impl Default for Iss {
+    fn default() -> Self {
+        Iss {
+            salient_radius: None,
+            non_max_radius: None,
+            gamma21: default_gamma(),
+            gamma32: default_gamma(),
+            min_neighbors: default_min_neighbors(),
+        }
+    }
 }
 
 pub use crate::algo::features::Orient;
@@ -65,6 +118,9 @@ pub struct Params {
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(minimum = 0)]
     pub curvature_threshold: Option<f64>,
+    /// iss: keypoint parameters (defaults filled in when `iss` is asked for).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub iss: Option<Iss>,
 }
 
 impl Default for Params {
@@ -78,6 +134,7 @@ impl Default for Params {
             direction: [0.0, 0.0, 1.0],
             edge_angle_deg: None,
             curvature_threshold: None,
+            iss: None,
         }
     }
 }
@@ -114,6 +171,25 @@ impl Params {
                 }
             }
         }
+        if self.features.contains(&Feature::Iss) {
+            let iss = self.iss.get_or_insert_with(Iss::default);
+            for (name, v) in [
+                ("iss.salientRadius", iss.salient_radius),
+                ("iss.nonMaxRadius", iss.non_max_radius),
+                ("iss.gamma21", Some(iss.gamma21)),
+                ("iss.gamma32", Some(iss.gamma32)),
+            ] {
+                if let Some(v) = v {
+                    positive(name, v)?;
+                }
+            }
+            at_least_one("iss.minNeighbors", iss.min_neighbors)?;
+        } else if self.iss.is_some() {
+            return Err(JobError::invalid(
+                "iss",
+                "params.iss applies to the `iss` feature only",
+            ));
+        }
         if edges && self.radius.is_none() {
             return Err(JobError::invalid(
                 "radius",
@@ -142,6 +218,7 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
     let mut undefined = 0usize;
     let mut oriented: Option<Vec<[f64; 3]>> = None;
     let mut artifacts = Vec::new();
+    let mut keypoints = None;
     let mut summary = json!({
         "inputPoints": cloud.len(),
         "features": p.features,
@@ -219,6 +296,30 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
                     bytes: npy_f32(&f),
                 });
             }
+            Feature::Iss => {
+                let o = p.iss.unwrap_or_default();
+                let r = iss_keypoints(
+                    &cloud.positions,
+                    &IssParams {
+                        salient_radius: o.salient_radius,
+                        non_max_radius: o.non_max_radius,
+                        gamma21: o.gamma21,
+                        gamma32: o.gamma32,
+                        min_neighbors: o.min_neighbors,
+                    },
+                    progress,
+                )?;
+                let mut iss = json!({
+                    "keypoints": r.indices.len(),
+                    "salientRadius": r.salient_radius,
+                    "nonMaxRadius": r.non_max_radius,
+                });
+                if let Some(res) = r.resolution {
+                    iss["resolution"] = res.into();
+                }
+                summary["iss"] = iss;
+                keypoints = Some(r);
+            }
         }
     }
     let mean_neighbors = if shapes.is_empty() {
@@ -229,12 +330,28 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
     summary["meanNeighbors"] = mean_neighbors.into();
     summary["pointsWithFewerThan3Neighbors"] = undefined.into();
     progress.report(1.0, "done");
+    // The keypoints come from the cloud with this job's features, so they carry them too.
+    let iss_cloud = keypoints.map(|r| {
+        let mut k = cloud.select(&r.indices);
+        let col = |f: fn(&[f64; 3]) -> f64| FieldData::F64(r.eigenvalues.iter().map(f).collect());
+        k.set_field("lambda1", col(|l| l[0]));
+        k.set_field("lambda2", col(|l| l[1]));
+        k.set_field("lambda3", col(|l| l[2]));
+        k.set_field("gamma21", col(|l| l[1] / l[0]));
+        k.set_field("gamma32", col(|l| l[2] / l[1]));
+        OutputCloud {
+            suffix: "iss".into(),
+            cloud: k,
+        }
+    });
+    let mut clouds = vec![OutputCloud {
+        suffix: "features".into(),
+        cloud,
+    }];
+    clouds.extend(iss_cloud);
     Ok(JobOutput {
         summary,
-        clouds: vec![OutputCloud {
-            suffix: "features".into(),
-            cloud,
-        }],
+        clouds,
         artifacts,
     })
 }

@@ -367,7 +367,7 @@ kinds! {
     ChangeSeries = "changeSeries" in change_series: EPOCHS, "{}", ["algo_change", "http_change"];
     DepthToCloud = "depthToCloud" in depth_to_cloud: DEPTH_IMAGE, r#"{"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}"#, ["algo_depth", "http_images"];
     Downsample = "downsample" in downsample: ONE_CLOUD, r#"{"voxelSize": 0.05}"#, ["algo_downsample", "http_jobs"];
-    Features = "features" in features: ONE_CLOUD, "{}", ["algo_features", "http_jobs"];
+    Features = "features" in features: ONE_CLOUD, "{}", ["algo_features", "algo_iss", "http_jobs"];
     Filter = "filter" in filter: ONE_CLOUD, "{}", ["algo_filter", "http_jobs"];
     Ground = "ground" in ground: ONE_CLOUD, "{}", ["algo_ground", "http_jobs"];
     Normalize = "normalize" in normalize: ONE_CLOUD, "{}", ["algo_register", "http_register"];

@@ -290,15 +290,7 @@ fn algo_smooth_job_params_and_fields() {
     assert_eq!(spec.params_json()["polynomialOrder"], 2);
     let cloud = crate::common::synthetic_cloud(900, [0.0; 3]);
     let n = cloud.len();
-    let out = spec
-        .run(
-            LoadedInputs {
-                cloud: Some(cloud.clone()),
-                ..Default::default()
-            },
-            &NoProgress,
-        )
-        .unwrap();
+    let out = crate::common::run_on_cloud(&spec, cloud.clone());
     let c = &out.clouds[0].cloud;
     assert_eq!(c.len(), n);
     assert_eq!(

@@ -145,6 +145,21 @@ pub async fn upload(api: &(impl Api + ?Sized), bytes: Vec<u8>, name: &str) -> se
 }
 
 /// Posts a job, asserting 202; returns its id.
+/// Runs a parsed job in process on one input cloud (no server, no store).
+pub fn run_on_cloud(
+    spec: &pointd::jobs::JobSpec,
+    cloud: pointd::cloud::PointCloud,
+) -> pointd::jobs::JobOutput {
+    spec.run(
+        pointd::jobs::LoadedInputs {
+            cloud: Some(cloud),
+            ..Default::default()
+        },
+        &pointd::algo::NoProgress,
+    )
+    .expect("job runs")
+}
+
 /// Uploads a file under `tests/data`; returns the cloud id.
 pub async fn upload_file(api: &(impl Api + ?Sized), rel: &str, name: &str) -> String {
     let bytes = std::fs::read(data(rel)).expect("fixture");

@@ -12,6 +12,7 @@ mod algo_filter;
 mod algo_fpfh;
 mod algo_ground;
 mod algo_ground_raster;
+mod algo_iss;
 mod algo_mesh;
 mod algo_register;
 mod algo_segment;
