@@ -75,6 +75,39 @@ def main():
         return later[p]
 
     ops["c2c"] = lambda p: load(p).compute_point_cloud_distance(later_cloud(p))
+
+    def icp_source(p):
+        # The same source as `icp_source` in src/bench.rs: turned 0.2 degrees about z, then moved.
+        import numpy as np
+        q = np.asarray(load(p).points)
+        a = np.radians(0.2)
+        r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        return q @ r.T + np.array([0.1, 0.05, 0.02])
+
+    def icp(estimation):
+        reg = o3d.pipelines.registration
+        dist = params.get("icpMaxCorrespondence", 0.5)
+
+        def run(p):
+            # Fresh clouds each run: normals are estimated inside the timing, as pointd's are.
+            src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(icp_source(p)))
+            tgt = o3d.geometry.PointCloud(load(p).points)
+            if estimation == "generalized":
+                # Without normals Open3D's GICP estimates them (20 NN), as pointd's does.
+                r = reg.registration_generalized_icp(src, tgt, dist)
+            elif estimation == "pointToPlane":
+                tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
+                r = reg.registration_icp(src, tgt, dist, np.eye(4), reg.TransformationEstimationPointToPlane())
+            else:
+                r = reg.registration_icp(src, tgt, dist, np.eye(4), reg.TransformationEstimationPointToPoint())
+            return r
+
+        return run
+
+    import numpy as np
+    ops["icp-point-to-point"] = icp("pointToPoint")
+    ops["icp-point-to-plane"] = icp("pointToPlane")
+    ops["icp-generalized"] = icp("generalized")
     try:
         import numpy as np
         import py4dgeo

@@ -309,6 +309,15 @@ pub const CASES: &[Case] = &[
             },
         ))
     }),
+    case("icp-point-to-point", "register", |f| {
+        icp_case(f, crate::algo::register::Estimation::PointToPoint)
+    }),
+    case("icp-point-to-plane", "register", |f| {
+        icp_case(f, crate::algo::register::Estimation::PointToPlane)
+    }),
+    case("icp-generalized", "register", |f| {
+        icp_case(f, crate::algo::register::Estimation::Generalized)
+    }),
     case("raycast-primitives", "raycast", |f| raycast::case(f, false)),
     case("raycast-mesh", "raycast", |f| raycast::case(f, true)),
     case("stereo-sgm", "stereo", |_| {
@@ -391,6 +400,52 @@ fn second_epoch(p: &[[f64; 3]]) -> Vec<[f64; 3]> {
             [q[0] + dx, q[1], q[2] + 0.02]
         })
         .collect()
+}
+
+const ICP_MAX_CORRESPONDENCE: f64 = 0.5;
+
+/// The ICP cases' source: the scene turned 0.2° about z and moved (0.1, 0.05, 0.02) m.
+/// `compare_open3d.py` builds the same one.
+fn icp_source(p: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    let (s, c) = 0.2f64.to_radians().sin_cos();
+    p.iter()
+        .map(|q| {
+            [
+                c * q[0] - s * q[1] + 0.1,
+                s * q[0] + c * q[1] + 0.05,
+                q[2] + 0.02,
+            ]
+        })
+        .collect()
+}
+
+/// ICP of the moved scene onto the scene with Open3D's default criteria (30 iterations, 1e-6);
+/// normals (where the estimation needs them) estimated inside the timing, as Open3D's side does.
+fn icp_case(
+    f: &Fixture,
+    estimation: crate::algo::register::Estimation,
+) -> Result<Prepared<'_>, String> {
+    use crate::algo::register::{Cloud, RegisterParams, register};
+    let source = icp_source(&f.cloud.positions);
+    Ok(timed(
+        format!(
+            "lidar scene onto itself turned 0.2° and moved 0.11 m, maxCorrespondence {ICP_MAX_CORRESPONDENCE}"
+        ),
+        None,
+        move || {
+            let p = RegisterParams {
+                estimation,
+                max_correspondence: ICP_MAX_CORRESPONDENCE,
+                ..RegisterParams::default()
+            };
+            register(
+                Cloud::bare(&source),
+                Cloud::bare(&f.cloud.positions),
+                &p,
+                &crate::algo::NoProgress,
+            )
+        },
+    ))
 }
 
 /// The stereo cases' rendered pair (`algo::render::scenes::boxes`); `compare_opencv.py` reads the
@@ -506,6 +561,7 @@ fn params_json() -> serde_json::Value {
         "normalsRadius": NORMALS_RADIUS, "normalsMaxNn": NORMALS_MAX_NN,
         "m3c2Every": M3C2_EVERY, "m3c2NormalRadius": M3C2_NORMAL,
         "m3c2CylinderRadius": M3C2_CYLINDER, "m3c2MaxDistance": M3C2_MAX,
+        "icpMaxCorrespondence": ICP_MAX_CORRESPONDENCE,
     })
 }
 

@@ -12,7 +12,7 @@ use crate::algo::Progress;
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StepRequest {
-    /// A single-cloud job type: downsample, filter, segment, ground or features.
+    /// A single-cloud job type: downsample, filter, segment, ground, features, transform or normalize.
     #[serde(rename = "type")]
     pub kind: String,
     #[serde(default)]
