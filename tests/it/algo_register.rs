@@ -598,3 +598,22 @@ fn transform_and_normalize_edge_cases() {
         normalize_transform(&cross, NormalizeMode::Pca, CentreOf::Centroid, Fit::Sphere).unwrap();
     assert!(max_diff(&t, &IDENTITY) < 1e-12, "{t:?}");
 }
+
+#[test]
+fn normalize_and_transform_are_pipeline_steps() {
+    let cow = load_ply("ply/cow.ply");
+    let spec = pointd::jobs::JobSpec::parse(
+        "pipeline",
+        &serde_json::json!({"steps": [
+            {"type": "normalize", "params": {"mode": "centre"}},
+            {"type": "transform", "params": {"matrix": translation([1.0, 2.0, 3.0])}},
+        ]}),
+    )
+    .unwrap();
+    let out = crate::common::run_on_cloud(&spec, cow.clone());
+    let c = centroid(&out.clouds[0].cloud.positions).unwrap();
+    for (k, want) in [1.0, 2.0, 3.0].iter().enumerate() {
+        assert!((c[k] - want).abs() < 1e-9, "{c:?}");
+    }
+    assert_eq!(out.clouds[0].cloud.len(), cow.len());
+}
