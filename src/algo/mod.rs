@@ -10,6 +10,7 @@ pub mod features;
 pub mod filter;
 pub mod fpfh;
 pub mod ground;
+pub mod iss;
 pub mod mesh;
 pub mod qhull_delaunay;
 pub mod raycast;
@@ -21,6 +22,7 @@ pub mod smooth;
 pub mod spatial;
 pub mod stereo;
 pub mod tile;
+pub mod transform;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
