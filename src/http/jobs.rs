@@ -38,6 +38,23 @@ pub struct CreateJob {
     pub name: Option<String>,
 }
 
+impl CreateJob {
+    /// Which inputs the request names, for `InputSpec::check`.
+    pub fn given_inputs(&self) -> GivenInputs {
+        GivenInputs {
+            cloud: self.inputs.cloud.is_some(),
+            reference: self.inputs.reference.is_some(),
+            epochs: self.inputs.epochs.len(),
+            images: self
+                .inputs
+                .image_roles()
+                .into_iter()
+                .map(|(r, _)| r)
+                .collect(),
+        }
+    }
+}
+
 /// `inputs` as a JSON object only: serde would also read a struct from an array (`[null, null]`),
 /// which the spec does not allow.
 fn inputs_object<'de, D: serde::Deserializer<'de>>(de: D) -> Result<JobInputs, D::Error> {
@@ -81,19 +98,10 @@ pub async fn create(
     for r in spec.artifact_inputs() {
         jobstore::artifact(&st.store.db, &r.job, &r.name).await?;
     }
-    let given = GivenInputs {
-        cloud: req.inputs.cloud.is_some(),
-        reference: req.inputs.reference.is_some(),
-        epochs: req.inputs.epochs.len(),
-        images: req
-            .inputs
-            .image_roles()
-            .into_iter()
-            .map(|(r, _)| r)
-            .collect(),
-    };
     spec.inputs()
-        .check(&req.kind, &given, |role| format!("inputs.{role}"))?;
+        .check(&req.kind, &req.given_inputs(), |role| {
+            format!("inputs.{role}")
+        })?;
     let job = NewJob {
         id: new_id("job"),
         kind: spec.kind().to_string(),

@@ -27,6 +27,7 @@ mod cli_progress;
 mod cli_recovery;
 mod cli_shell;
 mod common;
+mod fuzz_regressions;
 mod http_api;
 mod http_catalogue;
 mod http_change;

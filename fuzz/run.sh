@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Runs one fuzz target for SECONDS: fuzz/run.sh TARGET SECONDS [more libFuzzer flags].
+# The grown corpus stays in fuzz/corpus/TARGET (not committed); it starts from fuzz/seeds/TARGET
+# and the saved crash inputs in tests/data/fuzz/TARGET. A crash, a leak, an input slower than
+# 10 s, an allocation over 512 MiB or an RSS over 512 MiB stops the run with a non-zero status and
+# leaves the input in fuzz/artifacts/TARGET/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+target=$1
+seconds=$2
+shift 2
+dict=()
+case $target in
+  job_params | pipeline) dict=(-dict=fuzz/seeds/json.dict) ;;
+esac
+mkdir -p "fuzz/corpus/$target" "tests/data/fuzz/$target"
+# --debug-assertions: overflow checks on, so an arithmetic overflow is a crash, not a wrap.
+exec cargo +nightly fuzz run --debug-assertions "$target" \
+  "fuzz/corpus/$target" "fuzz/seeds/$target" "tests/data/fuzz/$target" -- \
+  -max_total_time="$seconds" -rss_limit_mb=512 -malloc_limit_mb=512 -max_len=16384 \
+  -timeout=10 -print_final_stats=1 "${dict[@]}" "$@"
