@@ -65,6 +65,27 @@ pub fn sniff(head: &[u8]) -> Option<ImageFormat> {
     }
 }
 
+/// Deflate's largest expansion (zlib's technical details: 1032:1).
+const DEFLATE_MAX_RATIO: u64 = 1032;
+
+/// A bound on the expansion of every TIFF compression the decoder reads: Deflate 1032:1, LZW with
+/// 12-bit codes about 1400:1, PackBits 64:1.
+const TIFF_MAX_RATIO: u64 = 4096;
+
+/// Refuses an image whose header claims more pixel data than its `body` bytes can hold, even at
+/// the compression's largest ratio: the decoders allocate the whole pixel buffer from the header
+/// before reading any data, so a 74-byte PNG could otherwise take 1.5 GB (found with the fuzzers'
+/// allocation limit; docs/fuzzing.md).
+fn check_data(what: &str, need: u64, body: usize, ratio: u64) -> Result<(), ImageError> {
+    let most = (body as u64).saturating_mul(ratio);
+    if need > most {
+        return Err(ImageError::Malformed(format!(
+            "the {what} header claims {need} bytes of pixel data, more than its {body} bytes can hold (at most {most})"
+        )));
+    }
+    Ok(())
+}
+
 fn check_pixels(width: u64, height: u64, max_pixels: u64) -> Result<(), ImageError> {
     if width == 0 || height == 0 {
         return Err(ImageError::Malformed(format!(
@@ -103,11 +124,14 @@ fn decode_png(bytes: &[u8], max_pixels: u64) -> Result<Image, ImageError> {
             bytes: usize::try_from(max_pixels.saturating_mul(8)).unwrap_or(usize::MAX),
         },
     );
-    let (w, h) = {
+    let (w, h, raw) = {
         let info = dec.read_header_info().map_err(bad)?;
-        (info.width as u64, info.height as u64)
+        let (w, h) = (info.width as u64, info.height as u64);
+        // Filtered rows before interlacing's extra filter bytes: a lower bound of the zlib data.
+        (w, h, (info.raw_row_length() as u64).saturating_mul(h))
     };
     check_pixels(w, h, max_pixels)?;
+    check_data("PNG", raw, bytes.len(), DEFLATE_MAX_RATIO)?;
     // Palette and sub-byte grey become 8-bit; 16-bit samples stay 16-bit.
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(bad)?;
@@ -181,7 +205,18 @@ fn decode_tiff(bytes: &[u8], max_pixels: u64) -> Result<Image, ImageError> {
         usize::try_from(max_pixels.saturating_mul(4)).unwrap_or(usize::MAX);
     let mut dec = dec.with_limits(limits);
     match dec.colortype().map_err(bad)? {
-        tiff::ColorType::Gray(8 | 16 | 32) => {}
+        tiff::ColorType::Gray(bits @ (8 | 16 | 32)) => {
+            let compression = dec
+                .find_tag_unsigned::<u16>(tiff::tags::Tag::Compression)
+                .map_err(bad)?;
+            let ratio = if compression.unwrap_or(1) == 1 {
+                1
+            } else {
+                TIFF_MAX_RATIO
+            };
+            let need = (w as u64 * h as u64).saturating_mul(bits as u64 / 8);
+            check_data("TIFF", need, bytes.len(), ratio)?;
+        }
         other => {
             return Err(ImageError::Unsupported(format!(
                 "TIFF colour type {other:?} is not supported; supported: {SUPPORTED}"
