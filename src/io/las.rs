@@ -207,6 +207,11 @@ struct Claim {
     compressed: bool,
     /// Bytes an uncompressed file needs for the points it claims.
     need: u128,
+    /// Where the point data starts (a LAZ file's chunk table offset is there).
+    data_start: u64,
+    /// Where the VLRs start, and how many there are.
+    header_size: u64,
+    vlrs: u32,
 }
 
 /// Reads and checks the public header from the first bytes of `reader` (into `buf`): a point
@@ -268,7 +273,59 @@ fn read_claim(
         points,
         compressed,
         need,
+        data_start: raw.offset_to_point_data as u64,
+        header_size: raw.header_size as u64,
+        vlrs: raw.number_of_variable_length_records,
     })
+}
+
+/// Refuses a LAZ file whose chunk table claims more chunks than the file has bytes (each chunk
+/// holds at least its first point): the `laz` crate sizes the table from that count before reading
+/// it, so a 2 KiB file made it allocate 1.3 GB (found by fuzzing; docs/fuzzing.md). Offsets that
+/// do not point into the file are left to the crate, which reports them. Returns the table's
+/// chunk count when there is one.
+fn check_chunk_table(
+    reader: &mut (impl Read + Seek),
+    claim: &Claim,
+    file_len: u64,
+) -> Result<Option<u64>, FormatError> {
+    if !claim.compressed {
+        return Ok(None);
+    }
+    let mut read_at = |pos: SeekFrom| -> Option<[u8; 8]> {
+        let mut word = [0u8; 8];
+        reader.seek(pos).ok()?;
+        reader.read_exact(&mut word).ok()?;
+        Some(word)
+    };
+    let Some(word) = read_at(SeekFrom::Start(claim.data_start)) else {
+        return Ok(None);
+    };
+    let mut offset = i64::from_le_bytes(word);
+    // -1: the writer could not seek back, and put the offset in the file's last 8 bytes.
+    if offset == -1 {
+        match read_at(SeekFrom::End(-8)) {
+            Some(word) => offset = i64::from_le_bytes(word),
+            None => return Ok(None),
+        }
+    }
+    let Ok(offset) = u64::try_from(offset) else {
+        return Ok(None);
+    };
+    let Some(table) = read_at(SeekFrom::Start(offset)) else {
+        return Ok(None);
+    };
+    let chunks = u32::from_le_bytes([table[4], table[5], table[6], table[7]]) as u64;
+    if chunks > file_len {
+        return Err(malformed(
+            format!(
+                "the LAZ chunk table at byte {offset} claims {chunks} chunks, more than the file's {file_len} bytes can hold"
+            ),
+            Some(offset + 4),
+            "at most one chunk per byte of the file",
+        ));
+    }
+    Ok(Some(chunks))
 }
 
 /// Refuses an uncompressed file that ends before the points its header claims.
@@ -354,7 +411,12 @@ pub fn read_ranges_into<R: Read + Seek + Send + Sync + 'static>(
     let mut buf = Vec::new();
     let claim = read_claim(&mut reader, &mut buf, limits)?;
     check_length(&claim, file_len)?;
+    let table_chunks = check_chunk_table(&mut reader, &claim, file_len)?;
     let points = claim.points;
+    reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
+    if let Some(vlr) = laszip_vlr(&mut reader, &claim) {
+        check_layers(&mut reader, &vlr, &claim, table_chunks, file_len)?;
+    }
     reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
     let mut r = las::Reader::new(BufReader::with_capacity(1 << 20, reader)).map_err(crate_err)?;
     let header = r.header().clone();
@@ -415,6 +477,95 @@ pub fn read_ranges_into<R: Read + Seek + Send + Sync + 'static>(
         drop_if_zero: &FLAGS,
         ..Default::default()
     })
+}
+
+/// The data of a compressed file's LASzip VLR, if it can be read (else the crate reports why).
+fn laszip_vlr(reader: &mut (impl Read + Seek), claim: &Claim) -> Option<Vec<u8>> {
+    if !claim.compressed {
+        return None;
+    }
+    reader.seek(SeekFrom::Start(claim.header_size)).ok()?;
+    for _ in 0..claim.vlrs {
+        let vlr = las::raw::Vlr::read_from(&mut *reader, false).ok()?;
+        if vlr.user_id.starts_with(b"laszip encoded") && vlr.record_id == 22204 {
+            return Some(vlr.data);
+        }
+    }
+    None
+}
+
+/// Refuses a LAZ file with the layered compression (point formats 6 to 10) whose chunks claim
+/// layers larger than what is left of the file: the `laz` crate allocates each layer's claimed
+/// size before reading it, so a 2 KiB file made it allocate 604 MB (found by fuzzing;
+/// docs/fuzzing.md). Walks the chunk headers where the crate will read them: the first point raw,
+/// a point count, one size per layer, then the layers.
+fn check_layers(
+    reader: &mut (impl Read + Seek),
+    vlr: &[u8],
+    claim: &Claim,
+    table_chunks: Option<u64>,
+    file_len: u64,
+) -> Result<(), FormatError> {
+    let Ok(vlr) = laz::LazVlr::from_buffer(vlr) else {
+        return Ok(()); // the crate reports a broken VLR itself
+    };
+    let mut layers = 0u64;
+    for item in vlr.items() {
+        layers += match item.item_type() {
+            laz::LazItemType::Point14 => 9,
+            laz::LazItemType::RGB14 | laz::LazItemType::WavePacket14 => 1,
+            laz::LazItemType::RGBNIR14 => 2,
+            laz::LazItemType::Byte14(n) => n as u64,
+            // LASzip 1 and 2 items are not layered: their decoder reads as it goes.
+            _ => return Ok(()),
+        };
+    }
+    // Every chunk holds a size per layer; more layers than bytes cannot be.
+    if 4 * layers > file_len {
+        return Err(malformed(
+            format!("the LASzip VLR declares {layers} compressed layers, more than the file holds"),
+            None,
+            "a LASzip VLR that fits the file",
+        ));
+    }
+    // A variable chunk size has its chunks listed in the table; the crate reads a fixed size's
+    // sequentially, chunk_size points each.
+    let chunks = if vlr.uses_variable_size_chunks() {
+        table_chunks.unwrap_or(1)
+    } else {
+        claim.points.div_ceil(u64::from(vlr.chunk_size()).max(1))
+    };
+    let raw_point: u64 = vlr.items().iter().map(|i| u64::from(i.size())).sum();
+    // The point data starts with the chunk table's offset (8 bytes), then the first chunk.
+    let mut pos = claim.data_start + 8;
+    let mut sizes = vec![0u8; 4 * layers as usize];
+    for _ in 0..chunks {
+        let at = pos + raw_point + 4;
+        if at + sizes.len() as u64 > file_len {
+            break; // a truncated chunk: the crate reports where the data ends
+        }
+        reader
+            .seek(SeekFrom::Start(at))
+            .and_then(|_| reader.read_exact(&mut sizes))
+            .map_err(|e| FormatError::Io(e.to_string()))?;
+        let end = at + sizes.len() as u64;
+        let total: u64 = sizes
+            .chunks_exact(4)
+            .map(|b| u64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+            .sum();
+        if total > file_len - end {
+            return Err(malformed(
+                format!(
+                    "the LAZ chunk at byte {pos} claims {total} bytes of layers, but the file has {} bytes after its header",
+                    file_len - end
+                ),
+                Some(at),
+                "layer sizes within the file",
+            ));
+        }
+        pos = end + total;
+    }
+    Ok(())
 }
 
 /// The point format to write: the one read when it still fits the fields, else the smallest that
