@@ -19,7 +19,7 @@ const CHUNK: usize = 4096;
 fn upload_limits(data: &[u8]) -> DecodeLimits {
     DecodeLimits {
         max_points: DEFAULT_MAX_POINTS,
-        body_len: (data.len() % 2 == 0).then_some(data.len() as u64),
+        body_len: data.len().is_multiple_of(2).then_some(data.len() as u64),
     }
 }
 

@@ -212,6 +212,8 @@ struct Claim {
     /// Where the VLRs start, and how many there are.
     header_size: u64,
     vlrs: u32,
+    /// Bytes per point record.
+    record_length: u64,
 }
 
 /// Reads and checks the public header from the first bytes of `reader` (into `buf`): a point
@@ -276,6 +278,7 @@ fn read_claim(
         data_start: raw.offset_to_point_data as u64,
         header_size: raw.header_size as u64,
         vlrs: raw.number_of_variable_length_records,
+        record_length: raw.point_data_record_length as u64,
     })
 }
 
@@ -416,6 +419,7 @@ pub fn read_ranges_into<R: Read + Seek + Send + Sync + 'static>(
     reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
     if let Some(vlr) = laszip_vlr(&mut reader, &claim) {
         check_layers(&mut reader, &vlr, &claim, table_chunks, file_len)?;
+        check_variable_chunks(&mut reader, &vlr, &claim)?;
     }
     reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
     let mut r = las::Reader::new(BufReader::with_capacity(1 << 20, reader)).map_err(crate_err)?;
@@ -492,6 +496,60 @@ fn laszip_vlr(reader: &mut (impl Read + Seek), claim: &Claim) -> Option<Vec<u8>>
         }
     }
     None
+}
+
+/// Refuses a LAZ file with variable-size chunks whose chunk table lists fewer points than the
+/// header claims: the `laz` crate looks each chunk's point count up in the table and panicked
+/// (index out of bounds) past its end (found by fuzzing; docs/fuzzing.md). The table is at most
+/// one chunk per byte of the file (`check_chunk_table`), so reading it here is bounded.
+fn check_variable_chunks(
+    reader: &mut (impl Read + Seek),
+    vlr: &[u8],
+    claim: &Claim,
+) -> Result<(), FormatError> {
+    let Ok(vlr) = laz::LazVlr::from_buffer(vlr) else {
+        return Ok(());
+    };
+    // The crate splits each record by the items' sizes and panicked (slice out of range) when
+    // they add up to more than the header's record length (found by fuzzing).
+    let items: u64 = vlr.items().iter().map(|i| u64::from(i.size())).sum();
+    if items != claim.record_length {
+        return Err(malformed(
+            format!(
+                "the LASzip VLR's items take {items} bytes per point, but the header's point records are {} bytes",
+                claim.record_length
+            ),
+            None,
+            "LASzip items matching the point record length",
+        ));
+    }
+    if !vlr.uses_variable_size_chunks() {
+        return Ok(());
+    }
+    reader
+        .seek(SeekFrom::Start(claim.data_start))
+        .map_err(|e| FormatError::Io(e.to_string()))?;
+    // Without a readable table the crate refuses the file itself, or reads each chunk's count.
+    let Ok(table) = laz::laszip::ChunkTable::read_from(&mut *reader, &vlr) else {
+        return Ok(());
+    };
+    let listed: u64 = table
+        .as_ref()
+        .iter()
+        .map(|c| c.point_count)
+        .fold(0, u64::saturating_add);
+    if listed < claim.points {
+        return Err(malformed(
+            format!(
+                "the LAZ chunk table lists {listed} points in {} chunks, but the header claims {}",
+                table.len(),
+                claim.points
+            ),
+            Some(claim.data_start),
+            "a chunk table covering every point",
+        ));
+    }
+    Ok(())
 }
 
 /// Refuses a LAZ file with the layered compression (point formats 6 to 10) whose chunks claim

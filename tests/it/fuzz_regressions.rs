@@ -16,8 +16,11 @@ use crate::common::data;
 #[path = "../../fuzz/src/lib.rs"]
 mod harness;
 
-/// Every fuzz target, by its name in `fuzz/Cargo.toml`.
-const TARGETS: [(&str, fn(&[u8])); 7] = [
+/// A fuzz target's name in `fuzz/Cargo.toml`, and its harness.
+type Target = (&'static str, fn(&[u8]));
+
+/// Every fuzz target.
+const TARGETS: [Target; 7] = [
     ("ply", harness::ply),
     ("pcd", harness::pcd),
     ("las", harness::las),
