@@ -29,6 +29,7 @@ mod cli_progress;
 mod cli_recovery;
 mod cli_shell;
 mod common;
+mod fuzz_regressions;
 mod http_api;
 mod http_auth;
 mod http_catalogue;
