@@ -35,7 +35,8 @@ pub struct Config {
     #[arg(long, env = "POINTD_MAX_JOB_POINTS", default_value_t = DEFAULT_MAX_JOB_POINTS)]
     pub max_job_points: u64,
     /// Points a tile owns at most when a job runs tiled; a tileable job (voxel downsample,
-    /// radius and statistical outlier filters, smooth, c2c and m3c2 change detection) whose input
+    /// radius and statistical outlier filters, smooth, per-point features, dbscan, c2c and m3c2
+    /// change detection) whose input
     /// has more runs tiled, with bounded memory, whatever the cloud's size (default:
     /// POINTD_TILE_MEMORY / 256 B).
     #[arg(long, env = "POINTD_TILE_POINTS")]

@@ -160,43 +160,100 @@ pub fn local_shapes(
     search: SearchParams,
     progress: &dyn Progress,
 ) -> Result<Vec<LocalShape>, AlgoError> {
+    Ok(local_shapes_ranked(positions, search, None, progress)?.0)
+}
+
+/// [`local_shapes`] with each point's rank (`None`: its index), and each point's k-th neighbour
+/// distance (infinite when fewer than `maxNn` were found; NaN for a non-finite point).
+///
+/// The neighbourhood is canonical: the `maxNn` nearest by (distance, rank), summed in that order.
+/// A tile of a larger cloud ranks its points by their index in the whole cloud, and so computes
+/// the whole cloud's sums bit for bit whenever every point within the k-th distance is in the tile
+/// (the kd-tree alone would break ties at the k-th distance, and order equal distances, by its own
+/// slots, which depend on what else is indexed).
+pub fn local_shapes_ranked(
+    positions: &[[f64; 3]],
+    search: SearchParams,
+    ranks: Option<&[u64]>,
+    progress: &dyn Progress,
+) -> Result<(Vec<LocalShape>, Vec<f64>), AlgoError> {
     search.validate()?;
+    if ranks.is_some_and(|r| r.len() != positions.len()) {
+        return Err(AlgoError::InvalidInput(
+            "internal: one rank per point is needed".into(),
+        ));
+    }
     let index = KdIndex::new(positions)?;
-    let missing = LocalShape {
-        normal: NAN3,
-        eigenvalues: NAN3,
-        neighbors: 0,
-    };
+    let missing = (
+        LocalShape {
+            normal: NAN3,
+            eigenvalues: NAN3,
+            neighbors: 0,
+        },
+        f64::NAN,
+    );
     let pts = index.points();
+    let ids = index.slot_ids();
+    let rank = |slot: u32| {
+        let i = ids[slot as usize] as usize;
+        ranks.map_or(i as u64, |r| r[i])
+    };
+    let k = search.max_nn;
     // Hybrid search = the maxNn nearest among the points with d < radius: the radius bounds the
-    // kNN search from the start.
+    // kNN search from the start. One neighbour more than needed shows a tie at the k-th distance.
     let bound2 = search.radius.map(|r| r * r);
     let by_slot = index.par_knn_slots(
-        search.max_nn,
+        k.saturating_add(1),
         bound2,
         progress,
         "features: covariances",
-        |_, nb| {
-            let k = nb.len() as u32;
+        |s, nb| {
+            let mut chosen: Vec<(f64, u64, u32)> = if nb.len() > k && nb[k].dist2 == nb[k - 1].dist2
+            {
+                // Every point at the k-th distance competes for the last places, by rank.
+                let kth = nb[k - 1].dist2;
+                let mut all = Vec::with_capacity(nb.len() + 8);
+                index.radius_visit_slots(&pts[s], kth.next_up(), |slot, d| {
+                    all.push((d, rank(slot), slot));
+                });
+                all
+            } else {
+                nb[..nb.len().min(k)]
+                    .iter()
+                    .map(|n| (n.dist2, rank(n.slot), n.slot))
+                    .collect()
+            };
+            chosen.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            chosen.truncate(k);
+            let kth = if chosen.len() == k {
+                chosen[k - 1].0.sqrt()
+            } else {
+                f64::INFINITY
+            };
+            let n = chosen.len() as u32;
             let identity = LocalShape {
                 normal: [0.0, 0.0, 1.0],
                 eigenvalues: [1.0; 3],
-                neighbors: k,
+                neighbors: n,
             };
-            if nb.len() < 3 {
-                return identity;
+            if chosen.len() < 3 {
+                return (identity, kth);
             }
-            match covariance_eigen(nb.iter().map(|n| pts[n.slot as usize])) {
+            let shape = match covariance_eigen(chosen.iter().map(|c| pts[c.2 as usize])) {
                 Some((vals, vecs)) => LocalShape {
                     normal: vecs[0],
                     eigenvalues: vals,
-                    neighbors: k,
+                    neighbors: n,
                 },
                 None => identity,
-            }
+            };
+            (shape, kth)
         },
     )?;
-    Ok(index.slots_to_original(by_slot, positions.len(), missing))
+    Ok(index
+        .slots_to_original(by_slot, positions.len(), missing)
+        .into_iter()
+        .unzip())
 }
 
 /// How to choose the sign of each normal. Also the `features` job's `orient` param: its schema

@@ -111,6 +111,39 @@ pub fn dbscan(
     params: DbscanParams,
     progress: &dyn Progress,
 ) -> Result<Vec<i32>, AlgoError> {
+    Ok(dbscan_with(positions, params, false, progress)?.labels)
+}
+
+/// What a tile of a larger cloud needs of DBSCAN to be merged into the whole cloud's labels (see
+/// `jobs::tiled`): the whole result, each point's cluster when it is core, and for every other
+/// point each cluster that has a core point within eps (a border point's label is the
+/// lowest-numbered of them once the tiles' clusters are joined and renumbered).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DbscanParts {
+    /// [`dbscan`]'s labels.
+    pub labels: Vec<i32>,
+    /// The cluster of each core point, −1 for every other point.
+    pub core_labels: Vec<i32>,
+    /// (point, cluster) for each point that is not core and each cluster with a core point within
+    /// eps of it, by point then cluster.
+    pub border: Vec<(u32, i32)>,
+}
+
+/// [`dbscan`], with the parts a tiled run merges.
+pub fn dbscan_parts(
+    positions: &[[f64; 3]],
+    params: DbscanParams,
+    progress: &dyn Progress,
+) -> Result<DbscanParts, AlgoError> {
+    dbscan_with(positions, params, true, progress)
+}
+
+fn dbscan_with(
+    positions: &[[f64; 3]],
+    params: DbscanParams,
+    parts: bool,
+    progress: &dyn Progress,
+) -> Result<DbscanParts, AlgoError> {
     let DbscanParams { eps, min_points } = params;
     if !(eps.is_finite() && eps > 0.0) {
         return Err(AlgoError::InvalidInput(format!(
@@ -317,8 +350,52 @@ pub fn dbscan(
             }));
         },
     )?;
+    let mut out = DbscanParts {
+        labels: grid.slots_to_original(labels, n, -1),
+        core_labels: Vec::new(),
+        border: Vec::new(),
+    };
+    if parts {
+        // Every cluster near each non-core point, without the lowest-first pruning above.
+        let sets: Vec<Vec<i32>> = grid.par_map_cells(
+            progress,
+            "dbscan: border clusters",
+            |c| size[c] > ncore[c] as usize,
+            |_, b| ncore[b] > 0,
+            |c, near, out| {
+                let (lo, hi) = grid.cell_range(c);
+                let split = lo + ncore[c] as usize;
+                out.extend((lo..split).map(|_| Vec::new()));
+                out.extend(pts[split..hi].iter().map(|q| {
+                    let mut set = Vec::new();
+                    for &b in near {
+                        let b = b as usize;
+                        if box_min2(q, &core_box[b]) >= r2 {
+                            continue;
+                        }
+                        set.extend(
+                            cores(b)
+                                .filter(|&t| dist2(q, &pts[t]) < r2)
+                                .map(|t| core_label[t]),
+                        );
+                    }
+                    set.sort_unstable();
+                    set.dedup();
+                    set
+                }));
+            },
+        )?;
+        for (i, set) in grid
+            .slots_to_original(sets, n, Vec::new())
+            .into_iter()
+            .enumerate()
+        {
+            out.border.extend(set.into_iter().map(|c| (i as u32, c)));
+        }
+        out.core_labels = grid.slots_to_original(core_label, n, -1);
+    }
     progress.report(1.0, "dbscan");
-    Ok(grid.slots_to_original(labels, n, -1))
+    Ok(out)
 }
 
 /// Parameters of [`segment_plane`] / [`segment_planes`].

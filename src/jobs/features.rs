@@ -231,35 +231,11 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
         .chain(p.features.iter().filter(|f| **f == Feature::Fpfh));
     for feature in fpfh_last {
         match feature {
-            Feature::Normals => {
-                let mut n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
-                let orient = fx::NormalParams {
-                    orient: p.orient,
-                    viewpoint: p.viewpoint,
-                    direction: p.direction,
-                    ..Default::default()
-                };
-                fx::orient_normals(&cloud.positions, &mut n, &orient, progress)?;
-                undefined = shapes.iter().filter(|s| s.neighbors < 3).count();
-                cloud.set_triple(names::NORMALS, &n, ScalarType::F32);
-                oriented = Some(n);
-            }
-            Feature::Curvature => {
-                let c: Vec<f32> = shapes.iter().map(|s| s.curvature() as f32).collect();
-                cloud.set_field("curvature", FieldData::F32(c));
-            }
-            Feature::Eigen => {
-                let e: Vec<fx::EigenFeatures> = shapes.iter().map(fx::eigen_features).collect();
-                let col = |f: fn(&fx::EigenFeatures) -> f64| {
-                    FieldData::F32(e.iter().map(|x| f(x) as f32).collect())
-                };
-                cloud.set_field("linearity", col(|x| x.linearity));
-                cloud.set_field("planarity", col(|x| x.planarity));
-                cloud.set_field("sphericity", col(|x| x.sphericity));
-                cloud.set_field("omnivariance", col(|x| x.omnivariance));
-                cloud.set_field("anisotropy", col(|x| x.anisotropy));
-                cloud.set_field("eigenentropy", col(|x| x.eigenentropy));
-                cloud.set_field("verticality", col(|x| x.verticality));
+            Feature::Normals | Feature::Curvature | Feature::Eigen => {
+                if let Some(n) = point_columns(*feature, p, &mut cloud, &shapes, progress)? {
+                    undefined = shapes.iter().filter(|s| s.neighbors < 3).count();
+                    oriented = Some(n);
+                }
             }
             Feature::Edges => {
                 let ep = fx::EdgeParams {
@@ -322,13 +298,8 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
             }
         }
     }
-    let mean_neighbors = if shapes.is_empty() {
-        0.0
-    } else {
-        shapes.iter().map(|s| s.neighbors as f64).sum::<f64>() / shapes.len() as f64
-    };
-    summary["meanNeighbors"] = mean_neighbors.into();
-    summary["pointsWithFewerThan3Neighbors"] = undefined.into();
+    let total: u64 = shapes.iter().map(|s| u64::from(s.neighbors)).sum();
+    neighbor_summary(&mut summary, total, shapes.len(), undefined);
     progress.report(1.0, "done");
     // The keypoints come from the cloud with this job's features, so they carry them too.
     let iss_cloud = keypoints.map(|r| {
@@ -354,6 +325,78 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
         clouds,
         artifacts,
     })
+}
+
+/// Whether `p` asks only for per-point columns whose neighbourhoods a tile can hold (normals,
+/// curvature, eigen features; normals not MST-oriented): what `jobs::tiled` runs tile by tile.
+pub fn tileable(p: &Params) -> bool {
+    p.orient != fx::Orient::Consistent
+        && p.features
+            .iter()
+            .all(|f| matches!(f, Feature::Normals | Feature::Curvature | Feature::Eigen))
+}
+
+/// Writes the columns of a per-point feature (normals, curvature or eigen) from `shapes` onto
+/// `cloud`, which may be a run of a larger cloud (every orientation but `consistent` is per point);
+/// returns the oriented normals for `normals`. The whole run and the tiled merge both write
+/// through here, so their columns agree.
+pub fn point_columns(
+    feature: Feature,
+    p: &Params,
+    cloud: &mut crate::cloud::PointCloud,
+    shapes: &[fx::LocalShape],
+    progress: &dyn Progress,
+) -> Result<Option<Vec<[f64; 3]>>, JobError> {
+    match feature {
+        Feature::Normals => {
+            let mut n: Vec<[f64; 3]> = shapes.iter().map(|s| s.normal).collect();
+            let orient = fx::NormalParams {
+                orient: p.orient,
+                viewpoint: p.viewpoint,
+                direction: p.direction,
+                ..Default::default()
+            };
+            fx::orient_normals(&cloud.positions, &mut n, &orient, progress)?;
+            cloud.set_triple(names::NORMALS, &n, ScalarType::F32);
+            return Ok(Some(n));
+        }
+        Feature::Curvature => {
+            let c: Vec<f32> = shapes.iter().map(|s| s.curvature() as f32).collect();
+            cloud.set_field("curvature", FieldData::F32(c));
+        }
+        Feature::Eigen => {
+            let e: Vec<fx::EigenFeatures> = shapes.iter().map(fx::eigen_features).collect();
+            let col = |f: fn(&fx::EigenFeatures) -> f64| {
+                FieldData::F32(e.iter().map(|x| f(x) as f32).collect())
+            };
+            cloud.set_field("linearity", col(|x| x.linearity));
+            cloud.set_field("planarity", col(|x| x.planarity));
+            cloud.set_field("sphericity", col(|x| x.sphericity));
+            cloud.set_field("omnivariance", col(|x| x.omnivariance));
+            cloud.set_field("anisotropy", col(|x| x.anisotropy));
+            cloud.set_field("eigenentropy", col(|x| x.eigenentropy));
+            cloud.set_field("verticality", col(|x| x.verticality));
+        }
+        _ => {}
+    }
+    Ok(None)
+}
+
+/// The summary's neighbour figures from the total neighbour count (summed as integers: the same
+/// f64 whatever the order) and the points below 3 neighbours (counted when normals are asked for).
+pub fn neighbor_summary(
+    summary: &mut serde_json::Value,
+    total: u64,
+    points: usize,
+    undefined: usize,
+) {
+    let mean = if points == 0 {
+        0.0
+    } else {
+        total as f64 / points as f64
+    };
+    summary["meanNeighbors"] = mean.into();
+    summary["pointsWithFewerThan3Neighbors"] = undefined.into();
 }
 
 /// Binary little-endian PLY line set: `vertex` (x y z double, every input point, so indices are the

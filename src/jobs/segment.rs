@@ -180,6 +180,21 @@ impl Params {
     }
 }
 
+/// The summary's label figures: the input size, the cluster count, the unlabelled points and the
+/// first 1000 cluster sizes (the tiled merge reports through here too).
+pub fn label_summary(summary: &mut Value, method: Method, points: u64, sizes: &[u64], noise: u64) {
+    if let Value::Object(m) = summary {
+        m.insert("inputPoints".into(), json!(points));
+        m.insert("clusters".into(), json!(sizes.len()));
+        m.insert("noise".into(), json!(noise));
+        m.insert(
+            "clusterSizes".into(),
+            json!(sizes.iter().take(1000).collect::<Vec<_>>()),
+        );
+        m.insert("method".into(), json!(method));
+    }
+}
+
 pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
     let pos = &cloud.positions;
@@ -257,24 +272,21 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
         .copied()
         .max()
         .map_or(0, |m| (m + 1).max(0) as usize);
-    let mut sizes = vec![0usize; clusters];
-    let mut unlabelled = 0usize;
+    let mut sizes = vec![0u64; clusters];
+    let mut unlabelled = 0u64;
     for &l in &labels {
         match usize::try_from(l) {
             Ok(k) if k < clusters => sizes[k] += 1,
             _ => unlabelled += 1,
         }
     }
-    if let Value::Object(m) = &mut summary {
-        m.insert("inputPoints".into(), json!(cloud.len()));
-        m.insert("clusters".into(), json!(clusters));
-        m.insert("noise".into(), json!(unlabelled));
-        m.insert(
-            "clusterSizes".into(),
-            json!(sizes.iter().take(1000).collect::<Vec<_>>()),
-        );
-        m.insert("method".into(), json!(p.method));
-    }
+    label_summary(
+        &mut summary,
+        p.method,
+        cloud.len() as u64,
+        &sizes,
+        unlabelled,
+    );
     cloud.set_field("label", FieldData::I32(labels));
     progress.report(1.0, "done");
     Ok(JobOutput {

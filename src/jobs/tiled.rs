@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use serde_json::{Value, json};
 
 use super::change_detection::{self as cd, CorePoints};
-use super::{JobError, JobSpec, downsample, filter};
+use super::{JobError, JobSpec, downsample, features as ft, filter, segment};
 use crate::algo::change::{M3c2Result, change_regions};
 use crate::algo::filter::{self as f, SorThreshold, StatisticalParams};
 use crate::algo::spatial::{KdIndex, VoxelGrid, is_finite3, pack_key};
@@ -111,6 +111,19 @@ pub enum Rule {
     /// in input order (see `algo::change::m3c2`), around the whole cloud's origin, so the sums are
     /// the whole cloud's. Core points "all" or `everyN`.
     M3c2(Box<cd::Params>),
+    /// `features` normals, curvature and eigen features (not MST-oriented normals). The
+    /// neighbourhoods are canonical (the maxNn nearest by distance, then input index, summed in
+    /// that order; see `algo::features::local_shapes_ranked`), so a tile that holds every point
+    /// within an owned point's k-th distance computes that point's covariance bit for bit. Hybrid
+    /// search: halo = the radius. kNN: halos grow as for statisticalOutlier.
+    Features(Box<ft::Params>),
+    /// `segment` dbscan. Halo = 2·eps (and a rounding margin): every point within eps of the tile
+    /// then has its whole eps-neighbourhood in the tile, so its core flag is exact, and so is
+    /// every core–core link of an owned point. Tiles join their clusters through the core points
+    /// they share; the joined clusters are numbered by their first core point's input index, and
+    /// a border point takes the lowest number among the clusters within eps: Open3D's labels,
+    /// which depend on nothing else (see `algo::segment::dbscan`).
+    Dbscan(crate::algo::segment::DbscanParams),
 }
 
 impl Rule {
@@ -140,6 +153,13 @@ impl Rule {
             JobSpec::Filter(p) if p.method == filter::Method::Smooth => {
                 Some(Rule::Smooth(p.clone()))
             }
+            JobSpec::Features(p) if ft::tileable(p) => Some(Rule::Features(Box::new(p.clone()))),
+            JobSpec::Segment(p) if p.method == segment::Method::Dbscan => {
+                Some(Rule::Dbscan(crate::algo::segment::DbscanParams {
+                    eps: p.eps.unwrap_or(1.0),
+                    min_points: p.min_points.unwrap_or(10),
+                }))
+            }
             // ICP aligns the whole clouds, and core points from a voxel grid or another cloud are
             // not chosen tile by tile: those run whole.
             JobSpec::ChangeDetection(p) if p.align.is_none() => match p.method {
@@ -167,6 +187,8 @@ impl Rule {
             Rule::Smooth(_) => "smoothed",
             Rule::C2c { .. } => "c2c",
             Rule::M3c2(_) => "m3c2",
+            Rule::Features(_) => "features",
+            Rule::Dbscan(_) => "segmented",
             _ => "filtered",
         }
     }
@@ -674,6 +696,10 @@ pub fn run(
             )?
         }
         Rule::Smooth(p) => merge_smooth(source, &survey, &scratch, n_tiles, p, &path, progress)?,
+        Rule::Features(p) => {
+            merge_features(source, &survey, &scratch, n_tiles, p, &path, progress)?
+        }
+        Rule::Dbscan(_) => merge_dbscan(source, &survey, &scratch, n_tiles, &path, progress)?,
         Rule::C2c { .. } => {
             let points = second.as_ref().map_or(0, |s| s.1.raw.points);
             merge_c2c(source, &survey, points, &scratch, n_tiles, &path, progress)?
@@ -832,6 +858,8 @@ fn initial_halo(rule: &Rule, plan: &TilePlan) -> f64 {
         Rule::RadiusOutlier { radius, .. } => *radius,
         Rule::Smooth(p) => filter::smooth_params(p).radius,
         Rule::StatisticalOutlier { params, .. } => knn_halo(plan, params.nb_neighbors),
+        Rule::Features(p) => p.radius.unwrap_or_else(|| knn_halo(plan, p.max_nn)),
+        Rule::Dbscan(p) => 2.0 * p.eps + dbscan_margin(plan, p.eps),
         Rule::C2c { max_distance } => max_distance.unwrap_or_else(|| knn_halo(plan, 1)),
         Rule::M3c2(p) => {
             let m = p.m3c2_params();
@@ -846,6 +874,14 @@ fn initial_halo(rule: &Rule, plan: &TilePlan) -> f64 {
             largest.max((r * r + half * half).sqrt())
         }
     }
+}
+
+/// What dbscan's halo adds to 2·eps: more than the halo tests' rounding margin anywhere in the
+/// plan, so that every point within eps of a tile's box passes `room(...) >= eps` (is exact).
+fn dbscan_margin(plan: &TilePlan, eps: f64) -> f64 {
+    let g = &plan.grid;
+    let far = g.origin[0].abs().max(g.origin[1].abs()) + plan.span();
+    4e-9 * (1.0 + 3.0 * eps + 2.0 * far)
 }
 
 /// The radius holding k points at the mean x/y density, doubled: most points' k-th neighbour is
@@ -1181,6 +1217,47 @@ fn process_tile(
             }
             owned_values(&cloud, &owned, &keys, |i| avg[i])
         }
+        Rule::Features(p) => {
+            let search = crate::algo::features::SearchParams {
+                radius: p.radius,
+                max_nn: p.max_nn,
+            };
+            let ranks: Vec<u64> = keys.iter().map(|&k| k as u64).collect();
+            let (shapes, kth) = crate::algo::features::local_shapes_ranked(
+                &cloud.positions,
+                search,
+                Some(&ranks),
+                progress,
+            )?;
+            // A hybrid search reaches no farther than its radius, the halo; a kNN one must find
+            // its k-th neighbour inside the tile's reach (infinite: fewer than k in the tile).
+            if p.radius.is_none() && halo < plan.span() {
+                let mut needed: f64 = 0.0;
+                for (i, q) in cloud.positions.iter().enumerate() {
+                    if owned[i] && kth[i] > plan.room(t, q, halo) {
+                        needed = needed.max(kth[i]);
+                    }
+                }
+                if needed > 0.0 {
+                    return Ok(Some(needed));
+                }
+            }
+            shape_rows(&shapes, &owned, &keys)
+        }
+        Rule::Dbscan(params) => {
+            let parts = crate::algo::segment::dbscan_parts(&cloud.positions, *params, progress)?;
+            progress.check()?;
+            write_dbscan_side(
+                &parts,
+                &cloud.positions,
+                &owned,
+                &keys,
+                work,
+                params.eps,
+                out,
+            )?;
+            dbscan_rows(&parts, &owned, &keys)
+        }
         Rule::C2c { max_distance } => {
             let other = other.ok_or_else(|| internal("c2c", "no reference points"))?;
             let index = KdIndex::new(&other.cloud.positions)?;
@@ -1289,6 +1366,172 @@ fn owned_values(
     };
     let schema = Schema::of(&cloud, 8).without_positions();
     (cloud, out_keys, schema)
+}
+
+/// The rows a dbscan tile leaves for the final pass, keyed by input index, one per owned point
+/// (`kind` 0 noise, 1 core with its tile cluster) or, for a border point, one per cluster with a
+/// core point within eps (`kind` 2).
+fn dbscan_rows(
+    parts: &crate::algo::segment::DbscanParts,
+    owned: &[bool],
+    keys: &[u128],
+) -> (PointCloud, Vec<u128>, Schema) {
+    let (mut kind, mut cluster, mut out_keys) = (Vec::new(), Vec::new(), Vec::new());
+    let mut border = parts.border.iter().peekable();
+    for (i, &o) in owned.iter().enumerate() {
+        let mut near = Vec::new();
+        while let Some(&&(p, c)) = border.peek() {
+            if p as usize != i {
+                break;
+            }
+            near.push(c);
+            border.next();
+        }
+        if !o {
+            continue;
+        }
+        let core = parts.core_labels[i];
+        if core >= 0 {
+            kind.push(1u8);
+            cluster.push(core);
+            out_keys.push(keys[i]);
+        } else if near.is_empty() {
+            kind.push(0);
+            cluster.push(-1);
+            out_keys.push(keys[i]);
+        } else {
+            for c in near {
+                kind.push(2);
+                cluster.push(c);
+                out_keys.push(keys[i]);
+            }
+        }
+    }
+    let cloud = dbscan_table(kind, cluster);
+    let schema = Schema::of(&cloud, 8).without_positions();
+    (cloud, out_keys, schema)
+}
+
+fn dbscan_table(kind: Vec<u8>, cluster: Vec<i32>) -> PointCloud {
+    PointCloud {
+        positions: vec![[0.0; 3]; kind.len()],
+        position_type: ScalarType::F64,
+        fields: vec![
+            Field {
+                name: "kind".into(),
+                data: FieldData::U8(kind),
+            },
+            Field {
+                name: "cluster".into(),
+                data: FieldData::I32(cluster),
+            },
+        ],
+        meta: CloudMeta::default(),
+    }
+}
+
+/// Row kinds of a dbscan tile's side file: a tile cluster's first owned core point (key: its input
+/// index, or `u64::MAX` when it has none), and a core point that other tiles may share (key: its
+/// input index), through which the final pass joins clusters.
+const DBSCAN_FIRST: u8 = 3;
+const DBSCAN_LINK: u8 = 4;
+
+/// A dbscan tile's side file (`side-T.spill`, written before its rows are committed): one row per
+/// tile cluster with its first owned core point, and a link row for each exact core point that
+/// another tile may also hold: halo points within eps of the box, and owned ones near its edge.
+fn write_dbscan_side(
+    parts: &crate::algo::segment::DbscanParts,
+    positions: &[[f64; 3]],
+    owned: &[bool],
+    keys: &[u128],
+    work: &TileWork,
+    eps: f64,
+    out: &Path,
+) -> Result<(), JobError> {
+    let clusters = parts
+        .core_labels
+        .iter()
+        .map(|&c| c + 1)
+        .max()
+        .unwrap_or(0)
+        .max(0) as usize;
+    let mut first = vec![u64::MAX as u128; clusters];
+    let (mut kind, mut cluster, mut side_keys) = (Vec::new(), Vec::new(), Vec::new());
+    let near_edge = 2.0 * work.halo;
+    for (i, &c) in parts.core_labels.iter().enumerate() {
+        if c < 0 {
+            continue;
+        }
+        let p = &positions[i];
+        if owned[i] {
+            first[c as usize] = first[c as usize].min(keys[i]);
+        }
+        let shared = if owned[i] {
+            work.plan.room(work.t, p, 0.0) < near_edge
+        } else {
+            work.plan.room(work.t, p, work.halo) >= eps
+        };
+        if shared {
+            kind.push(DBSCAN_LINK);
+            cluster.push(c);
+            side_keys.push(keys[i]);
+        }
+    }
+    for (c, &k) in first.iter().enumerate() {
+        kind.push(DBSCAN_FIRST);
+        cluster.push(c as i32);
+        side_keys.push(k);
+    }
+    let table = dbscan_table(kind, cluster);
+    let schema = Schema::of(&table, 8).without_positions();
+    let part = side_path(out).with_extension("part");
+    let mut w = SpillWriter::create(&part, &schema, 1 << 20).map_err(io_err)?;
+    w.push(&table, &side_keys).map_err(io_err)?;
+    w.finish().map_err(io_err)?;
+    fs::rename(&part, side_path(out)).map_err(io_err)?;
+    Ok(())
+}
+
+/// The side file beside a tile's result file.
+fn side_path(out: &Path) -> PathBuf {
+    out.with_file_name(
+        out.file_name()
+            .map(|n| format!("side-{}", n.to_string_lossy()))
+            .unwrap_or_default(),
+    )
+}
+
+/// Each owned point's local shape (normal, eigenvalues, neighbour count), keyed by input index;
+/// no positions.
+fn shape_rows(
+    shapes: &[crate::algo::features::LocalShape],
+    owned: &[bool],
+    keys: &[u128],
+) -> (PointCloud, Vec<u128>, Schema) {
+    let mine: Vec<usize> = (0..shapes.len()).filter(|&i| owned[i]).collect();
+    let col = |f: &dyn Fn(&crate::algo::features::LocalShape) -> f64, name: &str| Field {
+        name: name.into(),
+        data: FieldData::F64(mine.iter().map(|&i| f(&shapes[i])).collect()),
+    };
+    let cloud = PointCloud {
+        positions: vec![[0.0; 3]; mine.len()],
+        position_type: ScalarType::F64,
+        fields: vec![
+            col(&|s| s.normal[0], "n0"),
+            col(&|s| s.normal[1], "n1"),
+            col(&|s| s.normal[2], "n2"),
+            col(&|s| s.eigenvalues[0], "e0"),
+            col(&|s| s.eigenvalues[1], "e1"),
+            col(&|s| s.eigenvalues[2], "e2"),
+            Field {
+                name: "neighbors".into(),
+                data: FieldData::U32(mine.iter().map(|&i| shapes[i].neighbors).collect()),
+            },
+        ],
+        meta: CloudMeta::default(),
+    };
+    let schema = Schema::of(&cloud, 8).without_positions();
+    (cloud, mine.iter().map(|&i| keys[i]).collect(), schema)
 }
 
 /// A k-way merge of the tiles' result files by key (ascending; keys are unique across tiles).
@@ -1574,6 +1817,66 @@ fn sor_threshold(
 }
 
 /// The final pass of `smooth`: the input again, each point moved to its tile's result (and given
+/// The tiles' result rows, read in key order alongside a pass over the input.
+struct Rows {
+    merge: Merge,
+    next: Option<(u128, usize, usize)>,
+    /// The input index of the current run's first point.
+    base: u64,
+}
+
+impl Rows {
+    /// Calls `f(result run, tile, row)` for every row keyed by the input index of the current run's
+    /// point `r` (none for a point no tile returned, such as a non-finite one).
+    fn at(
+        &mut self,
+        r: usize,
+        mut f: impl FnMut(&PointCloud, usize, usize),
+    ) -> Result<(), JobError> {
+        let i = (self.base + r as u64) as u128;
+        while let Some((key, t, row)) = self.next {
+            if key != i {
+                break;
+            }
+            f(self.merge.run(t), t, row);
+            self.merge.advance(t)?;
+            self.next = self.merge.next()?;
+        }
+        Ok(())
+    }
+}
+
+/// The final pass of the kinds that keep every input point: the input again, each run as the
+/// whole-cloud decode gives it, completed by `f` from the tiles' rows, then written to `out`.
+#[allow(clippy::too_many_arguments)]
+fn rewrite_input(
+    source: &dyn Source,
+    survey: &Survey,
+    scratch: &Scratch,
+    n_tiles: usize,
+    out: &mut Output,
+    progress: &dyn Progress,
+    mut f: impl FnMut(&mut PointCloud, &mut Rows) -> Result<(), JobError>,
+) -> Result<(), JobError> {
+    let n = survey.raw.points;
+    let mut merge = Merge::open(scratch, n_tiles)?;
+    let next = merge.next()?;
+    let mut rows = Rows {
+        merge,
+        next,
+        base: 0,
+    };
+    each_run(source, |run| {
+        progress.check()?;
+        progress.report(rows.base as f64 / n.max(1) as f64, "writing the result");
+        let mut run = survey.finish_run(run);
+        f(&mut run, &mut rows)?;
+        rows.base += run.len() as u64;
+        out.run(&run)
+    })?;
+    Ok(())
+}
+
 /// its normal, for MLS) exactly as the whole-cloud job does it, run by run.
 fn merge_smooth(
     source: &dyn Source,
@@ -1600,42 +1903,245 @@ fn merge_smooth(
     }
     let n = survey.raw.points;
     let mut out = Output::create(path, n, survey.written(exact), &template)?;
-    let mut m = Merge::open(scratch, n_tiles)?;
-    let mut next = m.next()?;
     let mut shift = filter::Shift::default();
-    let mut index = 0u64;
-    each_run(source, |run| {
-        progress.check()?;
-        progress.report(index as f64 / n.max(1) as f64, "writing the result");
-        let mut run = survey.finish_run(run);
-        let mut moved = Vec::with_capacity(run.len());
-        for (r, q) in run.positions.iter().enumerate() {
-            let i = (index + r as u64) as u128;
-            moved.push(match next {
-                Some((key, t, row)) if key == i => {
-                    let res = m.run(t);
-                    let normal = [0, 1, 2].map(|k| res.fields[k].data.get_f64(row));
-                    let o = crate::algo::smooth::Smoothed {
-                        position: res.positions[row],
-                        normal,
-                    };
-                    m.advance(t)?;
-                    next = m.next()?;
-                    o
-                }
+    rewrite_input(
+        source,
+        survey,
+        scratch,
+        n_tiles,
+        &mut out,
+        progress,
+        |run, rows| {
+            let mut moved = Vec::with_capacity(run.len());
+            for (r, q) in run.positions.iter().enumerate() {
                 // Non-finite: left as it is, with no normal (as the smoother does).
-                _ => crate::algo::smooth::Smoothed {
+                let mut o = crate::algo::smooth::Smoothed {
                     position: *q,
                     normal: [f64::NAN; 3],
-                },
-            });
-        }
-        index += run.len() as u64;
-        filter::apply_smoothed(&mut run, &moved, method, &mut shift);
-        out.run(&run)
-    })?;
+                };
+                rows.at(r, |res, _, row| {
+                    o = crate::algo::smooth::Smoothed {
+                        position: res.positions[row],
+                        normal: [0, 1, 2].map(|k| res.fields[k].data.get_f64(row)),
+                    };
+                })?;
+                moved.push(o);
+            }
+            filter::apply_smoothed(run, &moved, method, &mut shift);
+            Ok(())
+        },
+    )?;
     let stats = out.finish(&template)?;
     Ok((shift.summary(p, n as usize), stats))
+}
+
+/// The final pass of `features`: the input again, each run given its points' shapes from the
+/// tiles (non-finite points: NaN, as the whole run) and its columns written as the whole run
+/// writes them.
+fn merge_features(
+    source: &dyn Source,
+    survey: &Survey,
+    scratch: &Scratch,
+    n_tiles: usize,
+    p: &ft::Params,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    use crate::algo::features::LocalShape;
+    let missing = LocalShape {
+        normal: [f64::NAN; 3],
+        eigenvalues: [f64::NAN; 3],
+        neighbors: 0,
+    };
+    let mut template = survey.output_template();
+    for f in &p.features {
+        ft::point_columns(*f, p, &mut template, &[], progress)?;
+    }
+    let n = survey.raw.points;
+    let mut out = Output::create(path, n, survey.written(survey.all_f32), &template)?;
+    let (mut total, mut undefined) = (0u64, 0usize);
+    rewrite_input(
+        source,
+        survey,
+        scratch,
+        n_tiles,
+        &mut out,
+        progress,
+        |run, rows| {
+            let mut shapes = Vec::with_capacity(run.len());
+            for r in 0..run.len() {
+                let mut s = missing;
+                rows.at(r, |res, _, row| {
+                    let v = |k: usize| res.fields[k].data.get_f64(row);
+                    s = LocalShape {
+                        normal: [v(0), v(1), v(2)],
+                        eigenvalues: [v(3), v(4), v(5)],
+                        neighbors: v(6) as u32,
+                    };
+                })?;
+                shapes.push(s);
+            }
+            total += shapes.iter().map(|s| u64::from(s.neighbors)).sum::<u64>();
+            for f in &p.features {
+                ft::point_columns(*f, p, run, &shapes, progress)?;
+            }
+            if p.features.contains(&ft::Feature::Normals) {
+                undefined += shapes.iter().filter(|s| s.neighbors < 3).count();
+            }
+            Ok(())
+        },
+    )?;
+    let stats = out.finish(&template)?;
+    let mut summary = json!({"inputPoints": n, "features": p.features});
+    ft::neighbor_summary(&mut summary, total, n as usize, undefined);
+    Ok((summary, stats))
+}
+
+/// The final pass of dbscan. The tiles' clusters are joined through the core points they share
+/// (a union-find over every tile's clusters, held in memory: 28 B per tile cluster and 24 B per
+/// shared point), numbered by their first core point, then the input is read again and each point
+/// labelled from its rows.
+fn merge_dbscan(
+    source: &dyn Source,
+    survey: &Survey,
+    scratch: &Scratch,
+    n_tiles: usize,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    progress.report(0.0, "joining the tiles' clusters");
+    let mut offset = vec![0usize; n_tiles + 1];
+    let mut first: Vec<u128> = Vec::new();
+    let mut links: Vec<(u128, u32)> = Vec::new();
+    for t in 0..n_tiles {
+        progress.check()?;
+        let (table, keys) = SpillReader::open(&side_path(&scratch.output(t)))
+            .and_then(SpillReader::read_all)
+            .map_err(io_err)?;
+        let base = first.len();
+        let (kinds, clusters) = (&table.fields[0].data, &table.fields[1].data);
+        for (r, &k) in keys.iter().enumerate() {
+            let c = base + clusters.get_f64(r) as usize;
+            match kinds.get_f64(r) as u8 {
+                DBSCAN_FIRST => {
+                    if first.len() <= c {
+                        first.resize(c + 1, u64::MAX as u128);
+                    }
+                    first[c] = k;
+                }
+                _ => links.push((k, c as u32)),
+            }
+        }
+        offset[t + 1] = first.len();
+    }
+    let total = first.len();
+    if total >= u32::MAX as usize {
+        return Err(JobError::InvalidInput(format!(
+            "dbscan found {total} clusters in its tiles, more than the merge can join"
+        )));
+    }
+    let mut parent: Vec<u32> = (0..total as u32).collect();
+    fn find(parent: &mut [u32], mut x: u32) -> u32 {
+        while parent[x as usize] != x {
+            let g = parent[parent[x as usize] as usize];
+            parent[x as usize] = g;
+            x = g;
+        }
+        x
+    }
+    links.sort_unstable();
+    for w in links.windows(2) {
+        if w[0].0 == w[1].0 {
+            let (a, b) = (find(&mut parent, w[0].1), find(&mut parent, w[1].1));
+            if a != b {
+                parent[a.max(b) as usize] = a.min(b);
+            }
+        }
+    }
+    drop(links);
+    // A joined cluster's first core point is the least of its tile clusters' firsts.
+    let mut root_first = vec![u64::MAX as u128; total];
+    for (g, &f) in first.iter().enumerate() {
+        let r = find(&mut parent, g as u32) as usize;
+        root_first[r] = root_first[r].min(f);
+    }
+    drop(first);
+    let mut roots: Vec<(u128, u32)> = (0..total)
+        .filter(|&g| parent[g] == g as u32 && root_first[g] != u64::MAX as u128)
+        .map(|g| (root_first[g], g as u32))
+        .collect();
+    roots.sort_unstable();
+    let mut label = vec![-1i32; total];
+    for (l, &(_, r)) in roots.iter().enumerate() {
+        label[r as usize] = l as i32;
+    }
+    let clusters = roots.len();
+    drop(roots);
+    drop(root_first);
+    for g in 0..total {
+        let r = find(&mut parent, g as u32) as usize;
+        label[g] = label[r];
+    }
+    drop(parent);
+    let mut template = survey.output_template();
+    template.set_field("label", FieldData::I32(Vec::new()));
+    let n = survey.raw.points;
+    let mut out = Output::create(path, n, survey.written(survey.all_f32), &template)?;
+    let mut sizes = vec![0u64; clusters];
+    let mut noise = 0u64;
+    let mut unjoined = false;
+    rewrite_input(
+        source,
+        survey,
+        scratch,
+        n_tiles,
+        &mut out,
+        progress,
+        |run, rows| {
+            let mut labels = Vec::with_capacity(run.len());
+            for r in 0..run.len() {
+                let (mut core, mut border) = (-1i32, i32::MAX);
+                rows.at(r, |res, t, row| {
+                    let c = res.fields[1].data.get_f64(row);
+                    let l = if c >= 0.0 {
+                        label[offset[t] + c as usize]
+                    } else {
+                        -1
+                    };
+                    match res.fields[0].data.get_f64(row) as u8 {
+                        1 => core = l,
+                        2 => border = border.min(l),
+                        _ => {}
+                    }
+                    unjoined |= c >= 0.0 && l < 0;
+                })?;
+                let l = if core >= 0 {
+                    core
+                } else if border != i32::MAX {
+                    border
+                } else {
+                    -1
+                };
+                match usize::try_from(l) {
+                    Ok(k) => sizes[k] += 1,
+                    Err(_) => noise += 1,
+                }
+                labels.push(l);
+            }
+            run.set_field("label", FieldData::I32(labels));
+            Ok(())
+        },
+    )?;
+    if unjoined {
+        return Err(internal(
+            "dbscan",
+            "a tile cluster joined no numbered cluster",
+        ));
+    }
+    let stats = out.finish(&template)?;
+    let mut summary = json!({});
+    segment::label_summary(&mut summary, segment::Method::Dbscan, n, &sizes, noise);
+    Ok((summary, stats))
 }
 
 /// The final pass of a filter: the input again, each point kept or labelled by its tile's value
@@ -1762,32 +2268,26 @@ fn merge_c2c(
         }),
     }
     let mut out = Output::create(path, n, survey.written(survey.all_f32), &template)?;
-    let mut m = Merge::open(scratch, n_tiles)?;
-    let mut next = m.next()?;
-    let mut index = 0u64;
     let mut all = Vec::with_capacity(n as usize);
-    each_run(source, |run| {
-        progress.check()?;
-        progress.report(index as f64 / n.max(1) as f64, "writing the result");
-        let mut run = survey.finish_run(run);
-        let mut d = Vec::with_capacity(run.len());
-        for r in 0..run.len() {
-            let i = (index + r as u64) as u128;
-            d.push(match next {
-                Some((key, t, row)) if key == i => {
-                    let v = m.run(t).fields[0].data.get_f64(row);
-                    m.advance(t)?;
-                    next = m.next()?;
-                    v
-                }
-                _ => f64::NAN,
-            });
-        }
-        index += run.len() as u64;
-        all.extend_from_slice(&d);
-        run.set_field("distance", FieldData::F64(d));
-        out.run(&run)
-    })?;
+    rewrite_input(
+        source,
+        survey,
+        scratch,
+        n_tiles,
+        &mut out,
+        progress,
+        |run, rows| {
+            let mut d = Vec::with_capacity(run.len());
+            for r in 0..run.len() {
+                let mut v = f64::NAN;
+                rows.at(r, |res, _, row| v = res.fields[0].data.get_f64(row))?;
+                d.push(v);
+            }
+            all.extend_from_slice(&d);
+            run.set_field("distance", FieldData::F64(d));
+            Ok(())
+        },
+    )?;
     let stats = out.finish(&template)?;
     let summary = json!({
         "method": cd::Method::C2c,

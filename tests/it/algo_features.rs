@@ -3,7 +3,7 @@
 use pointd::algo::NoProgress;
 use pointd::algo::features::{
     LocalShape, NormalParams, Orient, SearchParams, covariance_eigen, eigen_features, local_shapes,
-    normals,
+    local_shapes_ranked, normals,
 };
 use proptest::prelude::*;
 
@@ -96,6 +96,42 @@ fn algo_normals_match_open3d_references() {
 }
 
 proptest! {
+    /// The neighbourhood is the maxNn nearest by (distance, rank), summed in that order: brute
+    /// force over quantised points (many equal distances) gives the same shapes bit for bit, and
+    /// the k-th distance.
+    #[test]
+    fn algo_local_shapes_are_canonical_by_distance_then_rank(
+        pts in prop::collection::vec((0i32..6, 0i32..6, 0i32..3), 1..120),
+        k in 1usize..12,
+        radius in prop::option::of(0.3f64..2.5),
+        reverse in any::<bool>(),
+    ) {
+        let p: Vec<[f64; 3]> = pts.iter().map(|&(x, y, z)| [x as f64 * 0.5, y as f64 * 0.5, z as f64 * 0.25]).collect();
+        let n = p.len();
+        let ranks: Vec<u64> = (0..n as u64).map(|i| if reverse { 1000 - i } else { i * 3 }).collect();
+        let search = SearchParams { radius, max_nn: k };
+        let (shapes, kth) = local_shapes_ranked(&p, search, Some(&ranks), &NoProgress).unwrap();
+        for i in 0..n {
+            let mut nb: Vec<(f64, u64, usize)> = (0..n)
+                .map(|j| {
+                    let d = (0..3).map(|a| (p[i][a] - p[j][a]).powi(2)).sum::<f64>();
+                    (d, ranks[j], j)
+                })
+                .filter(|&(d, _, _)| radius.is_none_or(|r| d < r * r))
+                .collect();
+            nb.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            nb.truncate(k);
+            prop_assert_eq!(shapes[i].neighbors as usize, nb.len());
+            let want_kth = if nb.len() == k { nb[k - 1].0.sqrt() } else { f64::INFINITY };
+            prop_assert_eq!(kth[i].to_bits(), want_kth.to_bits());
+            if nb.len() >= 3 {
+                let (vals, vecs) = covariance_eigen(nb.iter().map(|x| p[x.2])).unwrap();
+                prop_assert_eq!(shapes[i].eigenvalues.map(f64::to_bits), vals.map(f64::to_bits));
+                prop_assert_eq!(shapes[i].normal.map(f64::to_bits), vecs[0].map(f64::to_bits));
+            }
+        }
+    }
+
     #[test]
     fn algo_covariance_eigen_is_sorted_and_orthonormal(pts in prop::collection::vec((-2.0f64..2.0, -2.0f64..2.0, -0.1f64..0.1), 1..40)) {
         let p: Vec<[f64; 3]> = pts.iter().map(|&(x, y, z)| [x, y, z]).collect();

@@ -280,6 +280,104 @@ fn smooth(r: f64, method: &str) -> Value {
     json!({"type": "filter", "params": {"method": "smooth", "radius": r, "smoothMethod": method}})
 }
 
+/// `features` with kNN (`radius` None) or hybrid search, the listed features and an orientation.
+fn features(radius: Option<f64>, max_nn: usize, which: &[&str], orient: &str) -> Value {
+    let mut p = json!({"features": which, "maxNn": max_nn, "orient": orient, "viewpoint": [3.0, -2.0, 40.0]});
+    if let Some(r) = radius {
+        p["radius"] = json!(r);
+    }
+    json!({"type": "features", "params": p})
+}
+
+fn dbscan(eps: f64, min_points: usize) -> Value {
+    json!({"type": "segment", "params": {"method": "dbscan", "eps": eps, "minPoints": min_points}})
+}
+
+#[test]
+fn tiled_dbscan_equals_whole_on_a_street_scene() {
+    let c = street();
+    let budget = (c.len() / 60) as u64;
+    // Clusters that span many tiles (the road, facades) and small ones cut by tile borders.
+    assert!(same(&c, Format::Ply, dbscan(0.3, 10), budget, 3000) > 50);
+    same(&c, Format::Ply, dbscan(0.12, 25), budget, 3000);
+    // Most points noise or border: many border points near several clusters.
+    same(&c, Format::Ply, dbscan(0.08, 40), budget, 3000);
+}
+
+const ALL_POINT_FEATURES: &[&str] = &["normals", "curvature", "eigen"];
+
+#[test]
+fn tiled_features_equal_whole_on_a_street_scene() {
+    let c = street();
+    let budget = (c.len() / 60) as u64;
+    // kNN: the halos grow until every owned point's k-th neighbour is inside.
+    assert!(
+        same(
+            &c,
+            Format::Ply,
+            features(None, 20, ALL_POINT_FEATURES, "viewpoint"),
+            budget,
+            3000
+        ) > 50
+    );
+    // Hybrid search: the radius is the halo.
+    same(
+        &c,
+        Format::Ply,
+        features(Some(0.3), 30, &["curvature", "normals"], "direction"),
+        budget,
+        3000,
+    );
+}
+
+#[test]
+fn features_that_need_the_whole_cloud_do_not_tile() {
+    for (which, orient) in [
+        (&["normals"][..], "consistent"),
+        (&["normals", "fpfh"][..], "none"),
+        (&["edges"][..], "none"),
+        (&["iss"][..], "none"),
+    ] {
+        let job = features(Some(0.5), 30, which, orient);
+        let spec = JobSpec::parse("features", &job["params"]).unwrap();
+        assert_eq!(Rule::of(&spec), None, "{which:?} {orient}");
+    }
+}
+
+#[test]
+fn tiled_features_break_ties_by_input_index() {
+    // Points on a 0.5 grid, each one four times: at every k the k-th distance is shared by many
+    // points, and which of them are neighbours decides the covariance.
+    let mut pts = Vec::new();
+    for rep in 0..4 {
+        for i in 0..60 {
+            for j in 0..25 {
+                let z = if (i + j + rep) % 5 == 0 { 0.5 } else { 0.0 };
+                pts.push([i as f64 * 0.5, j as f64 * 0.5, z]);
+            }
+        }
+    }
+    let c = PointCloud::from_positions(pts);
+    for k in [3, 6, 7, 13] {
+        assert!(
+            same(
+                &c,
+                Format::Ply,
+                features(None, k, ALL_POINT_FEATURES, "none"),
+                150,
+                700
+            ) > 20
+        );
+    }
+    same(
+        &c,
+        Format::Ply,
+        features(Some(0.75), 9, ALL_POINT_FEATURES, "none"),
+        150,
+        700,
+    );
+}
+
 #[test]
 fn tiled_voxel_equals_whole_on_a_street_scene() {
     let c = street();
@@ -385,6 +483,21 @@ fn tiled_jobs_equal_whole_on_isprs_terrain_in_utm() {
     same(&c, Format::Ply, ror(3, 1.5, "remove"), budget, 5000);
     same(&c, Format::Ply, sor(12, 2.0, "remove"), budget, 5000);
     same(&c, Format::Ply, smooth(2.0, "mls"), budget, 5000);
+    same(
+        &c,
+        Format::Ply,
+        features(None, 12, ALL_POINT_FEATURES, "direction"),
+        budget,
+        5000,
+    );
+    same(
+        &c,
+        Format::Ply,
+        features(Some(2.5), 16, &["normals"], "viewpoint"),
+        budget,
+        5000,
+    );
+    same(&c, Format::Ply, dbscan(1.5, 6), budget, 5000);
     let _ = data("fixtures/samp11-utm.ply");
 }
 
@@ -415,6 +528,16 @@ fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
         ScalarType::F64,
     );
     same(&with_normals, Format::Ply, smooth(0.15, "mls"), 700, 2000);
+    // Normals computed over the input's, an existing `curvature` column replaced in place.
+    let mut with_curvature = with_normals.clone();
+    with_curvature.set_field("curvature", FieldData::F64(vec![1.5; n]));
+    same(
+        &with_curvature,
+        Format::Ply,
+        features(None, 10, ALL_POINT_FEATURES, "none"),
+        700,
+        2000,
+    );
     // A strip along x, in scan order: its tiles span the whole y range (both sides infinite).
     let strip = PointCloud::from_positions(
         (0..30_000)
@@ -431,6 +554,18 @@ fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
     // Through LAS: the decode drops all-zero flags and quantises to 1 mm.
     same(&c, Format::Las, voxel(0.25), 900, 2000);
     same(&c, Format::Laz, sor(6, 1.0, "remove"), 900, 2000);
+    same(
+        &c,
+        Format::Laz,
+        features(None, 8, &["normals", "eigen"], "viewpoint"),
+        900,
+        2000,
+    );
+    // An existing `label` column is replaced in place; LAZ quantisation puts points at exactly eps.
+    let mut labelled = c.clone();
+    labelled.set_field("label", FieldData::I32(vec![9; n]));
+    same(&labelled, Format::Ply, dbscan(0.1, 5), 700, 2000);
+    same(&c, Format::Laz, dbscan(0.05, 3), 900, 2000);
 }
 
 #[test]
@@ -441,6 +576,17 @@ fn one_tile_and_duplicates() {
     assert_eq!(same(&c, Format::Ply, voxel(0.5), 1000, 16), 1);
     // Every point in one cell: the plan cannot split it, and the result is still exact.
     assert_eq!(same(&c, Format::Ply, ror(3, 0.1, "label"), 5, 16), 1);
+    assert_eq!(
+        same(
+            &c,
+            Format::Ply,
+            features(None, 7, ALL_POINT_FEATURES, "none"),
+            5,
+            16
+        ),
+        1
+    );
+    assert_eq!(same(&c, Format::Ply, dbscan(0.1, 5), 5, 16), 1);
 }
 
 fn random_cloud(n: usize, seed: u64, clustered: bool) -> PointCloud {
@@ -482,6 +628,9 @@ proptest! {
         same(&c, Format::Ply, ror(k.min(10), 0.9, "remove"), budget, run);
         same(&c, Format::Ply, sor(k, 1.0, "remove"), budget, run);
         same(&c, Format::Ply, smooth(1.1, "mls"), budget, run);
+        same(&c, Format::Ply, features(None, k, ALL_POINT_FEATURES, "viewpoint"), budget, run);
+        same(&c, Format::Ply, features(Some(0.8), k, &["normals"], "none"), budget, run);
+        same(&c, Format::Ply, dbscan(0.6, k.min(12)), budget, run);
     }
 }
 
