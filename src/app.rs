@@ -39,6 +39,8 @@ pub struct Running {
     scheduler: tokio::task::JoinHandle<()>,
     housekeeping: tokio::task::JoinHandle<()>,
     retention: tokio::task::JoinHandle<()>,
+    callbacks: tokio::task::JoinHandle<()>,
+    event_log: tokio::task::JoinHandle<()>,
 }
 
 impl Running {
@@ -48,6 +50,10 @@ impl Running {
         let _ = self.scheduler.await;
         let _ = self.housekeeping.await;
         let _ = self.retention.await;
+        // An attempt cut short here is due again after the next start, with the same delivery id.
+        self.callbacks.abort();
+        let _ = self.callbacks.await;
+        let _ = self.event_log.await;
         match self.server.await {
             Ok(r) => r.map_err(AppError::Serve),
             Err(e) => Err(AppError::Serve(std::io::Error::other(e))),
@@ -124,6 +130,21 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
         Duration::from_secs(cfg.max_job_seconds).saturating_add(Duration::from_secs(3600)),
         rx.clone(),
     ));
+    let callbacks = tokio::spawn(crate::callback::run(
+        store.clone(),
+        crate::callback::CallbackConfig {
+            allow_private: cfg.callback_allow_private,
+            backoff: Duration::from_millis(cfg.callback_backoff_ms.max(1)),
+            retry_for: cfg.callback_retry_for,
+            timeout: Duration::from_secs(cfg.callback_timeout_seconds.max(1)),
+        },
+        rx.clone(),
+    ));
+    let event_log = tokio::spawn(trim_event_log(
+        store.clone(),
+        cfg.event_log_size.max(1),
+        rx.clone(),
+    ));
     let listener = tokio::net::TcpListener::bind(cfg.bind)
         .await
         .map_err(|source| AppError::Bind {
@@ -136,6 +157,7 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
         scheduler: Arc::new(scheduler),
         cfg: Arc::new(cfg),
         started: Arc::new(std::time::Instant::now()),
+        shutdown: rx.clone(),
     };
     let mut srx = rx;
     let server = tokio::spawn(async move {
@@ -153,7 +175,24 @@ pub async fn start(cfg: Config) -> Result<Running, AppError> {
         scheduler: sched_task,
         housekeeping,
         retention,
+        callbacks,
+        event_log,
     })
+}
+
+/// Every second, cuts the event log back to its newest `keep` events (a no-op read while it is
+/// under), so the bound holds within a second's worth of events.
+async fn trim_event_log(store: Store, keep: u64, mut shutdown: watch::Receiver<bool>) {
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = shutdown.changed() => return,
+        }
+        if let Err(e) = crate::store::events::trim(&store.db, keep).await {
+            tracing::warn!(error = %e, "trimming the event log failed; retrying");
+        }
+    }
 }
 
 /// Every minute: expires results past `--result-ttl`, and every ten minutes removes blobs that

@@ -95,6 +95,27 @@ pub struct Config {
     /// read, change and delete everything.
     #[arg(long, env = "POINTD_INSECURE_NO_AUTH")]
     pub insecure_no_auth: bool,
+    /// Job events kept for `Last-Event-ID` resumes; older ones are trimmed, and a stream resumed
+    /// from before them gets a `reset` event.
+    #[arg(long, env = "POINTD_EVENT_LOG_SIZE", default_value_t = 10_000)]
+    pub event_log_size: u64,
+    /// Milliseconds between SSE heartbeat comments on an idle event stream (keeps proxies from
+    /// closing it).
+    #[arg(long, env = "POINTD_SSE_HEARTBEAT_MS", default_value_t = 15_000)]
+    pub sse_heartbeat_ms: u64,
+    /// Let job callbacks reach loopback, private, link-local and other internal addresses (refused
+    /// by default, against server-side request forgery).
+    #[arg(long, env = "POINTD_CALLBACK_ALLOW_PRIVATE")]
+    pub callback_allow_private: bool,
+    /// Milliseconds before the first retry of a failed callback; each retry doubles it, up to 1 h.
+    #[arg(long, env = "POINTD_CALLBACK_BACKOFF_MS", default_value_t = 10_000)]
+    pub callback_backoff_ms: u64,
+    /// How long a callback is retried after the job's change, e.g. `24h`.
+    #[arg(long, env = "POINTD_CALLBACK_RETRY_FOR", value_parser = parse_duration, default_value = "24h")]
+    pub callback_retry_for: std::time::Duration,
+    /// Seconds one callback attempt may take.
+    #[arg(long, env = "POINTD_CALLBACK_TIMEOUT_SECONDS", default_value_t = 10)]
+    pub callback_timeout_seconds: u64,
 }
 
 /// A limit flag's value, with 0 meaning none.
@@ -205,6 +226,12 @@ impl Config {
             quota_queued_jobs: 0,
             quota_running_jobs: 0,
             result_ttl: None,
+            event_log_size: 10_000,
+            sse_heartbeat_ms: 15_000,
+            callback_allow_private: false,
+            callback_backoff_ms: 10_000,
+            callback_retry_for: std::time::Duration::from_secs(86_400),
+            callback_timeout_seconds: 10,
         }
     }
 }

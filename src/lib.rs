@@ -31,6 +31,8 @@ pub mod algo;
 pub mod app;
 /// The benchmark harness behind `pointd bench`.
 pub mod bench;
+/// Webhooks: callback target checks (SSRF), signatures, and the outbox sender.
+pub mod callback;
 /// `pointd run`: one job on local files, without a server.
 pub mod cli;
 /// The data model: point clouds and meshes.

@@ -13,10 +13,11 @@ use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ErrorBody};
 use super::extract::{Json, Path, Query, empty_as_none};
-use super::shared::{blob_response, check_quota, located, page_limit};
+use super::shared::{blob_response, check_kind_filter, check_quota, located, page_limit};
 use crate::jobs::{GivenInputs, JobSpec};
 use crate::store::jobs::{
-    self as jobstore, CancelOutcome, JobFilter, JobInputs, JobRecord, JobStatus, NewJob,
+    self as jobstore, CallbackRegistration, CancelOutcome, JobFilter, JobInputs, JobRecord,
+    JobStatus, NewJob,
 };
 use crate::store::new_id;
 
@@ -37,6 +38,92 @@ pub struct CreateJob {
     /// Optional label; result clouds are named after it.
     #[serde(default)]
     pub name: Option<String>,
+    /// A webhook: pointd POSTs the job to it when the job reaches one of `events` (docs/events.md).
+    #[serde(default)]
+    pub callback: Option<CallbackRequest>,
+}
+
+/// Where and when to deliver a job's terminal state.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CallbackRequest {
+    /// An http URL. Hosts resolving to loopback, private, link-local or other internal addresses
+    /// are refused unless the service runs with `--callback-allow-private`.
+    #[schema(max_length = 2048)]
+    pub url: String,
+    /// Signs every body: `X-Pointd-Signature: sha256=<hex HMAC-SHA256 of the body>`. Without a
+    /// secret the header is left out.
+    #[serde(default)]
+    #[schema(min_length = 1, max_length = 256)]
+    pub secret: Option<String>,
+    /// The terminal statuses to deliver (default: all three).
+    #[serde(default)]
+    #[schema(min_items = 1)]
+    pub events: Option<Vec<CallbackEvent>>,
+}
+
+/// A terminal status a callback can be delivered on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum CallbackEvent {
+    Succeeded,
+    Failed,
+    Canceled,
+}
+
+impl CallbackEvent {
+    fn status(self) -> JobStatus {
+        match self {
+            CallbackEvent::Succeeded => JobStatus::Succeeded,
+            CallbackEvent::Failed => JobStatus::Failed,
+            CallbackEvent::Canceled => JobStatus::Canceled,
+        }
+    }
+}
+
+/// The callback as stored, once its URL passed the target check.
+async fn checked_callback(
+    cb: CallbackRequest,
+    allow_private: bool,
+) -> Result<CallbackRegistration, ApiError> {
+    if cb.url.len() > 2048 {
+        return Err(ApiError::invalid_params(
+            "callback.url is longer than 2048 bytes",
+            "callback.url",
+        ));
+    }
+    if let Some(s) = &cb.secret
+        && (s.is_empty() || s.len() > 256)
+    {
+        return Err(ApiError::invalid_params(
+            "callback.secret must be 1 to 256 bytes",
+            "callback.secret",
+        ));
+    }
+    let wanted: Vec<JobStatus> = match cb.events {
+        None => vec![JobStatus::Succeeded, JobStatus::Failed, JobStatus::Canceled],
+        Some(e) if e.is_empty() => {
+            return Err(ApiError::invalid_params(
+                "callback.events must name at least one of succeeded, failed, canceled (or be left out for all three)",
+                "callback.events",
+            ));
+        }
+        Some(e) => e.into_iter().map(CallbackEvent::status).collect(),
+    };
+    let mut events = Vec::new();
+    for e in wanted {
+        if !events.contains(&e) {
+            events.push(e);
+        }
+    }
+    crate::callback::check_target(&cb.url, allow_private)
+        .await
+        .map_err(|m| ApiError::invalid_params(m, "callback.url"))?;
+    Ok(CallbackRegistration {
+        url: cb.url,
+        secret: cb.secret,
+        events,
+    })
 }
 
 impl CreateJob {
@@ -85,7 +172,7 @@ fn object_or_null<'de, D: serde::Deserializer<'de>>(
 #[utoipa::path(post, path = "/v1/jobs", operation_id = "createJob", tag = "jobs", request_body = CreateJob,
     responses(
         (status = 202, description = "Queued; Location names the job", body = JobRecord),
-        (status = 400, description = "invalid_json or invalid_params (details.field names the field)", body = ErrorBody),
+        (status = 400, description = "invalid_json or invalid_params (details.field names the field; `callback.url` for a callback target that is not http, does not resolve, or is a loopback or private address without --callback-allow-private)", body = ErrorBody),
         (status = 404, description = "An input cloud, image or artifact does not exist (not_found)", body = ErrorBody),
         (status = 413, description = "The request is over 2 MiB (payload_too_large)", body = ErrorBody),
         (status = 429, description = "The queue, or the tenant's share of it (--quota-queued-jobs), is full (queue_full); Retry-After says when to try again", body = ErrorBody,
@@ -105,6 +192,10 @@ pub async fn create(
         .check(&req.kind, &req.given_inputs(), |role| {
             format!("inputs.{role}")
         })?;
+    let callback = match req.callback {
+        Some(cb) => Some(checked_callback(cb, st.cfg.callback_allow_private).await?),
+        None => None,
+    };
     let job = NewJob {
         id: new_id("job"),
         tenant: caller.tenant.clone(),
@@ -113,6 +204,7 @@ pub async fn create(
         params: spec.params_json(),
         inputs: req.inputs,
         extra_inputs: spec.extra_inputs(),
+        callback,
     };
     st.store.space.check_write(0)?;
     check_quota(&st, &caller.tenant, 0).await?;
@@ -123,6 +215,7 @@ pub async fn create(
         crate::config::unlimited(st.cfg.quota_queued_jobs),
     )
     .await?;
+    st.store.events_changed();
     st.scheduler.wake();
     let location = format!("/v1/jobs/{}", rec.id);
     Ok(located(StatusCode::ACCEPTED, location, rec))
@@ -163,13 +256,7 @@ pub async fn list(
     caller: Caller,
     Query(q): Query<ListJobsQuery>,
 ) -> Result<axum::Json<JobPage>, ApiError> {
-    if let Some(k) = q.kind.as_deref()
-        && !crate::jobs::KINDS.contains(&k)
-    {
-        return Err(ApiError::from(crate::jobs::JobError::UnknownType(
-            k.to_string(),
-        )));
-    }
+    check_kind_filter(q.kind.as_deref())?;
     let (items, next_cursor) = jobstore::list(
         &st.store.db,
         &caller.tenant,
@@ -241,7 +328,10 @@ pub async fn cancel(
         .critical(|| jobstore::request_cancel(&st.store.db, &caller.tenant, &id))
         .await?;
     match outcome {
-        CancelOutcome::Canceled => st.scheduler.job_changed(),
+        CancelOutcome::Canceled => {
+            st.store.events_changed();
+            st.scheduler.job_changed()
+        }
         CancelOutcome::Requested => st.scheduler.cancel_running(&id),
         CancelOutcome::AlreadyFinished => {}
     }

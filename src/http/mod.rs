@@ -5,6 +5,7 @@ pub mod auth;
 pub mod clouds;
 pub mod edge;
 pub mod error;
+pub mod events;
 pub mod extract;
 pub mod images;
 pub mod jobs;
@@ -47,6 +48,8 @@ pub struct AppState {
     pub scheduler: Arc<dyn Dispatch>,
     pub cfg: Arc<Config>,
     pub started: Arc<std::time::Instant>,
+    /// Flips when the service stops: open event streams end, so graceful shutdown can finish.
+    pub shutdown: tokio::sync::watch::Receiver<bool>,
 }
 
 /// A tenant's usage against its quotas.
@@ -170,6 +173,7 @@ pub async fn health(
         health, usage,
         clouds::upload, clouds::list, clouds::get, clouds::download, clouds::delete,
         jobs::create, jobs::list, jobs::get, jobs::delete, jobs::cancel, jobs::artifact,
+        events::job_events, events::firehose,
         images::upload, images::list, images::get, images::download, images::delete,
         keys::create, keys::list, keys::revoke,
     ),
@@ -180,6 +184,8 @@ pub async fn health(
         crate::store::JobRecord, crate::store::JobStatus, crate::jobs::JobType, crate::store::jobs::JobInputs,
         crate::store::jobs::JobProgress, crate::store::jobs::JobResult, crate::store::jobs::ArtifactInfo,
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
+        jobs::CallbackRequest, jobs::CallbackEvent, crate::store::jobs::CallbackState,
+        events::JobProgressEvent, events::EventProgress, events::EventTile, events::EventReset,
         crate::store::images::ImageRecord, images::ImagePage,
         crate::store::keys::Role, crate::store::keys::KeyRecord, keys::CreateKey, keys::NewKey, keys::KeyList,
     )),
@@ -241,6 +247,8 @@ pub fn router(state: AppState, cors: Option<tower_http::cors::CorsLayer>) -> Rou
         .route("/v1/jobs/{id}", get(jobs::get).delete(jobs::delete))
         .route("/v1/usage", get(usage))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
+        .route("/v1/jobs/{id}/events", get(events::job_events))
+        .route("/v1/events", get(events::firehose))
         .route("/v1/jobs/{id}/artifacts/{name}", get(jobs::artifact))
         .route("/v1/keys", post(keys::create).get(keys::list))
         .route("/v1/keys/{id}", axum::routing::delete(keys::revoke))

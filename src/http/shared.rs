@@ -182,3 +182,13 @@ where
     }
     Ok(StatusCode::NO_CONTENT)
 }
+
+/// Refuses a `type` filter that names no job kind (400 invalid_params on `type`).
+pub(super) fn check_kind_filter(kind: Option<&str>) -> Result<(), ApiError> {
+    match kind {
+        Some(k) if !crate::jobs::KINDS.contains(&k) => Err(ApiError::from(
+            crate::jobs::JobError::UnknownType(k.to_string()),
+        )),
+        _ => Ok(()),
+    }
+}

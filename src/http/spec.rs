@@ -139,6 +139,13 @@ fn job_requests(doc: &mut Value) {
                 "description": "Optional label; result clouds are named after it.",
             }),
         );
+        props.insert(
+            "callback".into(),
+            json!({
+                "description": "A webhook: the job is POSTed to it on the chosen terminal states (docs/events.md).",
+                "oneOf": [{"$ref": "#/components/schemas/CallbackRequest"}, {"type": "null"}],
+            }),
+        );
         (k, props, inputs_required.then_some("inputs"))
     });
     discriminated(

@@ -145,6 +145,33 @@ pub struct ErrorInfo {
     pub details: Option<Value>,
 }
 
+/// The webhook a job was posted with, as stored (the secret included).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CallbackRegistration {
+    pub url: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub secret: Option<String>,
+    /// The terminal statuses that are delivered.
+    pub events: Vec<JobStatus>,
+}
+
+/// A job's webhook and what its delivery did so far (the secret is never shown).
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub struct CallbackState {
+    pub url: String,
+    /// The terminal statuses that are delivered.
+    pub events: Vec<JobStatus>,
+    /// Delivery attempts made (0 until the job reaches one of `events`).
+    pub attempts: u32,
+    /// The HTTP status of the last attempt; null if the receiver did not answer.
+    pub last_status: Option<u16>,
+    /// Why the last attempt failed; null once delivered.
+    pub last_error: Option<String>,
+    /// When the receiver accepted it (a 2xx answer).
+    pub delivered_at: Option<String>,
+}
+
 /// A job as the API returns it.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 #[serde(rename_all = "camelCase")]
@@ -168,6 +195,11 @@ pub struct JobRecord {
     pub duration_ms: Option<i64>,
     /// How many times a worker has started this job (crash recovery re-runs it).
     pub attempts: u32,
+    /// Present when the job was posted with a `callback`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub callback: Option<CallbackState>,
+    #[serde(skip)]
+    pub callback_secret: Option<String>,
     #[serde(skip)]
     pub cancel_requested: bool,
     /// The tenant that owns it; its result clouds belong to the same one.
@@ -194,6 +226,11 @@ struct Row {
     started_at: Option<String>,
     finished_at: Option<String>,
     tenant: String,
+    callback: Option<String>,
+    callback_attempts: i64,
+    callback_last_status: Option<i64>,
+    callback_last_error: Option<String>,
+    callback_delivered_at: Option<String>,
 }
 
 fn json<T: serde::de::DeserializeOwned>(s: &str) -> Result<T, StoreError> {
@@ -215,7 +252,22 @@ impl Row {
             },
             _ => None,
         };
+        let registration: Option<CallbackRegistration> =
+            self.callback.as_deref().map(json).transpose()?;
+        let callback_secret = registration.as_ref().and_then(|r| r.secret.clone());
+        let callback = registration.map(|r| CallbackState {
+            url: r.url,
+            events: r.events,
+            attempts: self.callback_attempts as u32,
+            last_status: self
+                .callback_last_status
+                .and_then(|s| u16::try_from(s).ok()),
+            last_error: self.callback_last_error,
+            delivered_at: self.callback_delivered_at,
+        });
         Ok(JobRecord {
+            callback,
+            callback_secret,
             params: json(&self.params)?,
             inputs: json(&self.inputs)?,
             result: self.result.as_deref().map(json).transpose()?,
@@ -239,7 +291,7 @@ impl Row {
     }
 }
 
-const COLUMNS: &str = "id, type, name, status, params, inputs, progress, stage, result, error, cancel_requested, attempts, created_at, started_at, finished_at, tenant";
+const COLUMNS: &str = "id, type, name, status, params, inputs, progress, stage, result, error, cancel_requested, attempts, created_at, started_at, finished_at, tenant, callback, callback_attempts, callback_last_status, callback_last_error, callback_delivered_at";
 
 /// A job to enqueue.
 #[derive(Debug, Clone)]
@@ -253,6 +305,8 @@ pub struct NewJob {
     pub inputs: JobInputs,
     /// Clouds named in the params (cloud id, role): checked and recorded like `inputs`.
     pub extra_inputs: Vec<(String, String)>,
+    /// The webhook to call on its terminal states.
+    pub callback: Option<CallbackRegistration>,
 }
 
 impl NewJob {
@@ -311,7 +365,7 @@ pub async fn enqueue(
     }
     let now = now_rfc3339();
     sqlx::query(
-        "insert into job (id, type, name, status, params, inputs, created_at, tenant) values (?, ?, ?, 'queued', ?, ?, ?, ?)",
+        "insert into job (id, type, name, status, params, inputs, created_at, tenant, callback) values (?, ?, ?, 'queued', ?, ?, ?, ?, ?)",
     )
     .bind(&job.id)
     .bind(&job.kind)
@@ -320,6 +374,7 @@ pub async fn enqueue(
     .bind(serde_json::json!(job.inputs).to_string())
     .bind(&now)
     .bind(&job.tenant)
+    .bind(job.callback.as_ref().map(|c| serde_json::json!(c).to_string()))
     .execute(&mut *tx)
     .await
     .map_err(StoreError::classify)?;
@@ -335,8 +390,23 @@ pub async fn enqueue(
             .execute(&mut *tx)
             .await?;
     }
+    super::events::transition(&mut tx, &job.id).await?;
     tx.commit().await?;
     get(db, &job.tenant, &job.id).await
+}
+
+/// The job `id` read on `conn` (inside a transaction that is changing it).
+pub(crate) async fn get_in(
+    conn: &mut sqlx::SqliteConnection,
+    id: &str,
+) -> Result<JobRecord, StoreError> {
+    let sql = format!("select {COLUMNS} from job where id = ?");
+    let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+        .bind(id)
+        .fetch_optional(&mut *conn)
+        .await?;
+    row.ok_or_else(|| StoreError::not_found("job", id))?
+        .into_record()
 }
 
 /// The job `id` of `tenant`; another tenant's job is `NotFound`.
@@ -433,27 +503,44 @@ pub async fn claim_next_within(
            j.created_at, j.id limit 1) \
          returning {COLUMNS}"
     );
+    let mut tx = super::write_tx(db).await?;
     let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(now_rfc3339())
         .bind(i64::try_from(budget).unwrap_or(i64::MAX))
         .bind(i64::try_from(tenant_max_running).unwrap_or(i64::MAX))
-        .fetch_optional(db)
+        .fetch_optional(&mut *tx)
         .await?;
-    row.map(Row::into_record).transpose()
+    let Some(row) = row else {
+        // Awaited, not left to the drop: a dropped transaction keeps its write lock until the pool
+        // gets the connection back, which the other processes on the database would wait for.
+        tx.rollback().await?;
+        return Ok(None);
+    };
+    super::events::transition(&mut tx, &row.id).await?;
+    tx.commit().await?;
+    row.into_record().map(Some)
 }
 
+/// Records a running job's progress; with `event`, also as a `progress` event (the caller
+/// rate-limits those, the row it keeps current).
 pub async fn set_progress(
     db: &SqlitePool,
     id: &str,
     fraction: f64,
     stage: &str,
+    event: bool,
 ) -> Result<(), StoreError> {
+    let mut tx = super::write_tx(db).await?;
     sqlx::query("update job set progress = ?, stage = ? where id = ? and status = 'running'")
         .bind(fraction)
         .bind(stage)
         .bind(id)
-        .execute(db)
+        .execute(&mut *tx)
         .await?;
+    if event {
+        super::events::progress(&mut tx, id, fraction, stage).await?;
+    }
+    tx.commit().await?;
     Ok(())
 }
 
@@ -521,6 +608,7 @@ pub async fn succeed(
             "job {id} is no longer running"
         )));
     }
+    super::events::transition(&mut tx, id).await?;
     tx.commit().await?;
     Ok(records)
 }
@@ -532,15 +620,20 @@ pub async fn finish_unsuccessfully(
     status: JobStatus,
     error: &ErrorInfo,
 ) -> Result<(), StoreError> {
-    sqlx::query(
+    let mut tx = super::write_tx(db).await?;
+    let r = sqlx::query(
         "update job set status = ?, error = ?, finished_at = ? where id = ? and status = 'running'",
     )
     .bind(status.as_str())
     .bind(serde_json::json!(error).to_string())
     .bind(now_rfc3339())
     .bind(id)
-    .execute(db)
+    .execute(&mut *tx)
     .await?;
+    if r.rows_affected() == 1 {
+        super::events::transition(&mut tx, id).await?;
+    }
+    tx.commit().await?;
     Ok(())
 }
 
@@ -566,6 +659,7 @@ pub async fn request_cancel(
         details: None
     })
     .to_string();
+    let mut tx = super::write_tx(db).await?;
     let q = sqlx::query(
         "update job set status = 'canceled', cancel_requested = 1, error = ?, finished_at = ? where id = ? and tenant = ? and status = 'queued'",
     )
@@ -573,11 +667,14 @@ pub async fn request_cancel(
     .bind(now_rfc3339())
     .bind(id)
     .bind(tenant)
-    .execute(db)
+    .execute(&mut *tx)
     .await?;
     if q.rows_affected() == 1 {
+        super::events::transition(&mut tx, id).await?;
+        tx.commit().await?;
         return Ok(CancelOutcome::Canceled);
     }
+    tx.rollback().await?;
     let r = sqlx::query(
         "update job set cancel_requested = 1 where id = ? and tenant = ? and status = 'running'",
     )
@@ -599,6 +696,10 @@ pub async fn recover_interrupted(
     max_attempts: u32,
 ) -> Result<(u64, u64), StoreError> {
     let mut tx = super::write_tx(db).await?;
+    let interrupted: Vec<String> =
+        sqlx::query_scalar("select id from job where status = 'running' order by id")
+            .fetch_all(&mut *tx)
+            .await?;
     let err = serde_json::json!(ErrorInfo {
         code: crate::code::Code::Interrupted.name().into(),
         message: format!(
@@ -622,6 +723,9 @@ pub async fn recover_interrupted(
     .execute(&mut *tx)
     .await?
     .rows_affected();
+    for id in &interrupted {
+        super::events::transition(&mut tx, id).await?;
+    }
     tx.commit().await?;
     Ok((requeued, failed))
 }

@@ -1,7 +1,9 @@
 //! All SQL and blob I/O: the metadata database (clouds, jobs) and the blob store. Nothing else runs SQL.
 
 pub mod blobs;
+pub mod callbacks;
 pub mod clouds;
+pub mod events;
 pub mod images;
 pub mod jobs;
 pub mod keys;
@@ -148,6 +150,8 @@ pub struct Store {
     pub db: SqlitePool,
     pub blobs: Arc<dyn BlobStore>,
     pub space: Arc<Space>,
+    /// Bumped after every commit that appends job events, so streams wake without polling.
+    pub events: Arc<tokio::sync::watch::Sender<u64>>,
 }
 
 impl Store {
@@ -183,7 +187,13 @@ impl Store {
             db,
             blobs: Arc::new(blobs),
             space,
+            events: Arc::new(tokio::sync::watch::channel(0).0),
         })
+    }
+
+    /// Wakes the event streams and the webhook sender: call after a commit that changed a job.
+    pub fn events_changed(&self) {
+        self.events.send_modify(|n| *n = n.wrapping_add(1));
     }
 
     /// Runs a write that must succeed on a full disk (deletes, failure updates, recovery): when it

@@ -25,6 +25,9 @@ use crate::cloud::stats::CloudStats;
 pub use crate::codec::lower_thread_priority;
 use crate::codec::{StoredSource, cloud_row, load_cloud};
 
+/// The least time between two `progress` events of one job in the same stage.
+pub const PROGRESS_EVENT_EVERY: Duration = Duration::from_secs(1);
+
 /// How many times a job may be started before an interruption fails it.
 pub const MAX_ATTEMPTS: u32 = 3;
 
@@ -191,6 +194,7 @@ impl Scheduler {
             };
             match claimed {
                 Ok(Some(job)) => {
+                    self.store.events_changed();
                     let me = self.clone();
                     tokio::spawn(async move {
                         me.execute(job).await;
@@ -271,7 +275,10 @@ impl Scheduler {
                 .critical(|| jobstore::finish_unsuccessfully(&store.db, id, status, info))
                 .await
             {
-                Ok(()) => return,
+                Ok(()) => {
+                    store.events_changed();
+                    return;
+                }
                 Err(e) if e.is_storage() && attempt < 600 => {
                     if attempt == 0 {
                         tracing::warn!(job = %id, "no space to record the job's outcome; waiting");
@@ -338,12 +345,14 @@ impl Scheduler {
         id: &str,
         control: Arc<JobControl>,
     ) -> tokio::task::JoinHandle<()> {
+        let store = self.store.clone();
         let db = self.store.db.clone();
         let id = id.to_string();
         let wall = self.cfg.max_job_wall;
         tokio::spawn(async move {
             let started = tokio::time::Instant::now();
             let mut last = (f64::NAN, String::new());
+            let mut last_event: Option<(tokio::time::Instant, (f64, String))> = None;
             let mut tick = tokio::time::interval(Duration::from_millis(250));
             loop {
                 tick.tick().await;
@@ -351,8 +360,21 @@ impl Scheduler {
                     control.timed_out.store(true, Ordering::Relaxed);
                 }
                 let now = control.snapshot();
-                if now != last {
-                    let _ = jobstore::set_progress(&db, &id, now.0, &now.1).await;
+                // Events are coalesced to one per PROGRESS_EVENT_EVERY within a stage, so a fast
+                // loop cannot flood the streams or push other events out of the log; the last
+                // value of a burst still goes out once that interval has passed.
+                let event = last_event.as_ref().is_none_or(|(at, seen)| {
+                    *seen != now && (seen.1 != now.1 || at.elapsed() >= PROGRESS_EVENT_EVERY)
+                });
+                if now != last || event {
+                    if jobstore::set_progress(&db, &id, now.0, &now.1, event)
+                        .await
+                        .is_ok()
+                        && event
+                    {
+                        last_event = Some((tokio::time::Instant::now(), now.clone()));
+                        store.events_changed();
+                    }
                     last = now;
                 }
                 // Cancels requested through another process show up only in the database.
@@ -607,7 +629,7 @@ impl Scheduler {
             Ok(Ok((new_clouds, artifacts))) => {
                 jobstore::succeed(&self.store.db, &job.id, summary, &new_clouds, &artifacts)
                     .await
-                    .map(|_| ())
+                    .map(|_| self.store.events_changed())
                     .map_err(|e| store_failure("committing the results", e))
             }
         };

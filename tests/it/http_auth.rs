@@ -129,6 +129,30 @@ async fn populate(srv: &TestServer, key: &str) -> Owned {
     }
 }
 
+/// The firehose as `key`, resumed from the log's start, read until its first heartbeat.
+async fn firehose_replay(srv: &TestServer, key: &str) -> String {
+    use futures_util::StreamExt;
+    let r = crate::common::client()
+        .get(srv.url("/v1/events"))
+        .bearer_auth(key)
+        .header("last-event-id", "0")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let mut body = r.bytes_stream();
+    let mut text = String::new();
+    while !text.contains(": heartbeat\n") {
+        let chunk = tokio::time::timeout(std::time::Duration::from_secs(120), body.next())
+            .await
+            .expect("a heartbeat within 120 s")
+            .expect("the stream stays open")
+            .unwrap();
+        text.push_str(&String::from_utf8_lossy(&chunk));
+    }
+    text
+}
+
 /// A server with keys on, and keys made offline (as `pointd keys create` does) before it starts.
 async fn keyed_server(roles: &[(&str, Role)]) -> (TestServer, Vec<String>) {
     let dir = tempfile::tempdir().unwrap();
@@ -138,7 +162,11 @@ async fn keyed_server(roles: &[(&str, Role)]) -> (TestServer, Vec<String>) {
         tokens.push(keys::create(&db, tenant, *role, None).await.unwrap().1);
     }
     db.close().await;
-    let srv = TestServer::start_in(dir, |c| c.auth = AuthMode::Keys).await;
+    let srv = TestServer::start_in(dir, |c| {
+        c.auth = AuthMode::Keys;
+        c.sse_heartbeat_ms = 500;
+    })
+    .await;
     (srv, tokens)
 }
 
@@ -197,6 +225,10 @@ async fn one_tenant_never_sees_another_by_any_route_or_job_input() {
         ("GET /v1/jobs/{id}", format!("/v1/jobs/{}", own.job)),
         ("GET /v1/jobs/{id}", format!("/v1/jobs/{}?wait=1", own.job)),
         (
+            "GET /v1/jobs/{id}/events",
+            format!("/v1/jobs/{}/events", own.job),
+        ),
+        (
             "GET /v1/jobs/{id}/artifacts/{name}",
             format!("/v1/jobs/{}/artifacts/mesh.ply", own.job),
         ),
@@ -252,6 +284,18 @@ async fn one_tenant_never_sees_another_by_any_route_or_job_input() {
             assert!(!seen.contains(mine), "{op} {path}: B sees A's {mine}");
         }
     }
+    // The firehose replayed from the start of the log (its replay comes at once, then heartbeats)
+    // carries none of A's jobs, and B's own.
+    case("GET /v1/events");
+    let replay = firehose_replay(&srv, b).await;
+    assert!(
+        !replay.contains(&own.job),
+        "B's firehose shows A's job: {replay}"
+    );
+    assert!(
+        replay.contains(&theirs.job),
+        "B's firehose misses B's job: {replay}"
+    );
     // And each tenant's own lists are complete.
     let (_, body) = call(&srv, Some(a), "GET", "/v1/clouds", None).await;
     assert_eq!(list_ids(&body), a_clouds);
@@ -609,8 +653,8 @@ async fn pointd_keys_works_offline_beside_a_running_server() {
         call(&srv, Some(&token), "GET", "/v1/jobs", None).await.0,
         200
     );
-    let (code, out, _) = keys_cmd(&["list"]);
-    assert_eq!(code, Some(0));
+    let (code, out, err) = keys_cmd(&["list"]);
+    assert_eq!(code, Some(0), "{err}");
     assert!(out.contains(&id(&made)) && !out.contains(&token), "{out}");
     // Revoked offline while the server runs: refused at the next request.
     let (code, out, err) = keys_cmd(&["revoke", &id(&made)]);

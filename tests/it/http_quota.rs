@@ -224,6 +224,7 @@ async fn the_scheduler_takes_the_next_job_from_the_tenant_running_fewest() {
                     params: json!({}),
                     inputs: JobInputs::default(),
                     extra_inputs: vec![],
+                    callback: None,
                 },
                 100,
                 100,
@@ -336,6 +337,7 @@ async fn deleting_a_job_keeps_or_removes_its_results_and_ttl_expires_old_ones() 
                 ..Default::default()
             },
             extra_inputs: vec![],
+            callback: None,
         },
         100,
         100,

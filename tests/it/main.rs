@@ -36,6 +36,7 @@ mod http_catalogue;
 mod http_change;
 mod http_contract;
 mod http_cors;
+mod http_events;
 mod http_health;
 mod http_images;
 mod http_jobs;

@@ -53,6 +53,7 @@ async fn interrupted_jobs_requeue_then_fail_after_three_attempts() {
             params: serde_json::json!({"method": "voxel", "voxelSize": 1.0}),
             inputs: JobInputs::default(),
             extra_inputs: vec![],
+            callback: None,
         },
         10,
         10,
