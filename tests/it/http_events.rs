@@ -597,6 +597,16 @@ async fn a_callback_is_signed_and_sent_only_on_the_chosen_statuses() {
     srv.stop().await;
 }
 
+/// The signature against RFC 4231's test case 2 (an oracle independent of the hmac crate both the
+/// service and the receiver above use); docs/events.md's openssl recipe gives the same digest.
+#[test]
+fn the_signature_is_rfc_4231_hmac_sha256() {
+    assert_eq!(
+        pointd::callback::signature("Jefe", b"what do ya want for nothing?"),
+        "sha256=5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_callback_answered_500_is_retried_with_the_same_delivery() {
     let rx = Receiver::start().await;
