@@ -208,52 +208,67 @@ pub fn local_shapes_ranked(
         progress,
         "features: covariances",
         |s, nb| {
-            let mut chosen: Vec<(f64, u64, u32)> = if nb.len() > k && nb[k].dist2 == nb[k - 1].dist2
-            {
+            // The tree gives the neighbours by distance; only equal distances need the ranks.
+            if !nb.windows(2).any(|w| w[0].dist2 == w[1].dist2) {
+                let nb = &nb[..nb.len().min(k)];
+                return shape_of(nb.iter().map(|n| pts[n.slot as usize]), nb, k);
+            }
+            let mut chosen: Vec<SlotNeighbor> = if nb.len() > k && nb[k].dist2 == nb[k - 1].dist2 {
                 // Every point at the k-th distance competes for the last places, by rank.
                 let kth = nb[k - 1].dist2;
                 let mut all = Vec::with_capacity(nb.len() + 8);
-                index.radius_visit_slots(&pts[s], kth.next_up(), |slot, d| {
-                    all.push((d, rank(slot), slot));
+                index.radius_visit_slots(&pts[s], kth.next_up(), |slot, dist2| {
+                    all.push(SlotNeighbor { slot, dist2 });
                 });
                 all
             } else {
-                nb[..nb.len().min(k)]
-                    .iter()
-                    .map(|n| (n.dist2, rank(n.slot), n.slot))
-                    .collect()
+                nb.to_vec()
             };
-            chosen.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            chosen.sort_unstable_by(|a, b| {
+                a.dist2
+                    .total_cmp(&b.dist2)
+                    .then(rank(a.slot).cmp(&rank(b.slot)))
+            });
             chosen.truncate(k);
-            let kth = if chosen.len() == k {
-                chosen[k - 1].0.sqrt()
-            } else {
-                f64::INFINITY
-            };
-            let n = chosen.len() as u32;
-            let identity = LocalShape {
-                normal: [0.0, 0.0, 1.0],
-                eigenvalues: [1.0; 3],
-                neighbors: n,
-            };
-            if chosen.len() < 3 {
-                return (identity, kth);
-            }
-            let shape = match covariance_eigen(chosen.iter().map(|c| pts[c.2 as usize])) {
-                Some((vals, vecs)) => LocalShape {
-                    normal: vecs[0],
-                    eigenvalues: vals,
-                    neighbors: n,
-                },
-                None => identity,
-            };
-            (shape, kth)
+            shape_of(chosen.iter().map(|n| pts[n.slot as usize]), &chosen, k)
         },
     )?;
     Ok(index
         .slots_to_original(by_slot, positions.len(), missing)
         .into_iter()
         .unzip())
+}
+
+/// The shape of one canonical neighbourhood `nb` (its points `points`, in order) and its k-th
+/// distance (infinite when it has fewer than `k`).
+fn shape_of(
+    points: impl Iterator<Item = [f64; 3]> + Clone,
+    nb: &[SlotNeighbor],
+    k: usize,
+) -> (LocalShape, f64) {
+    let kth = if nb.len() == k {
+        nb[k - 1].dist2.sqrt()
+    } else {
+        f64::INFINITY
+    };
+    let n = nb.len() as u32;
+    let identity = LocalShape {
+        normal: [0.0, 0.0, 1.0],
+        eigenvalues: [1.0; 3],
+        neighbors: n,
+    };
+    if nb.len() < 3 {
+        return (identity, kth);
+    }
+    let shape = match covariance_eigen(points) {
+        Some((vals, vecs)) => LocalShape {
+            normal: vecs[0],
+            eigenvalues: vals,
+            neighbors: n,
+        },
+        None => identity,
+    };
+    (shape, kth)
 }
 
 /// How to choose the sign of each normal. Also the `features` job's `orient` param: its schema

@@ -68,7 +68,30 @@ pub struct EventReset {
     pub oldest_event_id: i64,
 }
 
-/// `Last-Event-ID`, if sent: an event id (a whole number >= 0).
+/// One event of either stream as an SSE parser reads it (the schema of each event, which is
+/// what OpenAPI 3.1 tools such as schemathesis validate a `text/event-stream` body against).
+#[derive(Debug, Serialize, ToSchema)]
+pub struct StreamEvent {
+    pub event: StreamEventName,
+    /// What `Last-Event-ID` resumes after.
+    #[schema(pattern = "^[0-9]+$")]
+    pub id: String,
+    /// JSON: a Job (`status`, `result`), a JobProgressEvent (`progress`) or an EventReset
+    /// (`reset`).
+    pub data: String,
+}
+
+/// The `event:` field of a stream event.
+#[derive(Debug, Serialize, ToSchema)]
+#[serde(rename_all = "camelCase")]
+pub enum StreamEventName {
+    Status,
+    Progress,
+    Result,
+    Reset,
+}
+
+/// `Last-Event-ID`, if sent: an event id (a whole number, 0 to 2⁶³ − 1 as the spec's int64 says).
 fn last_event_id(headers: &HeaderMap) -> Result<Option<i64>, ApiError> {
     let Some(v) = headers.get("last-event-id") else {
         return Ok(None);
@@ -80,9 +103,6 @@ fn last_event_id(headers: &HeaderMap) -> Result<Option<i64>, ApiError> {
         )
     };
     let s = v.to_str().map_err(|_| bad())?.trim();
-    if s.is_empty() {
-        return Ok(None);
-    }
     match s.parse::<i64>() {
         Ok(n) if n >= 0 => Ok(Some(n)),
         _ => Err(bad()),
@@ -92,7 +112,7 @@ fn last_event_id(headers: &HeaderMap) -> Result<Option<i64>, ApiError> {
 /// Whether a stream resumed after `n` can continue from the log: nothing after `n` was trimmed,
 /// and `n` is not from the future (another database).
 fn resumable(n: i64, (oldest, newest): (i64, i64)) -> bool {
-    n + 1 >= oldest && n <= newest
+    n.saturating_add(1) >= oldest && n <= newest
 }
 
 fn reset(n: i64, oldest: i64, cursor: i64) -> SseEvent {
@@ -216,10 +236,10 @@ fn tail(st: &AppState, filter: EventFilter, last: Option<i64>, bounds: (i64, i64
 
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", operation_id = "streamJobEvents", tag = "jobs",
     params(("id" = String, Path),
-        ("Last-Event-ID" = Option<String>, Header, description = "Resume after this event id (browsers' EventSource sends it when it reconnects)")),
+        ("Last-Event-ID" = Option<u64>, Header, description = "Resume after this event id (browsers' EventSource sends it when it reconnects)")),
     responses(
         (status = 200, description = "Server-Sent Events (docs/events.md). Without Last-Event-ID it opens with a `status` event holding the job as it is now; then `progress` (data: JobProgressEvent, at most about one a second per stage), `status` (data: Job, on every transition) and `result` (data: Job, the last event; the stream then ends). A resume from before the oldest logged event opens with `reset` (data: EventReset) and the state. Idle streams get `: heartbeat` comments.",
-            content_type = "text/event-stream", body = String),
+            content_type = "text/event-stream", body = StreamEvent),
         (status = 204, description = "Resumed after the job's last event: nothing more will come, and EventSource stops reconnecting"),
         (status = 400, description = "Last-Event-ID is not an event id (invalid_params; details.field names it)", body = ErrorBody),
         (status = 404, description = "No such job (not_found)", body = ErrorBody)))]
@@ -274,10 +294,10 @@ pub struct EventsQuery {
 
 #[utoipa::path(get, path = "/v1/events", operation_id = "streamEvents", tag = "jobs",
     params(EventsQuery,
-        ("Last-Event-ID" = Option<String>, Header, description = "Resume after this event id")),
+        ("Last-Event-ID" = Option<u64>, Header, description = "Resume after this event id")),
     responses(
         (status = 200, description = "Server-Sent Events of every job of the caller's tenant, from now on (or after Last-Event-ID): `progress`, `status` and `result`, as on a job's own stream, without the opening state; a resume from before the oldest logged event opens with `reset`. It does not end by itself.",
-            content_type = "text/event-stream", body = String),
+            content_type = "text/event-stream", body = StreamEvent),
         (status = 400, description = "A filter or Last-Event-ID does not parse (invalid_params; details.field names it)", body = ErrorBody)))]
 pub async fn firehose(
     State(st): State<AppState>,

@@ -186,6 +186,7 @@ pub async fn health(
         crate::store::jobs::ErrorInfo, jobs::CreateJob, jobs::JobPage,
         jobs::CallbackRequest, jobs::CallbackEvent, crate::store::jobs::CallbackState,
         events::JobProgressEvent, events::EventProgress, events::EventTile, events::EventReset,
+        events::StreamEvent, events::StreamEventName,
         crate::store::images::ImageRecord, images::ImagePage,
         crate::store::keys::Role, crate::store::keys::KeyRecord, keys::CreateKey, keys::NewKey, keys::KeyList,
     )),

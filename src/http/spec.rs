@@ -50,8 +50,33 @@ pub fn document() -> Value {
     empty_means_absent(&mut doc, "/v1/jobs", "get", &["status", "type"]);
     empty_means_absent(&mut doc, "/v1/clouds", "post", &["format"]);
     empty_means_absent(&mut doc, "/v1/clouds/{id}/data", "get", &["format"]);
+    headers_not_null(&mut doc);
     security(&mut doc);
     doc
+}
+
+/// An optional request header is absent or has a value: it is never `null`, which utoipa makes
+/// every `Option` header (schemathesis would then send the text `null` as a valid value).
+fn headers_not_null(doc: &mut Value) {
+    let Some(paths) = doc.get_mut("paths").and_then(Value::as_object_mut) else {
+        return;
+    };
+    for op in paths.values_mut().filter_map(Value::as_object_mut) {
+        for params in op
+            .values_mut()
+            .filter_map(|o| o.get_mut("parameters"))
+            .filter_map(Value::as_array_mut)
+        {
+            for p in params.iter_mut().filter(|p| p["in"] == "header") {
+                if let Some(types) = p["schema"]["type"].as_array() {
+                    let kept: Vec<Value> = types.iter().filter(|t| *t != "null").cloned().collect();
+                    if let [one] = kept.as_slice() {
+                        p["schema"]["type"] = one.clone();
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// The bearer scheme of `--auth keys`, on every operation but the public ones, with the 401 each

@@ -503,6 +503,15 @@ pub async fn claim_next_within(
            j.created_at, j.id limit 1) \
          returning {COLUMNS}"
     );
+    // An idle server looks every 2 s; a plain read first keeps those looks from taking the write
+    // lock, which `pointd keys` and other processes on the database would queue behind.
+    let queued: bool =
+        sqlx::query_scalar("select exists(select 1 from job where status = 'queued')")
+            .fetch_one(db)
+            .await?;
+    if !queued {
+        return Ok(None);
+    }
     let mut tx = super::write_tx(db).await?;
     let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
         .bind(now_rfc3339())

@@ -303,6 +303,14 @@ async fn last_event_id_resumes_without_loss_and_says_when_the_log_moved_on() {
     // An id from the future (another database) cannot be resumed either.
     let (_, r) = open(&srv, "/v1/events", None, Some("999999")).await;
     assert_eq!(r.unwrap().next_event().await.unwrap().event, "reset");
+    // The largest id the spec allows (int64) is a reset too, without overflowing; one past it is
+    // not an event id.
+    let (_, r) = open(&srv, "/v1/events", None, Some("9223372036854775807")).await;
+    let f = r.unwrap().next_event().await.unwrap();
+    assert_eq!(f.event, "reset", "{f:?}");
+    assert_eq!(f.data["lastEventId"], i64::MAX, "{f:?}");
+    let (status, _) = open(&srv, "/v1/events", None, Some("9223372036854775808")).await;
+    assert_eq!(status, 400);
     srv.stop().await;
 }
 
