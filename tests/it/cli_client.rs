@@ -319,8 +319,12 @@ async fn client_job_that_fails_exits_1_with_its_error() {
     let dir = tempfile::tempdir().expect("tempdir");
     let big = dir.path().join("big.ply");
     std::fs::write(&big, encode_ply(&synthetic_cloud(5000, [0.0; 3]))).expect("cloud");
-    // features does not run tiled, so it needs the whole cloud in memory.
-    let job_file = write_file(dir.path(), "features.json", r#"{"type": "features"}"#);
+    // FPFH descriptors need the whole cloud (features without them run tiled).
+    let job_file = write_file(
+        dir.path(),
+        "features.json",
+        r#"{"type": "features", "params": {"features": ["normals", "fpfh"]}}"#,
+    );
     let o = pointd_client(
         &srv.base,
         &[

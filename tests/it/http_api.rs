@@ -670,6 +670,17 @@ async fn clouds_over_the_memory_limit_upload_and_download_but_do_not_load() {
         json!({"type": "features", "params": {}, "inputs": {"cloud": id}}),
     )
     .await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert!(
+        job["result"]["summary"]["tiles"].as_u64().unwrap_or(0) > 1,
+        "{job}"
+    );
+    // FPFH descriptors need the whole cloud: that kind of job fails instead.
+    let job = run_job(
+        &srv,
+        json!({"type": "features", "params": {"features": ["normals", "fpfh"]}, "inputs": {"cloud": id}}),
+    )
+    .await;
     assert_eq!(job["status"], "failed", "{job}");
     assert_eq!(job["error"]["code"], "payload_too_large", "{job}");
     assert!(
