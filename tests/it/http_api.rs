@@ -654,27 +654,22 @@ async fn clouds_over_the_memory_limit_upload_and_download_but_do_not_load() {
             .contains("POINTD_MAX_JOB_POINTS"),
         "{b}"
     );
-    // A kind that tiles runs tiled instead, never holding the cloud.
-    let job = run_job(
-        &srv,
-        json!({"type": "downsample", "params": {"voxelSize": 0.1}, "inputs": {"cloud": id}}),
-    )
-    .await;
-    assert_eq!(job["status"], "succeeded", "{job}");
-    assert!(
-        job["result"]["summary"]["tiles"].as_u64().unwrap_or(0) > 1,
-        "{job}"
-    );
-    let job = run_job(
-        &srv,
-        json!({"type": "features", "params": {}, "inputs": {"cloud": id}}),
-    )
-    .await;
-    assert_eq!(job["status"], "succeeded", "{job}");
-    assert!(
-        job["result"]["summary"]["tiles"].as_u64().unwrap_or(0) > 1,
-        "{job}"
-    );
+    // Kinds that tile run tiled instead, never holding the cloud.
+    for (kind, params) in [
+        ("downsample", json!({"voxelSize": 0.1})),
+        ("features", json!({})),
+    ] {
+        let job = run_job(
+            &srv,
+            json!({"type": kind, "params": params, "inputs": {"cloud": id}}),
+        )
+        .await;
+        assert_eq!(job["status"], "succeeded", "{job}");
+        assert!(
+            job["result"]["summary"]["tiles"].as_u64().unwrap_or(0) > 1,
+            "{job}"
+        );
+    }
     // FPFH descriptors need the whole cloud: that kind of job fails instead.
     let job = run_job(
         &srv,

@@ -276,18 +276,16 @@ async fn last_event_id_resumes_without_loss_and_says_when_the_log_moved_on() {
     for _ in 0..2 {
         run_job(&srv, downsample(&cloud)).await;
     }
-    let until = Instant::now() + DEADLINE;
+    // The trim runs once a second; tries are counted, not timed, so a slow machine gets as many.
+    let mut tries = 0;
     let frames = loop {
         let (_, r) = open(&srv, &format!("/v1/jobs/{first}/events"), None, Some("1")).await;
         let frames = r.unwrap().rest().await;
         if frames[0].event == "reset" {
             break frames;
         }
-        // The trim runs once a second.
-        assert!(
-            Instant::now() < until,
-            "the log was never trimmed: {frames:?}"
-        );
+        tries += 1;
+        assert!(tries < 600, "the log was never trimmed: {frames:?}");
         tokio::time::sleep(Duration::from_millis(200)).await;
     };
     assert_eq!(frames[0].data["lastEventId"], 1);
@@ -514,19 +512,17 @@ impl Receiver {
 
     /// Waits until `n` requests have arrived; returns them all.
     async fn wait_hits(&self, n: usize) -> Vec<Hit> {
-        let until = Instant::now() + DEADLINE;
-        loop {
+        for _ in 0..6000 {
             let hits = self.hits.lock().unwrap().clone();
             if hits.len() >= n {
                 return hits;
             }
-            assert!(
-                Instant::now() < until,
-                "{} of {n} deliveries arrived",
-                hits.len()
-            );
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
+        panic!(
+            "{} of {n} deliveries arrived",
+            self.hits.lock().unwrap().len()
+        );
     }
 }
 
@@ -551,15 +547,17 @@ async fn wait_job_until(
     what: &str,
     cond: impl Fn(&Value) -> bool,
 ) -> Value {
-    let until = Instant::now() + DEADLINE;
-    loop {
+    for _ in 0..2400 {
         let j = get_json(api, &format!("/v1/jobs/{id}")).await;
         if cond(&j) {
             return j;
         }
-        assert!(Instant::now() < until, "never {what}: {j}");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    panic!(
+        "never {what}: {}",
+        get_json(api, &format!("/v1/jobs/{id}")).await
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
