@@ -290,47 +290,35 @@ impl CellGrid {
     {
         let m = self.pts.len().max(1);
         let done = AtomicUsize::new(0);
-        let parts: Vec<Vec<T>> = self
-            .chunks
-            .par_iter()
-            .map(|&(c0, c1)| {
-                progress.check()?;
-                let mut out = Vec::new();
-                let mut walk = Walk::new(self, c0);
-                let mut near = Vec::new();
-                for col in c0..c1 {
-                    walk.column(self, col);
-                    for c in self.col_start[col] as usize..self.col_start[col + 1] as usize {
-                        near.clear();
-                        if wants(c) {
-                            walk.cells_near(self, c, &keep, &mut near);
-                        }
-                        f(c, &near, &mut out);
+        let mut all = Vec::new();
+        super::spatial::in_waves(self.chunks.len(), &mut all, |u| {
+            let (c0, c1) = self.chunks[u];
+            progress.check()?;
+            let mut out = Vec::new();
+            let mut walk = Walk::new(self, c0);
+            let mut near = Vec::new();
+            for col in c0..c1 {
+                walk.column(self, col);
+                for c in self.col_start[col] as usize..self.col_start[col + 1] as usize {
+                    near.clear();
+                    if wants(c) {
+                        walk.cells_near(self, c, &keep, &mut near);
                     }
+                    f(c, &near, &mut out);
                 }
-                let slots = self.cell_start[self.col_start[c1] as usize]
-                    - self.cell_start[self.col_start[c0] as usize];
-                let d = done.fetch_add(slots as usize, Ordering::Relaxed) + slots as usize;
-                progress.report(d as f64 / m as f64, stage);
-                Ok(out)
-            })
-            .collect::<Result<_, AlgoError>>()?;
-        let mut out = Vec::with_capacity(parts.iter().map(Vec::len).sum());
-        for p in parts {
-            out.extend(p);
-        }
-        Ok(out)
+            }
+            let slots = self.cell_start[self.col_start[c1] as usize]
+                - self.cell_start[self.col_start[c0] as usize];
+            let d = done.fetch_add(slots as usize, Ordering::Relaxed) + slots as usize;
+            progress.report(d as f64 / m as f64, stage);
+            Ok(out)
+        })?;
+        Ok(all)
     }
 
     /// Reorders per-slot results into ORIGINAL index order, with `missing` for non-finite points.
     pub fn slots_to_original<T: Clone>(&self, by_slot: Vec<T>, n: usize, missing: T) -> Vec<T> {
-        let mut out = vec![missing; n];
-        for (s, v) in by_slot.into_iter().enumerate() {
-            if let Some(o) = out.get_mut(self.ids[s] as usize) {
-                *o = v;
-            }
-        }
-        out
+        super::spatial::to_original(by_slot, &self.ids, n, missing)
     }
 }
 

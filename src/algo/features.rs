@@ -160,7 +160,13 @@ pub fn local_shapes(
     search: SearchParams,
     progress: &dyn Progress,
 ) -> Result<Vec<LocalShape>, AlgoError> {
-    Ok(local_shapes_ranked(positions, search, None, progress)?.0)
+    let missing = LocalShape {
+        normal: NAN3,
+        eigenvalues: NAN3,
+        neighbors: 0,
+    };
+    // Without the k-th distances, which only a tile needs: the whole cloud's results are held once.
+    canonical(positions, search, None, missing, |s, _| s, progress)
 }
 
 /// [`local_shapes`] with each point's rank (`None`: its index), and each point's k-th neighbour
@@ -177,13 +183,6 @@ pub fn local_shapes_ranked(
     ranks: Option<&[u64]>,
     progress: &dyn Progress,
 ) -> Result<(Vec<LocalShape>, Vec<f64>), AlgoError> {
-    search.validate()?;
-    if ranks.is_some_and(|r| r.len() != positions.len()) {
-        return Err(AlgoError::InvalidInput(
-            "internal: one rank per point is needed".into(),
-        ));
-    }
-    let index = KdIndex::new(positions)?;
     let missing = (
         LocalShape {
             normal: NAN3,
@@ -192,6 +191,27 @@ pub fn local_shapes_ranked(
         },
         f64::NAN,
     );
+    let both = canonical(positions, search, ranks, missing, |s, d| (s, d), progress)?;
+    Ok(both.into_iter().unzip())
+}
+
+/// Every point's canonical neighbourhood shape and k-th distance, as `keep(shape, kth)`, by input
+/// index (`missing` for a non-finite point).
+fn canonical<T: Clone + Send>(
+    positions: &[[f64; 3]],
+    search: SearchParams,
+    ranks: Option<&[u64]>,
+    missing: T,
+    keep: impl Fn(LocalShape, f64) -> T + Sync,
+    progress: &dyn Progress,
+) -> Result<Vec<T>, AlgoError> {
+    search.validate()?;
+    if ranks.is_some_and(|r| r.len() != positions.len()) {
+        return Err(AlgoError::InvalidInput(
+            "internal: one rank per point is needed".into(),
+        ));
+    }
+    let index = KdIndex::new(positions)?;
     let pts = index.points();
     let ids = index.slot_ids();
     let rank = |slot: u32| {
@@ -211,7 +231,8 @@ pub fn local_shapes_ranked(
             // The tree gives the neighbours by distance; only equal distances need the ranks.
             if !nb.windows(2).any(|w| w[0].dist2 == w[1].dist2) {
                 let nb = &nb[..nb.len().min(k)];
-                return shape_of(nb.iter().map(|n| pts[n.slot as usize]), nb, k);
+                let (shape, kth) = shape_of(nb.iter().map(|n| pts[n.slot as usize]), nb, k);
+                return keep(shape, kth);
             }
             let mut chosen: Vec<SlotNeighbor> = if nb.len() > k && nb[k].dist2 == nb[k - 1].dist2 {
                 // Every point at the k-th distance competes for the last places, by rank.
@@ -230,13 +251,11 @@ pub fn local_shapes_ranked(
                     .then(rank(a.slot).cmp(&rank(b.slot)))
             });
             chosen.truncate(k);
-            shape_of(chosen.iter().map(|n| pts[n.slot as usize]), &chosen, k)
+            let (shape, kth) = shape_of(chosen.iter().map(|n| pts[n.slot as usize]), &chosen, k);
+            keep(shape, kth)
         },
     )?;
-    Ok(index
-        .slots_to_original(by_slot, positions.len(), missing)
-        .into_iter()
-        .unzip())
+    Ok(index.slots_to_original(by_slot, positions.len(), missing))
 }
 
 /// The shape of one canonical neighbourhood `nb` (its points `points`, in order) and its k-th

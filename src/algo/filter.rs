@@ -6,7 +6,7 @@
 
 use serde::Deserialize;
 
-use super::spatial::{KdIndex, is_finite3};
+use super::spatial::{KdIndex, SlotNeighbor, is_finite3};
 use super::{AlgoError, Progress};
 
 /// Parameters of [`statistical_outlier`].
@@ -60,7 +60,7 @@ pub fn statistical_outlier(
             "stdRatio must be finite, got {std_ratio}"
         )));
     }
-    let (avg, _) = mean_knn_distances(positions, nb_neighbors, progress)?;
+    let avg = mean_knn_distance(positions, nb_neighbors, progress)?;
     progress.check()?;
     let valid = avg.iter().filter(|&&a| a >= 0.0).count();
     if valid == 0 {
@@ -73,6 +73,27 @@ pub fn statistical_outlier(
     Ok(avg.iter().map(|&a| thr.is_outlier(a)).collect())
 }
 
+/// For each point, the mean distance to its k nearest (itself included), by input index; −1 for a
+/// non-finite point (Open3D's "no value"). [`mean_knn_distances`] without the k-th distance, so
+/// the whole-cloud filter holds one value per point.
+pub fn mean_knn_distance(
+    positions: &[[f64; 3]],
+    k: usize,
+    progress: &dyn Progress,
+) -> Result<Vec<f64>, AlgoError> {
+    let index = KdIndex::new(positions)?;
+    let by_slot = index.par_knn_slots(k, None, progress, "statistical outlier: kNN", |_, nb| {
+        mean_of(nb)
+    })?;
+    Ok(index.slots_to_original(by_slot, positions.len(), -1.0))
+}
+
+/// The mean of the neighbours' distances, summed in ascending order like std::accumulate over
+/// nanoflann's sorted result.
+fn mean_of(nb: &[SlotNeighbor]) -> f64 {
+    nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt()) / nb.len() as f64
+}
+
 /// For each point, the mean distance to its k nearest (itself included) and the distance of the
 /// k-th, by input index; both are −1 for a non-finite point (Open3D's "no value").
 pub fn mean_knn_distances(
@@ -82,15 +103,13 @@ pub fn mean_knn_distances(
 ) -> Result<(Vec<f64>, Vec<f64>), AlgoError> {
     let index = KdIndex::new(positions)?;
     let by_slot = index.par_knn_slots(k, None, progress, "statistical outlier: kNN", |_, nb| {
-        // Ascending order, summed like std::accumulate over nanoflann's sorted result.
-        let s = nb.iter().fold(0.0, |acc, n| acc + n.dist2.sqrt());
         // Fewer than k neighbours found: the k-th is farther than anything here.
         let kth = if nb.len() < k {
             f64::INFINITY
         } else {
             nb.last().map_or(0.0, |n| n.dist2.sqrt())
         };
-        (s / nb.len() as f64, kth)
+        (mean_of(nb), kth)
     })?;
     Ok(index
         .slots_to_original(by_slot, positions.len(), (-1.0, -1.0))

@@ -62,8 +62,6 @@ pub struct KdIndex {
     pts: Vec<[f64; 3]>,
     /// Original index of each slot.
     ids: Vec<u32>,
-    /// Original indices of the finite points, ascending.
-    finite: Vec<u32>,
     /// Bounding box per node, heap-numbered (children of k are 2k+1 and 2k+2): [lo, hi].
     boxes: Vec<[[f64; 3]; 2]>,
     /// Number of internal levels: nodes `>= 2^depth − 1` are leaves.
@@ -225,12 +223,10 @@ impl KdIndex {
                 positions.len()
             )));
         }
-        let finite: Vec<u32> = (0..positions.len())
+        let mut items: Vec<([f64; 3], u32)> = (0..positions.len())
             .filter(|&i| is_finite3(&positions[i]))
-            .map(|i| i as u32)
+            .map(|i| (positions[i], i as u32))
             .collect();
-        let mut items: Vec<([f64; 3], u32)> =
-            finite.iter().map(|&i| (positions[i as usize], i)).collect();
         // Enough levels that every leaf holds at most LEAF points.
         let mut depth = 0u32;
         while (items.len() >> depth) > LEAF {
@@ -265,11 +261,14 @@ impl KdIndex {
                 ],
             ];
         }
-        let (pts, ids) = items.into_iter().unzip();
+        // The positions take the items' own allocation (an in-place collect), so the build never
+        // holds the items and a second copy of the points at once.
+        let ids = items.iter().map(|x| x.1).collect();
+        let mut pts: Vec<[f64; 3]> = items.into_iter().map(|x| x.0).collect();
+        pts.shrink_to_fit();
         Ok(KdIndex {
             pts,
             ids,
-            finite,
             boxes,
             depth,
         })
@@ -277,16 +276,11 @@ impl KdIndex {
 
     /// Number of indexed (finite) points.
     pub fn len(&self) -> usize {
-        self.finite.len()
+        self.pts.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.finite.is_empty()
-    }
-
-    /// Original indices of the finite points, ascending.
-    pub fn finite_indices(&self) -> &[u32] {
-        &self.finite
+        self.pts.is_empty()
     }
 
     /// The indexed points in slot (leaf) order.
@@ -468,13 +462,7 @@ impl KdIndex {
         F: Fn(usize, &[f64; 3]) -> T + Sync,
     {
         let by_slot = par_map_indexed(self.pts.len(), progress, stage, |s| f(s, &self.pts[s]))?;
-        let mut out = vec![missing; n];
-        for (s, v) in by_slot.into_iter().enumerate() {
-            if let Some(o) = out.get_mut(self.ids[s] as usize) {
-                *o = v;
-            }
-        }
-        Ok(out)
+        Ok(to_original(by_slot, &self.ids, n, missing))
     }
 
     /// The `k` nearest indexed points to `q` (the query point itself included if indexed),
@@ -661,43 +649,40 @@ impl KdIndex {
         let leaves = 1usize << self.depth;
         let first_leaf = leaves - 1;
         let done = Done::new(m, stage, progress);
-        let batches: Vec<Vec<T>> = (0..leaves.div_ceil(LEAF_BATCH))
-            .into_par_iter()
-            .map(|c| {
-                progress.check()?;
-                let mut out = Vec::new();
-                let mut near = Vec::new();
-                let mut cands: Vec<LeafNear> = Vec::new();
-                let mut count = 0;
-                for l in c * LEAF_BATCH..((c + 1) * LEAF_BATCH).min(leaves) {
-                    let (lo, hi) = leaf_range(m, self.depth, l);
-                    if lo >= hi {
-                        continue;
-                    }
-                    let bbox = self.boxes[first_leaf + l];
-                    self.leaves_near(&bbox, reach2(&bbox), &mut near);
-                    // The leaf itself first: it holds the nearest points of most of its queries,
-                    // which tightens kNN bounds and reaches count caps soonest.
-                    cands.clear();
-                    cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo == lo));
-                    cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo != lo));
-                    f(
-                        &LeafNear {
-                            id: l,
-                            lo,
-                            hi,
-                            bbox,
-                        },
-                        &cands,
-                        &mut out,
-                    );
-                    count += hi - lo;
+        let mut out = Vec::with_capacity(m);
+        in_waves(leaves.div_ceil(LEAF_BATCH), &mut out, |c| {
+            progress.check()?;
+            let mut out = Vec::new();
+            let mut near = Vec::new();
+            let mut cands: Vec<LeafNear> = Vec::new();
+            let mut count = 0;
+            for l in c * LEAF_BATCH..((c + 1) * LEAF_BATCH).min(leaves) {
+                let (lo, hi) = leaf_range(m, self.depth, l);
+                if lo >= hi {
+                    continue;
                 }
-                done.add(count);
-                Ok(out)
-            })
-            .collect::<Result<_, AlgoError>>()?;
-        let out = in_order(batches, m);
+                let bbox = self.boxes[first_leaf + l];
+                self.leaves_near(&bbox, reach2(&bbox), &mut near);
+                // The leaf itself first: it holds the nearest points of most of its queries,
+                // which tightens kNN bounds and reaches count caps soonest.
+                cands.clear();
+                cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo == lo));
+                cands.extend(near.iter().map(|x| x.1).filter(|c| c.lo != lo));
+                f(
+                    &LeafNear {
+                        id: l,
+                        lo,
+                        hi,
+                        bbox,
+                    },
+                    &cands,
+                    &mut out,
+                );
+                count += hi - lo;
+            }
+            done.add(count);
+            Ok(out)
+        })?;
         if out.len() != m {
             return Err(AlgoError::InvalidInput(format!(
                 "internal: {} leaf results for {m} points",
@@ -719,13 +704,7 @@ impl KdIndex {
 
     /// Reorders per-slot results into ORIGINAL index order, with `missing` for non-finite points.
     pub fn slots_to_original<T: Clone>(&self, by_slot: Vec<T>, n: usize, missing: T) -> Vec<T> {
-        let mut out = vec![missing; n];
-        for (s, v) in by_slot.into_iter().enumerate() {
-            if let Some(o) = out.get_mut(self.ids[s] as usize) {
-                *o = v;
-            }
-        }
-        out
+        to_original(by_slot, &self.ids, n, missing)
     }
 
     /// kNN of `q` among the points of `near` with `d² < bound2`, ascending, into `out`: the same
@@ -940,18 +919,16 @@ pub fn par_map_indexed<T: Send, F: Fn(usize) -> T + Sync>(
     f: F,
 ) -> Result<Vec<T>, AlgoError> {
     let done = Done::new(n, stage, progress);
-    let chunks: Vec<Vec<T>> = (0..n.div_ceil(CHUNK))
-        .into_par_iter()
-        .map(|c| {
-            progress.check()?;
-            let lo = c * CHUNK;
-            let hi = (lo + CHUNK).min(n);
-            let v: Vec<T> = (lo..hi).map(&f).collect();
-            done.add(hi - lo);
-            Ok(v)
-        })
-        .collect::<Result<_, AlgoError>>()?;
-    Ok(in_order(chunks, n))
+    let mut out = Vec::with_capacity(n);
+    in_waves(n.div_ceil(CHUNK), &mut out, |c| {
+        progress.check()?;
+        let lo = c * CHUNK;
+        let hi = (lo + CHUNK).min(n);
+        let v: Vec<T> = (lo..hi).map(&f).collect();
+        done.add(hi - lo);
+        Ok(v)
+    })?;
+    Ok(out)
 }
 
 /// Work done so far across parallel chunks, reported as a fraction of `total` under `stage`.
@@ -982,13 +959,71 @@ impl<'a> Done<'a> {
     }
 }
 
-/// The chunks' results joined in chunk order, allocated once for the `len` expected.
-fn in_order<T>(chunks: Vec<Vec<T>>, len: usize) -> Vec<T> {
-    let mut out = Vec::with_capacity(len);
-    for c in chunks {
-        out.extend(c);
+/// Work units per wave of [`in_waves`]: enough to keep every thread busy between the waves'
+/// joins, few enough that a wave's results are a small fraction of the whole.
+const WAVE: usize = 256;
+
+/// Runs `f(unit)` for `0..units` in parallel and appends the results to `out` in unit order, a
+/// wave of [`WAVE`] units at a time, so that only one wave's results exist besides `out` (joining
+/// all the units' vectors at the end would hold every result twice).
+pub fn in_waves<T: Send>(
+    units: usize,
+    out: &mut Vec<T>,
+    f: impl Fn(usize) -> Result<Vec<T>, AlgoError> + Sync,
+) -> Result<(), AlgoError> {
+    for w in (0..units).step_by(WAVE) {
+        let parts: Vec<Vec<T>> = (w..(w + WAVE).min(units))
+            .into_par_iter()
+            .map(&f)
+            .collect::<Result<_, AlgoError>>()?;
+        for p in parts {
+            out.extend(p);
+        }
     }
-    out
+    Ok(())
+}
+
+/// Per-slot results (slot `s` belongs to original index `ids[s]`) in ORIGINAL index order, `n`
+/// long, with `missing` at the indices no slot names. Permutes in place (following the cycles
+/// by swaps) rather than into a second vector, so the results are held once.
+pub fn to_original<T: Clone>(mut v: Vec<T>, ids: &[u32], n: usize, missing: T) -> Vec<T> {
+    let m = v.len();
+    debug_assert_eq!(m, ids.len());
+    let mut named = vec![0u64; n.div_ceil(64)];
+    for &i in ids {
+        named[i as usize / 64] |= 1 << (i % 64);
+    }
+    // Slots m.. hold `missing` and go to the unnamed indices, ascending.
+    let unnamed: Vec<u32> = (0..n as u32)
+        .filter(|&i| named[i as usize / 64] & (1 << (i % 64)) == 0)
+        .collect();
+    v.resize(n, missing);
+    let dest = |s: usize| {
+        if s < m {
+            ids[s] as usize
+        } else {
+            unnamed[s - m] as usize
+        }
+    };
+    let mut placed = named;
+    placed.fill(0);
+    for start in 0..n {
+        if placed[start / 64] & (1 << (start % 64)) != 0 {
+            continue;
+        }
+        // v[start] holds the value of slot `s`; send it home and take in the one it displaces.
+        let mut s = start;
+        loop {
+            let t = dest(s);
+            placed[t / 64] |= 1 << (t % 64);
+            if t == start {
+                break;
+            }
+            v.swap(start, t);
+            s = t;
+        }
+    }
+    v
 }
 
 /// Voxel grid geometry: Open3D's `origin = min_bound − voxel/2` and `key = floor((p − origin) / voxel)`.

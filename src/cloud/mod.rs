@@ -163,6 +163,19 @@ impl FieldData {
         true
     }
 
+    /// Keeps the values where `keep` is true, in order, in place, and gives the freed tail back.
+    pub fn retain_mask(&mut self, keep: &[bool]) {
+        fn go<T>(v: &mut Vec<T>, keep: &[bool]) {
+            let mut i = 0;
+            v.retain(|_| {
+                i += 1;
+                keep[i - 1]
+            });
+            v.shrink_to_fit();
+        }
+        each_variant!(self, v => go(v, keep))
+    }
+
     /// A new column holding the values at `indices`, in that order.
     pub fn select(&self, indices: &[usize]) -> FieldData {
         match self {
@@ -348,6 +361,22 @@ impl PointCloud {
                 ..self.meta
             },
         }
+    }
+
+    /// Keeps the points where `keep` is true, in order, with every field: the same cloud as
+    /// `select` of those indices, compacted in place so a filter's result needs no second copy.
+    pub fn retain_mask(&mut self, keep: &[bool]) {
+        assert_eq!(keep.len(), self.len(), "one flag per point");
+        let mut i = 0;
+        self.positions.retain(|_| {
+            i += 1;
+            keep[i - 1]
+        });
+        self.positions.shrink_to_fit();
+        for f in &mut self.fields {
+            f.data.retain_mask(keep);
+        }
+        self.meta.organized = None;
     }
 
     /// True when all three coordinates of point `i` are finite.

@@ -234,7 +234,10 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
             Feature::Normals | Feature::Curvature | Feature::Eigen => {
                 if let Some(n) = point_columns(*feature, p, &mut cloud, &shapes, progress)? {
                     undefined = shapes.iter().filter(|s| s.neighbors < 3).count();
-                    oriented = Some(n);
+                    // Only FPFH reads them again (in f64); the cloud holds the f32 columns.
+                    if p.features.contains(&Feature::Fpfh) {
+                        oriented = Some(n);
+                    }
                 }
             }
             Feature::Edges => {

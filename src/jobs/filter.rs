@@ -292,8 +292,10 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
     });
     let out = match p.mode {
         Mode::Remove => {
-            let keep: Vec<usize> = (0..cloud.len()).filter(|&i| !outlier[i]).collect();
-            cloud.select(&keep)
+            let mut c = cloud;
+            let keep: Vec<bool> = outlier.into_iter().map(|o| !o).collect();
+            c.retain_mask(&keep);
+            c
         }
         Mode::Label => {
             let mut c = cloud;

@@ -5,7 +5,8 @@ use pointd::algo::filter::{
     CropBoxParams, RadiusParams, StatisticalParams, crop_box, non_finite, pass_through,
     radius_outlier, statistical_outlier,
 };
-use pointd::algo::spatial::KdIndex;
+use pointd::algo::spatial::{KdIndex, in_waves, to_original};
+use pointd::cloud::{FieldData, PointCloud};
 use proptest::prelude::*;
 
 use crate::common::{REFERENCE_CLOUDS, load_positions, reference};
@@ -368,4 +369,47 @@ fn algo_filter_edge_cases() {
         vec![true, true, false, true]
     );
     assert_eq!(non_finite(&pts), vec![false, false, false, true]);
+}
+
+proptest! {
+    /// The in-place permutation equals the plain scatter into a fresh vector, for any subset of
+    /// named indices in any order (the non-finite points of a kd-tree are the unnamed ones).
+    #[test]
+    fn algo_to_original_equals_a_scatter(n in 0usize..300, seed: u64, keep_frac in 0.0f64..1.0) {
+        let mut rng = seed | 1;
+        let mut next = || { rng ^= rng << 13; rng ^= rng >> 7; rng ^= rng << 17; rng };
+        let mut ids: Vec<u32> = (0..n as u32).filter(|_| (next() % 1000) as f64 / 1000.0 < keep_frac).collect();
+        for i in (1..ids.len()).rev() {
+            let j = (next() % (i as u64 + 1)) as usize;
+            ids.swap(i, j);
+        }
+        let by_slot: Vec<i64> = (0..ids.len() as i64).map(|s| s * 7 + 1).collect();
+        let mut want = vec![-1i64; n];
+        for (s, &i) in ids.iter().enumerate() {
+            want[i as usize] = by_slot[s];
+        }
+        prop_assert_eq!(to_original(by_slot, &ids, n, -1), want);
+    }
+
+    /// Wave by wave, the units' results come back concatenated in unit order.
+    #[test]
+    fn algo_in_waves_keeps_unit_order(units in 0usize..700, per in 0usize..5) {
+        let mut out = Vec::new();
+        in_waves(units, &mut out, |u| Ok((0..per).map(|k| (u, k)).collect())).unwrap();
+        let want: Vec<(usize, usize)> = (0..units).flat_map(|u| (0..per).map(move |k| (u, k))).collect();
+        prop_assert_eq!(out, want);
+    }
+
+    /// Compacting in place gives the cloud `select` of the kept indices gives.
+    #[test]
+    fn cloud_retain_mask_equals_select(mask in prop::collection::vec(any::<bool>(), 0..200)) {
+        let n = mask.len();
+        let mut c = PointCloud::from_positions((0..n).map(|i| [i as f64, -(i as f64), 0.5]).collect());
+        c.set_field("intensity", FieldData::F32((0..n).map(|i| i as f32 * 0.5).collect()));
+        c.set_field("label", FieldData::I32((0..n as i32).collect()));
+        let keep: Vec<usize> = (0..n).filter(|&i| mask[i]).collect();
+        let want = c.select(&keep);
+        c.retain_mask(&mask);
+        prop_assert_eq!(c, want);
+    }
 }
