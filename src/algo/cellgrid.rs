@@ -262,8 +262,16 @@ impl CellGrid {
                     .map(|s| s as u32)
             })
             .collect();
-        self.pts = order.par_iter().map(|&s| self.pts[s as usize]).collect();
-        self.ids = order.par_iter().map(|&s| self.ids[s as usize]).collect();
+        // Permuted in place (slot `order[t]` moves to `t`), not gathered into second copies: the
+        // points are most of the grid's memory.
+        let mut dest = vec![0u32; order.len()];
+        for (t, &s) in order.iter().enumerate() {
+            dest[s as usize] = t as u32;
+        }
+        drop(order);
+        let m = dest.len();
+        self.pts = super::spatial::to_original(std::mem::take(&mut self.pts), &dest, m, [0.0; 3]);
+        self.ids = super::spatial::to_original(std::mem::take(&mut self.ids), &dest, m, 0);
         counts
     }
 

@@ -138,6 +138,52 @@ pub fn dbscan_parts(
     dbscan_with(positions, params, true, progress)
 }
 
+/// Points in cell `c`.
+fn cell_size(grid: &CellGrid, c: usize) -> usize {
+    let (lo, hi) = grid.cell_range(c);
+    hi - lo
+}
+
+/// The tight box of each cell's core points. Most cells are all core or have no core point, so a
+/// cell names its box (`SAME`: the cell's own box; 0: the empty box) and only the others store
+/// one: at eps 0.1 on a street scan there are about 0.8 cells per point, and a box per cell (48 B)
+/// was most of DBSCAN's memory.
+struct CoreBoxes {
+    which: Vec<u32>,
+    boxes: Vec<[[f64; 3]; 2]>,
+}
+
+impl CoreBoxes {
+    const SAME: u32 = u32::MAX;
+
+    /// The core points come first in every cell: cell c's are the first `ncore[c]` of its slots.
+    fn new(grid: &CellGrid, ncore: &[u32]) -> CoreBoxes {
+        let pts = grid.points();
+        let mut boxes = vec![tight_box(&[])];
+        let which = (0..grid.cell_count())
+            .map(|c| {
+                let (lo, hi) = grid.cell_range(c);
+                match ncore[c] as usize {
+                    0 => 0,
+                    k if k == hi - lo => Self::SAME,
+                    k => {
+                        boxes.push(tight_box(&pts[lo..lo + k]));
+                        (boxes.len() - 1) as u32
+                    }
+                }
+            })
+            .collect();
+        CoreBoxes { which, boxes }
+    }
+
+    fn of<'a>(&'a self, grid: &'a CellGrid, c: usize) -> &'a [[f64; 3]; 2] {
+        match self.which[c] {
+            Self::SAME => grid.cell_box(c),
+            i => &self.boxes[i as usize],
+        }
+    }
+}
+
 fn dbscan_with(
     positions: &[[f64; 3]],
     params: DbscanParams,
@@ -162,13 +208,7 @@ fn dbscan_with(
             dist2(&b[0], &b[1]) < r2
         })
         .collect();
-    let size: Vec<usize> = (0..cells)
-        .map(|c| {
-            let (lo, hi) = grid.cell_range(c);
-            hi - lo
-        })
-        .collect();
-    let all_core = |c: usize| tight[c] && size[c] >= min_points;
+    let all_core = |c: usize| tight[c] && cell_size(&grid, c) >= min_points;
     let core: Vec<bool> = {
         let pts = grid.points();
         let g = &grid;
@@ -214,10 +254,8 @@ fn dbscan_with(
         let lo = grid.cell_range(c).0;
         lo..lo + ncore[c] as usize
     };
-    let core_box: Vec<[[f64; 3]; 2]> = (0..cells)
-        .into_par_iter()
-        .map(|c| tight_box(&pts[cores(c)]))
-        .collect();
+    let core_box = CoreBoxes::new(&grid, &ncore);
+    let core_box = |c: usize| core_box.of(&grid, c);
     // Union-find over slots, with each tight cell's core points already one set.
     let parent: Vec<AtomicU32> = (0..cells)
         .into_par_iter()
@@ -231,7 +269,7 @@ fn dbscan_with(
     let uf = MinUnionFind { parent };
     // Whether some core point of cell a is within eps of some core point of cell b.
     let any_pair = |a: usize, b: usize| {
-        let bb = &core_box[b];
+        let bb = core_box(b);
         pts[cores(a)].iter().any(|q| {
             box_min2(q, bb) < r2
                 && (box_max2(q, bb) < r2 || pts[cores(b)].iter().any(|p| dist2(q, p) < r2))
@@ -259,7 +297,7 @@ fn dbscan_with(
             let rep = cores(c).start as u32;
             for &b in near {
                 let b = b as usize;
-                if b >= c || ncore[b] == 0 || box_box_min2(&core_box[c], &core_box[b]) >= r2 {
+                if b >= c || ncore[b] == 0 || box_box_min2(core_box(c), core_box(b)) >= r2 {
                     continue;
                 }
                 if tight[c] && tight[b] {
@@ -320,7 +358,7 @@ fn dbscan_with(
     let labels: Vec<i32> = grid.par_map_cells(
         progress,
         "dbscan: border points",
-        |c| size[c] > ncore[c] as usize,
+        |c| cell_size(&grid, c) > ncore[c] as usize,
         |_, b| ncore[b] > 0,
         |c, near, out| {
             let (lo, hi) = grid.cell_range(c);
@@ -330,10 +368,10 @@ fn dbscan_with(
                 let mut best = i32::MAX;
                 for &b in near {
                     let b = b as usize;
-                    if cell_min[b] >= best || box_min2(q, &core_box[b]) >= r2 {
+                    if cell_min[b] >= best || box_min2(q, core_box(b)) >= r2 {
                         continue;
                     }
-                    if box_max2(q, &core_box[b]) < r2 {
+                    if box_max2(q, core_box(b)) < r2 {
                         best = cell_min[b];
                         continue;
                     }
@@ -360,7 +398,7 @@ fn dbscan_with(
         let sets: Vec<Vec<i32>> = grid.par_map_cells(
             progress,
             "dbscan: border clusters",
-            |c| size[c] > ncore[c] as usize,
+            |c| cell_size(&grid, c) > ncore[c] as usize,
             |_, b| ncore[b] > 0,
             |c, near, out| {
                 let (lo, hi) = grid.cell_range(c);
@@ -370,7 +408,7 @@ fn dbscan_with(
                     let mut set = Vec::new();
                     for &b in near {
                         let b = b as usize;
-                        if box_min2(q, &core_box[b]) >= r2 {
+                        if box_min2(q, core_box(b)) >= r2 {
                             continue;
                         }
                         set.extend(
