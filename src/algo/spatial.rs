@@ -546,6 +546,32 @@ impl KdIndex {
             })
         })
     }
+
+    /// The nearest point, the lowest index among equally near ones: unlike [`KdIndex::nearest`],
+    /// which follows the tree's slot order on ties, the same answer from any index over a subset
+    /// (in input order) that holds every point within that distance.
+    pub fn nearest_lowest(&self, q: &[f64; 3]) -> Option<Neighbor> {
+        let best = self.nearest(q)?;
+        // Every point at d² <= best (the bound is strict): usually the one.
+        let bound = Some(best.dist2.next_up());
+        let mut k = 2;
+        SLOTS.with(|b| {
+            let mut buf = b.borrow_mut();
+            loop {
+                self.knn_slots(q, k, bound, &mut buf);
+                if buf.len() < k {
+                    break;
+                }
+                k *= 4;
+            }
+            buf.iter()
+                .map(|s| Neighbor {
+                    index: self.ids[s.slot as usize] as usize,
+                    dist2: s.dist2,
+                })
+                .min_by_key(|n| n.index)
+        })
+    }
 }
 
 /// A leaf within reach of a batch of queries: its slot range and tight bounding box.

@@ -267,6 +267,22 @@ impl RunArgs {
         }
     }
 
+    /// The cloud files given, by the role the service names them (`epoch0`, `epoch1`, ... in
+    /// order).
+    fn cloud_roles(&self) -> Vec<(String, &Path)> {
+        let mut v: Vec<(String, &Path)> = Vec::new();
+        if let Some(p) = &self.input {
+            v.push(("cloud".into(), p));
+        }
+        if let Some(p) = &self.reference {
+            v.push(("reference".into(), p));
+        }
+        for (k, p) in self.epochs.iter().enumerate() {
+            v.push((format!("epoch{k}"), p));
+        }
+        v
+    }
+
     /// Checks the files given against what the job takes (the rule `POST /v1/jobs` applies to
     /// ids), then loads them.
     fn load_inputs(
@@ -274,8 +290,7 @@ impl RunArgs {
         kind: &str,
         spec: &JobSpec,
         progress: &ProgressHandle,
-        cloud: Option<PointCloud>,
-        reference: Option<PointCloud>,
+        mut read: Vec<(String, PointCloud)>,
     ) -> Result<LoadedInputs, RunError> {
         if let Some(r) = spec.artifact_inputs().first() {
             return Err(RunError::new(
@@ -302,18 +317,18 @@ impl RunArgs {
             r => format!("--{r}"),
         })?;
         let mut inputs = LoadedInputs::default();
-        match (cloud, &self.input) {
-            (Some(c), _) => inputs.cloud = Some(c),
-            (None, Some(p)) => inputs.cloud = Some(read_cloud(p, progress)?),
-            (None, None) => {}
-        }
-        match (reference, &self.reference) {
-            (Some(c), _) => inputs.reference = Some(c),
-            (None, Some(p)) => inputs.reference = Some(read_cloud(p, progress)?),
-            (None, None) => {}
-        }
-        for p in &self.epochs {
-            inputs.epochs.push(read_cloud(p, progress)?);
+        // Files already read (when deciding whether to tile) are not read again.
+        let mut load = |role: &str, path: &Path| match read.iter().position(|r| r.0 == role) {
+            Some(i) => Ok(read.swap_remove(i).1),
+            None => read_cloud(path, progress),
+        };
+        for (role, path) in self.cloud_roles() {
+            let cloud = load(&role, path)?;
+            match role.as_str() {
+                "cloud" => inputs.cloud = Some(cloud),
+                "reference" => inputs.reference = Some(cloud),
+                _ => inputs.epochs.push(cloud),
+            }
         }
         for (id, role) in spec.extra_inputs() {
             let path = self
@@ -356,47 +371,47 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
         .map_err(|e| RunError::failed(RunError::new(Code::Internal, e.to_string())))?;
     // A kind that tiles reads its input only up to the tile size: past it, the job runs tiled.
     let rule = Rule::of(&spec);
-    let (mut small, mut small_reference) = (None, None);
-    // (Other inputs given: `load_inputs` below refuses them, as for any job.)
-    let two = rule.as_ref().is_some_and(|r| r.roles().1.is_some());
-    let only_inputs = args.reference.is_some() == two
-        && args.epochs.is_empty()
-        && args.images().iter().all(|(_, p)| p.is_none());
-    if let (Some(rule), Some(input), true) = (&rule, &args.input, only_inputs) {
+    let mut small = Vec::new();
+    let roles = args.cloud_roles();
+    // The files by role in the rule's order: the tiled one first. (Other inputs given:
+    // `load_inputs` below refuses them, as for any job.)
+    let picked = rule
+        .as_ref()
+        .and_then(|r| r.pick(&roles))
+        .filter(|p| p.len() == roles.len() && args.images().iter().all(|(_, p)| p.is_none()));
+    if let (Some(rule), Some(picked)) = (&rule, picked) {
         let tile = args.tiles.tile_points();
-        let cloud = read_cloud_at_most(input, tile, &progress)?;
-        let reference = match &args.reference {
-            Some(p) => Some((p, read_cloud_at_most(p, tile, &progress)?)),
-            None => None,
-        };
-        let large = cloud.is_err() || reference.as_ref().is_some_and(|r| r.1.is_err());
-        if large {
+        let paths: Vec<&Path> = picked.into_iter().copied().collect();
+        let mut read = Vec::with_capacity(paths.len());
+        for p in &paths {
+            read.push(read_cloud_at_most(p, tile, &progress)?);
+        }
+        if read.iter().any(Result::is_err) {
             let output = match &args.output {
                 Some(p) => Some((p.as_path(), args.output_format(p)?)),
                 None => None,
             };
-            // The tiled input and the second, by role (M3C2 tiles the reference).
-            let given = |path: &Path, read: &Result<PointCloud, Format>| match read {
-                Err(format) => Ok((path.to_path_buf(), *format)),
-                Ok(_) => open_cloud(path, &progress).map(|o| (path.to_path_buf(), o.0)),
-            };
-            let mut files = vec![given(input, &cloud)?];
-            if let Some((p, r)) = &reference {
-                files.push(given(p, r)?);
-            }
-            if rule.roles().0 == "reference" {
-                files.reverse();
+            let mut files = Vec::with_capacity(paths.len());
+            for (path, r) in paths.iter().zip(&read) {
+                let format = match r {
+                    Err(format) => *format,
+                    Ok(_) => open_cloud(path, &progress)?.0,
+                };
+                files.push((path.to_path_buf(), format));
             }
             // A small input read whole is read again, run by run, by the tiled passes.
-            drop((cloud, reference));
+            drop(read);
             let summary = tiled::run(rule, &files, output, &args.tiles, &pool, &progress)?;
             reporter.finish();
             return print_summary(args, &summary);
         }
-        small = cloud.ok();
-        small_reference = reference.and_then(|r| r.1.ok());
+        for (path, r) in paths.iter().zip(read) {
+            if let (Some((role, _)), Ok(cloud)) = (roles.iter().find(|(_, p)| p == path), r) {
+                small.push((role.clone(), cloud));
+            }
+        }
     }
-    let inputs = args.load_inputs(&kind, &spec, &progress, small, small_reference)?;
+    let inputs = args.load_inputs(&kind, &spec, &progress, small)?;
     let mut out = pool
         .install(|| spec.run(inputs, &progress))
         .map_err(RunError::failed)?;

@@ -92,8 +92,8 @@ impl Source for FileSource {
     }
 }
 
-/// Runs `rule` tiled on the first of `inputs` (with the second, for a two-input rule), moves the
-/// result to `output` (binary PLY only: it is written as it is computed) and returns the summary.
+/// Runs `rule` tiled on the first of `inputs` (each tile also gets the others), moves the
+/// result to `output` (and its artifacts beside it) (binary PLY only: it is written as it is computed) and returns the summary.
 pub fn run(
     rule: &Rule,
     inputs: &[(PathBuf, Format)],
@@ -141,8 +141,8 @@ pub fn run(
             format: *format,
         })
         .collect();
-    let second = sources.get(1).map(|s| s as &dyn Source);
-    let res = pool.install(|| tiled::run(rule, &sources[0], second, &settings, progress));
+    let others: Vec<&dyn Source> = sources[1..].iter().map(|s| s as &dyn Source).collect();
+    let res = pool.install(|| tiled::run(rule, &sources[0], &others, &settings, progress));
     let out = match res {
         Ok(t) => {
             if let Some((path, _)) = output {
@@ -150,6 +150,11 @@ pub fn run(
                 // Same disk: a rename; another: a streaming copy.
                 if std::fs::rename(&t.path, path).is_err() {
                     std::fs::copy(&t.path, path).map_err(|e| unwritable(path, e))?;
+                }
+                // Beside it, as a whole run writes them.
+                for a in &t.artifacts {
+                    let to = path.with_file_name(&a.name);
+                    std::fs::write(&to, &a.bytes).map_err(|e| unwritable(&to, e))?;
                 }
             }
             Ok(t.summary)

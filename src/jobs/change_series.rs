@@ -14,7 +14,7 @@ use super::pipeline::StepProgress;
 use super::{
     JobError, JobOutput, JobResult, LoadedInputs, OutputArtifact, OutputCloud, parse_params,
 };
-use crate::algo::change::{c2c, change_regions, distance_stats};
+use crate::algo::change::{ChangeRegion, M3c2Result, c2c, change_regions, distance_stats};
 use crate::algo::spatial::{KdIndex, is_finite3, par_map_indexed};
 use crate::algo::{AlgoError, Progress};
 use crate::cloud::{FieldData, PointCloud};
@@ -72,12 +72,84 @@ impl super::KindParams for Params {
 }
 
 /// One compared pair, 0-based epoch numbers.
-struct PairResult {
-    from: usize,
-    to: usize,
-    distance: Vec<f64>,
-    significant: Option<Vec<bool>>,
-    summary: Value,
+pub(crate) struct PairResult {
+    pub from: usize,
+    pub to: usize,
+    pub distance: Vec<f64>,
+    pub significant: Option<Vec<bool>>,
+    pub summary: Value,
+}
+
+/// The compared pairs of `epochs` epochs, 0-based.
+pub(crate) fn pairs(mode: Mode, epochs: usize) -> Vec<(usize, usize)> {
+    match mode {
+        Mode::Consecutive => (1..epochs).map(|k| (k - 1, k)).collect(),
+        Mode::Reference => (1..epochs).map(|k| (0, k)).collect(),
+    }
+}
+
+/// The field-name suffix of pair (a, b).
+pub(crate) fn suffix(a: usize, b: usize) -> String {
+    format!("_{}_{}", a + 1, b + 1)
+}
+
+/// A pair's M3C2 summary entries: significance, and the change regions (clustered over the
+/// significant core points in core-point order: regions are numbered by their first point).
+pub(crate) fn m3c2_pair_summary(
+    summary: &mut Value,
+    res: &M3c2Result,
+    sig: &[bool],
+    regions: &[ChangeRegion],
+) {
+    summary["significant"] = significance_json(res, sig);
+    summary["regions"] = regions.len().into();
+    summary["largestRegion"] = regions
+        .first()
+        .map(|r| json!({"count": r.count, "bbox": {"min": r.min, "max": r.max}}))
+        .unwrap_or(Value::Null);
+}
+
+/// The result cloud's cumulative column, the summary and `pairs.csv`, from the pairs' values at
+/// every core point (in core-point order): what a whole run and a tiled merge both finish with.
+pub(crate) fn finish(
+    p: &Params,
+    results: &[PairResult],
+    epochs: usize,
+    core_points: usize,
+) -> (Vec<f64>, Value, String) {
+    let cumulative = cumulative(p.mode, results, core_points);
+    let summary = json!({
+        "method": p.measure.method,
+        "mode": p.mode,
+        "epochs": epochs,
+        "corePoints": core_points,
+        "pairs": results.iter().map(|r| r.summary.clone()).collect::<Vec<_>>(),
+        "cumulative": stats_json(&cumulative),
+        "timeSeries": time_series(p.mode, results, epochs),
+    });
+    let csv = pairs_csv(p.measure.method, results);
+    (cumulative, summary, csv)
+}
+
+/// The job's output from its finished parts.
+pub(crate) fn output(summary: Value, cloud: PointCloud, csv: String) -> JobOutput {
+    JobOutput {
+        summary,
+        clouds: vec![OutputCloud {
+            suffix: "series".into(),
+            cloud,
+        }],
+        artifacts: vec![pairs_artifact(csv)],
+    }
+}
+
+/// The `pairs.csv` artifact.
+pub(crate) fn pairs_artifact(csv: String) -> OutputArtifact {
+    OutputArtifact {
+        name: "pairs.csv".into(),
+        media_type: "text/csv".into(),
+        bytes: csv.into_bytes(),
+    }
 }
 
 pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
@@ -93,10 +165,7 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
         Method::M3c2 => m.core_points(&epochs[0], &mut inputs, progress)?,
         Method::C2c => PointCloud::from_positions(epochs[0].positions.clone()),
     };
-    let pairs: Vec<(usize, usize)> = match p.mode {
-        Mode::Consecutive => (1..epochs.len()).map(|k| (k - 1, k)).collect(),
-        Mode::Reference => (1..epochs.len()).map(|k| (0, k)).collect(),
-    };
+    let pairs = pairs(p.mode, epochs.len());
     let mut out_cloud = PointCloud::from_positions(core.positions.clone());
     let mut results = Vec::with_capacity(pairs.len());
     for (k, &(a, b)) in pairs.iter().enumerate() {
@@ -115,7 +184,7 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
             &epochs[a].positions,
             &pp,
         )?;
-        let suffix = format!("_{}_{}", a + 1, b + 1);
+        let suffix = suffix(a, b);
         let mut summary = json!({"from": a + 1, "to": b + 1});
         if let Some(al) = aligned {
             epochs[b].positions = al.positions;
@@ -133,12 +202,7 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
                 let sig = res.significant();
                 let regions =
                     change_regions(&core.positions, &res.distance, &sig, m.region_params(), &pp)?;
-                summary["significant"] = significance_json(&res, &sig);
-                summary["regions"] = regions.len().into();
-                summary["largestRegion"] = regions
-                    .first()
-                    .map(|r| json!({"count": r.count, "bbox": {"min": r.min, "max": r.max}}))
-                    .unwrap_or(Value::Null);
+                m3c2_pair_summary(&mut summary, &res, &sig, &regions);
                 put_m3c2_fields(&mut out_cloud, &res, &sig, &suffix);
                 (res.distance, Some(sig))
             }
@@ -165,30 +229,9 @@ pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> Job
         });
     }
     progress.check()?;
-    let cumulative = cumulative(p.mode, &results, core.len());
-    out_cloud.set_field("cumulative", FieldData::F64(cumulative.clone()));
-    let summary = json!({
-        "method": m.method,
-        "mode": p.mode,
-        "epochs": epochs.len(),
-        "corePoints": core.len(),
-        "pairs": results.iter().map(|r| r.summary.clone()).collect::<Vec<_>>(),
-        "cumulative": stats_json(&cumulative),
-        "timeSeries": time_series(p.mode, &results, epochs.len()),
-    });
-    let csv = pairs_csv(m.method, &results);
-    Ok(JobOutput {
-        summary,
-        clouds: vec![OutputCloud {
-            suffix: "series".into(),
-            cloud: out_cloud,
-        }],
-        artifacts: vec![OutputArtifact {
-            name: "pairs.csv".into(),
-            media_type: "text/csv".into(),
-            bytes: csv.into_bytes(),
-        }],
-    })
+    let (cumulative, summary, csv) = finish(p, &results, epochs.len(), core.len());
+    out_cloud.set_field("cumulative", FieldData::F64(cumulative));
+    Ok(output(summary, out_cloud, csv))
 }
 
 /// c2c of a pair on the core points (the points of epoch 1): each core point stands for its
@@ -206,20 +249,34 @@ fn c2c_at_core(
         return c2c(core, to, max_distance, progress);
     }
     let index = KdIndex::new(from)?;
-    let stand_in = par_map_indexed(
-        core.len(),
-        progress,
-        "c2c: stand-in points",
-        |i| match index.nearest(&core[i]) {
-            Some(n) if is_finite3(&core[i]) => from[n.index],
-            _ => [f64::NAN; 3],
-        },
-    )?;
+    let (stand_in, _) = stand_ins(core, &index, from, progress)?;
     c2c(&stand_in, to, max_distance, progress)
 }
 
+/// Each core point's stand-in in epoch `from` (its nearest point; the lowest index among equally
+/// near ones, so that any subset holding every point within that distance, in input order, picks
+/// the same one) and its distance; NaN for a non-finite core point or an empty epoch.
+pub(crate) fn stand_ins(
+    core: &[[f64; 3]],
+    index: &KdIndex,
+    from: &[[f64; 3]],
+    progress: &dyn Progress,
+) -> Result<(Vec<[f64; 3]>, Vec<f64>), AlgoError> {
+    let found = par_map_indexed(core.len(), progress, "c2c: stand-in points", |i| {
+        let q = &core[i];
+        if !is_finite3(q) {
+            return ([f64::NAN; 3], f64::NAN);
+        }
+        match index.nearest_lowest(q) {
+            Some(n) => (from[n.index], n.dist2.sqrt()),
+            None => ([f64::NAN; 3], f64::NAN),
+        }
+    })?;
+    Ok(found.into_iter().unzip())
+}
+
 /// Consecutive: the sum of the pair distances (NaN if any is); reference: the last pair's.
-fn cumulative(mode: Mode, results: &[PairResult], n: usize) -> Vec<f64> {
+pub(crate) fn cumulative(mode: Mode, results: &[PairResult], n: usize) -> Vec<f64> {
     match mode {
         Mode::Reference => results
             .last()

@@ -15,7 +15,9 @@ use std::path::{Path, PathBuf};
 use serde_json::{Value, json};
 
 use super::change_detection::{self as cd, CorePoints};
-use super::{JobError, JobSpec, downsample, features as ft, filter, segment};
+use super::{
+    JobError, JobSpec, OutputArtifact, change_series, downsample, features as ft, filter, segment,
+};
 use crate::algo::change::{M3c2Result, change_regions};
 use crate::algo::filter::{self as f, SorThreshold, StatisticalParams};
 use crate::algo::spatial::{KdIndex, VoxelGrid, is_finite3, pack_key};
@@ -26,6 +28,8 @@ use crate::cloud::{CloudMeta, Field, FieldData, PointCloud, ScalarType};
 use crate::code::Code;
 use crate::io::spill::{Schema, SpillReader, SpillWriter};
 use crate::io::{Decoded, FormatError, PointSink, RUN_POINTS, ply};
+
+mod series;
 
 /// A cloud that can be decoded again from its start, as often as a tiled job needs.
 pub trait Source: Sync {
@@ -124,6 +128,10 @@ pub enum Rule {
     /// a border point takes the lowest number among the clusters within eps: Open3D's labels,
     /// which depend on nothing else (see `algo::segment::dbscan`).
     Dbscan(crate::algo::segment::DbscanParams),
+    /// `changeSeries` (see `series`): epoch 1 (the core points' cloud) is tiled, each tile gets
+    /// every other epoch within its halo, and each pair is computed as `C2c` or `M3c2` computes
+    /// it; the merge takes the per-pair statistics from the merged values, in core-point order.
+    Series(Box<change_series::Params>),
 }
 
 impl Rule {
@@ -173,6 +181,7 @@ impl Rule {
                     _ => None,
                 },
             },
+            JobSpec::ChangeSeries(p) => series::rule(p),
             _ => None,
         }
     }
@@ -189,12 +198,13 @@ impl Rule {
             Rule::M3c2(_) => "m3c2",
             Rule::Features(_) => "features",
             Rule::Dbscan(_) => "segmented",
+            Rule::Series(_) => "series",
             _ => "filtered",
         }
     }
 
     /// The input role that is tiled, and the role of the second input each tile also gets.
-    pub fn roles(&self) -> (&'static str, Option<&'static str>) {
+    fn roles(&self) -> (&'static str, Option<&'static str>) {
         match self {
             Rule::C2c { .. } => ("cloud", Some("reference")),
             Rule::M3c2(_) => ("reference", Some("cloud")),
@@ -202,10 +212,32 @@ impl Rule {
         }
     }
 
+    /// From a job's inputs by role (`epoch0`, `epoch1`, ... for the epochs, in order): the one
+    /// that is tiled, then those each tile also gets within its halo; `None` when one is missing.
+    pub fn pick<'a, T>(&self, inputs: &'a [(String, T)]) -> Option<Vec<&'a T>> {
+        let find = |want: &str| inputs.iter().find(|(role, _)| role == want).map(|i| &i.1);
+        if let Rule::Series(_) = self {
+            let epochs: Vec<&T> = (0..inputs.len())
+                .map_while(|k| find(&format!("epoch{k}")))
+                .collect();
+            return (epochs.len() >= 2).then_some(epochs);
+        }
+        let (tiled, second) = self.roles();
+        let mut v = vec![find(tiled)?];
+        if let Some(r) = second {
+            v.push(find(r)?);
+        }
+        Some(v)
+    }
+
     /// Whether the tiled cloud's non-finite points are results too (M3C2 on all points keeps them
     /// as core points with undefined values); they go to tile 0.
     fn keeps_non_finite(&self) -> bool {
-        matches!(self, Rule::M3c2(p) if matches!(p.core_points, None | Some(CorePoints::All(_))))
+        match self {
+            Rule::M3c2(p) => matches!(p.core_points, None | Some(CorePoints::All(_))),
+            Rule::Series(p) => series::keeps_non_finite(p),
+            _ => false,
+        }
     }
 }
 
@@ -217,6 +249,8 @@ pub struct Tiled {
     pub path: PathBuf,
     pub stats: CloudStats,
     pub tiles: usize,
+    /// Artifacts beside the cloud (changeSeries' `pairs.csv`).
+    pub artifacts: Vec<OutputArtifact>,
 }
 
 fn internal(what: &str, e: impl std::fmt::Display) -> JobError {
@@ -431,9 +465,9 @@ impl Scratch {
         self.path(&format!("in-{t}.spill"))
     }
 
-    /// Tile `t`'s points of the second input.
-    fn second_input(&self, t: usize) -> PathBuf {
-        self.path(&format!("sec-{t}.spill"))
+    /// Tile `t`'s points of other input `k` (0: the first after the tiled one).
+    fn other_input(&self, k: usize, t: usize) -> PathBuf {
+        self.path(&format!("sec{k}-{t}.spill"))
     }
 
     fn output(&self, t: usize) -> PathBuf {
@@ -453,12 +487,11 @@ impl Scratch {
 }
 
 /// Runs `rule` on `source` tiled. Reports progress per tile; checks cancel between and inside
-/// tiles.
-/// The second input of a two-input rule (`Rule::roles`), given as `second`.
+/// tiles. `others` are the inputs every tile also gets within its halo (`Rule::pick`).
 pub fn run(
     rule: &Rule,
     source: &dyn Source,
-    second: Option<&dyn Source>,
+    others: &[&dyn Source],
     settings: &Settings,
     progress: &dyn Progress,
 ) -> Result<Tiled, JobError> {
@@ -505,24 +538,31 @@ pub fn run(
     drop(counts);
     let n_tiles = plan.tiles.len();
     let schema_cloud = template(&survey, rule.needs_fields());
-    // The second input: its statistics, and its runs' boxes on this plan's grid for ranged reads.
-    let second = match (rule.roles().1, second) {
-        (None, _) => None,
-        (Some(role), None) => return Err(internal("the second input", format!("no {role}"))),
-        (Some(_), Some(src)) => {
-            progress.report(0.0, "tiling: reading the second input");
-            passes += 1;
-            let mut c = Counting::new(Some(grid));
-            let survey = Survey::read(src, &mut c, progress)?;
-            Some((src, survey, c.runs))
-        }
-    };
+    // The other inputs: their statistics, and their runs' boxes on this plan's grid for ranged
+    // reads.
+    let mut other = Vec::with_capacity(others.len());
+    for (k, &src) in others.iter().enumerate() {
+        progress.report(0.0, &format!("tiling: reading input {}", k + 2));
+        passes += 1;
+        let mut c = Counting::new(Some(grid));
+        let survey = Survey::read(src, &mut c, progress)?;
+        other.push((src, survey, c.runs));
+    }
+    let other_points: Vec<u64> = other.iter().map(|o| o.1.raw.points).collect();
     // The whole cloud's origin (M3C2 works around it: the same coordinates in every tile).
     let origin = [0, 1, 2].map(|a| (lo[a] + hi[a]) / 2.0);
+    let other_origins: Vec<Option<[f64; 3]>> = other
+        .iter()
+        .map(|o| {
+            o.1.raw
+                .bounds
+                .map(|(lo, hi)| [0, 1, 2].map(|a| (lo[a] + hi[a]) / 2.0))
+        })
+        .collect();
     let fingerprint = format!(
         "{rule:?}|{}|{:?}|{}|{:?}",
         stats.points,
-        second.as_ref().map(|s| s.1.raw.points),
+        other_points,
         settings.tile_points,
         plan.tiles
             .iter()
@@ -535,7 +575,7 @@ pub fn run(
         Strategy::Auto => {
             // The spill is about the points once (halo copies are a few per cent) plus a margin;
             // keep the result and the rest of the disk in reserve.
-            let points = stats.points + second.as_ref().map_or(0, |s| s.1.raw.points);
+            let points = stats.points + other_points.iter().sum::<u64>();
             let need = points as f64 * schema.record_bytes() as f64 * 1.25;
             let room = settings
                 .free_bytes
@@ -562,9 +602,9 @@ pub fn run(
                 let mut batches: Vec<Vec<usize>> = Vec::new();
                 let mut held = 0u64;
                 for &t in &todo {
-                    // Owned points plus a halo allowance (and as many of a second input).
+                    // Owned points plus a halo allowance (and as many of each other input).
                     let est = (plan.tiles[t].points + plan.tiles[t].points / 4)
-                        * if second.is_some() { 2 } else { 1 };
+                        * (1 + other.len() as u64);
                     match batches.last_mut() {
                         Some(b) if held + est <= settings.gather_points.max(1) => b.push(t),
                         _ => {
@@ -584,14 +624,14 @@ pub fn run(
             if batch.is_empty() {
                 continue;
             }
-            let inputs = [(source, &survey, &runs, false)]
+            let inputs = [(source, &survey, &runs)]
                 .into_iter()
-                .chain(second.as_ref().map(|(src, sv, r)| (*src, sv, r, true)));
+                .chain(other.iter().map(|(src, sv, r)| (*src, sv, r)));
             let mut memory: Vec<Vec<Option<TileInput>>> = Vec::new();
-            for (which, (src, sv, src_runs, is_second)) in inputs.enumerate() {
+            for (which, (src, sv, src_runs)) in inputs.enumerate() {
                 let how = SplitAs {
-                    second: is_second,
-                    keep_non_finite: !is_second && rule.keeps_non_finite(),
+                    other: which.checked_sub(1),
+                    keep_non_finite: which == 0 && rule.keeps_non_finite(),
                 };
                 let split_to = |to: Option<&Scratch>, ranges: &[(u64, u64)]| {
                     split(
@@ -640,16 +680,14 @@ pub fn run(
                         .map_err(io_err),
                 };
                 let input = take(0, scratch.input(t))?;
-                let other = match &second {
-                    Some((_, sv, _)) => {
-                        let (cloud, _) = take(1, scratch.second_input(t))?;
-                        Some(Other {
-                            cloud,
-                            all: covers_all(&plan, t, halo[t], sv.raw.bounds),
-                        })
-                    }
-                    None => None,
-                };
+                let mut tile_others = Vec::with_capacity(other.len());
+                for (k, (_, sv, _)) in other.iter().enumerate() {
+                    let (cloud, _) = take(k + 1, scratch.other_input(k, t))?;
+                    tile_others.push(Other {
+                        cloud,
+                        all: covers_all(&plan, t, halo[t], sv.raw.bounds),
+                    });
+                }
                 let tp = Prefixed {
                     inner: progress,
                     prefix: &label,
@@ -662,8 +700,9 @@ pub fn run(
                     halo: halo[t],
                     voxel,
                     origin,
+                    other_origins: &other_origins,
                 };
-                match process_tile(&work, input, other, &out, &tp)? {
+                match process_tile(&work, input, tile_others, &out, &tp)? {
                     None => scratch.mark(&format!("out-{t}.done"), &format!("{fp}|{t}"))?,
                     Some(needed) => {
                         halo[t] = grow(&plan, needed, halo[t]);
@@ -671,7 +710,9 @@ pub fn run(
                     }
                 }
                 let _ = fs::remove_file(scratch.input(t));
-                let _ = fs::remove_file(scratch.second_input(t));
+                for k in 0..other.len() {
+                    let _ = fs::remove_file(scratch.other_input(k, t));
+                }
             }
         }
         pending = again;
@@ -679,6 +720,7 @@ pub fn run(
     }
     progress.report(0.0, "merging tiles");
     let path = scratch.path("result.ply");
+    let mut artifacts = Vec::new();
     let (summary, out_stats) = match rule {
         Rule::Voxel { .. } => merge_voxels(&scratch, n_tiles, &survey, &path, progress)?,
         Rule::RadiusOutlier { mode, .. } => {
@@ -701,12 +743,19 @@ pub fn run(
         }
         Rule::Dbscan(_) => merge_dbscan(source, &survey, &scratch, n_tiles, &path, progress)?,
         Rule::C2c { .. } => {
-            let points = second.as_ref().map_or(0, |s| s.1.raw.points);
+            let points = other_points.first().copied().unwrap_or(0);
             merge_c2c(source, &survey, points, &scratch, n_tiles, &path, progress)?
         }
         Rule::M3c2(p) => {
-            let points = second.as_ref().map_or(0, |s| s.1.raw.points);
+            let points = other_points.first().copied().unwrap_or(0);
             merge_m3c2(p, &survey, points, &scratch, n_tiles, &path, progress)?
+        }
+        Rule::Series(p) => {
+            let epochs = 1 + other.len();
+            let (summary, stats, csv) =
+                series::merge(p, epochs, &scratch, n_tiles, &path, progress)?;
+            artifacts.push(change_series::pairs_artifact(csv));
+            (summary, stats)
         }
         Rule::StatisticalOutlier { params, mode } => {
             let thr = sor_threshold(&scratch, n_tiles, params, progress)?;
@@ -737,6 +786,7 @@ pub fn run(
         path,
         stats: out_stats,
         tiles: n_tiles,
+        artifacts,
     })
 }
 
@@ -861,6 +911,7 @@ fn initial_halo(rule: &Rule, plan: &TilePlan) -> f64 {
         Rule::Features(p) => p.radius.unwrap_or_else(|| knn_halo(plan, p.max_nn)),
         Rule::Dbscan(p) => 2.0 * p.eps + dbscan_margin(plan, p.eps),
         Rule::C2c { max_distance } => max_distance.unwrap_or_else(|| knn_halo(plan, 1)),
+        Rule::Series(p) => series::halo(p, plan),
         Rule::M3c2(p) => {
             let m = p.m3c2_params();
             let r = m.cylinder_radius;
@@ -902,7 +953,7 @@ fn knn_halo(plan: &TilePlan, k: usize) -> f64 {
 }
 
 /// Whether tile `t`'s box grown by `halo` holds every point of a cloud with these finite bounds
-/// (all of them when it has none): the tile then has the whole second input.
+/// (all of them when it has none): the tile then has the whole other input.
 fn covers_all(plan: &TilePlan, t: usize, halo: f64, bounds: Option<([f64; 3], [f64; 3])>) -> bool {
     let Some((lo, hi)) = bounds else {
         return true;
@@ -962,8 +1013,9 @@ fn near_runs(
 /// Which points of an input a split delivers.
 #[derive(Debug, Clone, Copy)]
 struct SplitAs {
-    /// A second input: every tile whose halo holds a point gets it (no owner; its positions only).
-    second: bool,
+    /// Other input k (not the tiled one): every tile whose halo holds a point gets it (no owner;
+    /// its positions only).
+    other: Option<usize>,
     /// Non-finite points go to tile 0 (results of their own), rather than nowhere.
     keep_non_finite: bool,
 }
@@ -985,8 +1037,10 @@ fn split(
     progress: &dyn Progress,
 ) -> Result<Vec<(PointCloud, Vec<u128>)>, JobError> {
     let file = |t: usize| match to {
-        Some(scratch) if how.second => scratch.second_input(t),
-        Some(scratch) => scratch.input(t),
+        Some(scratch) => match how.other {
+            Some(k) => scratch.other_input(k, t),
+            None => scratch.input(t),
+        },
         None => PathBuf::new(),
     };
     let schema = Schema::of(template, 8);
@@ -1046,7 +1100,7 @@ fn split(
                 }
                 continue;
             }
-            if how.second {
+            if how.other.is_some() {
                 plan.tiles_within(p, &halo_of, max_halo, &mut add);
                 continue;
             }
@@ -1117,9 +1171,11 @@ struct TileWork<'a> {
     voxel: Option<VoxelGrid>,
     /// The whole cloud's origin (see `run`).
     origin: [f64; 3],
+    /// Each other input's origin (the centre of its finite bounds; `None`: it has none).
+    other_origins: &'a [Option<[f64; 3]>],
 }
 
-/// A tile's points of the second input (positions, in input order).
+/// A tile's points of another input (positions, in input order).
 struct Other {
     cloud: PointCloud,
     /// The tile has every finite point of it (its halo covers the whole cloud).
@@ -1131,7 +1187,7 @@ struct Other {
 fn process_tile(
     work: &TileWork,
     input: (PointCloud, Vec<u128>),
-    other: Option<Other>,
+    others: Vec<Other>,
     out: &Path,
     progress: &dyn Progress,
 ) -> Result<Option<f64>, JobError> {
@@ -1142,8 +1198,11 @@ fn process_tile(
         halo,
         voxel,
         origin,
+        ..
     } = *work;
     let (cloud, keys) = input;
+    let mut others = others.into_iter();
+    let other = others.next();
     // Non-finite points reach a tile only when they are results (tile 0's, see `SplitAs`).
     let owned: Vec<bool> = cloud
         .positions
@@ -1294,17 +1353,7 @@ fn process_tile(
         }
         Rule::M3c2(p) => {
             let other = other.ok_or_else(|| internal("m3c2", "no epoch 2 points"))?;
-            // The whole-cloud core points: every point (non-finite ones too), or the finite ones
-            // at indices 0, n, 2n, ... (`downsample::uniform`).
-            let core_of = |i: usize| match p.core_points {
-                Some(CorePoints::EveryN { every_n }) => {
-                    keys[i] % every_n as u128 == 0 && is_finite3(&cloud.positions[i])
-                }
-                _ => true,
-            };
-            let mine: Vec<usize> = (0..cloud.len())
-                .filter(|&i| owned[i] && core_of(i))
-                .collect();
+            let mine = owned_core_points(p, &cloud, &keys, &owned);
             let core: Vec<[f64; 3]> = mine.iter().map(|&i| cloud.positions[i]).collect();
             let res = cd::run_m3c2_about(
                 p,
@@ -1318,6 +1367,13 @@ fn process_tile(
             let schema = Schema::of(&result, 8);
             (result, mine.iter().map(|&i| keys[i]).collect(), schema)
         }
+        Rule::Series(p) => {
+            let others: Vec<Other> = other.into_iter().chain(others).collect();
+            match series::tile(p, work, &cloud, &keys, &owned, &others, progress)? {
+                series::TileOut::Rows(rows) => *rows,
+                series::TileOut::Grow(needed) => return Ok(Some(needed)),
+            }
+        }
     };
     let mut w = SpillWriter::create(&part, &schema, 1 << 20).map_err(io_err)?;
     for start in (0..result.len()).step_by(RUN_POINTS) {
@@ -1329,6 +1385,25 @@ fn process_tile(
     w.finish().map_err(io_err)?;
     fs::rename(&part, out).map_err(io_err)?;
     Ok(None)
+}
+
+/// The owned points of an M3C2 tile that are whole-cloud core points: every point (non-finite
+/// ones too), or the finite ones at indices 0, n, 2n, ... (`downsample::uniform`).
+fn owned_core_points(
+    p: &cd::Params,
+    cloud: &PointCloud,
+    keys: &[u128],
+    owned: &[bool],
+) -> Vec<usize> {
+    let core_of = |i: usize| match p.core_points {
+        Some(CorePoints::EveryN { every_n }) => {
+            keys[i].is_multiple_of(every_n as u128) && is_finite3(&cloud.positions[i])
+        }
+        _ => true,
+    };
+    (0..cloud.len())
+        .filter(|&i| owned[i] && core_of(i))
+        .collect()
 }
 
 /// One f64 `value` per owned point and whether its position is f32-exact (for the result's
@@ -2298,6 +2373,91 @@ fn merge_c2c(
     Ok((summary, stats))
 }
 
+/// A change result's `distance` column (and M3C2's `significant`), gathered in key order from the
+/// merged rows: what the whole run's statistics and change regions are computed from.
+struct Merged {
+    distance_col: usize,
+    significant_col: Option<usize>,
+    distance: Vec<f64>,
+    significant: Vec<bool>,
+    /// The significant core points and their distances, in key order (what the regions cluster).
+    sig_points: Vec<[f64; 3]>,
+    sig_distance: Vec<f64>,
+}
+
+impl Merged {
+    /// The columns `distance{suffix}` (and `significant{suffix}` when `significance`) of
+    /// `template`, for `count` rows.
+    fn new(
+        template: &PointCloud,
+        suffix: &str,
+        significance: bool,
+        count: u64,
+    ) -> Result<Merged, JobError> {
+        let col = |name: String| {
+            template
+                .fields
+                .iter()
+                .position(|f| f.name == name)
+                .ok_or_else(|| internal("change result", format!("no {name} column")))
+        };
+        let significant_col = match significance {
+            true => Some(col(format!("significant{suffix}"))?),
+            false => None,
+        };
+        Ok(Merged {
+            distance_col: col(format!("distance{suffix}"))?,
+            significant_col,
+            distance: Vec::with_capacity(count as usize),
+            significant: Vec::new(),
+            sig_points: Vec::new(),
+            sig_distance: Vec::new(),
+        })
+    }
+
+    fn add(&mut self, run: &PointCloud, r: usize) {
+        let d = run.fields[self.distance_col].data.get_f64(r);
+        self.distance.push(d);
+        if let Some(sc) = self.significant_col {
+            let s = run.fields[sc].data.get_f64(r) != 0.0;
+            self.significant.push(s);
+            if s {
+                self.sig_points.push(run.positions[r]);
+                self.sig_distance.push(d);
+            }
+        }
+    }
+
+    /// The change regions: DBSCAN over the significant core points alone, in key order, which are
+    /// the points the whole run's regions cluster, in its order.
+    fn regions(
+        &self,
+        p: &cd::Params,
+        progress: &dyn Progress,
+    ) -> Result<Vec<crate::algo::change::ChangeRegion>, JobError> {
+        let all = vec![true; self.sig_points.len()];
+        Ok(change_regions(
+            &self.sig_points,
+            &self.sig_distance,
+            &all,
+            p.region_params(),
+            progress,
+        )?)
+    }
+}
+
+/// The rows of every tile's result file.
+fn result_rows(scratch: &Scratch, n_tiles: usize) -> Result<u64, JobError> {
+    let mut count = 0u64;
+    for t in 0..n_tiles {
+        let mut r = SpillReader::open(&scratch.output(t)).map_err(io_err)?;
+        while let Some((run, _)) = r.next_run().map_err(io_err)? {
+            count += run.len() as u64;
+        }
+    }
+    Ok(count)
+}
+
 /// Merges the m3c2 tiles (core points with their fields) by index into the result file; the
 /// summary is the whole-cloud run's, from the distances in index order and the significant core
 /// points (the change regions cluster those alone).
@@ -2311,25 +2471,9 @@ fn merge_m3c2(
     progress: &dyn Progress,
 ) -> Result<(Value, CloudStats), JobError> {
     let template = cd::m3c2_cloud(Vec::new(), &M3c2Result::default());
-    let mut count = 0u64;
-    for t in 0..n_tiles {
-        let mut r = SpillReader::open(&scratch.output(t)).map_err(io_err)?;
-        while let Some((run, _)) = r.next_run().map_err(io_err)? {
-            count += run.len() as u64;
-        }
-    }
-    let col = |name: &str| {
-        template
-            .fields
-            .iter()
-            .position(|f| f.name == name)
-            .ok_or_else(|| internal("m3c2 result", format!("no {name} column")))
-    };
-    let (di, si) = (col("distance")?, col("significant")?);
+    let count = result_rows(scratch, n_tiles)?;
+    let mut col = Merged::new(&template, "", true, count)?;
     let mut out = Output::create(path, count, ScalarType::F64, &template)?;
-    let mut distance = Vec::with_capacity(count as usize);
-    let mut significant = Vec::with_capacity(count as usize);
-    let (mut sig_pos, mut sig_d) = (Vec::new(), Vec::new());
     merge_rows(
         scratch,
         n_tiles,
@@ -2337,23 +2481,13 @@ fn merge_m3c2(
         count,
         &mut out,
         progress,
-        |run, r| {
-            let d = run.fields[di].data.get_f64(r);
-            let s = run.fields[si].data.get_f64(r) != 0.0;
-            distance.push(d);
-            significant.push(s);
-            if s {
-                sig_pos.push(run.positions[r]);
-                sig_d.push(d);
-            }
-        },
+        |run, r| col.add(run, r),
     )?;
     let stats = out.finish(&template)?;
     progress.report(0.95, "change regions");
-    let all_true = vec![true; sig_pos.len()];
-    let regions = change_regions(&sig_pos, &sig_d, &all_true, p.region_params(), progress)?;
+    let regions = col.regions(p, progress)?;
     let res = M3c2Result {
-        distance,
+        distance: col.distance,
         ..Default::default()
     };
     let summary = json!({
@@ -2361,7 +2495,7 @@ fn merge_m3c2(
         "cloudPoints": cloud_points,
         "referencePoints": survey.raw.points,
         "distance": cd::stats_json(&res.distance),
-        "significant": cd::significance_json(&res, &significant),
+        "significant": cd::significance_json(&res, &col.significant),
         "regions": regions.iter().map(cd::region_json).collect::<Vec<_>>(),
     });
     Ok((summary, stats))

@@ -419,21 +419,15 @@ impl Scheduler {
         let ctl = control.clone();
         let rule = Rule::of(&spec);
         let tile = rule.clone().and_then(|rule| {
-            let (tiled_role, second_role) = rule.roles();
-            let find = |want: &str| sources.iter().find(|(role, _)| role == want).map(|s| &s.1);
-            let rec = find(tiled_role)?;
-            let second = match second_role {
-                Some(r) => Some(find(r)?.clone()),
-                None => None,
-            };
+            // The tiled input first, then those each tile also gets.
+            let recs: Vec<_> = rule.pick(&sources)?.into_iter().cloned().collect();
             // Above the tile size, or above what a job may hold: a kind that tiles never needs
             // the whole cloud in memory.
             let limit = self.cfg.tile_points.min(max_points);
-            let large =
-                rec.point_count > limit || second.as_ref().is_some_and(|s| s.point_count > limit);
-            (large && rec.bounds.is_some()).then(|| (rule, rec.clone(), second))
+            let large = recs.iter().any(|r| r.point_count > limit);
+            (large && recs[0].bounds.is_some()).then_some((rule, recs))
         });
-        if let Some((rule, rec, second)) = tile {
+        if let Some((rule, recs)) = tile {
             let settings = tiled::Settings {
                 tile_points: self.cfg.tile_points.min(max_points),
                 dir: self.cfg.scratch.join(&job.id),
@@ -448,15 +442,15 @@ impl Scheduler {
             let done = tokio::task::spawn_blocking(move || {
                 lower_thread_priority();
                 run_guarded(&pool, || {
-                    let source = StoredSource {
-                        blobs: &blobs,
-                        rec: &rec,
-                    };
-                    let second = second
-                        .as_ref()
-                        .map(|rec| StoredSource { blobs: &blobs, rec });
-                    let second = second.as_ref().map(|s| s as &dyn tiled::Source);
-                    tiled::run(&rule, &source, second, &settings, &*ctl)
+                    let stored: Vec<StoredSource> = recs
+                        .iter()
+                        .map(|rec| StoredSource { blobs: &blobs, rec })
+                        .collect();
+                    let others: Vec<&dyn tiled::Source> = stored[1..]
+                        .iter()
+                        .map(|s| s as &dyn tiled::Source)
+                        .collect();
+                    tiled::run(&rule, &stored[0], &others, &settings, &*ctl)
                 })
             })
             .await
@@ -466,6 +460,7 @@ impl Scheduler {
                     control.report(1.0, "storing results");
                     let out = JobOutput {
                         summary: t.summary,
+                        artifacts: t.artifacts,
                         ..Default::default()
                     };
                     let encoded = EncodedCloud {

@@ -118,26 +118,57 @@ fn same_with(
     tile_points: u64,
     run: usize,
 ) -> usize {
-    let (cloud_bytes, cloud_in) = encoded(cloud, format);
-    let reference = reference.map(|r| encoded(r, format));
+    let mut inputs = vec![("cloud".to_string(), cloud.clone())];
+    if let Some(r) = reference {
+        inputs.push(("reference".to_string(), r.clone()));
+    }
+    same_inputs(&inputs, format, job, tile_points, run)
+}
+
+/// As [`same`], for a changeSeries over `epochs` (in time order).
+fn same_series(
+    epochs: &[PointCloud],
+    format: Format,
+    job: Value,
+    tile_points: u64,
+    run: usize,
+) -> usize {
+    let inputs: Vec<(String, PointCloud)> = epochs
+        .iter()
+        .enumerate()
+        .map(|(k, e)| (format!("epoch{k}"), e.clone()))
+        .collect();
+    same_inputs(&inputs, format, job, tile_points, run)
+}
+
+/// As [`same`], with the inputs by role (`cloud`, `reference`, `epoch0`, ...); the artifacts
+/// (changeSeries' `pairs.csv`) must be equal too.
+fn same_inputs(
+    inputs: &[(String, PointCloud)],
+    format: Format,
+    job: Value,
+    tile_points: u64,
+    run: usize,
+) -> usize {
+    let encoded: Vec<(String, (Vec<u8>, PointCloud))> = inputs
+        .iter()
+        .map(|(role, c)| (role.clone(), encoded(c, format)))
+        .collect();
     let spec = JobSpec::parse(job["type"].as_str().unwrap(), &job["params"]).unwrap();
     let rule = Rule::of(&spec).expect("this job tiles");
-    let whole = spec
-        .run(
-            LoadedInputs {
-                cloud: Some(cloud_in.clone()),
-                reference: reference.as_ref().map(|r| r.1.clone()),
-                ..Default::default()
-            },
-            &NoProgress,
-        )
-        .unwrap();
-    // The tiled input and the second one, by role.
-    let (bytes, whole_in_copy, second) = match (rule.roles(), &reference) {
-        (("reference", _), Some(r)) => (r.0.clone(), r.1.clone(), Some(cloud_bytes.clone())),
-        ((_, Some(_)), Some(r)) => (cloud_bytes.clone(), cloud_in, Some(r.0.clone())),
-        _ => (cloud_bytes.clone(), cloud_in, None),
-    };
+    let mut loaded = LoadedInputs::default();
+    for (role, (_, c)) in &encoded {
+        match role.as_str() {
+            "cloud" => loaded.cloud = Some(c.clone()),
+            "reference" => loaded.reference = Some(c.clone()),
+            _ => loaded.epochs.push(c.clone()),
+        }
+    }
+    let whole = spec.run(loaded, &NoProgress).unwrap();
+    // The tiled input and the others, by role.
+    let picked = rule.pick(&encoded).expect("the inputs the rule takes");
+    let (bytes, whole_in_copy) = picked[0].clone();
+    let others: Vec<Vec<u8>> = picked[1..].iter().map(|e| e.0.clone()).collect();
     let mut tiles = 0;
     let exact = pointd::cloud::stats::CloudStats::of(&whole_in_copy).bounds;
     // Off by a little (a header rounded outwards) and by a lot (stale): the first pass's counts
@@ -150,8 +181,8 @@ fn same_with(
         (Strategy::Spill, near),
         (Strategy::Gather, stale),
     ];
-    // The stated bounds are the tiled input's alone: with a second input, both strategies once.
-    if second.is_some() {
+    // The stated bounds are the tiled input's alone: with other inputs, both strategies once.
+    if !others.is_empty() {
         cases.truncate(2);
     }
     for (strategy, hint) in cases {
@@ -172,22 +203,19 @@ fn same_with(
             gather_points: 3 * tile_points,
             strategy,
         };
-        let second = second.as_ref().map(|b| Bytes {
-            bytes: b.clone(),
-            format,
-            run,
-            hint: None,
-            ranged: Default::default(),
-            ranged_points: Default::default(),
-        });
-        let t = tiled::run(
-            &rule,
-            &src,
-            second.as_ref().map(|s| s as &dyn Source),
-            &settings,
-            &NoProgress,
-        )
-        .unwrap();
+        let other_sources: Vec<Bytes> = others
+            .iter()
+            .map(|b| Bytes {
+                bytes: b.clone(),
+                format,
+                run,
+                hint: None,
+                ranged: Default::default(),
+                ranged_points: Default::default(),
+            })
+            .collect();
+        let refs: Vec<&dyn Source> = other_sources.iter().map(|s| s as &dyn Source).collect();
+        let t = tiled::run(&rule, &src, &refs, &settings, &NoProgress).unwrap();
         let got = io::decode_seekable(
             Format::Ply,
             std::fs::File::open(&t.path).unwrap(),
@@ -234,13 +262,18 @@ fn same_with(
                     3
                 } else {
                     2
-                } + u64::from(second.is_some()),
+                } + others.len() as u64,
             "{passes}"
         );
         for k in ["tiles", "tilesReused", "inputPasses"] {
             summary.as_object_mut().unwrap().remove(k);
         }
         assert_eq!(summary, whole.summary, "{strategy:?}");
+        assert_eq!(t.artifacts.len(), whole.artifacts.len(), "artifacts");
+        for (a, b) in t.artifacts.iter().zip(&whole.artifacts) {
+            assert_eq!((&a.name, &a.media_type), (&b.name, &b.media_type));
+            assert!(a.bytes == b.bytes, "{strategy:?}: {} differs", a.name);
+        }
         assert_eq!(t.stats.points, want.len() as u64);
         let calls = src.ranged.load(std::sync::atomic::Ordering::Relaxed);
         if strategy == Strategy::Gather && matches!(format, Format::Las | Format::Laz) {
@@ -472,6 +505,93 @@ fn tiled_change_detection_keeps_nan_points_and_far_epochs() {
         600,
         2000,
     );
+}
+
+/// `changeSeries` in `mode` with the method params of a `changeDetection` job.
+fn series(mode: &str, measure: Value) -> Value {
+    let mut p = measure["params"].clone();
+    p["mode"] = json!(mode);
+    json!({"type": "changeSeries", "params": p})
+}
+
+/// Epochs after `first`: the second capture, then a third made from it with a raised block
+/// (0.25 m, a change), every 9th point gone and a few non-finite points; the first epoch gets
+/// non-finite points too (core points with undefined values).
+fn later_epochs(first: &PointCloud, second: &PointCloud) -> Vec<PointCloud> {
+    let mut a = first.clone();
+    for i in (0..a.len()).step_by(149) {
+        a.positions[i] = [f64::NAN, 0.0, 0.0];
+    }
+    let keep: Vec<usize> = (0..second.len()).filter(|i| i % 9 != 4).collect();
+    let mut c = second.select(&keep);
+    let (lo, hi) = pointd::cloud::stats::CloudStats::of(&c).bounds.unwrap();
+    let (x0, x1) = (lo[0] + (hi[0] - lo[0]) / 3.0, lo[0] + (hi[0] - lo[0]) / 2.0);
+    for p in &mut c.positions {
+        if p[0] > x0 && p[0] < x1 {
+            p[2] += 0.25;
+        }
+    }
+    for i in (0..c.len()).step_by(101) {
+        c.positions[i][1] = f64::INFINITY;
+    }
+    vec![a, second.clone(), c]
+}
+
+#[test]
+fn tiled_change_series_equals_whole_on_three_street_epochs() {
+    let e = later_epochs(&street(), &crate::common::load_ply("scenes/street_b.ply"));
+    let budget = (e[0].len() / 60) as u64;
+    let every = json!({"everyN": 10});
+    for mode in ["consecutive", "reference"] {
+        assert!(same_series(&e, Format::Ply, series(mode, c2c(None)), budget, 3000) > 50);
+        same_series(&e, Format::Ply, series(mode, c2c(Some(0.3))), budget, 3000);
+        let m = m3c2(json!(0.5), 0.3, 1.0, every.clone());
+        assert!(same_series(&e, Format::Ply, series(mode, m), budget, 3000) > 50);
+    }
+    // All points as core points (non-finite ones too), two normal scales.
+    let m = m3c2(json!([0.3, 0.6]), 0.25, 0.8, json!("all"));
+    same_series(&e, Format::Ply, series("consecutive", m), budget, 3000);
+}
+
+#[test]
+fn tiled_change_series_equals_whole_on_isprs_terrain_in_utm_as_laz() {
+    // samp11 at its UTM-like offset, in LAZ: quantised coordinates (equally near stand-ins) and
+    // halo tests at UTM magnitudes; in scan order (by y), as a strip is, so that gathering reads
+    // only the runs near its tiles. The later epochs: raised and thinned copies.
+    let a = crate::common::load_ply("fixtures/samp11-utm.ply");
+    let mut order: Vec<usize> = (0..a.len()).collect();
+    order.sort_by(|&i, &j| a.positions[i][1].total_cmp(&a.positions[j][1]));
+    let a = a.select(&order);
+    let mut b = a.clone();
+    for (i, p) in b.positions.iter_mut().enumerate() {
+        p[2] += 0.05 + 0.01 * (i % 5) as f64;
+    }
+    let e = later_epochs(&a, &b);
+    let budget = (e[0].len() / 55) as u64;
+    for mode in ["consecutive", "reference"] {
+        assert!(same_series(&e, Format::Laz, series(mode, c2c(None)), budget, 5000) > 50);
+        let m = m3c2(json!(2.0), 1.0, 2.0, json!({"everyN": 3}));
+        same_series(&e, Format::Laz, series(mode, m), budget, 5000);
+    }
+    same_series(
+        &e,
+        Format::Laz,
+        series("consecutive", c2c(Some(1.0))),
+        budget,
+        5000,
+    );
+}
+
+#[test]
+fn change_series_with_align_or_other_core_points_does_not_tile() {
+    for params in [
+        json!({"method": "c2c", "align": {"method": "icp"}}),
+        json!({"method": "m3c2", "corePoints": {"voxelSize": 1.0}}),
+        json!({"method": "m3c2", "corePoints": "cloud-1"}),
+    ] {
+        let spec = JobSpec::parse("changeSeries", &params).unwrap();
+        assert!(Rule::of(&spec).is_none(), "{params}");
+    }
 }
 
 #[test]
