@@ -586,10 +586,13 @@ fn tiled_change_series_equals_whole_on_isprs_terrain_in_utm_as_laz() {
 fn change_series_with_align_or_other_core_points_does_not_tile() {
     for params in [
         json!({"method": "c2c", "align": {"method": "icp"}}),
-        json!({"method": "m3c2", "corePoints": {"voxelSize": 1.0}}),
-        json!({"method": "m3c2", "corePoints": "cloud-1"}),
+        json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0,
+            "corePoints": {"voxelSize": 1.0}}),
+        json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0,
+            "corePoints": "cloud-1"}),
     ] {
-        let spec = JobSpec::parse("changeSeries", &params).unwrap();
+        let spec =
+            JobSpec::parse("changeSeries", &params).unwrap_or_else(|e| panic!("{params}: {e:?}"));
         assert!(Rule::of(&spec).is_none(), "{params}");
     }
 }
@@ -758,7 +761,7 @@ proptest! {
 /// byte-identical result files and the same metadata and summaries.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn tiled_jobs_through_the_service_give_the_same_bytes() {
-    use crate::common::{TestServer, download, get_json, run_job, upload};
+    use crate::common::{TestServer, download, fetch_artifact, get_json, run_job, upload};
     let tiling = TestServer::start_with(|c| c.tile_points = Some(800)).await;
     let whole = TestServer::start().await;
     let bytes = std::fs::read(data("scenes/street_a.ply")).unwrap();
@@ -767,34 +770,50 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
     let epoch2 = std::fs::read(data("scenes/street_b.ply")).unwrap();
     let a2 = upload(&tiling, epoch2.clone(), "street_b").await;
     let b2 = upload(&whole, epoch2, "street_b").await;
-    for params in [
-        json!({"voxelSize": 0.1}),
-        json!({"method": "radiusOutlier", "nbPoints": 6, "radius": 0.25}),
-        json!({"method": "statisticalOutlier", "nbNeighbors": 16, "stdRatio": 1.5, "mode": "label"}),
-        json!({"method": "smooth", "radius": 0.3}),
-        json!({"method": "c2c", "maxDistance": 1.0}),
-        json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0, "corePoints": {"everyN": 20}}),
+    // A third epoch for changeSeries.
+    let third = later_epochs(&street(), &crate::common::load_ply("scenes/street_b.ply"));
+    let a3 = upload(&tiling, encode_ply(&third[2]), "street_c").await;
+    let b3 = upload(&whole, encode_ply(&third[2]), "street_c").await;
+    let m3c2 = json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0, "corePoints": {"everyN": 20}});
+    let mut m3c2_reference = m3c2.clone();
+    m3c2_reference["mode"] = json!("reference");
+    for (kind, params) in [
+        ("downsample", json!({"voxelSize": 0.1})),
+        (
+            "filter",
+            json!({"method": "radiusOutlier", "nbPoints": 6, "radius": 0.25}),
+        ),
+        (
+            "filter",
+            json!({"method": "statisticalOutlier", "nbNeighbors": 16, "stdRatio": 1.5, "mode": "label"}),
+        ),
+        ("filter", json!({"method": "smooth", "radius": 0.3})),
+        (
+            "changeDetection",
+            json!({"method": "c2c", "maxDistance": 1.0}),
+        ),
+        ("changeDetection", m3c2),
+        ("changeSeries", json!({"method": "c2c", "maxDistance": 1.0})),
+        (
+            "changeSeries",
+            json!({"method": "c2c", "mode": "reference"}),
+        ),
+        ("changeSeries", m3c2_reference),
     ] {
-        let kind = if params.get("voxelSize").is_some() {
-            "downsample"
-        } else if params["method"] == "c2c" || params["method"] == "m3c2" {
-            "changeDetection"
-        } else {
-            "filter"
-        };
-        // Change detection compares street_b with street_a.
-        let inputs = |one: &Value, two: &Value| match kind {
-            "changeDetection" => json!({"cloud": two["id"], "reference": one["id"]}),
-            _ => json!({"cloud": one["id"]}),
+        // Change detection compares street_b with street_a; the series runs a, b, then c.
+        let inputs = |e: [&Value; 3]| match kind {
+            "changeDetection" => json!({"cloud": e[1]["id"], "reference": e[0]["id"]}),
+            "changeSeries" => json!({"epochs": [e[0]["id"], e[1]["id"], e[2]["id"]]}),
+            _ => json!({"cloud": e[0]["id"]}),
         };
         let ja = run_job(
             &tiling,
-            json!({"type": kind, "params": params, "inputs": inputs(&a, &a2)}),
+            json!({"type": kind, "params": params, "inputs": inputs([&a, &a2, &a3])}),
         )
         .await;
         let jb = run_job(
             &whole,
-            json!({"type": kind, "params": params, "inputs": inputs(&b, &b2)}),
+            json!({"type": kind, "params": params, "inputs": inputs([&b, &b2, &b3])}),
         )
         .await;
         assert_eq!(ja["status"], "succeeded", "{ja}");
@@ -829,6 +848,17 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
         ] {
             assert_eq!(ma[k], mb[k], "{k}");
         }
+        // The artifacts (changeSeries' pairs.csv, one row per pair): stored, and the same bytes.
+        let arts = |j: &Value| j["result"]["artifacts"].as_array().unwrap().clone();
+        let (xa, xb) = (arts(&ja), arts(&jb));
+        assert_eq!(xa.len(), xb.len(), "{ja}");
+        assert_eq!(xa.len(), usize::from(kind == "changeSeries"), "{ja}");
+        for (x, y) in xa.iter().zip(&xb) {
+            assert_eq!(x["name"], y["name"]);
+            let csv = fetch_artifact(&tiling, x).await;
+            assert_eq!(csv, fetch_artifact(&whole, y).await, "{params}");
+            assert_eq!(String::from_utf8(csv).unwrap().lines().count(), 3);
+        }
     }
     // The scratch directories are gone once the jobs are.
     let tiles = tiling.dir.path().join("tiles");
@@ -836,6 +866,77 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
     assert_eq!(left, 0, "scratch left in {}", tiles.display());
     tiling.stop().await;
     whole.stop().await;
+}
+
+/// Over what a job may hold in memory: change detection and changeSeries with `align` (ICP moves
+/// whole epochs, so they do not tile) fail with `payload_too_large`; without it they run tiled.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn change_jobs_with_align_over_the_memory_limit_fail_as_too_large() {
+    use crate::common::{TestServer, run_job, upload};
+    let srv = TestServer::start_with(|c| c.max_job_points = 1000).await;
+    let one = upload(&srv, encode_ply(&synthetic_cloud(5000, [0.0; 3])), "one").await;
+    let two = upload(
+        &srv,
+        encode_ply(&synthetic_cloud(4000, [0.0, 0.0, 0.1])),
+        "two",
+    )
+    .await;
+    let align = json!({"method": "icp", "maxCorrespondence": 0.5});
+    let pair = json!({"cloud": two["id"], "reference": one["id"]});
+    let epochs = json!({"epochs": [one["id"], two["id"], one["id"]]});
+    for (kind, inputs, params, tiles) in [
+        (
+            "changeDetection",
+            &pair,
+            json!({"method": "c2c", "align": align}),
+            false,
+        ),
+        (
+            "changeSeries",
+            &epochs,
+            json!({"method": "c2c", "align": align}),
+            false,
+        ),
+        (
+            "changeSeries",
+            &epochs,
+            json!({"method": "m3c2", "align": align, "normalRadius": 0.2, "cylinderRadius": 0.1,
+                "maxDistance": 0.5, "corePoints": {"everyN": 10}}),
+            false,
+        ),
+        ("changeSeries", &epochs, json!({"method": "c2c"}), true),
+        (
+            "changeSeries",
+            &epochs,
+            json!({"method": "m3c2", "normalRadius": 0.2, "cylinderRadius": 0.1, "maxDistance": 0.5,
+                "corePoints": {"everyN": 10}}),
+            true,
+        ),
+    ] {
+        let job = run_job(
+            &srv,
+            json!({"type": kind, "params": params, "inputs": inputs}),
+        )
+        .await;
+        if tiles {
+            assert_eq!(job["status"], "succeeded", "{job}");
+            assert!(
+                job["result"]["summary"]["tiles"].as_u64().unwrap() > 1,
+                "{job}"
+            );
+            assert_eq!(job["result"]["artifacts"][0]["name"], "pairs.csv", "{job}");
+            continue;
+        }
+        assert_eq!(job["status"], "failed", "{job}");
+        assert_eq!(job["error"]["code"], "payload_too_large", "{job}");
+        // The message names the first input over the limit.
+        let message = job["error"]["message"].as_str().unwrap_or("");
+        assert!(
+            message.contains("000 points") && message.contains("POINTD_MAX_JOB_POINTS"),
+            "{job}"
+        );
+    }
+    srv.stop().await;
 }
 
 /// kill -9 in the middle of a tiled job: the restart reuses the tiles already finished
@@ -983,6 +1084,38 @@ fn pointd_run_tiles_large_files_with_the_same_result() {
             assert_eq!(tiled, whole, "{job} {strategy}");
         }
     }
+    // changeSeries over --epoch files (LAZ and PLY): the same result and pairs.csv.
+    let third = dir.path().join("street_c.ply");
+    let epochs = later_epochs(&cloud, &crate::common::load_ply("scenes/street_b.ply"));
+    std::fs::write(&third, encode_ply(&epochs[2])).unwrap();
+    let job_file = dir.path().join("series.json");
+    std::fs::write(&job_file, series("consecutive", c2c(None)).to_string()).unwrap();
+    let run = |out: &str, extra: &[&str]| {
+        let out = dir.path().join(out);
+        let mut args: Vec<&OsStr> = vec![OsStr::new("--job"), job_file.as_os_str()];
+        for e in [&input, &reference, &third] {
+            args.extend([OsStr::new("--epoch"), e.as_os_str()]);
+        }
+        args.extend([
+            OsStr::new("--output"),
+            out.as_os_str(),
+            OsStr::new("--quiet"),
+        ]);
+        args.extend([OsStr::new("--scratch"), dir.path().as_os_str()]);
+        args.extend(extra.iter().map(OsStr::new));
+        let o = crate::common::pointd_run(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let summary: Value = serde_json::from_slice(&o.stdout).unwrap();
+        let csv = std::fs::read(dir.path().join("pairs.csv")).unwrap();
+        std::fs::remove_file(dir.path().join("pairs.csv")).unwrap();
+        (std::fs::read(&out).unwrap(), csv, summary)
+    };
+    let (whole, whole_csv, s1) = run("whole.ply", &[]);
+    assert_eq!(s1["tiles"], 1, "{s1}");
+    let (tiled, tiled_csv, s2) = run("tiled.ply", &["--tile-points", "700"]);
+    assert!(s2["tiles"].as_u64().unwrap() > 20, "{s2}");
+    assert!(tiled == whole, "changeSeries: the result files differ");
+    assert_eq!(tiled_csv, whole_csv);
     // Only the run's own scratch directory was made, and it is gone.
     let left: Vec<_> = std::fs::read_dir(dir.path())
         .unwrap()
