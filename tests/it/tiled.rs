@@ -582,6 +582,44 @@ fn tiled_change_series_equals_whole_on_isprs_terrain_in_utm_as_laz() {
     );
 }
 
+/// A c2c stand-in among equally near points is the one with the lowest index, whatever the tree
+/// (a tile's tree over a subset differs from the whole epoch's); quantised coordinates (LAS) make
+/// such ties common, and the tree's own order broke tiled = whole on them.
+#[test]
+fn nearest_lowest_takes_the_lowest_index_among_equally_near_points() {
+    use pointd::algo::spatial::KdIndex;
+    let ring = [
+        [1.0, 0.0, 0.0],
+        [-1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, -1.0, 0.0],
+        [0.0, 0.0, 1.0],
+    ];
+    // Many far points first, so the tied ones sit in different leaves.
+    let mut pts: Vec<[f64; 3]> = (0..500)
+        .map(|i| [5.0 + i as f64 * 0.01, 3.0, (i % 7) as f64])
+        .collect();
+    for k in 0..40 {
+        pts.push(ring[k % ring.len()]);
+    }
+    let index = KdIndex::new(&pts).unwrap();
+    let n = index.nearest_lowest(&[0.0; 3]).unwrap();
+    assert_eq!((n.index, n.dist2), (500, 1.0));
+    // Any subset in input order holding the tied points picks the same point.
+    let subset: Vec<[f64; 3]> = pts[480..].to_vec();
+    let n = KdIndex::new(&subset)
+        .unwrap()
+        .nearest_lowest(&[0.0; 3])
+        .unwrap();
+    assert_eq!(subset[n.index], pts[500]);
+    assert!(
+        KdIndex::new(&[])
+            .unwrap()
+            .nearest_lowest(&[0.0; 3])
+            .is_none()
+    );
+}
+
 #[test]
 fn change_series_with_align_or_other_core_points_does_not_tile() {
     for params in [
