@@ -118,26 +118,57 @@ fn same_with(
     tile_points: u64,
     run: usize,
 ) -> usize {
-    let (cloud_bytes, cloud_in) = encoded(cloud, format);
-    let reference = reference.map(|r| encoded(r, format));
+    let mut inputs = vec![("cloud".to_string(), cloud.clone())];
+    if let Some(r) = reference {
+        inputs.push(("reference".to_string(), r.clone()));
+    }
+    same_inputs(&inputs, format, job, tile_points, run)
+}
+
+/// As [`same`], for a changeSeries over `epochs` (in time order).
+fn same_series(
+    epochs: &[PointCloud],
+    format: Format,
+    job: Value,
+    tile_points: u64,
+    run: usize,
+) -> usize {
+    let inputs: Vec<(String, PointCloud)> = epochs
+        .iter()
+        .enumerate()
+        .map(|(k, e)| (format!("epoch{k}"), e.clone()))
+        .collect();
+    same_inputs(&inputs, format, job, tile_points, run)
+}
+
+/// As [`same`], with the inputs by role (`cloud`, `reference`, `epoch0`, ...); the artifacts
+/// (changeSeries' `pairs.csv`) must be equal too.
+fn same_inputs(
+    inputs: &[(String, PointCloud)],
+    format: Format,
+    job: Value,
+    tile_points: u64,
+    run: usize,
+) -> usize {
+    let encoded: Vec<(String, (Vec<u8>, PointCloud))> = inputs
+        .iter()
+        .map(|(role, c)| (role.clone(), encoded(c, format)))
+        .collect();
     let spec = JobSpec::parse(job["type"].as_str().unwrap(), &job["params"]).unwrap();
     let rule = Rule::of(&spec).expect("this job tiles");
-    let whole = spec
-        .run(
-            LoadedInputs {
-                cloud: Some(cloud_in.clone()),
-                reference: reference.as_ref().map(|r| r.1.clone()),
-                ..Default::default()
-            },
-            &NoProgress,
-        )
-        .unwrap();
-    // The tiled input and the second one, by role.
-    let (bytes, whole_in_copy, second) = match (rule.roles(), &reference) {
-        (("reference", _), Some(r)) => (r.0.clone(), r.1.clone(), Some(cloud_bytes.clone())),
-        ((_, Some(_)), Some(r)) => (cloud_bytes.clone(), cloud_in, Some(r.0.clone())),
-        _ => (cloud_bytes.clone(), cloud_in, None),
-    };
+    let mut loaded = LoadedInputs::default();
+    for (role, (_, c)) in &encoded {
+        match role.as_str() {
+            "cloud" => loaded.cloud = Some(c.clone()),
+            "reference" => loaded.reference = Some(c.clone()),
+            _ => loaded.epochs.push(c.clone()),
+        }
+    }
+    let whole = spec.run(loaded, &NoProgress).unwrap();
+    // The tiled input and the others, by role.
+    let picked = rule.pick(&encoded).expect("the inputs the rule takes");
+    let (bytes, whole_in_copy) = picked[0].clone();
+    let others: Vec<Vec<u8>> = picked[1..].iter().map(|e| e.0.clone()).collect();
     let mut tiles = 0;
     let exact = pointd::cloud::stats::CloudStats::of(&whole_in_copy).bounds;
     // Off by a little (a header rounded outwards) and by a lot (stale): the first pass's counts
@@ -150,8 +181,8 @@ fn same_with(
         (Strategy::Spill, near),
         (Strategy::Gather, stale),
     ];
-    // The stated bounds are the tiled input's alone: with a second input, both strategies once.
-    if second.is_some() {
+    // The stated bounds are the tiled input's alone: with other inputs, both strategies once.
+    if !others.is_empty() {
         cases.truncate(2);
     }
     for (strategy, hint) in cases {
@@ -172,22 +203,19 @@ fn same_with(
             gather_points: 3 * tile_points,
             strategy,
         };
-        let second = second.as_ref().map(|b| Bytes {
-            bytes: b.clone(),
-            format,
-            run,
-            hint: None,
-            ranged: Default::default(),
-            ranged_points: Default::default(),
-        });
-        let t = tiled::run(
-            &rule,
-            &src,
-            second.as_ref().map(|s| s as &dyn Source),
-            &settings,
-            &NoProgress,
-        )
-        .unwrap();
+        let other_sources: Vec<Bytes> = others
+            .iter()
+            .map(|b| Bytes {
+                bytes: b.clone(),
+                format,
+                run,
+                hint: None,
+                ranged: Default::default(),
+                ranged_points: Default::default(),
+            })
+            .collect();
+        let refs: Vec<&dyn Source> = other_sources.iter().map(|s| s as &dyn Source).collect();
+        let t = tiled::run(&rule, &src, &refs, &settings, &NoProgress).unwrap();
         let got = io::decode_seekable(
             Format::Ply,
             std::fs::File::open(&t.path).unwrap(),
@@ -234,13 +262,18 @@ fn same_with(
                     3
                 } else {
                     2
-                } + u64::from(second.is_some()),
+                } + others.len() as u64,
             "{passes}"
         );
         for k in ["tiles", "tilesReused", "inputPasses"] {
             summary.as_object_mut().unwrap().remove(k);
         }
         assert_eq!(summary, whole.summary, "{strategy:?}");
+        assert_eq!(t.artifacts.len(), whole.artifacts.len(), "artifacts");
+        for (a, b) in t.artifacts.iter().zip(&whole.artifacts) {
+            assert_eq!((&a.name, &a.media_type), (&b.name, &b.media_type));
+            assert!(a.bytes == b.bytes, "{strategy:?}: {} differs", a.name);
+        }
         assert_eq!(t.stats.points, want.len() as u64);
         let calls = src.ranged.load(std::sync::atomic::Ordering::Relaxed);
         if strategy == Strategy::Gather && matches!(format, Format::Las | Format::Laz) {
@@ -474,6 +507,134 @@ fn tiled_change_detection_keeps_nan_points_and_far_epochs() {
     );
 }
 
+/// `changeSeries` in `mode` with the method params of a `changeDetection` job.
+fn series(mode: &str, measure: Value) -> Value {
+    let mut p = measure["params"].clone();
+    p["mode"] = json!(mode);
+    json!({"type": "changeSeries", "params": p})
+}
+
+/// Epochs after `first`: the second capture, then a third made from it with a raised block
+/// (0.25 m, a change), every 9th point gone and a few non-finite points; the first epoch gets
+/// non-finite points too (core points with undefined values).
+fn later_epochs(first: &PointCloud, second: &PointCloud) -> Vec<PointCloud> {
+    let mut a = first.clone();
+    for i in (0..a.len()).step_by(149) {
+        a.positions[i] = [f64::NAN, 0.0, 0.0];
+    }
+    let keep: Vec<usize> = (0..second.len()).filter(|i| i % 9 != 4).collect();
+    let mut c = second.select(&keep);
+    let (lo, hi) = pointd::cloud::stats::CloudStats::of(&c).bounds.unwrap();
+    let (x0, x1) = (lo[0] + (hi[0] - lo[0]) / 3.0, lo[0] + (hi[0] - lo[0]) / 2.0);
+    for p in &mut c.positions {
+        if p[0] > x0 && p[0] < x1 {
+            p[2] += 0.25;
+        }
+    }
+    for i in (0..c.len()).step_by(101) {
+        c.positions[i][1] = f64::INFINITY;
+    }
+    vec![a, second.clone(), c]
+}
+
+#[test]
+fn tiled_change_series_equals_whole_on_three_street_epochs() {
+    let e = later_epochs(&street(), &crate::common::load_ply("scenes/street_b.ply"));
+    let budget = (e[0].len() / 60) as u64;
+    let every = json!({"everyN": 10});
+    for mode in ["consecutive", "reference"] {
+        assert!(same_series(&e, Format::Ply, series(mode, c2c(None)), budget, 3000) > 50);
+        same_series(&e, Format::Ply, series(mode, c2c(Some(0.3))), budget, 3000);
+        let m = m3c2(json!(0.5), 0.3, 1.0, every.clone());
+        assert!(same_series(&e, Format::Ply, series(mode, m), budget, 3000) > 50);
+    }
+    // All points as core points (non-finite ones too), two normal scales.
+    let m = m3c2(json!([0.3, 0.6]), 0.25, 0.8, json!("all"));
+    same_series(&e, Format::Ply, series("consecutive", m), budget, 3000);
+}
+
+#[test]
+fn tiled_change_series_equals_whole_on_isprs_terrain_in_utm_as_laz() {
+    // samp11 at its UTM-like offset, in LAZ: quantised coordinates (equally near stand-ins) and
+    // halo tests at UTM magnitudes; in scan order (by y), as a strip is, so that gathering reads
+    // only the runs near its tiles. The later epochs: raised and thinned copies.
+    let a = crate::common::load_ply("fixtures/samp11-utm.ply");
+    let mut order: Vec<usize> = (0..a.len()).collect();
+    order.sort_by(|&i, &j| a.positions[i][1].total_cmp(&a.positions[j][1]));
+    let a = a.select(&order);
+    let mut b = a.clone();
+    for (i, p) in b.positions.iter_mut().enumerate() {
+        p[2] += 0.05 + 0.01 * (i % 5) as f64;
+    }
+    let e = later_epochs(&a, &b);
+    let budget = (e[0].len() / 55) as u64;
+    for mode in ["consecutive", "reference"] {
+        assert!(same_series(&e, Format::Laz, series(mode, c2c(None)), budget, 5000) > 50);
+        let m = m3c2(json!(2.0), 1.0, 2.0, json!({"everyN": 3}));
+        same_series(&e, Format::Laz, series(mode, m), budget, 5000);
+    }
+    same_series(
+        &e,
+        Format::Laz,
+        series("consecutive", c2c(Some(1.0))),
+        budget,
+        5000,
+    );
+}
+
+/// A c2c stand-in among equally near points is the one with the lowest index, whatever the tree
+/// (a tile's tree over a subset differs from the whole epoch's); quantised coordinates (LAS) make
+/// such ties common, and the tree's own order broke tiled = whole on them.
+#[test]
+fn nearest_lowest_takes_the_lowest_index_among_equally_near_points() {
+    use pointd::algo::spatial::KdIndex;
+    let ring = [
+        [1.0, 0.0, 0.0],
+        [-1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, -1.0, 0.0],
+        [0.0, 0.0, 1.0],
+    ];
+    // Many far points first, so the tied ones sit in different leaves.
+    let mut pts: Vec<[f64; 3]> = (0..500)
+        .map(|i| [5.0 + i as f64 * 0.01, 3.0, (i % 7) as f64])
+        .collect();
+    for k in 0..40 {
+        pts.push(ring[k % ring.len()]);
+    }
+    let index = KdIndex::new(&pts).unwrap();
+    let n = index.nearest_lowest(&[0.0; 3]).unwrap();
+    assert_eq!((n.index, n.dist2), (500, 1.0));
+    // Any subset in input order holding the tied points picks the same point.
+    let subset: Vec<[f64; 3]> = pts[480..].to_vec();
+    let n = KdIndex::new(&subset)
+        .unwrap()
+        .nearest_lowest(&[0.0; 3])
+        .unwrap();
+    assert_eq!(subset[n.index], pts[500]);
+    assert!(
+        KdIndex::new(&[])
+            .unwrap()
+            .nearest_lowest(&[0.0; 3])
+            .is_none()
+    );
+}
+
+#[test]
+fn change_series_with_align_or_other_core_points_does_not_tile() {
+    for params in [
+        json!({"method": "c2c", "align": {"method": "icp"}}),
+        json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0,
+            "corePoints": {"voxelSize": 1.0}}),
+        json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0,
+            "corePoints": "cloud-1"}),
+    ] {
+        let spec =
+            JobSpec::parse("changeSeries", &params).unwrap_or_else(|e| panic!("{params}: {e:?}"));
+        assert!(Rule::of(&spec).is_none(), "{params}");
+    }
+}
+
 #[test]
 fn tiled_jobs_equal_whole_on_isprs_terrain_in_utm() {
     // samp11 at its UTM-like offset: a halo or key computed in single precision would show here.
@@ -638,7 +799,7 @@ proptest! {
 /// byte-identical result files and the same metadata and summaries.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn tiled_jobs_through_the_service_give_the_same_bytes() {
-    use crate::common::{TestServer, download, get_json, run_job, upload};
+    use crate::common::{TestServer, download, fetch_artifact, get_json, run_job, upload};
     let tiling = TestServer::start_with(|c| c.tile_points = Some(800)).await;
     let whole = TestServer::start().await;
     let bytes = std::fs::read(data("scenes/street_a.ply")).unwrap();
@@ -647,34 +808,50 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
     let epoch2 = std::fs::read(data("scenes/street_b.ply")).unwrap();
     let a2 = upload(&tiling, epoch2.clone(), "street_b").await;
     let b2 = upload(&whole, epoch2, "street_b").await;
-    for params in [
-        json!({"voxelSize": 0.1}),
-        json!({"method": "radiusOutlier", "nbPoints": 6, "radius": 0.25}),
-        json!({"method": "statisticalOutlier", "nbNeighbors": 16, "stdRatio": 1.5, "mode": "label"}),
-        json!({"method": "smooth", "radius": 0.3}),
-        json!({"method": "c2c", "maxDistance": 1.0}),
-        json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0, "corePoints": {"everyN": 20}}),
+    // A third epoch for changeSeries.
+    let third = later_epochs(&street(), &crate::common::load_ply("scenes/street_b.ply"));
+    let a3 = upload(&tiling, encode_ply(&third[2]), "street_c").await;
+    let b3 = upload(&whole, encode_ply(&third[2]), "street_c").await;
+    let m3c2 = json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0, "corePoints": {"everyN": 20}});
+    let mut m3c2_reference = m3c2.clone();
+    m3c2_reference["mode"] = json!("reference");
+    for (kind, params) in [
+        ("downsample", json!({"voxelSize": 0.1})),
+        (
+            "filter",
+            json!({"method": "radiusOutlier", "nbPoints": 6, "radius": 0.25}),
+        ),
+        (
+            "filter",
+            json!({"method": "statisticalOutlier", "nbNeighbors": 16, "stdRatio": 1.5, "mode": "label"}),
+        ),
+        ("filter", json!({"method": "smooth", "radius": 0.3})),
+        (
+            "changeDetection",
+            json!({"method": "c2c", "maxDistance": 1.0}),
+        ),
+        ("changeDetection", m3c2),
+        ("changeSeries", json!({"method": "c2c", "maxDistance": 1.0})),
+        (
+            "changeSeries",
+            json!({"method": "c2c", "mode": "reference"}),
+        ),
+        ("changeSeries", m3c2_reference),
     ] {
-        let kind = if params.get("voxelSize").is_some() {
-            "downsample"
-        } else if params["method"] == "c2c" || params["method"] == "m3c2" {
-            "changeDetection"
-        } else {
-            "filter"
-        };
-        // Change detection compares street_b with street_a.
-        let inputs = |one: &Value, two: &Value| match kind {
-            "changeDetection" => json!({"cloud": two["id"], "reference": one["id"]}),
-            _ => json!({"cloud": one["id"]}),
+        // Change detection compares street_b with street_a; the series runs a, b, then c.
+        let inputs = |e: [&Value; 3]| match kind {
+            "changeDetection" => json!({"cloud": e[1]["id"], "reference": e[0]["id"]}),
+            "changeSeries" => json!({"epochs": [e[0]["id"], e[1]["id"], e[2]["id"]]}),
+            _ => json!({"cloud": e[0]["id"]}),
         };
         let ja = run_job(
             &tiling,
-            json!({"type": kind, "params": params, "inputs": inputs(&a, &a2)}),
+            json!({"type": kind, "params": params, "inputs": inputs([&a, &a2, &a3])}),
         )
         .await;
         let jb = run_job(
             &whole,
-            json!({"type": kind, "params": params, "inputs": inputs(&b, &b2)}),
+            json!({"type": kind, "params": params, "inputs": inputs([&b, &b2, &b3])}),
         )
         .await;
         assert_eq!(ja["status"], "succeeded", "{ja}");
@@ -709,6 +886,17 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
         ] {
             assert_eq!(ma[k], mb[k], "{k}");
         }
+        // The artifacts (changeSeries' pairs.csv, one row per pair): stored, and the same bytes.
+        let arts = |j: &Value| j["result"]["artifacts"].as_array().unwrap().clone();
+        let (xa, xb) = (arts(&ja), arts(&jb));
+        assert_eq!(xa.len(), xb.len(), "{ja}");
+        assert_eq!(xa.len(), usize::from(kind == "changeSeries"), "{ja}");
+        for (x, y) in xa.iter().zip(&xb) {
+            assert_eq!(x["name"], y["name"]);
+            let csv = fetch_artifact(&tiling, x).await;
+            assert_eq!(csv, fetch_artifact(&whole, y).await, "{params}");
+            assert_eq!(String::from_utf8(csv).unwrap().lines().count(), 3);
+        }
     }
     // The scratch directories are gone once the jobs are.
     let tiles = tiling.dir.path().join("tiles");
@@ -716,6 +904,77 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
     assert_eq!(left, 0, "scratch left in {}", tiles.display());
     tiling.stop().await;
     whole.stop().await;
+}
+
+/// Over what a job may hold in memory: change detection and changeSeries with `align` (ICP moves
+/// whole epochs, so they do not tile) fail with `payload_too_large`; without it they run tiled.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn change_jobs_with_align_over_the_memory_limit_fail_as_too_large() {
+    use crate::common::{TestServer, run_job, upload};
+    let srv = TestServer::start_with(|c| c.max_job_points = 1000).await;
+    let one = upload(&srv, encode_ply(&synthetic_cloud(5000, [0.0; 3])), "one").await;
+    let two = upload(
+        &srv,
+        encode_ply(&synthetic_cloud(4000, [0.0, 0.0, 0.1])),
+        "two",
+    )
+    .await;
+    let align = json!({"method": "icp", "maxCorrespondence": 0.5});
+    let pair = json!({"cloud": two["id"], "reference": one["id"]});
+    let epochs = json!({"epochs": [one["id"], two["id"], one["id"]]});
+    for (kind, inputs, params, tiles) in [
+        (
+            "changeDetection",
+            &pair,
+            json!({"method": "c2c", "align": align}),
+            false,
+        ),
+        (
+            "changeSeries",
+            &epochs,
+            json!({"method": "c2c", "align": align}),
+            false,
+        ),
+        (
+            "changeSeries",
+            &epochs,
+            json!({"method": "m3c2", "align": align, "normalRadius": 0.2, "cylinderRadius": 0.1,
+                "maxDistance": 0.5, "corePoints": {"everyN": 10}}),
+            false,
+        ),
+        ("changeSeries", &epochs, json!({"method": "c2c"}), true),
+        (
+            "changeSeries",
+            &epochs,
+            json!({"method": "m3c2", "normalRadius": 0.2, "cylinderRadius": 0.1, "maxDistance": 0.5,
+                "corePoints": {"everyN": 10}}),
+            true,
+        ),
+    ] {
+        let job = run_job(
+            &srv,
+            json!({"type": kind, "params": params, "inputs": inputs}),
+        )
+        .await;
+        if tiles {
+            assert_eq!(job["status"], "succeeded", "{job}");
+            assert!(
+                job["result"]["summary"]["tiles"].as_u64().unwrap() > 1,
+                "{job}"
+            );
+            assert_eq!(job["result"]["artifacts"][0]["name"], "pairs.csv", "{job}");
+            continue;
+        }
+        assert_eq!(job["status"], "failed", "{job}");
+        assert_eq!(job["error"]["code"], "payload_too_large", "{job}");
+        // The message names the first input over the limit.
+        let message = job["error"]["message"].as_str().unwrap_or("");
+        assert!(
+            message.contains("000 points") && message.contains("POINTD_MAX_JOB_POINTS"),
+            "{job}"
+        );
+    }
+    srv.stop().await;
 }
 
 /// kill -9 in the middle of a tiled job: the restart reuses the tiles already finished
@@ -863,6 +1122,38 @@ fn pointd_run_tiles_large_files_with_the_same_result() {
             assert_eq!(tiled, whole, "{job} {strategy}");
         }
     }
+    // changeSeries over --epoch files (LAZ and PLY): the same result and pairs.csv.
+    let third = dir.path().join("street_c.ply");
+    let epochs = later_epochs(&cloud, &crate::common::load_ply("scenes/street_b.ply"));
+    std::fs::write(&third, encode_ply(&epochs[2])).unwrap();
+    let job_file = dir.path().join("series.json");
+    std::fs::write(&job_file, series("consecutive", c2c(None)).to_string()).unwrap();
+    let run = |out: &str, extra: &[&str]| {
+        let out = dir.path().join(out);
+        let mut args: Vec<&OsStr> = vec![OsStr::new("--job"), job_file.as_os_str()];
+        for e in [&input, &reference, &third] {
+            args.extend([OsStr::new("--epoch"), e.as_os_str()]);
+        }
+        args.extend([
+            OsStr::new("--output"),
+            out.as_os_str(),
+            OsStr::new("--quiet"),
+        ]);
+        args.extend([OsStr::new("--scratch"), dir.path().as_os_str()]);
+        args.extend(extra.iter().map(OsStr::new));
+        let o = crate::common::pointd_run(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let summary: Value = serde_json::from_slice(&o.stdout).unwrap();
+        let csv = std::fs::read(dir.path().join("pairs.csv")).unwrap();
+        std::fs::remove_file(dir.path().join("pairs.csv")).unwrap();
+        (std::fs::read(&out).unwrap(), csv, summary)
+    };
+    let (whole, whole_csv, s1) = run("whole.ply", &[]);
+    assert_eq!(s1["tiles"], 1, "{s1}");
+    let (tiled, tiled_csv, s2) = run("tiled.ply", &["--tile-points", "700"]);
+    assert!(s2["tiles"].as_u64().unwrap() > 20, "{s2}");
+    assert!(tiled == whole, "changeSeries: the result files differ");
+    assert_eq!(tiled_csv, whole_csv);
     // Only the run's own scratch directory was made, and it is gone.
     let left: Vec<_> = std::fs::read_dir(dir.path())
         .unwrap()
