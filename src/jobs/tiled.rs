@@ -705,7 +705,23 @@ pub fn run(
                 match process_tile(&work, input, tile_others, &out, &tp)? {
                     None => scratch.mark(&format!("out-{t}.done"), &format!("{fp}|{t}"))?,
                     Some(needed) => {
-                        halo[t] = grow(&plan, needed, halo[t]);
+                        let grown = grow(&plan, needed, halo[t]);
+                        // Growth stops at twice the plan's span: an input farther out than that
+                        // (another epoch kilometres away) is then taken whole, which settles it.
+                        halo[t] = if grown > halo[t] {
+                            grown
+                        } else {
+                            other
+                                .iter()
+                                .map(|(_, sv, _)| cover_halo(&plan, t, sv.raw.bounds))
+                                .fold(grown, f64::max)
+                        };
+                        if round >= MAX_ROUNDS {
+                            return Err(internal(
+                                "tiling",
+                                format!("tile {t} still needed a larger halo after {round} rounds"),
+                            ));
+                        }
                         again.push(t);
                     }
                 }
@@ -960,6 +976,23 @@ fn covers_all(plan: &TilePlan, t: usize, halo: f64, bounds: Option<([f64; 3], [f
     };
     let [blo, bhi] = plan.bounds(t);
     (0..2).all(|a| blo[a] - halo <= lo[a] && hi[a] <= bhi[a] + halo)
+}
+
+/// Rounds of halo growth after which a tile that still wants more is a bug, not a slow cloud
+/// (growth is at least 1.5× a round and capped, then the other inputs are taken whole).
+const MAX_ROUNDS: usize = 64;
+
+/// The smallest halo with which tile `t` holds every point of an input with these bounds.
+fn cover_halo(plan: &TilePlan, t: usize, bounds: Option<([f64; 3], [f64; 3])>) -> f64 {
+    let Some((lo, hi)) = bounds else {
+        return 0.0;
+    };
+    let [blo, bhi] = plan.bounds(t);
+    let h = (0..2)
+        .map(|a| (blo[a] - lo[a]).max(hi[a] - bhi[a]))
+        .fold(0.0, f64::max);
+    // Past the rounding of `blo − halo` in `covers_all`.
+    (h * (1.0 + 1e-9)).next_up()
 }
 
 /// The halo a redone tile gets: what its worst point needed, and at least half again the last, so

@@ -507,6 +507,24 @@ fn tiled_change_detection_keeps_nan_points_and_far_epochs() {
     );
 }
 
+/// An epoch farther from the tiled cloud than twice its extent: halo growth is capped there, so the
+/// tiles must take that epoch whole rather than grow forever (they did, before the cap fell back
+/// to covering the other input).
+#[test]
+fn tiled_change_detection_settles_against_an_epoch_kilometres_away() {
+    let a = synthetic_cloud(6_000, [512_000.0, 5_400_000.0, 100.0]);
+    let b = synthetic_cloud(4_000, [612_000.0, 5_400_000.0, 100.0]);
+    same_with(&a, Some(&b), Format::Ply, c2c(None), 500, 2000);
+    same_with(&b, Some(&a), Format::Ply, c2c(None), 500, 2000);
+    same_series(
+        &[a.clone(), b.clone(), a],
+        Format::Ply,
+        series("consecutive", c2c(None)),
+        500,
+        2000,
+    );
+}
+
 /// `changeSeries` in `mode` with the method params of a `changeDetection` job.
 fn series(mode: &str, measure: Value) -> Value {
     let mut p = measure["params"].clone();
