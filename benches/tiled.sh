@@ -4,7 +4,7 @@
 # Usage: BIN=target/release/pointd TILE_POINTS=2000000 benches/tiled.sh INPUT [work dir]
 #   INPUT: any cloud file (e.g. `pointd bench --write-laz street.laz --sizes 10m --scene street`,
 #   or the bench's lidar_N.ply from `pointd bench --out-dir`).
-#   WHOLE=0 skips the whole runs (inputs too large to hold); JOBS="voxel sor" picks jobs (also normals, normalsknn, dbscan).
+#   WHOLE=0 skips the whole runs (inputs too large to hold); JOBS="voxel sor" picks jobs (also normals, normalsknn, dbscan, ground).
 set -euo pipefail
 BIN=${BIN:-target/release/pointd}
 IN=$1
@@ -21,6 +21,7 @@ declare -A JOB=(
   [normals]='{"type": "features", "params": {"features": ["normals", "curvature"], "radius": 0.2, "maxNn": 30}}'
   [normalsknn]='{"type": "features", "params": {"features": ["normals", "curvature"], "maxNn": 20}}'
   [dbscan]='{"type": "segment", "params": {"method": "dbscan", "eps": 0.2, "minPoints": 10}}'
+  [ground]='{"type": "ground", "params": {}}'
 )
 one() { # name, mode (whole|tiled), extra args
   local name=$1 mode=$2

@@ -260,7 +260,17 @@ pub struct GroundResult {
     pub low_cells: usize,
     /// Cells flagged as objects by the progressive openings.
     pub object_cells: usize,
+    /// A windowed run's ([`smrf_in`]) raster: its first cell and size on the frame's grid
+    /// (`[x0, y0, nx, ny]`), and one byte per cell of it, row-major: [`CELL_OCCUPIED`],
+    /// [`CELL_LOW`], [`CELL_OBJECT`] bits. Empty for a whole run.
+    pub window: [usize; 4],
+    pub cells: Vec<u8>,
 }
+
+/// Bits of [`GroundResult::cells`].
+pub const CELL_OCCUPIED: u8 = 1;
+pub const CELL_LOW: u8 = 2;
+pub const CELL_OBJECT: u8 = 4;
 
 /// Largest grid we build. 2^26 cells is 512 MiB per f64 layer; beyond that the caller should
 /// pass a larger `cellSize` (or crop) rather than have the job exhaust memory.
@@ -276,10 +286,144 @@ const MIN_AUTO_CELL: f64 = 0.5;
 /// Slope (per cell of radius) of the one-cell low-outlier test, as in Pingel et al.
 const LOW_SLOPE: f64 = 5.0;
 
+/// The raster lattice of a run, fixed by the whole cloud: the finite points' bounding-box minimum
+/// (every coordinate is taken relative to it), the cell, and the grid's dimensions. A tile of a
+/// tiled run works on a window of its owner cloud's frame, so that its cells are the whole run's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Frame {
+    pub min: [f64; 3],
+    pub cell: f64,
+    pub nx: usize,
+    pub ny: usize,
+}
+
+/// Resolves a cloud's [`Frame`] from its finite points' bounds and count, and (for the auto
+/// cell) the points themselves, one at a time in any order: the whole run and a streaming pass
+/// over a cloud too large to hold get the same bits.
+#[derive(Debug, Clone)]
+pub struct FrameBuilder {
+    min: [f64; 3],
+    extent: [f64; 2],
+    finite: usize,
+    given: Option<f64>,
+    auto: Option<AutoCell>,
+}
+
+impl FrameBuilder {
+    /// `lo`/`hi`: the bounds of the `finite` finite points.
+    pub fn new(
+        params: &SmrfParams,
+        lo: [f64; 3],
+        hi: [f64; 3],
+        finite: usize,
+    ) -> Result<FrameBuilder, AlgoError> {
+        params.validate()?;
+        let extent = [hi[0] - lo[0], hi[1] - lo[1]];
+        if !(extent[0].is_finite() && extent[1].is_finite()) {
+            return Err(AlgoError::InvalidInput(
+                "point extent overflows f64".to_string(),
+            ));
+        }
+        let given = params.cell_size.filter(|&c| c > 0.0);
+        Ok(FrameBuilder {
+            min: lo,
+            extent,
+            finite,
+            given,
+            auto: given.is_none().then(|| AutoCell::new(extent, finite)),
+        })
+    }
+
+    /// Whether [`FrameBuilder::add`] must see the points (the cell is auto).
+    pub fn needs_points(&self) -> bool {
+        self.auto.is_some()
+    }
+
+    /// One finite point (global coordinates).
+    pub fn add(&mut self, p: &[f64; 3]) {
+        if let Some(a) = self.auto.as_mut() {
+            a.add(&[p[0] - self.min[0], p[1] - self.min[1], p[2] - self.min[2]]);
+        }
+    }
+
+    pub fn finish(&self) -> Result<Frame, AlgoError> {
+        let extent = self.extent;
+        let cell = match (self.given, &self.auto) {
+            (Some(c), _) => c,
+            (None, auto) => {
+                // Auto must always work and stay proportional to the input: a few far outliers
+                // around a dense patch would otherwise ask for a huge, nearly empty grid. Real
+                // surveys have about one cell per point (holes and water add a few), so coarsen
+                // until the grid has at most 16 cells per point.
+                let cap = (16 * self.finite + 4096).min(MAX_CELLS) as f64;
+                let mut c = auto
+                    .as_ref()
+                    .map_or(1.0, AutoCell::spacing)
+                    .max(MIN_AUTO_CELL);
+                while ((extent[0] / c).floor() + 1.0) * ((extent[1] / c).floor() + 1.0) > cap {
+                    c *= 2.0;
+                }
+                c
+            }
+        };
+        let nx = (extent[0] / cell).floor() as usize + 1;
+        let ny = (extent[1] / cell).floor() as usize + 1;
+        if nx.checked_mul(ny).is_none_or(|c| c > MAX_CELLS) {
+            return Err(AlgoError::InvalidInput(format!(
+                "cellSize {cell} gives a {nx}×{ny} grid over a {:.1}×{:.1} extent; \
+                 the limit is {MAX_CELLS} cells, use a larger cellSize",
+                extent[0], extent[1]
+            )));
+        }
+        Ok(Frame {
+            min: self.min,
+            cell,
+            nx,
+            ny,
+        })
+    }
+}
+
 /// Classifies ground points with the Simple Morphological Filter. See the module docs.
 pub fn smrf(
     positions: &[[f64; 3]],
     params: &SmrfParams,
+    progress: &dyn Progress,
+) -> Result<GroundResult, AlgoError> {
+    params.validate()?;
+    let finite = positions.iter().filter(|p| p.iter().all(|v| v.is_finite()));
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    let mut count = 0usize;
+    for p in finite.clone() {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+        count += 1;
+    }
+    if count == 0 {
+        return Ok(GroundResult {
+            ground: vec![false; positions.len()],
+            non_finite_points: positions.len(),
+            ..GroundResult::default()
+        });
+    }
+    let mut frame = FrameBuilder::new(params, lo, hi, count)?;
+    if frame.needs_points() {
+        finite.for_each(|p| frame.add(p));
+    }
+    smrf_in(positions, params, &frame.finish()?, None, progress)
+}
+
+/// [`smrf`] on a part of a cloud (a tile and its halo) in the whole cloud's `frame`. With
+/// `window` (cell ranges `[x0, x1, y0, y1)` of the frame's grid), the raster is that window,
+/// widened to hold every point's cell, and the result's `cells` holds its per-cell flags; without,
+/// the whole frame. Away from the window's edges it is the whole run's raster, cell for cell.
+pub fn smrf_in(
+    positions: &[[f64; 3]],
+    params: &SmrfParams,
+    frame: &Frame,
+    window: Option<[usize; 4]>,
     progress: &dyn Progress,
 ) -> Result<GroundResult, AlgoError> {
     params.validate()?;
@@ -290,6 +434,9 @@ pub fn smrf(
     let mut out = GroundResult {
         ground: vec![false; n],
         non_finite_points: n - finite.len(),
+        cell_size: frame.cell,
+        grid_width: frame.nx,
+        grid_height: frame.ny,
         ..GroundResult::default()
     };
     if finite.is_empty() {
@@ -297,16 +444,9 @@ pub fn smrf(
     }
     progress.report(0.0, "grid");
 
-    // Local coordinates relative to the bbox minimum: exact for float32-sourced UTM values
-    // and the reason the result does not depend on where the cloud sits.
-    let mut min = [f64::INFINITY; 3];
-    let mut max = [f64::NEG_INFINITY; 3];
-    for &i in &finite {
-        for k in 0..3 {
-            min[k] = min[k].min(positions[i][k]);
-            max[k] = max[k].max(positions[i][k]);
-        }
-    }
+    // Local coordinates relative to the whole cloud's bbox minimum: exact for float32-sourced
+    // UTM values and the reason the result does not depend on where the cloud sits.
+    let min = frame.min;
     let local: Vec<[f64; 3]> = finite
         .iter()
         .map(|&i| {
@@ -314,41 +454,10 @@ pub fn smrf(
             [p[0] - min[0], p[1] - min[1], p[2] - min[2]]
         })
         .collect();
-    let extent = [max[0] - min[0], max[1] - min[1]];
-    if !(extent[0].is_finite() && extent[1].is_finite()) {
-        return Err(AlgoError::InvalidInput(
-            "point extent overflows f64".to_string(),
-        ));
-    }
-
-    let cell = match params.cell_size {
-        Some(c) if c > 0.0 => c,
-        _ => {
-            // Auto must always work and stay proportional to the input: a few far outliers
-            // around a dense patch would otherwise ask for a huge, nearly empty grid. Real
-            // surveys have about one cell per point (holes and water add a few), so coarsen
-            // until the grid has at most 16 cells per point.
-            let cap = (16 * local.len() + 4096).min(MAX_CELLS) as f64;
-            let mut c = auto_cell_size(&local, extent).max(MIN_AUTO_CELL);
-            while ((extent[0] / c).floor() + 1.0) * ((extent[1] / c).floor() + 1.0) > cap {
-                c *= 2.0;
-            }
-            c
-        }
-    };
-    let nx = (extent[0] / cell).floor() as usize + 1;
-    let ny = (extent[1] / cell).floor() as usize + 1;
-    if nx.checked_mul(ny).is_none_or(|c| c > MAX_CELLS) {
-        return Err(AlgoError::InvalidInput(format!(
-            "cellSize {cell} gives a {nx}×{ny} grid over a {:.1}×{:.1} extent; \
-             the limit is {MAX_CELLS} cells, use a larger cellSize",
-            extent[0], extent[1]
-        )));
-    }
-    let grid = Grid { nx, ny, cell };
-    out.cell_size = cell;
-    out.grid_width = nx;
-    out.grid_height = ny;
+    let cell = frame.cell;
+    let lattice = Lattice::new(frame, window, &local);
+    let grid = lattice.grid;
+    let (nx, ny) = (grid.nx, grid.ny);
 
     let tun = params.tuning;
     let low_points = if tun.low_point_depth > 0.0 {
@@ -364,7 +473,7 @@ pub fn smrf(
             .zip(&low_points)
             .filter(|(_, l)| !**l)
             .map(|(p, _)| p),
-        &grid,
+        &lattice,
     );
     let occupied: Vec<bool> = zmin.iter().map(|v| v.is_finite()).collect();
     out.occupied_cells = occupied.iter().filter(|&&o| o).count();
@@ -471,7 +580,7 @@ pub fn smrf(
     let scaler = params.elevation_scaler;
     let flags = classify(
         &local,
-        &grid,
+        &lattice,
         &dtm,
         &gradient,
         params.elevation_threshold,
@@ -487,13 +596,13 @@ pub fn smrf(
             .zip(&support)
             .filter(|(_, g)| **g)
             .map(|(p, _)| p),
-        &grid,
+        &lattice,
     );
     let flags = if dtm2.iter().any(|v| v.is_finite()) {
         inpaint(&mut dtm2, &grid, progress)?;
         let gradient2 = slope_magnitude(&dtm2, &grid);
         let thr2 = params.elevation_threshold.min(tun.second_threshold);
-        classify(&local, &grid, &dtm2, &gradient2, thr2, scaler)
+        classify(&local, &lattice, &dtm2, &gradient2, thr2, scaler)
     } else {
         flags
     };
@@ -510,6 +619,21 @@ pub fn smrf(
         out.ground[i] = g;
     }
     out.ground_points = flags.iter().filter(|&&g| g).count();
+    if window.is_some() {
+        out.window = [lattice.x0, lattice.y0, nx, ny];
+        out.cells = (0..nx * ny)
+            .map(|c| {
+                [
+                    (occupied[c], CELL_OCCUPIED),
+                    (low[c], CELL_LOW),
+                    (object[c], CELL_OBJECT),
+                ]
+                .iter()
+                .filter(|(on, _)| *on)
+                .fold(0, |bits, (_, bit)| bits | bit)
+            })
+            .collect();
+    }
     progress.report(1.0, "done");
     Ok(out)
 }
@@ -642,10 +766,10 @@ fn plateaus(
 }
 
 /// The lowest z of the points in each cell; NaN where a cell has none.
-fn cell_minima<'a>(points: impl Iterator<Item = &'a [f64; 3]>, grid: &Grid) -> Vec<f64> {
-    let mut zmin = vec![f64::NAN; grid.nx * grid.ny];
+fn cell_minima<'a>(points: impl Iterator<Item = &'a [f64; 3]>, lattice: &Lattice) -> Vec<f64> {
+    let mut zmin = vec![f64::NAN; lattice.grid.nx * lattice.grid.ny];
     for p in points {
-        let c = grid.index_of(p[0], p[1]);
+        let c = lattice.index_of(p[0], p[1]);
         // NaN.min(z) == z, so the first point initialises the cell.
         zmin[c] = zmin[c].min(p[2]);
     }
@@ -656,7 +780,7 @@ fn cell_minima<'a>(points: impl Iterator<Item = &'a [f64; 3]>, grid: &Grid) -> V
 /// interpolated bilinearly between cell centres.
 fn classify(
     local: &[[f64; 3]],
-    grid: &Grid,
+    lattice: &Lattice,
     dtm: &[f64],
     gradient: &[f64],
     thr: f64,
@@ -665,8 +789,8 @@ fn classify(
     local
         .par_iter()
         .map(|p| {
-            let h = grid.bilinear(dtm, p[0], p[1]);
-            let s = grid.bilinear(gradient, p[0], p[1]);
+            let h = lattice.bilinear(dtm, p[0], p[1]);
+            let s = lattice.bilinear(gradient, p[0], p[1]);
             (p[2] - h).abs() <= thr + scaler * s
         })
         .collect()
@@ -716,15 +840,10 @@ fn refine(
     let pts: Vec<[f64; 2]> = idx.iter().map(|&i| [local[i][0], local[i][1]]).collect();
     let tree = xy_tree(&pts)?;
     // One extra neighbour because an accepted point finds itself.
-    let kq = NonZeroUsize::new((REFINE_NEIGHBORS + 1).min(idx.len())).unwrap_or(NonZeroUsize::MIN);
+    let kq = (REFINE_NEIGHBORS + 1).min(idx.len());
     each_point(local, progress, |i, p| {
-        let found = tree
-            .query(&[p[0], p[1]])
-            .nearest_n::<SquaredEuclidean<f64>>(kq)
-            .execute();
-        let nb = found
-            .iter()
-            .map(|r| idx[r.item as usize])
+        let nb = canonical_nearest(&tree, p, kq, &idx)
+            .into_iter()
             .filter(|&q| q != i)
             .take(REFINE_NEIGHBORS)
             .map(|q| local[q]);
@@ -739,6 +858,42 @@ fn refine(
             None => ground[i],
         }
     })
+}
+
+/// The `k` nearest (in xy) of the points `idx` indexes (`tree` holds them in that order) to `p`,
+/// by distance, then index: the same set and order whatever else the tree holds (a tile of a
+/// larger cloud, whose points keep the cloud's order), where the tree alone would break ties at
+/// the k-th distance, and order equal distances, by its own layout.
+fn canonical_nearest(
+    tree: &ImmutableKdTree<f64, 2>,
+    p: &[f64; 3],
+    k: usize,
+    idx: &[usize],
+) -> Vec<usize> {
+    let query = |m: usize| {
+        let m = NonZeroUsize::new(m.min(idx.len())).unwrap_or(NonZeroUsize::MIN);
+        tree.query(&[p[0], p[1]])
+            .nearest_n::<SquaredEuclidean<f64>>(m)
+            .execute()
+    };
+    let mut m = k + 1;
+    let mut found = query(m);
+    // Widen until a neighbour beyond the k-th distance shows that every point at it was found.
+    while k > 0
+        && found.len() == m
+        && found.len() < idx.len()
+        && found[m - 1].distance == found[k - 1].distance
+    {
+        m *= 2;
+        found = query(m);
+    }
+    let mut nb: Vec<(f64, usize)> = found
+        .iter()
+        .map(|r| (r.distance, idx[r.item as usize]))
+        .collect();
+    nb.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    nb.truncate(k);
+    nb.into_iter().map(|(_, q)| q).collect()
 }
 
 /// A kd-tree over xy points (callers keep to `u32::MAX` points: kiddo stores u32 items).
@@ -864,43 +1019,77 @@ pub fn local_plane(p: &[f64; 3], nb: impl Iterator<Item = [f64; 3]>) -> Option<(
 /// Mean point spacing √(area / n) of the (local, finite) points, with the area counted as the
 /// occupied cells of a grid twice as coarse as the naive bbox spacing: about four points per
 /// cell, so few cells inside the footprint are empty by chance, while holes and a
-/// non-rectangular outline are not counted as area.
-fn auto_cell_size(local: &[[f64; 3]], extent: [f64; 2]) -> f64 {
-    let n = local.len() as f64;
-    let w = extent[0].max(0.0);
-    let h = extent[1].max(0.0);
-    // Degenerate footprints (a line or a point) have no area: any positive cell works, and
-    // 1 m keeps the grid small.
-    let long = w.max(h);
-    if long <= 0.0 {
-        // All points share one xy: any positive cell works.
-        return 1.0;
-    }
-    // The 2-D spacing, but never below the 1-D spacing along the long side: a strip narrower
-    // than its point spacing is a line, and this also bounds the count grid below.
-    let naive = (w * h / n).sqrt().max(long / n);
-    let coarse = 2.0 * naive;
-    let cx = (w / coarse).floor() as usize + 1;
-    let cy = (h / coarse).floor() as usize + 1;
-    // With naive ≥ √(wh/n) and ≥ long/n, cx·cy ≤ n/4 + n/2 + n/2 + 1: bounded by the input.
-    let mut seen = vec![false; cx.saturating_mul(cy).min(2 * local.len() + 16)];
-    let mut occupied = 0usize;
-    for p in local {
-        let ix = ((p[0] / coarse) as usize).min(cx - 1);
-        let iy = ((p[1] / coarse) as usize).min(cy - 1);
-        if let Some(s) = seen.get_mut(iy * cx + ix)
-            && !*s
-        {
-            *s = true;
-            occupied += 1;
+/// non-rectangular outline are not counted as area. Fed one point at a time (any order gives the
+/// same count), so a cloud too large to hold gets the value its whole run would.
+#[derive(Debug, Clone)]
+struct AutoCell {
+    n: usize,
+    /// The coarse cell and grid, or `None` for a degenerate footprint.
+    coarse: Option<(f64, usize, usize)>,
+    /// One bit per coarse cell (as many as the bound below), set once occupied.
+    seen: Vec<u64>,
+    cells: usize,
+    occupied: usize,
+}
+
+impl AutoCell {
+    fn new(extent: [f64; 2], n: usize) -> AutoCell {
+        let nf = n as f64;
+        let w = extent[0].max(0.0);
+        let h = extent[1].max(0.0);
+        let long = w.max(h);
+        // Degenerate footprints (a line or a point) have no area: any positive cell works, and
+        // 1 m keeps the grid small.
+        if long <= 0.0 {
+            return AutoCell {
+                n,
+                coarse: None,
+                seen: Vec::new(),
+                cells: 0,
+                occupied: 0,
+            };
+        }
+        // The 2-D spacing, but never below the 1-D spacing along the long side: a strip narrower
+        // than its point spacing is a line, and this also bounds the count grid below.
+        let naive = (w * h / nf).sqrt().max(long / nf);
+        let coarse = 2.0 * naive;
+        let cx = (w / coarse).floor() as usize + 1;
+        let cy = (h / coarse).floor() as usize + 1;
+        // With naive ≥ √(wh/n) and ≥ long/n, cx·cy ≤ n/4 + n/2 + n/2 + 1: bounded by the input.
+        let cells = cx.saturating_mul(cy).min(2 * n + 16);
+        AutoCell {
+            n,
+            coarse: Some((coarse, cx, cy)),
+            seen: vec![0; cells.div_ceil(64)],
+            cells,
+            occupied: 0,
         }
     }
-    let area = occupied as f64 * coarse * coarse;
-    let spacing = (area / n).sqrt();
-    if spacing.is_finite() && spacing > 0.0 {
-        spacing
-    } else {
-        1.0
+
+    fn add(&mut self, p: &[f64; 3]) {
+        let Some((coarse, cx, cy)) = self.coarse else {
+            return;
+        };
+        let ix = ((p[0] / coarse) as usize).min(cx - 1);
+        let iy = ((p[1] / coarse) as usize).min(cy - 1);
+        let c = iy * cx + ix;
+        if c < self.cells && self.seen[c / 64] & (1 << (c % 64)) == 0 {
+            self.seen[c / 64] |= 1 << (c % 64);
+            self.occupied += 1;
+        }
+    }
+
+    fn spacing(&self) -> f64 {
+        let Some((coarse, _, _)) = self.coarse else {
+            return 1.0;
+        };
+        let area = self.occupied as f64 * coarse * coarse;
+        let spacing = (area / self.n as f64).sqrt();
+        if spacing.is_finite() && spacing > 0.0 {
+            spacing
+        } else {
+            1.0
+        }
     }
 }
 
@@ -912,20 +1101,99 @@ pub struct Grid {
     pub cell: f64,
 }
 
-impl Grid {
-    fn index_of(&self, x: f64, y: f64) -> usize {
-        // `as usize` saturates negatives to 0; min() keeps the max edge in the last cell.
-        let ix = ((x / self.cell) as usize).min(self.nx - 1);
-        let iy = ((y / self.cell) as usize).min(self.ny - 1);
-        iy * self.nx + ix
+/// Windows start (and end, inside the grid) at multiples of this many cells: the pyramid levels
+/// of [`inpaint`] that a window shares with the whole grid (2⁶: holes up to about 64 cells wide,
+/// a 40 m building at 0.6 m cells).
+const WINDOW_ALIGN: usize = 64;
+
+/// A window of a [`Frame`]'s grid (cells `x0..x0 + grid.nx`, `y0..y0 + grid.ny`): points are
+/// binned and interpolated on the frame's lattice, clamped at the frame's borders as the whole
+/// run does, then read from the window, so the window's cells are the whole run's cells.
+#[derive(Debug, Clone, Copy)]
+struct Lattice {
+    grid: Grid,
+    x0: usize,
+    y0: usize,
+    /// The frame's dimensions.
+    full: [usize; 2],
+}
+
+impl Lattice {
+    /// The window of `frame` covering `window` (clamped to the frame) and the cell of every
+    /// local point; the whole frame without one.
+    fn new(frame: &Frame, window: Option<[usize; 4]>, local: &[[f64; 3]]) -> Lattice {
+        let whole = Lattice {
+            grid: Grid {
+                nx: frame.nx,
+                ny: frame.ny,
+                cell: frame.cell,
+            },
+            x0: 0,
+            y0: 0,
+            full: [frame.nx, frame.ny],
+        };
+        let Some([x0, x1, y0, y1]) = window else {
+            return whole;
+        };
+        let (mut x0, mut x1) = (x0.min(frame.nx - 1), x1.clamp(1, frame.nx));
+        let (mut y0, mut y1) = (y0.min(frame.ny - 1), y1.clamp(1, frame.ny));
+        for p in local {
+            let (ix, iy) = whole.global_cell(p[0], p[1]);
+            (x0, x1) = (x0.min(ix), x1.max(ix + 1));
+            (y0, y1) = (y0.min(iy), y1.max(iy + 1));
+        }
+        // Aligned to the inpainting's pyramid: the window's 2×2 blocks, at each of the first
+        // levels, are the whole grid's, and its red–black colours too. A hole that the window
+        // holds with its rim then fills exactly as in the whole grid (a coarse cell is unknown
+        // only when all its children are, so each level's holes lie inside the finer level's,
+        // and the values are the hole's rim's alone) until it has vanished, which takes
+        // log2(its width) levels.
+        let align = |lo: usize, hi: usize, n: usize| {
+            let lo = lo / WINDOW_ALIGN * WINDOW_ALIGN;
+            let hi = hi
+                .div_ceil(WINDOW_ALIGN)
+                .saturating_mul(WINDOW_ALIGN)
+                .min(n);
+            (lo, hi.max(lo + 1))
+        };
+        let (x0, x1) = align(x0, x1, frame.nx);
+        let (y0, y1) = align(y0, y1, frame.ny);
+        Lattice {
+            grid: Grid {
+                nx: x1 - x0,
+                ny: y1 - y0,
+                cell: frame.cell,
+            },
+            x0,
+            y0,
+            full: whole.full,
+        }
     }
 
-    /// Bilinear interpolation between cell centres, clamped at the borders.
+    fn global_cell(&self, x: f64, y: f64) -> (usize, usize) {
+        // `as usize` saturates negatives to 0; min() keeps the max edge in the last cell.
+        let ix = ((x / self.grid.cell) as usize).min(self.full[0] - 1);
+        let iy = ((y / self.grid.cell) as usize).min(self.full[1] - 1);
+        (ix, iy)
+    }
+
+    fn index_of(&self, x: f64, y: f64) -> usize {
+        let (ix, iy) = self.global_cell(x, y);
+        let (ix, iy) = (ix - self.x0, iy - self.y0);
+        iy * self.grid.nx + ix.min(self.grid.nx - 1)
+    }
+
+    /// Bilinear interpolation between cell centres on the frame's lattice (clamped at its
+    /// borders, as the whole run), reading the window (clamped at its edges).
     fn bilinear(&self, v: &[f64], x: f64, y: f64) -> f64 {
-        let (i0, i1, tx) = axis_weights(x / self.cell - 0.5, self.nx);
-        let (j0, j1, ty) = axis_weights(y / self.cell - 0.5, self.ny);
-        let a = v[j0 * self.nx + i0] * (1.0 - tx) + v[j0 * self.nx + i1] * tx;
-        let b = v[j1 * self.nx + i0] * (1.0 - tx) + v[j1 * self.nx + i1] * tx;
+        let g = &self.grid;
+        let (i0, i1, tx) = axis_weights(x / g.cell - 0.5, self.full[0]);
+        let (j0, j1, ty) = axis_weights(y / g.cell - 0.5, self.full[1]);
+        let wx = |i: usize| i.saturating_sub(self.x0).min(g.nx - 1);
+        let wy = |j: usize| j.saturating_sub(self.y0).min(g.ny - 1);
+        let (i0, i1, j0, j1) = (wx(i0), wx(i1), wy(j0), wy(j1));
+        let a = v[j0 * g.nx + i0] * (1.0 - tx) + v[j0 * g.nx + i1] * tx;
+        let b = v[j1 * g.nx + i0] * (1.0 - tx) + v[j1 * g.nx + i1] * tx;
         a * (1.0 - ty) + b * ty
     }
 }

@@ -6,7 +6,7 @@ use utoipa::ToSchema;
 
 use super::{JobError, JobOutput, JobResult, LoadedInputs, OutputCloud};
 use crate::algo::Progress;
-use crate::algo::ground::{SmrfParams, smrf};
+use crate::algo::ground::{GroundResult, SmrfParams, smrf};
 use crate::cloud::FieldData;
 
 /// Ground classification method.
@@ -51,7 +51,8 @@ impl Default for Params {
 }
 
 impl Params {
-    fn smrf(&self) -> SmrfParams {
+    /// The algorithm's parameters (the tiled run takes them too).
+    pub fn smrf(&self) -> SmrfParams {
         SmrfParams {
             cell_size: self.cell_size,
             slope: self.slope,
@@ -70,22 +71,32 @@ impl Params {
 pub fn run(p: &Params, mut inputs: LoadedInputs, progress: &dyn Progress) -> JobResult {
     let mut cloud = inputs.take_cloud()?;
     let r = smrf(&cloud.positions, &p.smrf(), progress)?;
-    let class: Vec<u8> = r.ground.iter().map(|&g| if g { 2 } else { 1 }).collect();
+    let class: Vec<u8> = r.ground.iter().map(|&g| class(g)).collect();
     cloud.set_field("classification", FieldData::U8(class));
     Ok(JobOutput {
-        summary: json!({
-            "inputPoints": cloud.len(),
-            "groundPoints": r.ground_points,
-            "nonGroundPoints": cloud.len() - r.ground_points - r.non_finite_points,
-            "nonFinitePoints": r.non_finite_points,
-            "cellSize": r.cell_size,
-            "grid": {"width": r.grid_width, "height": r.grid_height, "occupiedCells": r.occupied_cells,
-                     "lowCells": r.low_cells, "objectCells": r.object_cells},
-        }),
+        summary: summary(cloud.len(), &r),
         clouds: vec![OutputCloud {
             suffix: "ground".into(),
             cloud,
         }],
         artifacts: vec![],
     })
+}
+
+/// The job's summary from a result's counts (a tiled run sums its tiles' into one `GroundResult`).
+pub fn summary(points: usize, r: &GroundResult) -> serde_json::Value {
+    json!({
+        "inputPoints": points,
+        "groundPoints": r.ground_points,
+        "nonGroundPoints": points - r.ground_points - r.non_finite_points,
+        "nonFinitePoints": r.non_finite_points,
+        "cellSize": r.cell_size,
+        "grid": {"width": r.grid_width, "height": r.grid_height, "occupiedCells": r.occupied_cells,
+                 "lowCells": r.low_cells, "objectCells": r.object_cells},
+    })
+}
+
+/// The ASPRS class of a point: 2 ground, 1 unclassified (non-finite points too).
+pub fn class(ground: bool) -> u8 {
+    if ground { 2 } else { 1 }
 }

@@ -15,9 +15,10 @@ use std::path::{Path, PathBuf};
 use serde_json::{Value, json};
 
 use super::change_detection::{self as cd, CorePoints};
-use super::{JobError, JobSpec, downsample, features as ft, filter, segment};
+use super::{JobError, JobSpec, downsample, features as ft, filter, ground, segment};
 use crate::algo::change::{M3c2Result, change_regions};
 use crate::algo::filter::{self as f, SorThreshold, StatisticalParams};
+use crate::algo::ground::{CELL_LOW, CELL_OBJECT, CELL_OCCUPIED, Frame, FrameBuilder, SmrfParams};
 use crate::algo::spatial::{KdIndex, VoxelGrid, is_finite3, pack_key};
 use crate::algo::tile::{CellGrid, TilePlan, count_cells};
 use crate::algo::{self, Progress};
@@ -124,6 +125,17 @@ pub enum Rule {
     /// a border point takes the lowest number among the clusters within eps: Open3D's labels,
     /// which depend on nothing else (see `algo::segment::dbscan`).
     Dbscan(crate::algo::segment::DbscanParams),
+    /// `ground` (SMRF). Everything the whole run derives from the whole cloud is derived from it
+    /// here too, in streaming passes: the frame (the bbox minimum every coordinate is taken from,
+    /// the auto cell, the grid), so each tile's raster is a window of the whole run's. What is not
+    /// local is the harmonic inpainting (a membrane depends on its whole boundary, and the
+    /// coarse-to-fine solve on the grid), so equality is measured, not proven: see
+    /// docs/large-clouds.md. `halo`: metres, overriding the default (for the measurements).
+    Ground {
+        params: SmrfParams,
+        #[doc(hidden)]
+        halo: Option<f64>,
+    },
 }
 
 impl Rule {
@@ -154,6 +166,10 @@ impl Rule {
                 Some(Rule::Smooth(p.clone()))
             }
             JobSpec::Features(p) if ft::tileable(p) => Some(Rule::Features(Box::new(p.clone()))),
+            JobSpec::Ground(p) => Some(Rule::Ground {
+                params: p.smrf(),
+                halo: None,
+            }),
             JobSpec::Segment(p) if p.method == segment::Method::Dbscan => {
                 Some(Rule::Dbscan(crate::algo::segment::DbscanParams {
                     eps: p.eps.unwrap_or(1.0),
@@ -189,6 +205,7 @@ impl Rule {
             Rule::M3c2(_) => "m3c2",
             Rule::Features(_) => "features",
             Rule::Dbscan(_) => "segmented",
+            Rule::Ground { .. } => "ground",
             _ => "filtered",
         }
     }
@@ -529,7 +546,28 @@ pub fn run(
             .map(|t| (t.lo, t.hi, t.points))
             .collect::<Vec<_>>()
     );
-    let mut halo = vec![initial_halo(rule, &plan); n_tiles];
+    // Ground's frame: from the bounds, and for the auto cell one more pass over the points.
+    let ground = match rule {
+        Rule::Ground { params, .. } => {
+            let finite = (stats.points - stats.non_finite) as usize;
+            let mut b = FrameBuilder::new(params, lo, hi, finite)?;
+            if b.needs_points() {
+                progress.report(0.0, "tiling: ground cell size");
+                passes += 1;
+                each_run(source, |run| {
+                    progress.check()?;
+                    run.positions
+                        .iter()
+                        .filter(|p| is_finite3(p))
+                        .for_each(|p| b.add(p));
+                    Ok(())
+                })?;
+            }
+            Some(GroundPlan::new(b.finish()?, &plan))
+        }
+        _ => None,
+    };
+    let mut halo = vec![initial_halo(rule, &plan, ground.as_ref()); n_tiles];
     let schema = Schema::of(&schema_cloud, 8);
     let strategy = match settings.strategy {
         Strategy::Auto => {
@@ -662,6 +700,7 @@ pub fn run(
                     halo: halo[t],
                     voxel,
                     origin,
+                    ground: ground.as_ref(),
                 };
                 match process_tile(&work, input, other, &out, &tp)? {
                     None => scratch.mark(&format!("out-{t}.done"), &format!("{fp}|{t}"))?,
@@ -700,6 +739,13 @@ pub fn run(
             merge_features(source, &survey, &scratch, n_tiles, p, &path, progress)?
         }
         Rule::Dbscan(_) => merge_dbscan(source, &survey, &scratch, n_tiles, &path, progress)?,
+        Rule::Ground { .. } => {
+            let frame = ground
+                .as_ref()
+                .map(|g| g.frame)
+                .ok_or_else(|| internal("ground", "no frame"))?;
+            merge_ground(source, &survey, &scratch, n_tiles, &frame, &path, progress)?
+        }
         Rule::C2c { .. } => {
             let points = second.as_ref().map_or(0, |s| s.1.raw.points);
             merge_c2c(source, &survey, points, &scratch, n_tiles, &path, progress)?
@@ -852,8 +898,14 @@ fn template(survey: &Survey, fields: bool) -> PointCloud {
 }
 
 /// The first halo of every tile.
-fn initial_halo(rule: &Rule, plan: &TilePlan) -> f64 {
+fn initial_halo(rule: &Rule, plan: &TilePlan, ground: Option<&GroundPlan>) -> f64 {
     match rule {
+        // Without a frame (never: `run` makes one) the halo holds the whole cloud.
+        Rule::Ground { params, halo } => match (halo, ground) {
+            (Some(h), _) => *h,
+            (None, Some(g)) => ground_halo(params, g.frame.cell),
+            (None, None) => 2.0 * plan.span(),
+        },
         Rule::Voxel { .. } => 0.0,
         Rule::RadiusOutlier { radius, .. } => *radius,
         Rule::Smooth(p) => filter::smooth_params(p).radius,
@@ -1117,6 +1169,7 @@ struct TileWork<'a> {
     voxel: Option<VoxelGrid>,
     /// The whole cloud's origin (see `run`).
     origin: [f64; 3],
+    ground: Option<&'a GroundPlan>,
 }
 
 /// A tile's points of the second input (positions, in input order).
@@ -1142,6 +1195,7 @@ fn process_tile(
         halo,
         voxel,
         origin,
+        ground,
     } = *work;
     let (cloud, keys) = input;
     // Non-finite points reach a tile only when they are results (tile 0's, see `SplitAs`).
@@ -1243,6 +1297,20 @@ fn process_tile(
                 }
             }
             shape_rows(&shapes, &owned, &keys)
+        }
+        Rule::Ground { params, .. } => {
+            let g = ground.ok_or_else(|| internal("ground", "no frame"))?;
+            let r = crate::algo::ground::smrf_in(
+                &cloud.positions,
+                params,
+                &g.frame,
+                Some(g.window(plan, t, halo)),
+                progress,
+            )?;
+            write_ground_side(&g.owned_cells(plan, t, &r), out)?;
+            owned_values(&cloud, &owned, &keys, |i| {
+                f64::from(ground::class(r.ground[i]))
+            })
         }
         Rule::Dbscan(params) => {
             let parts = crate::algo::segment::dbscan_parts(&cloud.positions, *params, progress)?;
@@ -2365,4 +2433,184 @@ fn merge_m3c2(
         "regions": regions.iter().map(cd::region_json).collect::<Vec<_>>(),
     });
     Ok((summary, stats))
+}
+
+/// Ground's halo: the opening at a cell reads the surface up to twice the largest disk away
+/// (an erosion, then a dilation of its result), the DTM and its gradient one cell more, the
+/// refinement's planes a few point spacings; the margin over that is what the measurements
+/// (docs/large-clouds.md) showed the inpainting needs.
+fn ground_halo(p: &SmrfParams, cell: f64) -> f64 {
+    2.0 * p.window_max + 4.0 * cell
+}
+
+/// What every ground tile shares: the whole cloud's frame, and which tile counts each raster
+/// cell for the summary (the tile whose plan cell holds the raster cell's centre; plan cells that
+/// no tile owns, being empty, go to the nearest tile's), with each tile's plan cells' box.
+#[derive(Debug)]
+struct GroundPlan {
+    frame: Frame,
+    owner: Vec<u32>,
+    /// Per tile, `[x0, x1, y0, y1)` in plan cells: the box of the cells it counts.
+    region: Vec<[usize; 4]>,
+}
+
+impl GroundPlan {
+    fn new(frame: Frame, plan: &TilePlan) -> GroundPlan {
+        let [w, h] = plan.grid.dims;
+        let mut owner = plan.owner.clone();
+        // Breadth first from the owned cells, so an empty cell goes to a nearest tile (4-steps),
+        // the same one in every tile.
+        let mut queue: std::collections::VecDeque<usize> =
+            (0..owner.len()).filter(|&c| owner[c] != u32::MAX).collect();
+        while let Some(c) = queue.pop_front() {
+            let (x, y) = (c % w, c / w);
+            let near = [
+                (x > 0).then(|| c - 1),
+                (x + 1 < w).then(|| c + 1),
+                (y > 0).then(|| c - w),
+                (y + 1 < h).then(|| c + w),
+            ];
+            for n in near.into_iter().flatten() {
+                if owner[n] == u32::MAX {
+                    owner[n] = owner[c];
+                    queue.push_back(n);
+                }
+            }
+        }
+        let mut region = vec![[usize::MAX, 0, usize::MAX, 0]; plan.tiles.len()];
+        for (c, &t) in owner.iter().enumerate() {
+            if let Some(r) = region.get_mut(t as usize) {
+                let (x, y) = (c % w, c / w);
+                *r = [r[0].min(x), r[1].max(x + 1), r[2].min(y), r[3].max(y + 1)];
+            }
+        }
+        GroundPlan {
+            frame,
+            owner,
+            region,
+        }
+    }
+
+    /// The raster cells (`[x0, x1, y0, y1)` of the frame's grid) tile `t` works on: its counted
+    /// cells grown by the halo, to the grid's border where they reach it.
+    fn window(&self, plan: &TilePlan, t: usize, halo: f64) -> [usize; 4] {
+        let f = &self.frame;
+        let g = &plan.grid;
+        let r = self.region[t];
+        let dims = [f.nx, f.ny];
+        let side = |a: usize, lo: usize, hi: usize| {
+            let to_cell = |c: f64| ((c - f.min[a]) / f.cell).floor().clamp(0.0, dims[a] as f64);
+            let from = if lo == 0 {
+                0
+            } else {
+                to_cell(g.edge(a, lo) - halo) as usize
+            };
+            let to = if hi >= g.dims[a] {
+                dims[a]
+            } else {
+                (to_cell(g.edge(a, hi) + halo) as usize + 1).min(dims[a])
+            };
+            (from, to)
+        };
+        let (x0, x1) = side(0, r[0], r[1]);
+        let (y0, y1) = side(1, r[2], r[3]);
+        [x0, x1, y0, y1]
+    }
+
+    /// The occupied, low and object cells that tile `t` counts, from its windowed result.
+    fn owned_cells(
+        &self,
+        plan: &TilePlan,
+        t: usize,
+        r: &crate::algo::ground::GroundResult,
+    ) -> [u64; 3] {
+        let f = &self.frame;
+        let [x0, y0, nx, _] = r.window;
+        let mut counts = [0u64; 3];
+        for (c, &bits) in r.cells.iter().enumerate() {
+            let (gx, gy) = (x0 + c % nx, y0 + c / nx);
+            let centre = [
+                f.min[0] + (gx as f64 + 0.5) * f.cell,
+                f.min[1] + (gy as f64 + 0.5) * f.cell,
+                0.0,
+            ];
+            if self.owner[plan.grid.id(plan.grid.cell(&centre))] as usize != t {
+                continue;
+            }
+            for (k, bit) in [CELL_OCCUPIED, CELL_LOW, CELL_OBJECT]
+                .into_iter()
+                .enumerate()
+            {
+                counts[k] += u64::from(bits & bit != 0);
+            }
+        }
+        counts
+    }
+}
+
+/// A ground tile's side file: its counted cells (occupied, low, object), committed before its
+/// rows.
+fn write_ground_side(counts: &[u64; 3], out: &Path) -> Result<(), JobError> {
+    let path = side_path(out).with_extension("json");
+    let part = path.with_extension("part");
+    fs::write(&part, json!(counts).to_string()).map_err(io_err)?;
+    fs::rename(&part, &path).map_err(io_err)
+}
+
+/// The final pass of ground: the input again, each point given its tile's class (non-finite
+/// points: 1, as the whole run), and the summary from the classes and the tiles' cell counts.
+fn merge_ground(
+    source: &dyn Source,
+    survey: &Survey,
+    scratch: &Scratch,
+    n_tiles: usize,
+    frame: &Frame,
+    path: &Path,
+    progress: &dyn Progress,
+) -> Result<(Value, CloudStats), JobError> {
+    let mut cells = [0u64; 3];
+    for t in 0..n_tiles {
+        let side = side_path(&scratch.output(t)).with_extension("json");
+        let text = fs::read_to_string(&side).map_err(io_err)?;
+        let c: [u64; 3] = serde_json::from_str(&text).map_err(|e| internal("ground side", e))?;
+        (0..3).for_each(|k| cells[k] += c[k]);
+    }
+    let n = survey.raw.points;
+    let mut template = survey.output_template();
+    // An input's own `classification` column is replaced where it stands, as the whole run does.
+    template.set_field("classification", FieldData::U8(Vec::new()));
+    let mut out = Output::create(path, n, survey.written(survey.all_f32), &template)?;
+    let mut ground_points = 0usize;
+    rewrite_input(
+        source,
+        survey,
+        scratch,
+        n_tiles,
+        &mut out,
+        progress,
+        |run, rows| {
+            let mut class = Vec::with_capacity(run.len());
+            for r in 0..run.len() {
+                let mut c = ground::class(false);
+                rows.at(r, |res, _, row| c = res.fields[0].data.get_f64(row) as u8)?;
+                ground_points += usize::from(c == ground::class(true));
+                class.push(c);
+            }
+            run.set_field("classification", FieldData::U8(class));
+            Ok(())
+        },
+    )?;
+    let stats = out.finish(&template)?;
+    let r = crate::algo::ground::GroundResult {
+        ground_points,
+        non_finite_points: survey.raw.non_finite as usize,
+        cell_size: frame.cell,
+        grid_width: frame.nx,
+        grid_height: frame.ny,
+        occupied_cells: cells[0] as usize,
+        low_cells: cells[1] as usize,
+        object_cells: cells[2] as usize,
+        ..Default::default()
+    };
+    Ok((ground::summary(n as usize, &r), stats))
 }

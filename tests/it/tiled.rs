@@ -501,9 +501,9 @@ fn tiled_jobs_equal_whole_on_isprs_terrain_in_utm() {
     let _ = data("fixtures/samp11-utm.ply");
 }
 
-#[test]
-fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
-    // Non-finite points, an integer field and LAS's quantised coordinates (many equal distances).
+/// 40 000 points on a 10 m square at UTM offsets, every 97th non-finite, with an integer
+/// `classification` column.
+fn nan_cloud() -> PointCloud {
     let mut c = synthetic_cloud(40_000, [512_000.0, 5_400_000.0, 100.0]);
     for i in (0..c.len()).step_by(97) {
         c.positions[i] = [f64::NAN, 0.0, 0.0];
@@ -513,6 +513,14 @@ fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
         "classification",
         FieldData::U8((0..n).map(|i| (i % 7) as u8).collect()),
     );
+    c
+}
+
+#[test]
+fn tiled_jobs_keep_fields_nan_points_and_las_quantisation() {
+    // Non-finite points, an integer field and LAS's quantised coordinates (many equal distances).
+    let c = nan_cloud();
+    let n = c.len();
     same(&c, Format::Ply, voxel(0.3), 700, 2000);
     // A cloud that already has an `outlier` column (a labelled result, filtered again).
     let mut labelled = c.clone();
@@ -631,6 +639,8 @@ proptest! {
         same(&c, Format::Ply, features(None, k, ALL_POINT_FEATURES, "viewpoint"), budget, run);
         same(&c, Format::Ply, features(Some(0.8), k, &["normals"], "none"), budget, run);
         same(&c, Format::Ply, dbscan(0.6, k.min(12)), budget, run);
+        // A small windowMax so that the halo does not hold the whole cloud.
+        same(&c, Format::Ply, json!({"type": "ground", "params": {"windowMax": 3.0}}), budget, run);
     }
 }
 
@@ -654,9 +664,12 @@ async fn tiled_jobs_through_the_service_give_the_same_bytes() {
         json!({"method": "smooth", "radius": 0.3}),
         json!({"method": "c2c", "maxDistance": 1.0}),
         json!({"method": "m3c2", "normalRadius": 0.5, "cylinderRadius": 0.3, "maxDistance": 1.0, "corePoints": {"everyN": 20}}),
+        json!({"method": "smrf", "windowMax": 4.0}),
     ] {
         let kind = if params.get("voxelSize").is_some() {
             "downsample"
+        } else if params["method"] == "smrf" {
+            "ground"
         } else if params["method"] == "c2c" || params["method"] == "m3c2" {
             "changeDetection"
         } else {
@@ -886,4 +899,159 @@ fn pointd_run_tiles_large_files_with_the_same_result() {
     assert_eq!(o.status.code(), Some(2));
     let err: Value = serde_json::from_slice(&o.stderr).unwrap();
     assert_eq!(err["error"]["code"], "invalid_params", "{err}");
+}
+
+/// Tiled ground (halo `halo` metres, or the default) against the whole run on `cloud`: the points
+/// whose class differs, the tile count and the whole run's cell.
+fn ground_differences(
+    cloud: &PointCloud,
+    tile_points: u64,
+    halo: Option<f64>,
+) -> (usize, usize, f64) {
+    let (bytes, decoded) = encoded(cloud, Format::Ply);
+    let spec = JobSpec::parse("ground", &json!({})).unwrap();
+    let Some(Rule::Ground { params, .. }) = Rule::of(&spec) else {
+        panic!("ground tiles")
+    };
+    let rule = Rule::Ground { params, halo };
+    let whole = spec
+        .run(
+            LoadedInputs {
+                cloud: Some(decoded),
+                ..Default::default()
+            },
+            &NoProgress,
+        )
+        .unwrap();
+    let (_keep, dir) = scratch("ground");
+    let src = Bytes {
+        bytes,
+        format: Format::Ply,
+        run: 4096,
+        hint: None,
+        ranged: Default::default(),
+        ranged_points: Default::default(),
+    };
+    let settings = Settings {
+        tile_points,
+        dir,
+        free_bytes: None,
+        gather_points: tile_points.saturating_mul(3),
+        strategy: Strategy::Spill,
+    };
+    let t = tiled::run(&rule, &src, None, &settings, &NoProgress).unwrap();
+    let got = io::decode_seekable(
+        Format::Ply,
+        std::fs::File::open(&t.path).unwrap(),
+        DecodeLimits::default(),
+    )
+    .unwrap();
+    let class = |c: &PointCloud| c.field("classification").unwrap().data.clone();
+    let (a, b) = (class(&got), class(&whole.clouds[0].cloud));
+    let differ = (0..a.len())
+        .filter(|&i| a.get_f64(i) != b.get_f64(i))
+        .count();
+    (differ, t.tiles, whole.summary["cellSize"].as_f64().unwrap())
+}
+
+fn ground_job() -> Value {
+    json!({"type": "ground", "params": {}})
+}
+
+#[test]
+fn tiled_ground_equals_whole_on_the_isprs_samples_in_utm() {
+    // The five samples at their UTM coordinates, > 50 tiles each: every strategy and stated-bounds
+    // case on samp11 (steep, built-up: the hardest), the class of every point on all five.
+    let c = isprs("samp11");
+    assert!(same(&c, Format::Ply, ground_job(), (c.len() / 60) as u64, 5000) > 50);
+    for name in ["samp12", "samp21", "samp31", "samp51"] {
+        let c = isprs(name);
+        let (differ, tiles, _) = ground_differences(&c, (c.len() / 60) as u64, None);
+        assert!(tiles > 50, "{name}: {tiles} tiles");
+        assert_eq!(differ, 0, "{name}: points classified differently");
+    }
+}
+
+#[test]
+fn tiled_ground_needs_its_halo() {
+    // The measured rule is not vacuous: windowMax / 4 and windowMax + one cell, less than the
+    // default, classify points on tile borders differently.
+    let c = isprs("samp11");
+    let tp = (c.len() / 60) as u64;
+    for halo in [5.0, 21.0] {
+        let (differ, _, _) = ground_differences(&c, tp, Some(halo));
+        assert!(differ > 0, "halo {halo} m: no difference");
+    }
+}
+
+#[test]
+fn tiled_ground_equals_whole_on_a_street_scene_nan_points_and_duplicates() {
+    let c = street();
+    assert!(same(&c, Format::Ply, ground_job(), (c.len() / 60) as u64, 3000) > 50);
+    // Non-finite points (class 1), an existing integer `classification` column replaced in place,
+    // LAZ quantisation.
+    let c = nan_cloud();
+    same(&c, Format::Ply, ground_job(), 700, 2000);
+    same(&c, Format::Laz, ground_job(), 900, 2000);
+    // A given cell size (no auto pass), and all-duplicate points in one tile.
+    same(
+        &c,
+        Format::Ply,
+        json!({"type": "ground", "params": {"cellSize": 0.25, "windowMax": 1.5}}),
+        700,
+        2000,
+    );
+    let mut d = PointCloud::from_positions(vec![[1.0, 2.0, 3.0]; 50]);
+    d.position_type = ScalarType::F32;
+    assert_eq!(same(&d, Format::Ply, ground_job(), 5, 16), 1);
+}
+
+fn isprs(name: &str) -> PointCloud {
+    crate::common::load_ply(&format!("fixtures/terrain/{name}.ply"))
+}
+
+/// The measurement behind ground's halo (docs/large-clouds.md): points whose class differs from
+/// the whole run, per halo, with > 50 tiles. A tool, not a check: `--ignored --nocapture`.
+#[test]
+#[ignore]
+fn ground_halo_sweep() {
+    let survey = {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("survey.laz");
+        pointd::bench::write_survey_laz(&path, 200_000, 7).unwrap();
+        io::decode_seekable(
+            Format::Laz,
+            std::fs::File::open(&path).unwrap(),
+            DecodeLimits::default(),
+        )
+        .unwrap()
+    };
+    let mut clouds: Vec<(String, PointCloud)> = ["samp11", "samp12", "samp21", "samp31", "samp51"]
+        .iter()
+        .map(|s| (s.to_string(), isprs(s)))
+        .collect();
+    clouds.push(("street_a".into(), street()));
+    clouds.push(("survey200k".into(), survey));
+    if let Ok(only) = std::env::var("CLOUDS") {
+        clouds.retain(|(name, _)| only.split(',').any(|o| o == name));
+    }
+    let factors: Vec<f64> = std::env::var("HALOS")
+        .map(|s| s.split(',').map(|v| v.parse().unwrap()).collect())
+        .unwrap_or_else(|_| vec![0.0, 0.25, 1.0, 1.5, 2.0, 2.5, 3.0]);
+    for (name, c) in &clouds {
+        let tp = (c.len() / 60) as u64;
+        // Halos in units of windowMax + one cell (the cell from a first run).
+        let (_, _, cell) = ground_differences(c, u64::MAX, None);
+        for &f in &factors {
+            let halo = f * (20.0 + cell);
+            let start = std::time::Instant::now();
+            let (d, tiles, _) = ground_differences(c, tp, Some(halo));
+            println!(
+                "{name} n={} cell={cell:.3} tiles={tiles} halo={f}x({:.1} m) differ={d} ({:.1} s)",
+                c.len(),
+                halo,
+                start.elapsed().as_secs_f64()
+            );
+        }
+    }
 }
