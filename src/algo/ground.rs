@@ -27,7 +27,7 @@
 //!    objects. Once only: repeating it lets acceptance creep up walls (each accepted wall point
 //!    steepens the DTM, and the slope term then forgives the next one).
 //! 7. **Refinement** (`refine`). Every point is re-tested against a least-squares plane through
-//!    its 12 nearest accepted neighbours: accepted points more than 0.4 m + 1.0 · slope above it
+//!    its 12 nearest accepted neighbours (ties by input order, so a tile finds the same ones): accepted points more than 0.4 m + 1.0 · slope above it
 //!    are dropped (low vegetation that the slope term of step 5 let through), rejected points
 //!    within 0.4 m of it are taken back (ground at the rim of cut terrain). The plane is a
 //!    surface at the point spacing with no cell-minimum bias, so it can be stricter than step 5.
@@ -58,8 +58,9 @@
 //!   neighbours for the reasons.
 //!
 //! # Score (ISPRS filter test, samples 11, 12, 21, 31, 51, these defaults)
-//! Mean total error 3.00% (2.998: samp11 8.31, samp12 2.60, samp21 0.99, samp31 1.66, samp51
-//! 1.43); see `tests/it/algo_ground.rs`. Without step 6 it is 3.14% (3.56% without steps 6
+//! Mean total error 2.99% (samp11 8.29, samp12 2.59, samp21 0.99, samp31 1.66, samp51 1.43;
+//! before the refinement's neighbours were chosen canonically, 2.998% with samp11 8.31 and samp12
+//! 2.60); see `tests/it/algo_ground.rs`. Without step 6 it is 3.14% (3.56% without steps 6
 //! and 7). The defaults sit on a flat optimum: moving any one of slope, threshold, scaler,
 //! window or the refinement constants by ±25% changes the mean by −0.013 to +0.14 points
 //! (slope ±25% costs +0.11/+0.14, windowMax 15 m +0.05; everything else stays within +0.08).

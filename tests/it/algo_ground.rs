@@ -19,7 +19,8 @@ use crate::common::data;
 
 const SAMPLES: [&str; 5] = ["samp11", "samp12", "samp21", "samp31", "samp51"];
 
-/// Mean total error over the five samples with default parameters: measured 2.998% (issue #3: ≤ 3.0%).
+/// Mean total error over the five samples with default parameters: measured 2.99% (2.998% before the
+/// refinement's neighbours were chosen canonically; issue #3: ≤ 3.0%).
 const MEAN_TOTAL_BOUND: f64 = 0.030;
 /// No single sample may be worse than this (samp11, steep and built-up, is the hardest: 8.3%).
 const SAMPLE_TOTAL_BOUND: f64 = 0.09;
