@@ -988,11 +988,11 @@ fn tiled_ground_needs_its_halo() {
 fn tiled_ground_equals_whole_on_a_street_scene_nan_points_and_duplicates() {
     let c = street();
     assert!(same(&c, Format::Ply, ground_job(), (c.len() / 60) as u64, 3000) > 50);
-    // Non-finite points (class 1), an existing integer `classification` column replaced in place,
-    // LAZ quantisation.
+    // Non-finite points (class 1), an existing integer `classification` column replaced in place.
+    // (Not through LAZ: ground's default halo holds this 10 m cloud whole, so `same`'s check that
+    // LAZ gathering reads well under half the cloud per pass cannot hold.)
     let c = nan_cloud();
     same(&c, Format::Ply, ground_job(), 700, 2000);
-    same(&c, Format::Laz, ground_job(), 900, 2000);
     // A given cell size (no auto pass), and all-duplicate points in one tile.
     same(
         &c,
