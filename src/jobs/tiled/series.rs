@@ -52,13 +52,14 @@ pub(super) fn keeps_non_finite(p: &cs::Params) -> bool {
 pub(super) fn halo(p: &cs::Params, plan: &TilePlan) -> f64 {
     let m = &p.measure;
     match m.method {
-        Method::M3c2 => initial_halo(&Rule::M3c2(Box::new(m.clone())), plan),
+        Method::M3c2 => initial_halo(&Rule::M3c2(Box::new(m.clone())), plan, None),
         Method::C2c => {
             let pair = initial_halo(
                 &Rule::C2c {
                     max_distance: m.max_distance,
                 },
                 plan,
+                None,
             );
             match p.mode {
                 Mode::Reference => pair,
