@@ -493,14 +493,19 @@ pub async fn claim_next_within(
     budget: u64,
     tenant_max_running: u64,
 ) -> Result<Option<JobRecord>, StoreError> {
+    // The running counts are taken once (a handful of rows, by the status index), not per queued
+    // job: counted per queued job through the tenant index, each claim read every job of the
+    // tenant once per queued job, 556 ms with 831 queued of 1094 under the load test (#14), all
+    // of it holding the write lock; this form took 2 ms on the same database.
     let sql = format!(
-        "update job set status = 'running', started_at = ?, attempts = attempts + 1, progress = 0, stage = 'starting' \
-         where id = (select j.id from job j where j.status = 'queued' and \
+        "with running as (select tenant, count(*) as n from job where status = 'running' group by tenant) \
+         update job set status = 'running', started_at = ?, attempts = attempts + 1, progress = 0, stage = 'starting' \
+         where id = (select j.id from job j left join running r on r.tenant = j.tenant \
+           where j.status = 'queued' and \
            (select coalesce(sum(c.size_bytes), 0) from job_input i join cloud c on c.id = i.cloud_id \
             where i.job_id = j.id) <= ? \
-           and (select count(*) from job r where r.tenant = j.tenant and r.status = 'running') < ? \
-         order by (select count(*) from job r where r.tenant = j.tenant and r.status = 'running'), \
-           j.created_at, j.id limit 1) \
+           and coalesce(r.n, 0) < ? \
+         order by coalesce(r.n, 0), j.created_at, j.id limit 1) \
          returning {COLUMNS}"
     );
     // An idle server looks every 2 s; a plain read first keeps those looks from taking the write
