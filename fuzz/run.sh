@@ -14,8 +14,10 @@ case $target in
   job_params | pipeline) dict=(-dict=fuzz/seeds/json.dict) ;;
 esac
 mkdir -p "fuzz/corpus/$target" "tests/data/fuzz/$target"
-# --debug-assertions: overflow checks on, so an arithmetic overflow is a crash, not a wrap.
-exec cargo +nightly fuzz run --debug-assertions "$target" \
+# Debug assertions and overflow checks come from fuzz/Cargo.toml's release profile (on, except in
+# the `laz` crate: see there). `-O` keeps cargo-fuzz from adding `-Cdebug-assertions` to RUSTFLAGS
+# (it does unless -O is given), which would override the profile for every crate.
+exec cargo +nightly fuzz run -O "$target" \
   "fuzz/corpus/$target" "fuzz/seeds/$target" "tests/data/fuzz/$target" -- \
   -max_total_time="$seconds" -rss_limit_mb=512 -malloc_limit_mb=512 -max_len=16384 \
   -timeout=10 -print_final_stats=1 "${dict[@]}" "$@"

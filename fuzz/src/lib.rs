@@ -83,7 +83,25 @@ pub fn pcd(data: &[u8]) {
 
 /// LAS and LAZ (the header's point format says which).
 pub fn las(data: &[u8]) {
+    let_laz_panics_unwind();
     cloud(Format::Las, data);
+}
+
+/// libFuzzer's panic hook aborts on every panic, before it unwinds. pointd turns a panic inside
+/// the `laz` crate's decoder into a malformed-input error (`io::las::decoding`: corrupt data makes
+/// it index its models out of bounds), so such a panic must unwind to that boundary. Any other
+/// panic still aborts, and so does a `laz` panic outside the boundary: libfuzzer-sys aborts on a
+/// panic that reaches it.
+fn let_laz_panics_unwind() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let abort = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !info.location().is_some_and(|l| l.file().contains("/laz-")) {
+                abort(info);
+            }
+        }));
+    });
 }
 
 /// XYZ and CSV text (one decoder reads both).

@@ -73,6 +73,29 @@ fn crate_err(e: las::Error) -> FormatError {
     )
 }
 
+/// Runs a call that decodes points in the `las`/`laz` crates, turning a panic in them into a
+/// malformed-input error. Their LAZ decoder indexes its models with symbols decoded from the bytes,
+/// which only well-formed streams keep in range: corrupt point data made it index out of bounds
+/// (`tests/data/fuzz/las/laz-model-index-panic`), a 500 and a panic in the log instead of a 422.
+/// Only the crate call is inside, so a panic of pointd's own still surfaces.
+fn decoding<T>(f: impl FnOnce() -> las::Result<T>) -> Result<T, FormatError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r.map_err(crate_err),
+        Err(payload) => {
+            let why = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            Err(malformed(
+                format!("corrupt LAS/LAZ point data: the decoder failed ({why})"),
+                None,
+                "a valid LAS/LAZ file",
+            ))
+        }
+    }
+}
+
 /// The columns of a LAS read, one per dimension the point format has, filled point by point.
 struct Columns {
     format: las::point::Format,
@@ -380,7 +403,7 @@ pub fn header_bounds(
     if !matches!(format, crate::io::Format::Las | crate::io::Format::Laz) {
         return None;
     }
-    let r = las::Reader::new(BufReader::new(reader)).ok()?;
+    let r = decoding(|| las::Reader::new(BufReader::new(reader))).ok()?;
     let b = r.header().bounds();
     Some(([b.min.x, b.min.y, b.min.z], [b.max.x, b.max.y, b.max.z]))
 }
@@ -422,7 +445,7 @@ pub fn read_ranges_into<R: Read + Seek + Send + Sync + 'static>(
         check_variable_chunks(&mut reader, &vlr, &claim)?;
     }
     reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
-    let mut r = las::Reader::new(BufReader::with_capacity(1 << 20, reader)).map_err(crate_err)?;
+    let mut r = decoding(|| las::Reader::new(BufReader::with_capacity(1 << 20, reader)))?;
     let header = r.header().clone();
     let format = *header.point_format();
     let t = header.transforms();
@@ -439,13 +462,11 @@ pub fn read_ranges_into<R: Read + Seek + Send + Sync + 'static>(
             continue;
         }
         if ranges.len() > 1 || start > 0 {
-            r.seek(start).map_err(crate_err)?;
+            decoding(|| r.seek(start))?;
         }
         let mut done = start;
         while done < end {
-            let data = r
-                .read_points(CHUNK.min(end - done).min(run))
-                .map_err(crate_err)?;
+            let data = decoding(|| r.read_points(CHUNK.min(end - done).min(run)))?;
             if data.is_empty() {
                 return Err(malformed(
                     format!("the LAS data ends after {done} of {points} points"),

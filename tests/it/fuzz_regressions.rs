@@ -478,3 +478,29 @@ fn fuzz_limits_image_bombs_are_refused_before_allocating() {
         }
     }
 }
+
+/// Corrupt LAZ point data that made the `laz` crate's decoder index one of its models out of
+/// bounds (a panic: a 500 and a backtrace in the log) is a malformed cloud on a job's load, as on
+/// an upload's scan of the stored bytes.
+#[test]
+fn fuzz_corrupt_laz_that_panicked_the_decoder_is_a_malformed_cloud() {
+    let bytes = std::fs::read(data("fuzz/las/laz-model-index-panic")).unwrap();
+    let limits = DecodeLimits {
+        body_len: Some(bytes.len() as u64),
+        ..DecodeLimits::default()
+    };
+    let loaded = io::decode_seekable(Format::Las, std::io::Cursor::new(bytes.clone()), limits);
+    let scanned = io::scan(
+        Format::Las,
+        std::io::Cursor::new(bytes),
+        limits,
+        io::RUN_POINTS,
+    );
+    for e in [loaded.unwrap_err(), scanned.unwrap_err()] {
+        assert!(
+            matches!(e, FormatError::Malformed { .. })
+                && e.to_string().contains("corrupt LAS/LAZ point data"),
+            "{e:?}"
+        );
+    }
+}
