@@ -14,6 +14,11 @@ case $target in
   job_params | pipeline) dict=(-dict=fuzz/seeds/json.dict) ;;
 esac
 mkdir -p "fuzz/corpus/$target" "tests/data/fuzz/$target"
+# ASan keeps freed memory in a quarantine (256 MB by default) to catch use after free; that counts
+# towards the RSS limit although no input holds it: a `las` run, whose inputs each decode a few
+# times, went over 512 MB with 31 MB live and 254 MB quarantined. 64 MB still catches a use soon
+# after the free, and lets the RSS limit see what inputs hold.
+export ASAN_OPTIONS="${ASAN_OPTIONS:+$ASAN_OPTIONS:}quarantine_size_mb=64"
 # Debug assertions and overflow checks come from fuzz/Cargo.toml's release profile (on, except in
 # the `laz` crate: see there). `-O` keeps cargo-fuzz from adding `-Cdebug-assertions` to RUSTFLAGS
 # (it does unless -O is given), which would override the profile for every crate.

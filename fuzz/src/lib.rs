@@ -85,6 +85,45 @@ pub fn pcd(data: &[u8]) {
 pub fn las(data: &[u8]) {
     let_laz_panics_unwind();
     cloud(Format::Las, data);
+    las_ranges(data);
+}
+
+/// Counts the points a decode delivers.
+struct Count(u64);
+
+impl io::PointSink for Count {
+    fn run_points(&self) -> usize {
+        io::RUN_POINTS
+    }
+    fn run(&mut self, run: pointd::cloud::PointCloud) -> Result<(), FormatError> {
+        self.0 += run.len() as u64;
+        Ok(())
+    }
+}
+
+/// A tiled job's read of point ranges (`io::decode_ranges_into`, which seeks by the LAZ chunk
+/// table): of a cloud a job loads, two ranges deliver exactly their points, or the read fails
+/// cleanly.
+fn las_ranges(data: &[u8]) {
+    let Ok(whole) = io::decode_seekable(Format::Las, Cursor::new(data.to_vec()), job_limits(data))
+    else {
+        return;
+    };
+    let n = whole.len() as u64;
+    drop(whole);
+    let ranges = [(0, n / 3), (n / 2, n)];
+    let mut count = Count(0);
+    let read = io::decode_ranges_into(
+        Format::Las,
+        Cursor::new(data.to_vec()),
+        job_limits(data),
+        &ranges,
+        &mut count,
+    )
+    .expect("LAS/LAZ reads ranges");
+    if read.is_ok() {
+        assert_eq!(count.0, n / 3 + (n - n / 2), "the points the ranges hold");
+    }
 }
 
 /// libFuzzer's panic hook aborts on every panic, before it unwinds. pointd turns a panic inside
