@@ -97,6 +97,22 @@ fn same(cloud: &PointCloud, format: Format, job: Value, tile_points: u64, run: u
     same_with(cloud, None, format, job, tile_points, run)
 }
 
+/// As [`same`], with each strategy once and no stated bounds: for jobs whose every tile costs
+/// about a whole run on these small clouds (ground: its halo of 2·windowMax + 4 cells, 44 m by
+/// default, holds most of them). The four cases on the street scene and the 40 000-point cloud
+/// took 1002 s in the test build beside a compile; the stated-bounds cases are the same code for
+/// every kind.
+fn same_once(
+    cloud: &PointCloud,
+    format: Format,
+    job: Value,
+    tile_points: u64,
+    run: usize,
+) -> usize {
+    let inputs = vec![("cloud".to_string(), cloud.clone())];
+    same_cases(&inputs, format, job, tile_points, run, 2)
+}
+
 fn encoded(cloud: &PointCloud, format: Format) -> (Vec<u8>, PointCloud) {
     let mut bytes = Vec::new();
     io::encode(format, cloud, &mut bytes).unwrap();
@@ -150,6 +166,18 @@ fn same_inputs(
     tile_points: u64,
     run: usize,
 ) -> usize {
+    same_cases(inputs, format, job, tile_points, run, 4)
+}
+
+/// As [`same_inputs`], with the first `cases` of its strategy and stated-bounds cases.
+fn same_cases(
+    inputs: &[(String, PointCloud)],
+    format: Format,
+    job: Value,
+    tile_points: u64,
+    run: usize,
+    cases_wanted: usize,
+) -> usize {
     let encoded: Vec<(String, (Vec<u8>, PointCloud))> = inputs
         .iter()
         .map(|(role, c)| (role.clone(), encoded(c, format)))
@@ -185,6 +213,7 @@ fn same_inputs(
     if !others.is_empty() {
         cases.truncate(2);
     }
+    cases.truncate(cases_wanted);
     for (strategy, hint) in cases {
         let (_keep, dir) = scratch("job");
         let src = Bytes {
@@ -199,8 +228,16 @@ fn same_inputs(
             tile_points,
             dir: dir.clone(),
             free_bytes: None,
-            // Several gathering passes: about three tiles each.
-            gather_points: 3 * tile_points,
+            // Several gathering passes: about three tiles each, or twelve when the passes read
+            // other PLY inputs too (each batch then reads every input whole: at three tiles a
+            // batch, one street changeSeries took 121 s in the test build beside a compile, 229
+            // passes for 71 tiles). LAS keeps three: its check below, that a pass reads well under
+            // half the cloud, needs small batches.
+            gather_points: if others.is_empty() || matches!(format, Format::Las | Format::Laz) {
+                3
+            } else {
+                12
+            } * tile_points,
             strategy,
         };
         let other_sources: Vec<Bytes> = others
@@ -562,10 +599,17 @@ fn tiled_change_series_equals_whole_on_three_street_epochs() {
     let every = json!({"everyN": 10});
     for mode in ["consecutive", "reference"] {
         assert!(same_series(&e, Format::Ply, series(mode, c2c(None)), budget, 3000) > 50);
-        same_series(&e, Format::Ply, series(mode, c2c(Some(0.3))), budget, 3000);
         let m = m3c2(json!(0.5), 0.3, 1.0, every.clone());
         assert!(same_series(&e, Format::Ply, series(mode, m), budget, 3000) > 50);
     }
+    // A maximum distance bounds the halo the same way in either mode: once.
+    same_series(
+        &e,
+        Format::Ply,
+        series("consecutive", c2c(Some(0.3))),
+        budget,
+        3000,
+    );
     // All points as core points (non-finite ones too), two normal scales.
     let m = m3c2(json!([0.3, 0.6]), 0.25, 0.8, json!("all"));
     same_series(&e, Format::Ply, series("consecutive", m), budget, 3000);
@@ -1293,19 +1337,21 @@ fn tiled_ground_needs_its_halo() {
 
 #[test]
 fn tiled_ground_equals_whole_on_a_street_scene_nan_points_and_duplicates() {
+    // About 16 tiles, each strategy once: the halo holds most of this street (the ISPRS test has
+    // its > 50 tiles and every case).
     let c = street();
-    assert!(same(&c, Format::Ply, ground_job(), (c.len() / 60) as u64, 3000) > 50);
+    assert!(same_once(&c, Format::Ply, ground_job(), (c.len() / 16) as u64, 3000) > 12);
     // Non-finite points (class 1), an existing integer `classification` column replaced in place.
     // (Not through LAZ: ground's default halo holds this 10 m cloud whole, so `same`'s check that
     // LAZ gathering reads well under half the cloud per pass cannot hold.)
     let c = nan_cloud();
-    same(&c, Format::Ply, ground_job(), 700, 2000);
+    assert!(same_once(&c, Format::Ply, ground_job(), 5000, 2000) > 4);
     // A given cell size (no auto pass), and all-duplicate points in one tile.
-    same(
+    same_once(
         &c,
         Format::Ply,
         json!({"type": "ground", "params": {"cellSize": 0.25, "windowMax": 1.5}}),
-        700,
+        2000,
         2000,
     );
     let mut d = PointCloud::from_positions(vec![[1.0, 2.0, 3.0]; 50]);
