@@ -441,7 +441,8 @@ pub fn read_ranges_into<R: Read + Seek + Send + Sync + 'static>(
     let points = claim.points;
     reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
     if let Some(vlr) = laszip_vlr(&mut reader, &claim) {
-        check_layers(&mut reader, &vlr, &claim, table_chunks, file_len)?;
+        let seeks = ranges.is_some_and(|r| r.len() > 1 || r.first().is_some_and(|f| f.0 > 0));
+        check_layers(&mut reader, &vlr, &claim, table_chunks, file_len, seeks)?;
         check_variable_chunks(&mut reader, &vlr, &claim)?;
     }
     reader.seek(SeekFrom::Start(0)).map_err(io_err)?;
@@ -580,12 +581,13 @@ fn check_variable_chunks(
 /// a point count, one size per layer, then the layers.
 fn check_layers(
     reader: &mut (impl Read + Seek),
-    vlr: &[u8],
+    raw_vlr: &[u8],
     claim: &Claim,
     table_chunks: Option<u64>,
     file_len: u64,
+    seeks: bool,
 ) -> Result<(), FormatError> {
-    let Ok(vlr) = laz::LazVlr::from_buffer(vlr) else {
+    let Ok(vlr) = laz::LazVlr::from_buffer(raw_vlr) else {
         return Ok(()); // the crate reports a broken VLR itself
     };
     let mut layers = 0u64;
@@ -609,42 +611,98 @@ fn check_layers(
     }
     // A variable chunk size has its chunks listed in the table; the crate reads a fixed size's
     // sequentially, chunk_size points each.
-    let chunks = if vlr.uses_variable_size_chunks() {
+    // The VLR's first field: 1 is "point-wise", where the crate decodes the points as one chunk
+    // and reads no chunk table offset, whatever the items (layered items included: the crate
+    // picks the layered decoder by their version). Read from the bytes: `laz` keeps it private.
+    let pointwise = raw_vlr.get(..2) == Some(&1u16.to_le_bytes()[..]);
+    let chunks = if pointwise {
+        1
+    } else if vlr.uses_variable_size_chunks() {
         table_chunks.unwrap_or(1)
     } else {
         claim.points.div_ceil(u64::from(vlr.chunk_size()).max(1))
     };
     let raw_point: u64 = vlr.items().iter().map(|i| u64::from(i.size())).sum();
-    // The point data starts with the chunk table's offset (8 bytes), then the first chunk.
-    let mut pos = claim.data_start + 8;
+    // The point data starts with the chunk table's offset (8 bytes), then the first chunk; a
+    // point-wise file's with its one chunk (the `las` fuzzer's `laz-seek-layer-size-1.6GB` put
+    // layered items in one, and the walk 8 bytes off missed its 1.68 GB layer claim).
+    let mut pos = claim.data_start + if pointwise { 0 } else { 8 };
     let mut sizes = vec![0u8; 4 * layers as usize];
+    let mut starts = Vec::new();
     for _ in 0..chunks {
-        let at = pos + raw_point + 4;
-        if at + sizes.len() as u64 > file_len {
-            break; // a truncated chunk: the crate reports where the data ends
+        starts.push(pos);
+        match chunk_layers(reader, pos, raw_point, &mut sizes, file_len)? {
+            Some(end) => pos = end,
+            None => break, // a truncated chunk: the crate reports where the data ends
         }
-        reader
-            .seek(SeekFrom::Start(at))
-            .and_then(|_| reader.read_exact(&mut sizes))
-            .map_err(|e| FormatError::Io(e.to_string()))?;
-        let end = at + sizes.len() as u64;
-        let total: u64 = sizes
-            .chunks_exact(4)
-            .map(|b| u64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])))
-            .sum();
-        if total > file_len - end {
-            return Err(malformed(
-                format!(
-                    "the LAZ chunk at byte {pos} claims {total} bytes of layers, but the file has {} bytes after its header",
-                    file_len - end
-                ),
-                Some(at),
-                "layer sizes within the file",
-            ));
+    }
+    // A seek (a tiled job's ranged read) starts at a chunk where the chunk table's byte counts put
+    // it, then reads on chunk by chunk from there; the walk above checked only the chunks that
+    // follow one another from the first. The table of a well-formed file puts every chunk where
+    // the walk found it, so a read that seeks refuses any other start (a whole read ignores the
+    // table, as the crate does, so a file with a broken table still loads whole) (the `las` fuzzer's ranged read found a
+    // chunk the table placed elsewhere claiming 1.68 GB of layers: `laz-seek-layer-size-1.6GB`).
+    reader
+        .seek(SeekFrom::Start(claim.data_start))
+        .map_err(|e| FormatError::Io(e.to_string()))?;
+    if pointwise || !seeks {
+        return Ok(());
+    }
+    if let Ok(table) = laz::laszip::ChunkTable::read_from(&mut *reader, &vlr) {
+        let mut start = claim.data_start + 8;
+        for (k, entry) in table.as_ref().iter().enumerate() {
+            if start >= file_len {
+                break;
+            }
+            if starts.get(k) != Some(&start) {
+                return Err(malformed(
+                    format!(
+                        "the LAZ chunk table puts chunk {k} at byte {start}, where the file has no chunk start"
+                    ),
+                    Some(start),
+                    "a chunk table matching the chunks",
+                ));
+            }
+            start = start.saturating_add(entry.byte_count);
         }
-        pos = end + total;
     }
     Ok(())
+}
+
+/// Checks the layer sizes of the layered LAZ chunk starting at `pos` (its first point raw, its
+/// point count, then one size per layer) against what is left of the file; the end of its layers,
+/// or `None` when the file ends inside its header.
+fn chunk_layers(
+    reader: &mut (impl Read + Seek),
+    pos: u64,
+    raw_point: u64,
+    sizes: &mut [u8],
+    file_len: u64,
+) -> Result<Option<u64>, FormatError> {
+    let at = pos.saturating_add(raw_point + 4);
+    if at.saturating_add(sizes.len() as u64) > file_len {
+        return Ok(None);
+    }
+    reader
+        .seek(SeekFrom::Start(at))
+        .and_then(|_| reader.read_exact(sizes))
+        .map_err(|e| FormatError::Io(e.to_string()))?;
+    let end = at + sizes.len() as u64;
+    let total: u64 = sizes
+        .chunks_exact(4)
+        .map(|b| u64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+        .sum();
+    if total > file_len - end {
+        return Err(malformed(
+            format!(
+                "the LAZ chunk at byte {pos} claims {total} bytes of layers, but the file has {} bytes after its header",
+                file_len - end
+            ),
+            Some(at),
+            "layer sizes within the file",
+        ));
+    }
+    Ok(Some(end + total))
 }
 
 /// The point format to write: the one read when it still fits the fields, else the smallest that
