@@ -89,7 +89,7 @@ pub fn las(data: &[u8]) {
 }
 
 /// Counts the points a decode delivers.
-struct Count(u64);
+pub struct Count(pub u64);
 
 impl io::PointSink for Count {
     fn run_points(&self) -> usize {

@@ -624,13 +624,15 @@ fn check_layers(
     };
     let raw_point: u64 = vlr.items().iter().map(|i| u64::from(i.size())).sum();
     // The point data starts with the chunk table's offset (8 bytes), then the first chunk; a
-    // point-wise file's with its one chunk (the `las` fuzzer's `laz-seek-layer-size-1.6GB` put
+    // point-wise file's with its one chunk (the `las` fuzzer's `laz-pointwise-layer-size-1.6GB` put
     // layered items in one, and the walk 8 bytes off missed its 1.68 GB layer claim).
     let mut pos = claim.data_start + if pointwise { 0 } else { 8 };
     let mut sizes = vec![0u8; 4 * layers as usize];
     let mut starts = Vec::new();
     for _ in 0..chunks {
-        starts.push(pos);
+        if seeks {
+            starts.push(pos);
+        }
         match chunk_layers(reader, pos, raw_point, &mut sizes, file_len)? {
             Some(end) => pos = end,
             None => break, // a truncated chunk: the crate reports where the data ends
@@ -638,16 +640,15 @@ fn check_layers(
     }
     // A seek (a tiled job's ranged read) starts at a chunk where the chunk table's byte counts put
     // it, then reads on chunk by chunk from there; the walk above checked only the chunks that
-    // follow one another from the first. The table of a well-formed file puts every chunk where
-    // the walk found it, so a read that seeks refuses any other start (a whole read ignores the
-    // table, as the crate does, so a file with a broken table still loads whole) (the `las` fuzzer's ranged read found a
-    // chunk the table placed elsewhere claiming 1.68 GB of layers: `laz-seek-layer-size-1.6GB`).
-    reader
-        .seek(SeekFrom::Start(claim.data_start))
-        .map_err(|e| FormatError::Io(e.to_string()))?;
+    // follow one another from the first. A well-formed table puts every chunk where the walk found
+    // it, so a read that seeks refuses any other start. A whole read ignores the table, as the
+    // crate does, so a file with a broken table still loads whole.
     if pointwise || !seeks {
         return Ok(());
     }
+    reader
+        .seek(SeekFrom::Start(claim.data_start))
+        .map_err(|e| FormatError::Io(e.to_string()))?;
     if let Ok(table) = laz::laszip::ChunkTable::read_from(&mut *reader, &vlr) {
         let mut start = claim.data_start + 8;
         for (k, entry) in table.as_ref().iter().enumerate() {

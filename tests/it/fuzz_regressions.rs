@@ -504,3 +504,52 @@ fn fuzz_corrupt_laz_that_panicked_the_decoder_is_a_malformed_cloud() {
         );
     }
 }
+
+/// A read that seeks (a tiled job's) refuses a LAZ 1.4 file whose chunk table puts a chunk where
+/// the walk of the chunks found none (the crate would read that chunk's layer sizes unchecked);
+/// the same file's whole read is not refused for it. Made from a valid three-chunk file by
+/// lowering the header's point count to one chunk's worth, so the walk stops after chunk 0 while
+/// the table still lists three.
+#[test]
+fn fuzz_limits_a_chunk_table_placing_a_chunk_off_the_chunks_is_refused_by_seeking_reads() {
+    let n = 120_000;
+    let mut c = PointCloud::from_positions(
+        (0..n)
+            .map(|i| [i as f64 * 0.01, (i % 97) as f64, (i % 13) as f64])
+            .collect(),
+    );
+    c.meta.las = Some(las_1_4(6));
+    let mut bytes = encoded(Format::Laz, &c);
+    let ranges = [(0u64, 10u64), (20_000, 20_010)];
+    let seek = |bytes: &[u8]| {
+        let mut sink = harness::Count(0);
+        let r = io::decode_ranges_into(
+            Format::Laz,
+            std::io::Cursor::new(bytes.to_vec()),
+            DecodeLimits::default(),
+            &ranges,
+            &mut sink,
+        )
+        .unwrap();
+        (r, sink.0)
+    };
+    let (ok, count) = seek(&bytes);
+    assert!(ok.is_ok(), "{ok:?}");
+    assert_eq!(count, 20);
+    // LAS 1.4 keeps the point count at byte 247 (64 bits).
+    bytes[247..255].copy_from_slice(&50_000u64.to_le_bytes());
+    let (refused, _) = seek(&bytes);
+    let e = refused.unwrap_err();
+    assert!(
+        matches!(e, FormatError::Malformed { .. })
+            && e.to_string().contains("chunk table puts chunk 1"),
+        "{e:?}"
+    );
+    let whole = io::decode_seekable(
+        Format::Laz,
+        std::io::Cursor::new(bytes.clone()),
+        DecodeLimits::default(),
+    )
+    .unwrap();
+    assert_eq!(whole.len(), 50_000);
+}
